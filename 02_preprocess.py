@@ -1,0 +1,990 @@
+"""Stage 02: from raw episodes to training windows, with the same feature code online.
+
+Paper: Sec. IV "Pipeline" and Sec. VII-A ("Implementation and protocol"). The stage
+
+  * splits the F/T wrench into magnitude and direction (d_force = 9),
+  * turns the TCP pose into frame-to-frame increments with the 6D rotation of
+    Zhou et al. (d_pose = 10), and the commanded targets into increments in the same
+    10-D encoding (d_action = 10),
+  * windows the streams (T_w = 8 observations, T_h = 16 actions; eq. (windowchunk)),
+  * min-max normalises the low-dimensional channels to [-1, 1] (training split only),
+  * centre-crops and resizes the RGB frames (uint8 on disk; the model normalises pixels).
+
+This file is the one home of these features: 04_rollout computes its live inputs with
+`ObsWindow`, `force_features`, `pose_features` and turns predictions back into targets
+with `integrate_actions`, so training and deployment cannot drift apart.
+
+Run (from the repository root):
+
+    .venv/bin/python 02_preprocess.py --raw data/peg --out data/peg/dataset.npz --image-size 80
+    .venv/bin/python 02_preprocess.py --size-report          # disk size, 96 and 224 px
+
+It prints episodes, steps, pairs and the size on disk. 200 episodes of ~150 steps at
+80 px take about 30 s on a 2-core CPU (reading the episode npz files dominates).
+
+Output (all loadable with plain numpy, no need for this script):
+
+    dataset.npz          per-step features, window index arrays, split, normaliser, meta
+                         (an uncompressed npz; `meta` is a JSON string)
+    dataset.frames.npy   (N, S, S, 3) uint8 frames of all N steps, a raw .npy file so
+                         that `np.load(path, mmap_mode="r")` memory-maps it (np.load
+                         cannot memory-map a member of an .npz)
+    stats.json           the normaliser (a copy; the one inside the dataset is used)
+
+Frames of the features (why):
+  * wrench: the TCP frame, as 01_collect logs it (a wrist sensor measures in its own
+    frame, and contact directions relative to the tool are what matter for search);
+  * pose and action translation increments: the WORLD frame, p_k - p_{k-1}. The hole
+    axis is world z, and the paper's first-step z error (Table III) is a world-frame
+    quantity, so a world-z increment maps one-to-one onto it;
+  * rotation increments: the world-frame (left) increment dR_k = R_k R_{k-1}^T, so that
+    R_k = dR_k R_{k-1}, encoded as its first two columns (6D, Zhou et al. 2019) and
+    mapped back with Gram-Schmidt.
+"""
+import argparse
+import glob
+import importlib
+import json
+import os
+import sys
+import warnings
+
+import numpy as np
+
+# ---------------------------------------------------------------------------------------
+# Config
+# ---------------------------------------------------------------------------------------
+T_W = 8                    # observation window length T_w (Table I)
+T_H = 16                   # action chunk length T_h (Table I)
+SCHEMA = "sota-dataset"
+SCHEMA_VERSION = 1         # bump when the dataset layout or the features change
+RANGE_EPS = 1e-4           # min-max: dims whose range is below this are not scaled
+FORCE_EPS_N = 1e-6         # |f| below this: direction defined as zeros
+TORQUE_EPS_NM = 1e-6       # |tau| below this: direction defined as zeros
+CONTROL_HZ = 10            # f_infer; 01_collect's value (kept here for synthetic data)
+PHASES = ("approach", "search", "insertion", "done")  # same labels as 01_collect
+
+FORCE_NAMES = ("f_norm_n", "f_dir_x", "f_dir_y", "f_dir_z",
+               "tau_norm_nm", "tau_dir_x", "tau_dir_y", "tau_dir_z", "gripper_force_n")
+_ROT6D = ("r00", "r10", "r20", "r01", "r11", "r21")  # first two columns of dR, column-major
+POSE_NAMES = ("dpos_x_m", "dpos_y_m", "dpos_z_m") + tuple("drot_" + s for s in _ROT6D) + (
+    "gripper_pos",)
+ACTION_NAMES = ("dtarget_x_m", "dtarget_y_m", "dtarget_z_m") + tuple(
+    "dtarget_rot_" + s for s in _ROT6D) + ("gripper_cmd",)
+
+FEATURE_LAYOUT = {
+    "schema": "sota-features-v1",
+    "names": {"force": list(FORCE_NAMES), "pose": list(POSE_NAMES), "action": list(ACTION_NAMES)},
+    "d_force": len(FORCE_NAMES),
+    "d_pose": len(POSE_NAMES),
+    "d_action": len(ACTION_NAMES),
+    "T_w": T_W,
+    "T_h": T_H,
+    "frames": {"wrench": "tcp", "translation_increment": "world",
+               "rotation_increment": "world (left): dR_k = R_k R_{k-1}^T",
+               "rot6d": "first two columns of dR (Zhou et al. 2019), Gram-Schmidt back"},
+    "quat_order": "xyzw",
+}
+
+# Arrays of an episode file (01_collect), with their trailing shapes.
+EPISODE_ARRAYS = {
+    "rgb": None,  # (T, H, W, 3) uint8, checked on its own
+    "wrench": (6,), "gripper_force": (), "tcp_pos": (3,), "tcp_quat": (4,),
+    "gripper_pos": (), "action_pos": (3,), "action_quat": (4,), "action_gripper": (),
+    "phase": (), "t": (),
+}
+
+# Per-step and per-pair arrays stored in dataset.npz: name -> (width, dtype). Used both to
+# write the dataset and to predict its size on disk (`dataset_size_bytes`).
+STEP_ARRAYS = {
+    "force": (9, np.float32), "pose": (10, np.float32), "action": (10, np.float32),
+    "phase": (1, np.int8), "episode": (1, np.int32), "step": (1, np.int32),
+    "t": (1, np.float64),
+    # raw streams, for 05_explain and checks (world-frame poses, TCP-frame wrench)
+    "tcp_pos": (3, np.float64), "tcp_quat": (4, np.float64),
+    "action_pos": (3, np.float64), "action_quat": (4, np.float64),
+    "action_gripper": (1, np.float64), "wrench": (6, np.float32),
+}
+PAIR_ARRAYS = {"obs_idx": (T_W, np.int32), "act_idx": (T_H, np.int32),
+               "pair_episode": (1, np.int32), "pair_step": (1, np.int32)}
+
+
+class PreprocessError(Exception):
+    """Bad input: the message names the file, array, step or flag."""
+
+
+# ---------------------------------------------------------------------------------------
+# Rotations: quaternions (x, y, z, w), matrices, 6D (Zhou et al.)
+# Written element by element (no BLAS, no reductions) so that a row gives bit-identical
+# results whether it is computed alone (live, ObsWindow) or inside a whole episode.
+# ---------------------------------------------------------------------------------------
+def _matmul3(A, B):
+    """(..., 3, 3) @ (..., 3, 3), elementwise sums in a fixed order."""
+    return (A[..., :, 0, None] * B[..., None, 0, :] + A[..., :, 1, None] * B[..., None, 1, :]
+            + A[..., :, 2, None] * B[..., None, 2, :])
+
+
+def _transpose3(A):
+    return np.swapaxes(A, -1, -2)
+
+
+def _norm(v):
+    """Euclidean norm over the last axis (length 3 or 4), fixed summation order."""
+    s = v[..., 0] * v[..., 0]
+    for i in range(1, v.shape[-1]):
+        s = s + v[..., i] * v[..., i]
+    return np.sqrt(s)
+
+
+def quat_normalize(q):
+    """(..., 4) -> unit quaternions (x, y, z, w)."""
+    q = np.asarray(q, dtype=np.float64)
+    return q / _norm(q)[..., None]
+
+
+def quat_to_matrix(q):
+    """(..., 4) quaternion (x, y, z, w) -> (..., 3, 3) rotation matrix (normalised first)."""
+    x, y, z, w = np.moveaxis(quat_normalize(q), -1, 0)
+    R = np.empty(x.shape + (3, 3))
+    R[..., 0, 0] = 1 - 2 * (y * y + z * z)
+    R[..., 0, 1] = 2 * (x * y - z * w)
+    R[..., 0, 2] = 2 * (x * z + y * w)
+    R[..., 1, 0] = 2 * (x * y + z * w)
+    R[..., 1, 1] = 1 - 2 * (x * x + z * z)
+    R[..., 1, 2] = 2 * (y * z - x * w)
+    R[..., 2, 0] = 2 * (x * z - y * w)
+    R[..., 2, 1] = 2 * (y * z + x * w)
+    R[..., 2, 2] = 1 - 2 * (x * x + y * y)
+    return R
+
+
+def matrix_to_quat(R):
+    """(..., 3, 3) rotation -> (..., 4) unit quaternion (x, y, z, w), w >= 0 (Shepperd's
+    method: take the largest of w, x, y, z first, so no division by a small number)."""
+    R = np.asarray(R, dtype=np.float64)
+    m00, m11, m22 = R[..., 0, 0], R[..., 1, 1], R[..., 2, 2]
+    tr = m00 + m11 + m22
+    cand = np.stack([tr, m00, m11, m22], axis=-1)
+    k = np.argmax(cand, axis=-1)
+    q = np.empty(R.shape[:-2] + (4,))
+    # case w largest
+    s = np.sqrt(np.maximum(1.0 + tr, 1e-300)) * 2
+    qw = np.stack([(R[..., 2, 1] - R[..., 1, 2]) / s, (R[..., 0, 2] - R[..., 2, 0]) / s,
+                   (R[..., 1, 0] - R[..., 0, 1]) / s, 0.25 * s], -1)
+    s = np.sqrt(np.maximum(1.0 + m00 - m11 - m22, 1e-300)) * 2
+    qx = np.stack([0.25 * s, (R[..., 0, 1] + R[..., 1, 0]) / s, (R[..., 0, 2] + R[..., 2, 0]) / s,
+                   (R[..., 2, 1] - R[..., 1, 2]) / s], -1)
+    s = np.sqrt(np.maximum(1.0 - m00 + m11 - m22, 1e-300)) * 2
+    qy = np.stack([(R[..., 0, 1] + R[..., 1, 0]) / s, 0.25 * s, (R[..., 1, 2] + R[..., 2, 1]) / s,
+                   (R[..., 0, 2] - R[..., 2, 0]) / s], -1)
+    s = np.sqrt(np.maximum(1.0 - m00 - m11 + m22, 1e-300)) * 2
+    qz = np.stack([(R[..., 0, 2] + R[..., 2, 0]) / s, (R[..., 1, 2] + R[..., 2, 1]) / s,
+                   0.25 * s, (R[..., 1, 0] - R[..., 0, 1]) / s], -1)
+    k = k[..., None]
+    q = np.where(k == 0, qw, np.where(k == 1, qx, np.where(k == 2, qy, qz)))
+    q = q * np.where(q[..., 3:4] < 0, -1.0, 1.0)
+    return quat_normalize(q)
+
+
+def quat_multiply(a, b):
+    """Hamilton product a * b of (x, y, z, w) quaternions (rotation b first, then a)."""
+    ax, ay, az, aw = np.moveaxis(np.asarray(a, np.float64), -1, 0)
+    bx, by, bz, bw = np.moveaxis(np.asarray(b, np.float64), -1, 0)
+    return np.stack([aw * bx + ax * bw + ay * bz - az * by,
+                     aw * by - ax * bz + ay * bw + az * bx,
+                     aw * bz + ax * by - ay * bx + az * bw,
+                     aw * bw - ax * bx - ay * by - az * bz], -1)
+
+
+def rot6d_from_matrix(R):
+    """(..., 3, 3) -> (..., 6): the first two columns [R[:,0], R[:,1]] (Zhou et al.)."""
+    R = np.asarray(R, dtype=np.float64)
+    return np.concatenate([R[..., :, 0], R[..., :, 1]], axis=-1)
+
+
+def matrix_from_rot6d(d6):
+    """(..., 6) -> (..., 3, 3) in SO(3) by Gram-Schmidt: b1 = a1/|a1|,
+    b2 = (a2 - (b1.a2) b1)/|.|, b3 = b1 x b2. Any (noisy) input gives det = +1; a
+    degenerate input (a1 = 0, or a2 parallel to a1) falls back to the nearest defined axis
+    instead of NaN."""
+    d6 = np.asarray(d6, dtype=np.float64)
+    a1, a2 = d6[..., 0:3], d6[..., 3:6]
+    n1 = _norm(a1)[..., None]
+    ex = np.broadcast_to(np.array([1.0, 0.0, 0.0]), a1.shape)
+    b1 = np.where(n1 > 1e-12, a1 / np.maximum(n1, 1e-300), ex)
+    dot = (b1[..., 0] * a2[..., 0] + b1[..., 1] * a2[..., 1] + b1[..., 2] * a2[..., 2])[..., None]
+    u2 = a2 - dot * b1
+    n2 = _norm(u2)[..., None]
+    # fallback: any unit vector orthogonal to b1
+    alt = np.cross(b1, np.where(np.abs(b1[..., 0:1]) < 0.9, ex, np.array([0.0, 1.0, 0.0])))
+    alt = alt / _norm(alt)[..., None]
+    b2 = np.where(n2 > 1e-12, u2 / np.maximum(n2, 1e-300), alt)
+    b3 = np.cross(b1, b2)
+    return np.stack([b1, b2, b3], axis=-1)
+
+
+_ID6 = rot6d_from_matrix(np.eye(3))  # 6D of the identity: (1, 0, 0, 0, 1, 0)
+
+
+# ---------------------------------------------------------------------------------------
+# Features (Sec. IV "Pipeline", Sec. VII-A)
+# ---------------------------------------------------------------------------------------
+def force_features(wrench, gripper_force):
+    """(..., 6) wrench [fx, fy, fz, tx, ty, tz] (N, N m; TCP frame) and (...) gripper force
+    (N) -> (..., 9) float64: |f|, f/|f|, |tau|, tau/|tau|, gripper force.
+    The magnitude/direction split keeps the scale out of the direction (Sec. VII-A,
+    "scale-stabilised"). A vector below FORCE_EPS_N / TORQUE_EPS_NM has direction zeros."""
+    w = np.asarray(wrench, dtype=np.float64)
+    g = np.asarray(gripper_force, dtype=np.float64)
+    if w.shape[-1] != 6 or w.shape[:-1] != g.shape:
+        raise ValueError(f"force_features: wrench {w.shape} and gripper_force {g.shape} do not match")
+    out = []
+    for v, eps in ((w[..., 0:3], FORCE_EPS_N), (w[..., 3:6], TORQUE_EPS_NM)):
+        n = _norm(v)
+        ok = (n > eps)[..., None]
+        d = np.where(ok, v / np.where(ok, n[..., None], 1.0), 0.0)
+        out += [n[..., None], d]
+    out.append(g[..., None])
+    return np.concatenate(out, axis=-1)
+
+
+def _increments(pos, quat, grip):
+    """Shared by pose and action features: row k = (p_k - p_{k-1} (world),
+    6D(R_k R_{k-1}^T), grip_k); row 0 = (0, 6D(I), grip_0)."""
+    pos = np.asarray(pos, dtype=np.float64)
+    R = quat_to_matrix(quat)
+    grip = np.asarray(grip, dtype=np.float64)
+    T = pos.shape[0]
+    out = np.empty((T, 10))
+    out[:, 9] = grip
+    out[0, 0:3] = 0.0
+    out[0, 3:9] = _ID6
+    if T > 1:
+        out[1:, 0:3] = pos[1:] - pos[:-1]
+        out[1:, 3:9] = rot6d_from_matrix(_matmul3(R[1:], _transpose3(R[:-1])))
+    return out
+
+
+def pose_features(tcp_pos, tcp_quat, gripper_pos):
+    """(T,3) world TCP positions (m), (T,4) quaternions (x,y,z,w), (T,) gripper position
+    -> (T, 10) float64. Row k is the increment from step k-1 to k: translation (world
+    frame, m), 6D of dR_k = R_k R_{k-1}^T, then the gripper position (absolute).
+    Row 0 has no predecessor: it is the zero increment (0, 6D(I), gripper_pos_0); no
+    window uses it (see `episode_windows`), ObsWindow uses it only before step 1."""
+    return _increments(tcp_pos, tcp_quat, gripper_pos)
+
+
+def action_features(action_pos, action_quat, action_gripper, start_pos=None, start_quat=None):
+    """(T,3), (T,4), (T,) commanded targets -> (T, 10) float64. Row k is target_k relative
+    to target_{k-1} (world translation, 6D of the world rotation increment), then the
+    gripper command (absolute). Row 0 is relative to (start_pos, start_quat), the target in
+    force before step 0, when given; otherwise the zero increment (no window uses it)."""
+    f = _increments(action_pos, action_quat, action_gripper)
+    if start_pos is not None and start_quat is not None:
+        first = _increments(np.stack([np.asarray(start_pos, np.float64),
+                                      np.asarray(action_pos, np.float64)[0]]),
+                            np.stack([np.asarray(start_quat, np.float64),
+                                      np.asarray(action_quat, np.float64)[0]]),
+                            np.zeros(2))
+        f[0, :9] = first[1, :9]
+    return f
+
+
+def integrate_actions(act, start_pos, start_quat):
+    """The inverse of `action_features`: (..., T_h, 10) unnormalised increments chained
+    from the target in force (env.commanded()) -> pos (..., T_h, 3) world, quat
+    (..., T_h, 4) (x,y,z,w), gripper (..., T_h). The 6D part goes through Gram-Schmidt, so
+    noisy predictions still give rotations. Float64 inside. Quaternion signs follow the
+    start quaternion's hemisphere (continuous, so interpolation takes the short way)."""
+    act = np.asarray(act, dtype=np.float64)
+    if act.shape[-1] != 10:
+        raise ValueError(f"integrate_actions: expected (..., T_h, 10), got {act.shape}")
+    p = np.asarray(start_pos, dtype=np.float64)
+    q0 = quat_normalize(start_quat)
+    R = quat_to_matrix(q0)
+    dR = matrix_from_rot6d(act[..., 3:9])
+    pos, quat = [], []
+    q_prev = q0
+    for k in range(act.shape[-2]):
+        p = p + act[..., k, 0:3]
+        R = _matmul3(dR[..., k, :, :], R)
+        q = matrix_to_quat(R)
+        flip = np.sum(q * q_prev, axis=-1, keepdims=True) < 0
+        q = np.where(flip, -q, q)
+        pos.append(p)
+        quat.append(q)
+        q_prev = q
+    return np.stack(pos, -2), np.stack(quat, -2), act[..., :, 9].copy()
+
+
+# ---------------------------------------------------------------------------------------
+# Windows (eq. (windowchunk)): which steps are observed, predicted, executed
+# ---------------------------------------------------------------------------------------
+def episode_windows(L, T_w=T_W, T_h=T_H):
+    """Window and chunk indices of one episode of L steps -> obs_idx (P, T_w),
+    act_idx (P, T_h) int32, local step indices; P = max(0, L - T_h - 1) (L - 17 for the
+    paper's T_h = 16, matching its counts: 198 episodes / 32,974 steps -> 29,608 pairs).
+
+    Logging convention (01_collect): step k = observation k, then action k (the target for
+    [t_k, t_k+1)). The last step L-1 is the terminal observation; its action is recorded
+    but never executed. Pose increments need a predecessor, so step 0 is never observed
+    by a window (its pose row is a placeholder). Pair i, for i = 1 .. L-T_h-1:
+
+        step k     0   1   2  ...  i-7 ...  i  i+1 ... i+15 ... L-2  L-1
+        obs_k      .   o   o        o  ...  o                          (terminal)
+                       |<-- observed: T_w = 8 -->|     (steps < 1 repeat step 1)
+        action_k   .                        a   a  ...  a              (never run)
+                                            |<- predicted: T_h = 16 ->|
+                                            |<-exec->|  rollout runs the first
+                                                        n_action of them, then replans
+
+      * observed  = steps i-T_w+1 .. i, clipped to >= 1: the start is padded by
+        repeating step 1 (never zeros), as Diffusion Policy's sampler does;
+      * predicted = actions i .. i+T_h-1, which must stop at L-2 (the last executed one),
+        so i <= L-1-T_h.
+    Count: L - 1 - T_h pairs (= L-17). Consistency check with REFERENCE.md's reading:
+    (L-1) + (T_w-1) - (T_w+T_h) + 1 = L - T_h - 1.
+    """
+    P = max(0, L - T_h - 1)
+    i = np.arange(1, P + 1)
+    obs_idx = np.maximum(i[:, None] + np.arange(-T_w + 1, 1)[None, :], 1)
+    act_idx = i[:, None] + np.arange(T_h)[None, :]
+    return obs_idx.astype(np.int32).reshape(P, T_w), act_idx.astype(np.int32).reshape(P, T_h)
+
+
+def window_steps(i, T_w=T_W):
+    """Steps observed by the window ending at step i (the same rule as episode_windows;
+    i = 0, before any increment exists, repeats step 0)."""
+    lo = 1 if i >= 1 else 0
+    return np.maximum(np.arange(i - T_w + 1, i + 1), lo)
+
+
+# ---------------------------------------------------------------------------------------
+# Normaliser (min-max to [-1, 1], Diffusion Policy's convention)
+# ---------------------------------------------------------------------------------------
+class Normalizer:
+    """Per-dimension min-max to [-1, 1]: x_n = x * scale + offset.
+    A dimension whose range is below RANGE_EPS is not scaled (scale 1) and only shifted
+    to its centre, as Diffusion Policy does, so it stays near 0 instead of blowing up noise.
+    Works on numpy arrays and torch tensors (any leading shape, last axis = dims)."""
+
+    def __init__(self, stats=None, range_eps=RANGE_EPS):
+        self.range_eps = float(range_eps)
+        self.stats = {}  # name -> dict(min, max, scale, offset) of float64 arrays
+        for name, s in (stats or {}).items():
+            self.stats[name] = {k: np.asarray(v, dtype=np.float64) for k, v in s.items()}
+
+    def fit(self, data):
+        """data: dict name -> (N, D) array (e.g. "force", "pose", "action"). Returns self."""
+        for name, x in data.items():
+            x = np.asarray(x, dtype=np.float64)
+            if x.ndim != 2 or x.shape[0] == 0:
+                raise ValueError(f"Normalizer.fit: '{name}' needs a non-empty (N, D) array, got {x.shape}")
+            if not np.all(np.isfinite(x)):
+                raise ValueError(f"Normalizer.fit: '{name}' contains NaN or inf")
+            lo, hi = x.min(0), x.max(0)
+            rng = hi - lo
+            flat = rng < self.range_eps
+            scale = np.where(flat, 1.0, 2.0 / np.where(flat, 1.0, rng))
+            offset = np.where(flat, -(lo + hi) / 2, -1.0 - lo * scale)
+            self.stats[name] = {"min": lo, "max": hi, "scale": scale, "offset": offset}
+        return self
+
+    def _get(self, name, x):
+        if name not in self.stats:
+            raise KeyError(f"Normalizer has no statistics for '{name}' (has {sorted(self.stats)})")
+        s = self.stats[name]
+        if type(x).__module__.startswith("torch"):
+            import torch
+            return (torch.as_tensor(s["scale"], dtype=x.dtype, device=x.device),
+                    torch.as_tensor(s["offset"], dtype=x.dtype, device=x.device))
+        x = np.asarray(x)
+        dt = x.dtype if np.issubdtype(x.dtype, np.floating) else np.float64
+        return s["scale"].astype(dt), s["offset"].astype(dt)
+
+    def normalize(self, name, x):
+        scale, offset = self._get(name, x)
+        if not type(x).__module__.startswith("torch"):
+            x = np.asarray(x, dtype=scale.dtype)
+        return x * scale + offset
+
+    def unnormalize(self, name, x):
+        scale, offset = self._get(name, x)
+        if not type(x).__module__.startswith("torch"):
+            x = np.asarray(x, dtype=scale.dtype)
+        return (x - offset) / scale
+
+    def to_dict(self):
+        """JSON-serialisable: {"range_eps": e, "stats": {name: {min,max,scale,offset}}}."""
+        return {"range_eps": self.range_eps,
+                "stats": {n: {k: v.tolist() for k, v in s.items()} for n, s in self.stats.items()}}
+
+    @classmethod
+    def from_dict(cls, d):
+        if not isinstance(d, dict) or "stats" not in d:
+            raise ValueError("Normalizer.from_dict: expected a dict with 'stats'")
+        for name, s in d["stats"].items():
+            missing = {"min", "max", "scale", "offset"} - set(s)
+            if missing:
+                raise ValueError(f"Normalizer.from_dict: '{name}' lacks {sorted(missing)}")
+        return cls(d["stats"], d.get("range_eps", RANGE_EPS))
+
+
+# ---------------------------------------------------------------------------------------
+# Images
+# ---------------------------------------------------------------------------------------
+def preprocess_image(rgb, size):
+    """(H, W, 3) uint8 -> (size, size, 3) uint8: centre crop to a square, then resize with
+    cv2.INTER_AREA (area averaging, the right filter when shrinking). A square image of
+    the right size is returned as is (01_collect already renders at the preset size)."""
+    rgb = np.asarray(rgb)
+    if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
+        raise ValueError(f"preprocess_image: expected (H, W, 3) uint8, got {rgb.shape} {rgb.dtype}")
+    H, W = rgb.shape[:2]
+    if H == W == size:
+        return rgb
+    s = min(H, W)
+    y0, x0 = (H - s) // 2, (W - s) // 2
+    crop = rgb[y0:y0 + s, x0:x0 + s]
+    if s == size:
+        return np.ascontiguousarray(crop)
+    import cv2
+    return cv2.resize(np.ascontiguousarray(crop), (size, size), interpolation=cv2.INTER_AREA)
+
+
+# ---------------------------------------------------------------------------------------
+# Live history for 04_rollout (must equal the dataset path)
+# ---------------------------------------------------------------------------------------
+class ObsWindow:
+    """The last T_w observations of a live episode, as the policy sees them in training.
+
+        w = ObsWindow(T_w, image_size=80)
+        obs = env.reset(); w.push(obs)          # step 0
+        ...                                     # after each env.step: w.push(obs)
+        w.force() (T_w, 9), w.pose() (T_w, 10) float32 raw features, w.frames() (T_w,S,S,3)
+
+    Same rule as `episode_windows`: the window ending at step i holds steps i-T_w+1..i,
+    clipped to >= 1 (the first step with a pose increment). At step 0 there is no increment
+    yet and no training pair ends there: the window then repeats step 0 (zero increment);
+    `ready` is False until step 1, so a rollout can hold the initial target for step 0.
+    Features are computed by the same functions and cast to float32 like the dataset's,
+    so they are bit-identical to `load_dataset(...)` windows of the same episode."""
+
+    def __init__(self, T_w=T_W, image_size=None):
+        self.T_w = int(T_w)
+        self.image_size = image_size
+        self.reset()
+
+    def reset(self):
+        self._hist = []  # last T_w + 1 raw observations (one extra for the increment)
+        self.step = -1
+
+    def push(self, obs):
+        for k in ("rgb", "wrench", "gripper_force", "tcp_pos", "tcp_quat", "gripper_pos"):
+            if k not in obs:
+                raise KeyError(f"ObsWindow.push: obs lacks '{k}'")
+        rgb = np.asarray(obs["rgb"])
+        if self.image_size is not None:
+            rgb = preprocess_image(rgb, self.image_size)
+        self.step += 1
+        self._hist.append({"rgb": rgb,
+                           "wrench": np.asarray(obs["wrench"], np.float64).reshape(6),
+                           "gripper_force": float(obs["gripper_force"]),
+                           "tcp_pos": np.asarray(obs["tcp_pos"], np.float64).reshape(3),
+                           "tcp_quat": np.asarray(obs["tcp_quat"], np.float64).reshape(4),
+                           "gripper_pos": float(obs["gripper_pos"])})
+        # keep step 1 while it can still be padding, and one predecessor for increments
+        self._hist = self._hist[-(self.T_w + 1):]
+
+    @property
+    def ready(self):
+        """True from step 1 on: the window is one that training has seen."""
+        return self.step >= 1
+
+    def _rows(self):
+        if self.step < 0:
+            raise RuntimeError("ObsWindow: push an observation first")
+        steps = window_steps(self.step, self.T_w)
+        first = self.step - len(self._hist) + 1  # step index of self._hist[0]
+        return [self._hist[s - first] for s in steps], steps, first
+
+    def force(self):
+        rows, _, _ = self._rows()
+        w = np.stack([r["wrench"] for r in rows])
+        g = np.array([r["gripper_force"] for r in rows])
+        return force_features(w, g).astype(np.float32)
+
+    def pose(self):
+        rows, steps, first = self._rows()
+        h = self._hist
+        P = pose_features(np.stack([r["tcp_pos"] for r in h]), np.stack([r["tcp_quat"] for r in h]),
+                          np.array([r["gripper_pos"] for r in h]))
+        return P[steps - first].astype(np.float32)
+
+    def frames(self):
+        rows, _, _ = self._rows()
+        return np.stack([r["rgb"] for r in rows])
+
+
+# ---------------------------------------------------------------------------------------
+# Episodes: reading and checking
+# ---------------------------------------------------------------------------------------
+def _read_episode_local(path):
+    """Reader for 01_collect's episode npz (CONTRACT.md format), used when 01_collect's
+    `load_episode` is not available. Returns (arrays, meta)."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            arrays = {k: z[k] for k in z.files}
+    except FileNotFoundError:
+        raise PreprocessError(f"{path}: no such episode file")
+    except Exception as e:  # BadZipFile, EOFError, ValueError, zlib.error, OSError ...
+        raise PreprocessError(f"{path}: cannot read episode (corrupt or truncated npz: "
+                              f"{type(e).__name__}: {e})")
+    if "meta" not in arrays:
+        raise PreprocessError(f"{path}: missing array 'meta'")
+    try:
+        meta = json.loads(str(arrays.pop("meta")[()]))
+    except Exception as e:
+        raise PreprocessError(f"{path}: 'meta' is not a JSON string ({e})")
+    return arrays, meta
+
+
+def _episode_reader():
+    """01_collect.load_episode when that stage is importable, else the local reader."""
+    try:
+        collect = importlib.import_module("01_collect")
+        fn = getattr(collect, "load_episode")
+    except Exception as e:  # missing, or mid-edit by its owner
+        if not isinstance(e, ModuleNotFoundError):
+            warnings.warn(f"02_preprocess: using the local episode reader (01_collect: {e})")
+        return _read_episode_local
+    return fn
+
+
+def read_episode(path, reader=None):
+    """Read and check one episode file -> (arrays, meta); PreprocessError naming the file,
+    array or step on any problem."""
+    reader = reader or _episode_reader()
+    try:
+        arrays, meta = reader(path)
+    except PreprocessError:
+        raise
+    except Exception as e:
+        msg = str(e)
+        raise PreprocessError(msg if os.path.basename(path) in msg else f"{path}: {msg}")
+    if isinstance(meta, (str, bytes, np.ndarray)):
+        meta = json.loads(str(np.asarray(meta)[()]))
+    check_episode(arrays, meta, path)
+    return arrays, meta
+
+
+def check_episode(arrays, meta, path="episode"):
+    """Shapes, dtypes, lengths, finiteness. NaN names the episode, array and step."""
+    name = os.path.basename(str(path))
+    for k in EPISODE_ARRAYS:
+        if k not in arrays:
+            raise PreprocessError(f"{name}: missing array '{k}'")
+    if not isinstance(meta, dict) or "task" not in meta:
+        raise PreprocessError(f"{name}: meta lacks 'task'")
+    rgb = arrays["rgb"]
+    if rgb.ndim != 4 or rgb.shape[3] != 3 or rgb.dtype != np.uint8:
+        raise PreprocessError(f"{name}: 'rgb' must be (T, H, W, 3) uint8, got {rgb.shape} {rgb.dtype}")
+    T = rgb.shape[0]
+    if T < 1:
+        raise PreprocessError(f"{name}: empty episode (0 steps)")
+    for k, tail in EPISODE_ARRAYS.items():
+        if tail is None:
+            continue
+        a = np.asarray(arrays[k])
+        if a.shape != (T,) + tail:
+            raise PreprocessError(f"{name}: '{k}' has shape {a.shape}, expected {(T,) + tail} "
+                                  f"(T = {T} from 'rgb')")
+        if not (np.issubdtype(a.dtype, np.number) or a.dtype == bool):
+            raise PreprocessError(f"{name}: '{k}' is not numeric ({a.dtype})")
+        if np.issubdtype(a.dtype, np.floating):
+            bad = ~np.isfinite(a.reshape(T, -1)).all(axis=1)
+            if bad.any():
+                raise PreprocessError(f"{name}: NaN or inf in '{k}' at step {int(np.argmax(bad))}")
+    for k in ("tcp_quat", "action_quat"):
+        n = np.linalg.norm(arrays[k], axis=-1)
+        if (n < 0.5).any() or (n > 1.5).any():
+            raise PreprocessError(f"{name}: '{k}' is not a unit quaternion at step "
+                                  f"{int(np.argmax((n < 0.5) | (n > 1.5)))} (norm {n.max():.3g})")
+
+
+def episode_files(raw_dir):
+    """Sorted episode_*.npz files of a folder (the dataset and summary files are not)."""
+    if not os.path.isdir(raw_dir):
+        raise PreprocessError(f"--raw {raw_dir}: no such folder")
+    files = sorted(glob.glob(os.path.join(raw_dir, "episode_*.npz")))
+    if not files:
+        raise PreprocessError(f"--raw {raw_dir}: no episode_*.npz files in the folder")
+    return files
+
+
+# ---------------------------------------------------------------------------------------
+# Synthetic episodes (for tests of every stage before real episodes exist)
+# ---------------------------------------------------------------------------------------
+def synthetic_episode(seed=0, T=150, image_size=32, task="peg"):
+    """A plausible episode in 01_collect's exact format (arrays, meta), fast and seeded.
+    Approach (40%): a smooth descent from ~10 cm above a hole at a random xy, with a yaw
+    correction; search (30%): contact, Fz rising to ~3-4 N (TCP frame, hand z down), a
+    small spiral; insertion (25%): descent by 2 cm; done: the last steps. Quaternions are
+    normalised; the targets lead the TCP by one step; images show a dark hole drifting
+    towards the centre as the TCP approaches it."""
+    rng = np.random.default_rng(seed)
+    T = int(T)
+    if T < 4:
+        raise ValueError("synthetic_episode: T >= 4")
+    t = np.arange(T) / CONTROL_HZ
+    n_app, n_search = int(0.4 * T), int(0.3 * T)
+    n_ins = int(0.25 * T)
+    phase = np.full(T, 3, np.int8)
+    phase[:n_app] = 0
+    phase[n_app:n_app + n_search] = 1
+    phase[n_app + n_search:n_app + n_search + n_ins] = 2
+    hole = np.array([0.5, 0.0, 0.05]) + np.r_[rng.uniform(-0.025, 0.025, 2), 0.0]
+    start = hole + np.r_[rng.uniform(-0.03, 0.03, 2), 0.10]
+    s = np.clip(np.arange(T) / max(n_app - 1, 1), 0, 1)
+    smooth = 3 * s ** 2 - 2 * s ** 3
+    # target trajectory (world), one step ahead of the TCP
+    tgt = start[None] + smooth[:, None] * (hole + np.r_[rng.normal(0, 0.002, 2), 0.0] - start)[None]
+    k_s = np.clip(np.arange(T) - n_app, 0, n_search)
+    ang = 0.6 * k_s
+    r = 0.0005 * k_s / max(n_search, 1) * 4
+    tgt[:, 0] += r * np.cos(ang)
+    tgt[:, 1] += r * np.sin(ang)
+    k_i = np.clip(np.arange(T) - n_app - n_search, 0, n_ins)
+    tgt[:, 2] -= 0.02 * k_i / max(n_ins, 1)
+    yaw0 = rng.uniform(-0.17, 0.17)
+    yaw = yaw0 * (1 - smooth) + 0.002 * np.sin(0.3 * np.arange(T))
+    down = np.array([1.0, 0.0, 0.0, 0.0])  # hand z pointing down: 180 deg about x
+    qyaw = np.stack([np.zeros(T), np.zeros(T), np.sin(yaw / 2), np.cos(yaw / 2)], -1)
+    tgt_q = quat_normalize(quat_multiply(qyaw, down))
+    tcp_pos = np.concatenate([start[None], tgt[:-1]]) + rng.normal(0, 5e-5, (T, 3))
+    tcp_quat = quat_normalize(np.concatenate([tgt_q[:1], tgt_q[:-1]]) + rng.normal(0, 1e-4, (T, 4)))
+    contact = (phase >= 1).astype(float)
+    fz = contact * (3.0 + 0.5 * np.sin(0.5 * np.arange(T))) * np.clip((np.arange(T) - n_app + 1) / 5, 0, 1)
+    wrench = np.zeros((T, 6))
+    wrench[:, 2] = -fz  # hand z points down: a push on the table reads -z in the TCP frame
+    wrench[:, 0:2] = contact[:, None] * rng.normal(0, 0.3, (T, 2))
+    wrench[:, 3:5] = contact[:, None] * rng.normal(0, 0.02, (T, 2))
+    wrench += rng.normal(0, 0.01, (T, 6))
+    # images: grey table, dark hole at the projected offset, per-seed tint
+    S = int(image_size)
+    yy, xx = np.mgrid[0:S, 0:S]
+    tint = rng.uniform(0.8, 1.2, 3)
+    rgb = np.empty((T, S, S, 3), np.uint8)
+    for k in range(T):
+        h = max(tcp_pos[k, 2] - hole[2], 0.02)
+        cx = S / 2 + (hole[0] - tcp_pos[k, 0]) / h * S * 0.5
+        cy = S / 2 + (hole[1] - tcp_pos[k, 1]) / h * S * 0.5
+        rad = max(0.01 / h * S * 0.5, 1.0)
+        img = 150 + 40 * (xx / S)[..., None] * tint
+        img = np.where((((xx - cx) ** 2 + (yy - cy) ** 2) < rad ** 2)[..., None], 30.0, img)
+        rgb[k] = np.clip(img + rng.normal(0, 2, (S, S, 3)), 0, 255).astype(np.uint8)
+    arrays = {
+        "rgb": rgb, "wrench": wrench.astype(np.float32),
+        "gripper_force": (20.0 + rng.normal(0, 0.05, T)).astype(np.float32),
+        "tcp_pos": tcp_pos, "tcp_quat": tcp_quat,
+        "gripper_pos": (0.01 + rng.normal(0, 1e-5, T)),
+        "action_pos": tgt, "action_quat": tgt_q,
+        "action_gripper": np.zeros(T),  # 0 = closed on the peg
+        "phase": phase, "t": t,
+    }
+    meta = {"task": task, "seed": int(seed), "success": True, "clearance_m": 0.001,
+            "image_size": S, "schema_version": 1, "control_hz": CONTROL_HZ, "synthetic": True}
+    return arrays, meta
+
+
+def save_synthetic_episode(path, arrays, meta):
+    """Write an episode in the 01_collect file format (for tests; atomic)."""
+    tmp = path + ".tmp"
+    with open(tmp, "wb") as f:
+        np.savez_compressed(f, meta=np.array(json.dumps(meta)), **arrays)
+    os.replace(tmp, path)
+
+
+# ---------------------------------------------------------------------------------------
+# Dataset: build, size, load
+# ---------------------------------------------------------------------------------------
+def frames_path_for(out_path):
+    base = out_path[:-4] if out_path.endswith(".npz") else out_path
+    return base + ".frames.npy"
+
+
+def dataset_size_bytes(n_steps, n_pairs, image_size):
+    """Predicted size on disk of the dataset (frames file + npz payload), from the layout
+    tables STEP_ARRAYS / PAIR_ARRAYS. Returns dict(frames, features, total) in bytes.
+    Excludes the npz/zip headers and the meta JSON (a few kB)."""
+    frames = n_steps * image_size * image_size * 3 + 128  # + .npy header
+    feats = sum(n_steps * w * np.dtype(d).itemsize for w, d in STEP_ARRAYS.values())
+    feats += sum(n_pairs * w * np.dtype(d).itemsize for w, d in PAIR_ARRAYS.values())
+    feats += n_pairs * 4  # train_pairs + val_pairs (int32), together one entry per pair
+    return {"frames": frames, "features": feats, "total": frames + feats}
+
+
+def _fmt_bytes(b):
+    for unit, f in (("GB", 1e9), ("MB", 1e6), ("kB", 1e3)):
+        if b >= f:
+            return f"{b / f:.2f} {unit}"
+    return f"{b} B"
+
+
+def size_report(n_episodes=200, steps_per_episode=150, sizes=(80, 96, 224)):
+    """Lines of text: the dataset size on disk for n_episodes episodes of a given length."""
+    n_steps = n_episodes * steps_per_episode
+    n_pairs = n_episodes * max(0, steps_per_episode - T_H - 1)
+    lines = [f"{n_episodes} episodes x {steps_per_episode} steps = {n_steps} steps, {n_pairs} pairs"]
+    for S in sizes:
+        b = dataset_size_bytes(n_steps, n_pairs, S)
+        copied = n_pairs * T_W * S * S * 3
+        lines.append(f"  {S:4d} px: frames {_fmt_bytes(b['frames'])} + features "
+                     f"{_fmt_bytes(b['features'])} = {_fmt_bytes(b['total'])} "
+                     f"(copying T_w frames per pair would be {_fmt_bytes(copied)})")
+    return lines
+
+
+def _write_npy_header(f, shape, dtype):
+    """Write a .npy v1.0 header. numpy pads it so that the first axis can grow without
+    changing its length, which lets us stream frames and fix the count at the end."""
+    np.lib.format.write_array_header_1_0(
+        f, {"descr": np.lib.format.dtype_to_descr(np.dtype(dtype)), "fortran_order": False,
+            "shape": tuple(int(s) for s in shape)})
+
+
+def _atomic_json(path, obj):
+    tmp = path + ".tmp"
+    with open(tmp, "w") as f:
+        json.dump(obj, f, indent=1)
+    os.replace(tmp, path)
+
+
+def build_dataset(raw_dir, out_path, image_size=None, val_frac=0.1, seed=0, T_w=T_W, T_h=T_H,
+                  keep_failed=False, progress=True):
+    """Episodes of raw_dir (episode_*.npz) -> out_path (.npz) + frames .npy + stats.json.
+    image_size None keeps the episodes' size. The split is by episode (seeded); the
+    normaliser is fitted on the rows the training pairs use. Returns a summary dict."""
+    if not 0.0 <= val_frac < 1.0:
+        raise PreprocessError(f"--val-frac {val_frac}: must be in [0, 1)")
+    if image_size is not None and int(image_size) < 1:
+        raise PreprocessError(f"--image-size {image_size}: must be positive")
+    files = episode_files(raw_dir)
+    reader = _episode_reader()
+    fr_path = frames_path_for(out_path)
+    os.makedirs(os.path.dirname(os.path.abspath(out_path)), exist_ok=True)
+    try:
+        from tqdm import tqdm
+        it = tqdm(files, desc="episodes", disable=not progress, file=sys.stderr)
+    except ImportError:
+        it = files
+    cols = {k: [] for k in STEP_ARRAYS}
+    obs_l, act_l, pep_l, pst_l = [], [], [], []
+    kept, skipped = [], []
+    task = src_size = None
+    n = 0
+    tmp_frames = fr_path + ".tmp"
+    with open(tmp_frames, "wb") as ff:
+        S_out = None
+        header_pos = None
+        for path in it:
+            arrays, meta = read_episode(path, reader)
+            name = os.path.basename(path)
+            L, H, W = arrays["rgb"].shape[:3]
+            if task is None:
+                task, src_size = meta["task"], (H, W)
+                S_out = int(image_size) if image_size is not None else min(H, W)
+                header_pos = ff.tell()
+                _write_npy_header(ff, (0, S_out, S_out, 3), np.uint8)
+                data_pos = ff.tell()
+            if meta["task"] != task:
+                raise PreprocessError(f"{name}: task '{meta['task']}' differs from '{task}' "
+                                      f"of {os.path.basename(kept[0] if kept else files[0])} (mixed tasks)")
+            if (H, W) != src_size:
+                raise PreprocessError(f"{name}: image size {H}x{W} differs from {src_size[0]}x"
+                                      f"{src_size[1]} of the first episode (mixed image sizes)")
+            if not keep_failed and not meta.get("success", True):
+                skipped.append((name, "failed"))
+                continue
+            if L < T_h + 2:
+                skipped.append((name, f"{L} steps < T_h + 2"))
+                continue
+            e = len(kept)
+            cols["force"].append(force_features(arrays["wrench"], arrays["gripper_force"]))
+            cols["pose"].append(pose_features(arrays["tcp_pos"], arrays["tcp_quat"], arrays["gripper_pos"]))
+            cols["action"].append(action_features(arrays["action_pos"], arrays["action_quat"],
+                                                  arrays["action_gripper"]))
+            cols["phase"].append(arrays["phase"])
+            cols["episode"].append(np.full(L, e))
+            cols["step"].append(np.arange(L))
+            for k in ("t", "tcp_pos", "tcp_quat", "action_pos", "action_quat", "action_gripper",
+                      "wrench"):
+                cols[k].append(arrays[k])
+            o, a = episode_windows(L, T_w, T_h)
+            obs_l.append(o + n)
+            act_l.append(a + n)
+            pep_l.append(np.full(len(o), e))
+            pst_l.append(a[:, 0])
+            for k in range(L):
+                ff.write(np.ascontiguousarray(preprocess_image(arrays["rgb"][k], S_out)).tobytes())
+            n += L
+            kept.append(path)
+        if not kept:
+            raise PreprocessError(f"--raw {raw_dir}: no usable episode ({len(skipped)} skipped: "
+                                  f"{skipped[:3]}...)")
+        end = ff.tell()
+        ff.seek(header_pos)
+        _write_npy_header(ff, (n, S_out, S_out, 3), np.uint8)
+        if ff.tell() != data_pos:  # cannot happen with numpy's growth padding; be safe
+            raise PreprocessError("internal: .npy header length changed")
+        ff.seek(end)
+    step = {k: np.concatenate(v).astype(STEP_ARRAYS[k][1]) for k, v in cols.items()}
+    pairs = {"obs_idx": np.concatenate(obs_l).astype(np.int32),
+             "act_idx": np.concatenate(act_l).astype(np.int32),
+             "pair_episode": np.concatenate(pep_l).astype(np.int32),
+             "pair_step": np.concatenate(pst_l).astype(np.int32)}
+    # split by episode, seeded
+    E = len(kept)
+    n_val = int(round(val_frac * E))
+    if val_frac > 0 and E >= 2:
+        n_val = min(max(n_val, 1), E - 1)
+    else:
+        n_val = 0
+    perm = np.random.default_rng(seed).permutation(E)
+    val_eps = np.sort(perm[:n_val])
+    is_val = np.isin(pairs["pair_episode"], val_eps)
+    train_pairs = np.flatnonzero(~is_val).astype(np.int32)
+    val_pairs = np.flatnonzero(is_val).astype(np.int32)
+    # normaliser: the rows the training pairs read
+    obs_rows = np.unique(pairs["obs_idx"][train_pairs])
+    act_rows = np.unique(pairs["act_idx"][train_pairs])
+    norm = Normalizer().fit({"force": step["force"][obs_rows], "pose": step["pose"][obs_rows],
+                             "action": step["action"][act_rows]})
+    names = [os.path.basename(p) for p in kept]
+    meta = {
+        "schema": SCHEMA, "schema_version": SCHEMA_VERSION,
+        "source": raw_dir, "task": task, "T_w": int(T_w), "T_h": int(T_h),
+        "image_size": int(S_out), "source_image_size": list(src_size),
+        "feature_layout": dict(FEATURE_LAYOUT, T_w=int(T_w), T_h=int(T_h)),
+        "episode_files": names,
+        "train_episodes": [os.path.join(raw_dir, names[e]) for e in range(E) if e not in set(val_eps.tolist())],
+        "val_episodes": [os.path.join(raw_dir, names[e]) for e in val_eps],
+        "skipped": [list(s) for s in skipped],
+        "val_frac": float(val_frac), "seed": int(seed),
+        "frames_file": os.path.basename(fr_path),
+        "n_steps": int(n), "n_pairs": int(len(pairs["obs_idx"])),
+        "window_rule": "pair i = 1..L-T_h-1: obs steps max(1, i-T_w+1..i), actions i..i+T_h-1",
+    }
+    stats = norm.to_dict()
+    tmp = out_path + ".tmp"
+    with open(tmp, "wb") as f:
+        np.savez(f, meta=np.array(json.dumps(meta)), stats=np.array(json.dumps(stats)),
+                 train_pairs=train_pairs, val_pairs=val_pairs, **step, **pairs)
+    os.replace(tmp_frames, fr_path)
+    os.replace(tmp, out_path)
+    _atomic_json(os.path.join(os.path.dirname(os.path.abspath(out_path)), "stats.json"), stats)
+    disk = os.path.getsize(out_path) + os.path.getsize(fr_path)
+    return {"episodes": E, "skipped": len(skipped), "steps": int(n), "pairs": meta["n_pairs"],
+            "train_pairs": int(len(train_pairs)), "val_pairs": int(len(val_pairs)),
+            "image_size": int(S_out), "frames_bytes": os.path.getsize(fr_path),
+            "npz_bytes": os.path.getsize(out_path), "disk_bytes": disk,
+            "predicted": dataset_size_bytes(n, meta["n_pairs"], S_out)}
+
+
+class Dataset:
+    """A loaded dataset: per-step arrays (index with obs_idx / act_idx), frames memory-mapped.
+    frames (N,S,S,3) uint8 | force (N,9) | pose (N,10) | action (N,10) float32 raw |
+    phase (N,) | episode (N,) | step (N,) | obs_idx (P,T_w) | act_idx (P,T_h) |
+    pair_episode (P,) | train_pairs, val_pairs (pair indices) | normalizer | meta."""
+
+    def __init__(self, arrays, frames, normalizer, meta):
+        for k, v in arrays.items():
+            setattr(self, k, v)
+        self.frames = frames
+        self.normalizer = normalizer
+        self.meta = meta
+
+    def __len__(self):
+        return len(self.obs_idx)
+
+    def window(self, pair):
+        """Raw window of one pair: dict(frames (T_w,S,S,3), force (T_w,9), pose (T_w,10),
+        action (T_h,10))."""
+        o, a = self.obs_idx[pair], self.act_idx[pair]
+        return {"frames": self.frames[o], "force": self.force[o], "pose": self.pose[o],
+                "action": self.action[a]}
+
+
+def load_dataset(path, mmap=True):
+    """Open a dataset written by build_dataset. Frames are memory-mapped (mmap=True)."""
+    if not os.path.isfile(path):
+        raise PreprocessError(f"{path}: no such dataset file")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            arrays = {k: z[k] for k in z.files}
+    except Exception as e:
+        raise PreprocessError(f"{path}: cannot read dataset ({type(e).__name__}: {e})")
+    for k in ("meta", "stats", "train_pairs", "val_pairs", *STEP_ARRAYS, *PAIR_ARRAYS):
+        if k not in arrays:
+            raise PreprocessError(f"{path}: missing array '{k}'")
+    meta = json.loads(str(arrays.pop("meta")[()]))
+    if meta.get("schema") != SCHEMA or meta.get("schema_version") != SCHEMA_VERSION:
+        raise PreprocessError(f"{path}: schema {meta.get('schema')} v{meta.get('schema_version')}, "
+                              f"this code reads {SCHEMA} v{SCHEMA_VERSION}; rebuild the dataset")
+    normalizer = Normalizer.from_dict(json.loads(str(arrays.pop("stats")[()])))
+    fr = os.path.join(os.path.dirname(os.path.abspath(path)), meta["frames_file"])
+    if not os.path.isfile(fr):
+        raise PreprocessError(f"{path}: frames file {fr} is missing")
+    try:
+        frames = np.load(fr, mmap_mode="r" if mmap else None, allow_pickle=False)
+    except Exception as e:
+        raise PreprocessError(f"{fr}: cannot read frames ({type(e).__name__}: {e})")
+    N = len(arrays["force"])
+    S = meta["image_size"]
+    if frames.shape != (N, S, S, 3):
+        raise PreprocessError(f"{fr}: frames {frames.shape}, expected {(N, S, S, 3)}")
+    return Dataset(arrays, frames, normalizer, meta)
+
+
+# ---------------------------------------------------------------------------------------
+# CLI
+# ---------------------------------------------------------------------------------------
+def main(argv=None):
+    ap = argparse.ArgumentParser(description="Build the training dataset (windows, features, "
+                                 "normaliser) from 01_collect episodes.")
+    ap.add_argument("--raw", help="folder with episode_*.npz files (01_collect --out)")
+    ap.add_argument("--out", help="dataset file to write, e.g. data/peg/dataset.npz "
+                    "(frames go to DATASET.frames.npy, the normaliser also to stats.json)")
+    ap.add_argument("--image-size", type=int, default=None,
+                    help="square frame size in px (default: the episodes' size)")
+    ap.add_argument("--val-frac", type=float, default=0.1,
+                    help="fraction of episodes held out for validation (default 0.1)")
+    ap.add_argument("--seed", type=int, default=0, help="seed of the train/val split")
+    ap.add_argument("--keep-failed", action="store_true",
+                    help="also use episodes whose meta says success=false")
+    ap.add_argument("--size-report", action="store_true",
+                    help="only print the predicted size on disk of a 200-episode dataset "
+                    "(150 steps each) at 80, 96 and 224 px, and exit")
+    ap.add_argument("--quiet", action="store_true", help="no progress bar")
+    args = ap.parse_args(argv)
+    if args.size_report:
+        print("\n".join(size_report()))
+        return 0
+    if not args.raw or not args.out:
+        ap.error("--raw and --out are required (or use --size-report)")
+    try:
+        s = build_dataset(args.raw, args.out, args.image_size, args.val_frac, args.seed,
+                          keep_failed=args.keep_failed, progress=not args.quiet)
+    except PreprocessError as e:
+        raise SystemExit(f"error: {e}")
+    print(f"episodes {s['episodes']} (skipped {s['skipped']}), steps {s['steps']}, pairs "
+          f"{s['pairs']} (train {s['train_pairs']}, val {s['val_pairs']}), image {s['image_size']} px")
+    print(f"on disk: frames {_fmt_bytes(s['frames_bytes'])} + npz {_fmt_bytes(s['npz_bytes'])} = "
+          f"{_fmt_bytes(s['disk_bytes'])} (frames memory-mapped when loaded)")
+    print(f"wrote {args.out}, {frames_path_for(args.out)}, "
+          f"{os.path.join(os.path.dirname(os.path.abspath(args.out)), 'stats.json')}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
