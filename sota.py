@@ -261,14 +261,17 @@ class SOTAAttention(nn.Module):
         gamma = torch.softmax(self.proj_gamma(z_fp).float(), dim=-1)   # eq. (gamma)
         z_key = self.proj_key(Z_img)                                   # (n, P, d_att)
         z_val = self.proj_val(Z_img)                                   # (n, P, d_att)
-        # eq. (cost): negative cosine between l2-normalised sub-queries and keys
-        C = -torch.einsum("nld,npd->nlp", F.normalize(z_qry.float(), dim=-1),
-                          F.normalize(z_key.float(), dim=-1))          # (n, N_sub, P)
-        beta = torch.full((P,), 1.0 / P, device=Z_img.device)         # uniform capacity
-        Pi = sinkhorn(C, gamma, beta, self.eps_ot, self.N_ot)          # eq. (sota_ot)
-        # eq. (sota_merge): tied merge, zeta = sum_l gamma_l Pi_l
-        zeta = torch.einsum("nl,nlp->np", gamma, Pi)                   # (n, P)
-        z_sota = torch.einsum("np,npd->nd", zeta.to(z_val.dtype), z_val)
+        # The cost and the plan in float32 even under autocast: the einsum would otherwise
+        # run in bf16/fp16 and the cosines lose their third digit before the Sinkhorn.
+        with torch.autocast(device_type=Z_img.device.type, enabled=False):
+            # eq. (cost): negative cosine between l2-normalised sub-queries and keys
+            C = -torch.einsum("nld,npd->nlp", F.normalize(z_qry.float(), dim=-1),
+                              F.normalize(z_key.float(), dim=-1))      # (n, N_sub, P)
+            beta = torch.full((P,), 1.0 / P, device=Z_img.device)     # uniform capacity
+            Pi = sinkhorn(C, gamma, beta, self.eps_ot, self.N_ot)      # eq. (sota_ot)
+            # eq. (sota_merge): tied merge, zeta = sum_l gamma_l Pi_l (sums to sum_l gamma_l^2)
+            zeta = torch.einsum("nl,nlp->np", gamma, Pi)               # (n, P)
+        z_sota = torch.einsum("np,npd->nd", zeta.to(z_val.dtype), z_val)  # (n, d_att)
         return z_sota, {"zeta": zeta, "gamma": gamma, "Pi": Pi}
 
 
