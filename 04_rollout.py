@@ -1,0 +1,1220 @@
+"""Stage 04: closed-loop deployment, the evaluation protocol, the latency table and the
+cutoff-and-reset wrapper (paper Sec. VII; Fig. pipeline, Table III, Sec. VII-C).
+
+The trained policy takes the expert's seat in the 01_collect world. At f_infer = 10 Hz:
+
+    obs_k ──► ObsWindow (02_preprocess: the same features as training)
+          ──► normalise with the checkpoint's statistics
+          ──► Policy: encode the newest frame (frame cache), fuse, N_infer DDIM steps
+          ──► a chunk of T_h = 16 pose increments (normalised) ──► unnormalise
+          ──► integrate_actions, chained from the target in force (env.commanded())
+          ──► clamp (workspace box, max translation / rotation per step)
+          ──► env.step: the same impedance loop the expert used
+
+Receding horizon (the Diffusion Policy picture, T_w = 8 observed, T_h = 16 predicted):
+
+    step:      k-7 ... k | k+1 ... k+15
+    observed:  o o o o o o o o
+    predicted:               a a a a a a a a a a a a a a a a
+    executed:                a a a a              (n_action = 4, then replan)
+
+Default n_action = 4: in the learnability probe of REFERENCE.md, executing 4 of 16 gave
+80/80 where 8 of 16 gave 70/80 (replanning often mattered most). Measure it with
+`--n-action 8` on the same seeds.
+
+The simulation is synchronous: physics waits while the policy thinks, so the success
+rates do not depend on this CPU's speed. `--latency` measures whether the decision would
+fit the 100 ms deadline of a real 10 Hz loop.
+
+Commands (expected times on the shared 2-core CPU, quick preset, 80 px):
+    # evaluation: results.jsonl, summary.json, eval.png (success bar + time KDE),
+    # cutoff.json + cutoff.png; about 10-20 s of CPU per episode and worker
+    python 04_rollout.py --ckpt runs/peg_sota/ckpt.pt --episodes 200 --seed 1000 \\
+        --workers 2 --out runs/peg_sota/eval
+    # visual perturbations, modality zero-masking at evaluation time
+    python 04_rollout.py --ckpt ... --perturb light,distractor,occlusion --out ...
+    python 04_rollout.py --ckpt ... --mask force --out runs/peg_sota/eval_mask_force
+    # an mp4 of the first episode (wrist view beside a third-person view)
+    python 04_rollout.py --ckpt ... --episodes 1 --video --out runs/peg_sota/video
+    # Table III: latency vs N_infer with and without the frame cache (about 1-3 min)
+    python 04_rollout.py --ckpt ... --latency --data data/peg/dataset.npz --out ...
+    # cutoff-and-reset run live (auto: the cutoff selected from single-attempt results)
+    python 04_rollout.py --ckpt ... --cutoff auto --cutoff-from runs/peg_sota/eval \\
+        --out runs/peg_sota/eval_cutoff
+    # overlay several evaluations; or recompute summary and figures from results.jsonl
+    python 04_rollout.py --compare runs/peg_sota/eval runs/peg_ca/eval --out runs/compare
+    python 04_rollout.py --analyze --out runs/peg_sota/eval
+
+Outputs in --out: results.jsonl (one line per finished episode; a rerun skips the seeds
+already there), eval_config.json (the settings; a rerun with other settings is refused),
+summary.json, eval.png, cutoff.json, cutoff.png, videos/seed_XXXXX.mp4, latency.json,
+latency.md, compare.png.
+"""
+import argparse
+import collections
+import hashlib
+import importlib
+import json
+import math
+import multiprocessing as mp
+import os
+import platform
+import sys
+import time
+
+import numpy as np
+import torch
+
+# ---------------------------------------------------------------------------------------
+# Config
+# ---------------------------------------------------------------------------------------
+DEFAULT_N_ACTION = 4            # actions executed per chunk before replanning (see above)
+DEFAULT_EPISODES = 200          # paper protocol: about 200 rollouts per condition
+DEFAULT_SEED = 1000             # first held-out seed (01_collect demonstrations use 0..)
+# Clamp on each commanded target, relative to the previous commanded target. The expert
+# moves at most a few cm/s (contact motions <= 5 mm/s, REFERENCE.md), i.e. a few mm per
+# 0.1 s control period; these limits leave room for that and stop a wild chunk from
+# slamming the peg into the table at the 1,500 N/m impedance.
+MAX_STEP_TRANSLATION_M = 0.010  # per control step (0.1 s), i.e. 10 cm/s
+MAX_STEP_ROTATION_RAD = math.radians(5.0)  # per control step, i.e. 50 deg/s
+# Fallback workspace box (world frame, m) used only when 01_collect does not export one.
+FALLBACK_WORKSPACE_LO_M = (0.25, -0.35, 0.0)
+FALLBACK_WORKSPACE_HI_M = (0.85, 0.35, 0.60)
+
+WILSON_Z = 1.959963984540054    # two-sided 95% normal quantile
+# Cutoff-and-reset (Sec. VII-C): a 1 s reset overhead, the 100 s budget, minimise the
+# 99th percentile of success-only total time subject to >= 99.5% success.
+RESET_OVERHEAD_S = 1.0
+CUTOFF_BUDGET_S = 100.0
+CUTOFF_MIN_SUCCESS = 0.995
+CUTOFF_PERCENTILE = 99.0
+CUTOFF_N_SIM = 10000            # simulated wrapped episodes per candidate cutoff
+CUTOFF_GRID_S = 1.0             # candidate cutoffs: every second plus every success time
+
+LATENCY_N_INFER = tuple(range(1, 11))  # Table III columns
+LATENCY_WINDOWS = 20            # validation windows timed per N_infer
+REASONS = ("success", "force", "timeout")
+
+
+# ---------------------------------------------------------------------------------------
+# The other stages (imported, never copied). Lazy, so that --compare / --analyze and the
+# statistics work without the simulator or the model being importable.
+# ---------------------------------------------------------------------------------------
+_STAGES = {}
+
+
+def stage(name):
+    """importlib.import_module for a stage file whose name starts with a digit."""
+    if name not in _STAGES:
+        _STAGES[name] = importlib.import_module(name)
+    return _STAGES[name]
+
+
+def collect():
+    return stage("01_collect")
+
+
+def prep():
+    return stage("02_preprocess")
+
+
+def train():
+    return stage("03_train")
+
+
+class RolloutError(Exception):
+    """Bad input (checkpoint, flags, folders): main() prints it as one line and exits 2."""
+
+
+# ---------------------------------------------------------------------------------------
+# Statistics: Wilson interval, KDE, summary
+# ---------------------------------------------------------------------------------------
+def wilson_interval(k, n, z=WILSON_Z):
+    """Wilson score interval for k successes in n trials: the p with
+    |k/n - p| <= z sqrt(p (1 - p) / n), in closed form. Returns (low, high)."""
+    if n <= 0:
+        return 0.0, 1.0
+    p_hat = k / n
+    denom = 1.0 + z * z / n
+    centre = (p_hat + z * z / (2 * n)) / denom
+    half = z / denom * math.sqrt(p_hat * (1 - p_hat) / n + z * z / (4 * n * n))
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def kde_bandwidth(x):
+    """Scott's rule h = sigma n^(-1/5) (s); a floor keeps one point or ties plottable."""
+    x = np.asarray(x, float)
+    sigma = float(np.std(x, ddof=1)) if x.size > 1 else 0.0
+    return max(sigma * x.size ** (-0.2), 0.25)
+
+
+def gaussian_kde(x, grid, bandwidth=None):
+    """Gaussian kernel density of samples x (s) evaluated on grid (s), in 1/s."""
+    x = np.asarray(x, float).ravel()
+    grid = np.asarray(grid, float)
+    if x.size == 0:
+        return np.zeros_like(grid)
+    h = kde_bandwidth(x) if bandwidth is None else float(bandwidth)
+    u = (grid[:, None] - x[None, :]) / h
+    return np.exp(-0.5 * u * u).sum(1) / (x.size * h * math.sqrt(2 * math.pi))
+
+
+def summarize(records, extra=None):
+    """summary.json content from per-episode records (single attempts or wrapped)."""
+    n = len(records)
+    k = sum(1 for r in records if r["success"])
+    lo, hi = wilson_interval(k, n)
+    times = [r["time_s"] for r in records if r["success"]]
+    reasons = {name: 0 for name in REASONS}
+    for r in records:
+        reasons[r["reason"]] = reasons.get(r["reason"], 0) + 1
+    forces = [r["max_force_n"] for r in records]
+    s = {
+        "n": n, "successes": k, "success_rate": k / n if n else 0.0,
+        "ci_low": lo, "ci_high": hi, "ci": "Wilson 95%",
+        "success_time_mean_s": float(np.mean(times)) if times else None,
+        "success_time_median_s": float(np.median(times)) if times else None,
+        "success_time_p99_s": float(np.percentile(times, 99)) if times else None,
+        "reasons": reasons,
+        "max_force_n_median": float(np.median(forces)) if forces else None,
+        "seeds": sorted(r["seed"] for r in records),
+    }
+    if extra:
+        s.update(extra)
+    return s
+
+
+# ---------------------------------------------------------------------------------------
+# Cutoff-and-reset (Sec. VII-C)
+# ---------------------------------------------------------------------------------------
+def simulate_cutoff(success, time_s, cutoff_s, n_sim=CUTOFF_N_SIM, budget_s=CUTOFF_BUDGET_S,
+                    reset_s=RESET_OVERHEAD_S, seed=0):
+    """Bootstrap the wrapper: each simulated episode draws single-attempt outcomes with
+    replacement. An attempt counts as a success if it succeeded within cutoff_s;
+    otherwise it costs min(its time, cutoff_s) (a force abort ends it early) plus the
+    reset, and the next attempt starts. An episode fails once the budget is spent.
+    Returns the total time-to-success per simulated episode (s), NaN for failures."""
+    success = np.asarray(success, bool)
+    time_s = np.asarray(time_s, float)
+    rng = np.random.default_rng(seed)
+    elapsed = np.zeros(n_sim)
+    total = np.full(n_sim, np.nan)
+    active = np.ones(n_sim, bool)
+    while active.any():
+        idx = np.flatnonzero(active)
+        draw = rng.integers(0, success.size, idx.size)
+        ok = success[draw] & (time_s[draw] <= cutoff_s)
+        cost = np.where(ok, time_s[draw], np.minimum(time_s[draw], cutoff_s))
+        finish = elapsed[idx] + cost
+        win = ok & (finish <= budget_s)
+        total[idx[win]] = finish[win]
+        elapsed[idx] = finish + reset_s
+        # done: succeeded, or out of budget (a success after the budget is a failure)
+        done = win | (finish >= budget_s) | (elapsed[idx] >= budget_s)
+        active[idx[done]] = False
+    return total
+
+
+def select_cutoff(success, time_s, candidates=None, n_sim=CUTOFF_N_SIM,
+                  budget_s=CUTOFF_BUDGET_S, reset_s=RESET_OVERHEAD_S,
+                  min_success=CUTOFF_MIN_SUCCESS, q=CUTOFF_PERCENTILE, seed=0):
+    """Pick the cutoff t minimising the q-th percentile of success-only total time,
+    subject to a success rate >= min_success (ties: the smaller t). Every candidate uses
+    the same random draws (common random numbers), so the curve is smooth."""
+    success = np.asarray(success, bool)
+    time_s = np.asarray(time_s, float)
+    if success.size == 0:
+        raise RolloutError("cutoff: no single-attempt outcomes to bootstrap")
+    if candidates is None:
+        grid = np.arange(CUTOFF_GRID_S, budget_s + 1e-9, CUTOFF_GRID_S)
+        candidates = np.union1d(grid, np.round(time_s[success], 3))
+    rows = []
+    for t in np.asarray(candidates, float):
+        tot = simulate_cutoff(success, time_s, t, n_sim, budget_s, reset_s, seed)
+        ok = ~np.isnan(tot)
+        rate = float(ok.mean())
+        # p_s None: no simulated episode succeeded (JSON has no infinity)
+        pq = float(np.percentile(tot[ok], q)) if ok.any() else None
+        rows.append({"cutoff_s": float(t), "success_rate": rate, "p_s": pq,
+                     "median_s": float(np.median(tot[ok])) if ok.any() else None})
+    feasible = [r for r in rows if r["success_rate"] >= min_success]
+    if feasible:
+        best = min(feasible, key=lambda r: (r["p_s"], r["cutoff_s"]))
+    else:  # report the most reliable cutoff, flagged
+        best = max(rows, key=lambda r: (r["success_rate"], -(r["p_s"] or math.inf)))
+    base_t = time_s[success]
+    return {
+        "cutoff_s": best["cutoff_s"], "feasible": bool(feasible), "percentile": q,
+        "p_s": best["p_s"], "success_rate": best["success_rate"],
+        "no_cutoff": {"success_rate": float(success.mean()),
+                      "p_s": float(np.percentile(base_t, q)) if base_t.size else None},
+        "reset_overhead_s": reset_s, "budget_s": budget_s, "min_success": min_success,
+        "n_sim": n_sim, "n_attempts": int(success.size), "seed": seed, "table": rows,
+    }
+
+
+# ---------------------------------------------------------------------------------------
+# results.jsonl: append as episodes finish, resume after a crash
+# ---------------------------------------------------------------------------------------
+def read_results(path):
+    """Records in results.jsonl. A line cut short by a crash (the last one) is dropped
+    and the file is rewritten without it, so appending can continue."""
+    if not os.path.exists(path):
+        return []
+    with open(path) as f:
+        text = f.read()
+    records, good = [], []
+    lines = text.split("\n")
+    for i, line in enumerate(lines):
+        if not line.strip():
+            continue
+        try:
+            rec = json.loads(line)
+        except json.JSONDecodeError:
+            if i >= len(lines) - 2:  # the last line: a torn write
+                break
+            raise RolloutError(f"{path}: line {i + 1} is not JSON")
+        for key in ("seed", "success", "reason", "time_s", "max_force_n", "steps"):
+            if key not in rec:
+                raise RolloutError(f"{path}: line {i + 1} lacks field '{key}'")
+        records.append(rec)
+        good.append(line)
+    clean = "".join(g + "\n" for g in good)
+    if clean != text:
+        write_text(path, clean)
+    return records
+
+
+def append_result(path, rec):
+    """One line per finished episode, flushed to disk at once."""
+    with open(path, "a") as f:
+        f.write(json.dumps(rec, sort_keys=True) + "\n")
+        f.flush()
+        os.fsync(f.fileno())
+
+
+def write_text(path, text):
+    tmp = path + ".tmp"
+    with open(tmp, "w") as f:
+        f.write(text)
+    os.replace(tmp, path)
+
+
+def write_json(path, obj):
+    write_text(path, json.dumps(obj, indent=2, sort_keys=True, default=_json_default) + "\n")
+
+
+def _json_default(o):
+    if isinstance(o, (np.integer,)):
+        return int(o)
+    if isinstance(o, (np.floating,)):
+        return float(o)
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    raise TypeError(f"not JSON serialisable: {type(o)}")
+
+
+# ---------------------------------------------------------------------------------------
+# Figures (matplotlib, Agg)
+# ---------------------------------------------------------------------------------------
+def _plt():
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    return plt
+
+
+def plot_eval(runs, path, title=""):
+    """Success rate with its Wilson 95% interval (left) and success-only completion-time
+    KDE (right), in the style of the paper's Figs. peg_ablation / peg_compare.
+    runs: list of (label, records)."""
+    plt = _plt()
+    fig, (ax0, ax1) = plt.subplots(1, 2, figsize=(10, 3.8), gridspec_kw={"width_ratios": [1, 1.6]})
+    colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    t_max = max([r["time_s"] for _, rec in runs for r in rec] + [10.0])
+    grid = np.linspace(0.0, t_max * 1.05, 400)
+    for i, (label, rec) in enumerate(runs):
+        s = summarize(rec)
+        c = colors[i % len(colors)]
+        rate = 100 * s["success_rate"]
+        err = [[rate - 100 * s["ci_low"]], [100 * s["ci_high"] - rate]]
+        ax0.bar(i, rate, color=c, yerr=err, capsize=4)
+        ax0.text(i, 2, f"{s['successes']}/{s['n']}", ha="center", va="bottom", fontsize=8,
+                 color="white")
+        times = [r["time_s"] for r in rec if r["success"]]
+        if times:
+            ax1.plot(grid, gaussian_kde(times, grid), color=c, label=f"{label} (n={len(times)})")
+            ax1.plot(times, np.zeros(len(times)), "|", color=c, alpha=0.5)
+    ax0.set_xticks(range(len(runs)))
+    ax0.set_xticklabels([lab for lab, _ in runs], rotation=20, ha="right", fontsize=8)
+    ax0.set_ylim(0, 105)
+    ax0.set_ylabel("success rate (%), Wilson 95%")
+    ax1.set_xlabel("completion time, successes only (s)")
+    ax1.set_ylabel("density (1/s)")
+    ax1.legend(fontsize=8)
+    if title:
+        fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    _savefig(fig, path)
+    plt.close(fig)
+
+
+def plot_cutoff(sel, success, time_s, path):
+    """Fig. bcm_cutoff_sel (q-th percentile and success rate against the cutoff) beside
+    Fig. bcm_cutoff (total time-to-success density with and without the wrapper)."""
+    plt = _plt()
+    fig, (ax0, ax1) = plt.subplots(1, 2, figsize=(11, 3.8))
+    tab = sel["table"]
+    t = np.array([r["cutoff_s"] for r in tab])
+    p = np.array([np.nan if r["p_s"] is None else r["p_s"] for r in tab])
+    rate = np.array([r["success_rate"] for r in tab])
+    feas = rate >= sel["min_success"]
+    ax0.plot(t, p, color="C0", label=f"p{sel['percentile']:g} total time")
+    ax0.plot(t[feas], p[feas], ".", color="C0", ms=3)
+    ax0.axvline(sel["cutoff_s"], color="k", ls="--", lw=1,
+                label=f"selected t = {sel['cutoff_s']:g} s (p{sel['percentile']:g} {_fmt(sel['p_s'])} s)")
+    ax0.set_xlabel("cutoff t (s)")
+    ax0.set_ylabel("success-only total time (s)")
+    ax0b = ax0.twinx()
+    ax0b.plot(t, 100 * rate, color="C1", lw=1)
+    ax0b.axhline(100 * sel["min_success"], color="C1", ls=":", lw=1)
+    ax0b.set_ylabel("success rate (%)", color="C1")
+    ax0.legend(fontsize=8, loc="upper right")
+    tot = simulate_cutoff(success, time_s, sel["cutoff_s"], sel["n_sim"], sel["budget_s"],
+                          sel["reset_overhead_s"], sel["seed"])
+    tot = tot[~np.isnan(tot)]
+    base = np.asarray(time_s, float)[np.asarray(success, bool)]
+    grid = np.linspace(0, sel["budget_s"], 500)
+    if base.size:
+        ax1.plot(grid, gaussian_kde(base, grid), color="C3",
+                 label=f"single attempt ({100 * sel['no_cutoff']['success_rate']:.1f}%)")
+    if tot.size:
+        ax1.plot(grid, gaussian_kde(tot, grid), color="C0",
+                 label=f"cutoff {sel['cutoff_s']:g} s ({100 * sel['success_rate']:.1f}%)")
+    ax1.set_xlabel("total time to success (s)")
+    ax1.set_ylabel("density (1/s)")
+    ax1.legend(fontsize=8)
+    fig.tight_layout()
+    _savefig(fig, path)
+    plt.close(fig)
+
+
+def _fmt(v, spec=".1f"):
+    return "-" if v is None else format(v, spec)
+
+
+def _savefig(fig, path):
+    tmp = path + ".tmp.png"
+    fig.savefig(tmp, dpi=120)
+    os.replace(tmp, path)
+
+
+def analyze(out_dir, records=None, title="", n_sim=CUTOFF_N_SIM):
+    """summary.json, eval.png, and (for single-attempt runs) cutoff.json + cutoff.png."""
+    path = os.path.join(out_dir, "results.jsonl")
+    if records is None:
+        if not os.path.exists(path):
+            raise RolloutError(f"{path}: not found (nothing to analyse)")
+        records = read_results(path)
+    if not records:
+        raise RolloutError(f"{path}: no episodes")
+    cfg_path = os.path.join(out_dir, "eval_config.json")
+    cfg = json.load(open(cfg_path)) if os.path.exists(cfg_path) else {}
+    summary = summarize(records, {"config": cfg})
+    write_json(os.path.join(out_dir, "summary.json"), summary)
+    plot_eval([(title or os.path.basename(os.path.normpath(out_dir)), records)],
+              os.path.join(out_dir, "eval.png"), title)
+    if cfg.get("cutoff_s") is None:  # single attempts: the input of the wrapper
+        success = [r["success"] for r in records]
+        times = [r["time_s"] for r in records]
+        sel = select_cutoff(success, times, n_sim=n_sim)
+        write_json(os.path.join(out_dir, "cutoff.json"), sel)
+        plot_cutoff(sel, success, times, os.path.join(out_dir, "cutoff.png"))
+        summary["cutoff"] = {k: sel[k] for k in ("cutoff_s", "p_s", "success_rate", "feasible",
+                                                 "no_cutoff")}
+        write_json(os.path.join(out_dir, "summary.json"), summary)
+    return summary
+
+
+def compare(dirs, out_dir):
+    runs = []
+    for d in dirs:
+        path = os.path.join(d, "results.jsonl")
+        if not os.path.exists(path):
+            raise RolloutError(f"--compare: {path} not found")
+        rec = read_results(path)
+        if not rec:
+            raise RolloutError(f"--compare: {path} has no episodes")
+        runs.append((_label(d), rec))
+    os.makedirs(out_dir, exist_ok=True)
+    plot_eval(runs, os.path.join(out_dir, "compare.png"))
+    table = {label: summarize(rec) for label, rec in runs}
+    write_json(os.path.join(out_dir, "compare.json"), table)
+    return table
+
+
+def _label(d):
+    """runs/peg_sota/eval_mask_force -> peg_sota/eval_mask_force"""
+    parts = os.path.normpath(d).split(os.sep)
+    return "/".join(parts[-2:])
+
+
+# ---------------------------------------------------------------------------------------
+# Clamp: workspace box, max translation and rotation per step
+# ---------------------------------------------------------------------------------------
+def _quat_mul(a, b):
+    """Hamilton product, (x, y, z, w) order."""
+    ax, ay, az, aw = a
+    bx, by, bz, bw = b
+    return np.array([aw * bx + ax * bw + ay * bz - az * by,
+                     aw * by - ax * bz + ay * bw + az * bx,
+                     aw * bz + ax * by - ay * bx + az * bw,
+                     aw * bw - ax * bx - ay * by - az * bz])
+
+
+def _quat_conj(q):
+    return np.array([-q[0], -q[1], -q[2], q[3]])
+
+
+def quat_angle(q_a, q_b):
+    """Rotation angle (rad) between two unit quaternions."""
+    d = abs(float(np.dot(q_a, q_b)) / (np.linalg.norm(q_a) * np.linalg.norm(q_b)))
+    return 2.0 * math.acos(min(1.0, d))
+
+
+def workspace_box():
+    """(lo, hi) in the world frame (m) from 01_collect, else the fallback above."""
+    c = collect()
+    for lo_name, hi_name in (("WORKSPACE_LO_M", "WORKSPACE_HI_M"), ("WORKSPACE_LO", "WORKSPACE_HI")):
+        if hasattr(c, lo_name) and hasattr(c, hi_name):
+            return np.asarray(getattr(c, lo_name), float), np.asarray(getattr(c, hi_name), float)
+    if hasattr(c, "WORKSPACE_M"):
+        box = np.asarray(c.WORKSPACE_M, float)
+        return box[0], box[1]
+    return np.asarray(FALLBACK_WORKSPACE_LO_M), np.asarray(FALLBACK_WORKSPACE_HI_M)
+
+
+def gripper_range():
+    c = collect()
+    for lo_name, hi_name in (("GRIPPER_MIN", "GRIPPER_MAX"), ("GRIPPER_CMD_MIN", "GRIPPER_CMD_MAX")):
+        if hasattr(c, lo_name) and hasattr(c, hi_name):
+            return float(getattr(c, lo_name)), float(getattr(c, hi_name))
+    return 0.0, 0.08  # Panda finger opening (m), two fingers of 0-0.04 m
+
+
+class Clamp:
+    """Limits on each commanded target, relative to the previous commanded target:
+    |dp| <= max_step_m, rotation angle <= max_step_rad, p inside the workspace box,
+    gripper inside its range. Positions in the world frame (m), quaternions (x,y,z,w)."""
+
+    def __init__(self, box_lo, box_hi, max_step_m=MAX_STEP_TRANSLATION_M,
+                 max_step_rad=MAX_STEP_ROTATION_RAD, gripper_lo=0.0, gripper_hi=0.08):
+        self.box_lo = np.asarray(box_lo, float)
+        self.box_hi = np.asarray(box_hi, float)
+        self.max_step_m = float(max_step_m)
+        self.max_step_rad = float(max_step_rad)
+        self.gripper_lo, self.gripper_hi = float(gripper_lo), float(gripper_hi)
+        self.n_clamped = 0  # how many targets were changed (logged per episode)
+
+    @classmethod
+    def from_world(cls):
+        lo, hi = workspace_box()
+        g_lo, g_hi = gripper_range()
+        return cls(lo, hi, gripper_lo=g_lo, gripper_hi=g_hi)
+
+    def __call__(self, pos, quat, gripper, prev_pos, prev_quat):
+        pos = np.asarray(pos, float)
+        prev_pos = np.asarray(prev_pos, float)
+        if not np.all(np.isfinite(pos)):
+            pos = prev_pos.copy()
+        d = pos - prev_pos
+        n = float(np.linalg.norm(d))
+        if n > self.max_step_m:
+            d *= self.max_step_m / n
+        # The box projection cannot lengthen the step when prev_pos is inside the box
+        # (projection onto a convex set is non-expansive).
+        new_pos = np.clip(prev_pos + d, self.box_lo, self.box_hi)
+
+        quat = np.asarray(quat, float)
+        prev_quat = np.asarray(prev_quat, float) / np.linalg.norm(prev_quat)
+        if not np.all(np.isfinite(quat)) or np.linalg.norm(quat) < 1e-9:
+            quat = prev_quat.copy()
+        quat = quat / np.linalg.norm(quat)
+        q_rel = _quat_mul(quat, _quat_conj(prev_quat))  # world-frame increment
+        if q_rel[3] < 0:
+            q_rel = -q_rel
+        angle = 2.0 * math.atan2(float(np.linalg.norm(q_rel[:3])), float(q_rel[3]))
+        if angle > self.max_step_rad:
+            axis = q_rel[:3] / np.linalg.norm(q_rel[:3])
+            h = 0.5 * self.max_step_rad
+            q_rel = np.concatenate([axis * math.sin(h), [math.cos(h)]])
+            quat = _quat_mul(q_rel, prev_quat)
+        new_quat = quat / np.linalg.norm(quat)
+
+        g = float(gripper) if np.isfinite(gripper) else self.gripper_lo
+        new_g = min(max(g, self.gripper_lo), self.gripper_hi)
+        if (not np.allclose(new_pos, pos)) or angle > self.max_step_rad or new_g != g:
+            self.n_clamped += 1
+        return new_pos, new_quat, new_g
+
+
+# ---------------------------------------------------------------------------------------
+# Checkpoint loading and compatibility with the world
+# ---------------------------------------------------------------------------------------
+def parse_list(text, allowed, flag):
+    if text is None or text == "" or text == "none":
+        return ()
+    items = tuple(s.strip() for s in text.split(",") if s.strip())
+    bad = [s for s in items if s not in allowed]
+    if bad:
+        raise RolloutError(f"{flag}: unknown value(s) {bad}; choose from {sorted(allowed)}")
+    return items
+
+
+def load_checkpoint(path, task=None, extra_mask=()):
+    """03_train.load_policy plus the checks this stage needs: the checkpoint's task is a
+    world 01_collect knows (and the one asked for); 03_train.load_policy has already
+    checked the schema and that its feature layout is the one 02_preprocess computes now.
+    extra_mask extends the checkpoint's zero-mask."""
+    if not os.path.exists(path):
+        raise RolloutError(f"--ckpt {path}: file not found")
+    tr = train()
+    try:
+        policy, normalizer, ckpt = tr.load_policy(path, device="cpu", use_ema=True)
+    except tr.CheckpointError as e:  # missing, corrupt, schema, layout: already one line
+        raise RolloutError(str(e))
+    except Exception as e:
+        raise RolloutError(f"--ckpt {path}: cannot load checkpoint ({type(e).__name__}: "
+                           f"{str(e).splitlines()[0][:160] if str(e) else ''})")
+    check_compatible(ckpt, path, task)
+    mask = tuple(sorted(set(ckpt.get("mask") or ()) | set(extra_mask)))
+    set_mask(policy, mask)
+    policy.eval()
+    return policy, normalizer, ckpt, mask
+
+
+def check_compatible(ckpt, path, task=None):
+    c = collect()
+    ck_task = ckpt.get("task")
+    if ck_task not in c.TASKS:
+        raise RolloutError(f"{path}: checkpoint task '{ck_task}' is not a task of the world "
+                           f"(01_collect.TASKS: {sorted(c.TASKS)})")
+    if task is not None and task != ck_task:
+        raise RolloutError(f"{path}: checkpoint was trained on task '{ck_task}', not '{task}'")
+
+
+def _jsonable(x):
+    return json.loads(json.dumps(x, default=_json_default)) if x is not None else None
+
+
+def set_mask(policy, mask):
+    """Zero-mask these modalities at evaluation time (the Policy applies the mask to its
+    normalised inputs, as in training)."""
+    if hasattr(policy, "set_mask"):
+        policy.set_mask(mask)
+    else:
+        policy.mask = tuple(mask)
+
+
+# ---------------------------------------------------------------------------------------
+# The policy side of the loop: observation window, frame cache, one decision
+# ---------------------------------------------------------------------------------------
+def frames_to_tensor(frames):
+    """(N,H,W,3) uint8 -> (N,3,H,W) float in [0,1] (the model normalises pixels itself)."""
+    x = torch.from_numpy(np.ascontiguousarray(frames)).permute(0, 3, 1, 2)
+    return x.float().div_(255.0)
+
+
+class FrameCache:
+    """Patch tokens of each distinct frame, encoded once. Keyed by the frame's bytes, so
+    it needs no knowledge of how ObsWindow pads the window: the T_w-1 older frames of a
+    window were all seen at earlier steps, and padding repeats a frame already cached."""
+
+    def __init__(self, policy, capacity):
+        self.policy = policy
+        self.capacity = capacity
+        self.tokens = collections.OrderedDict()
+        self.n_encoded = 0
+
+    @staticmethod
+    def key(frame):
+        return hashlib.blake2b(np.ascontiguousarray(frame).tobytes(), digest_size=16).digest()
+
+    def get(self, frames):
+        """(T_w,H,W,3) uint8 -> (T_w, N_patch, d_model), encoding only unseen frames."""
+        keys = [self.key(f) for f in frames]
+        missing = [i for i, k in enumerate(keys) if k not in self.tokens]
+        uniq = list(dict.fromkeys(keys[i] for i in missing))
+        if uniq:
+            first = {k: i for i, k in reversed(list(enumerate(keys)))}
+            batch = np.stack([frames[first[k]] for k in uniq])
+            with torch.no_grad():
+                z = self.policy.encode_frames(frames_to_tensor(batch))
+            self.n_encoded += len(uniq)
+            for k, zk in zip(uniq, z):
+                self.tokens[k] = zk
+        for k in keys:
+            self.tokens.move_to_end(k)
+        while len(self.tokens) > self.capacity:
+            self.tokens.popitem(last=False)
+        return torch.stack([self.tokens[k] for k in keys])
+
+
+class PolicyRunner:
+    """obs dicts in, unnormalised action chunks (T_h, 10) out."""
+
+    def __init__(self, policy, normalizer, n_infer, use_cache=True):
+        self.policy = policy
+        self.normalizer = normalizer
+        self.n_infer = int(n_infer)
+        self.cfg = policy.cfg
+        self.T_w = int(self.cfg.T_w)
+        self.image_size = int(self.cfg.image_size)
+        # ObsWindow centre-crops / resizes to the model's input size (02_preprocess)
+        self.window = prep().ObsWindow(self.T_w, image_size=self.image_size)
+        self.use_cache = use_cache
+        self.cache = FrameCache(policy, capacity=2 * self.T_w + 2)
+
+    def push(self, obs):
+        self.window.push(obs)
+        if self.use_cache:  # encode the newest frame now, once: spreads the cost over steps
+            self.cache.get(self.window.frames()[-1:])
+
+    def image_tokens(self):
+        """Z_img (1, T_w, N_patch, d_model)."""
+        frames = self.window.frames()
+        if self.use_cache:
+            return self.cache.get(frames)[None]
+        with torch.no_grad():
+            return self.policy.encode_frames(frames_to_tensor(frames))[None]
+
+    def decide(self, noise):
+        """One control decision: (T_h, 10) unnormalised actions, plus the fuse aux."""
+        with torch.no_grad():
+            Z_img = self.image_tokens()
+            o_force = self._norm("force", self.window.force())
+            o_pose = self._norm("pose", self.window.pose())
+            Z_fused, aux = self.policy.fuse(Z_img, o_force, o_pose)
+            a = self.policy.sample(Z_fused, self.n_infer, noise=noise)
+        act = self.normalizer.unnormalize("action", a[0].cpu().numpy().astype(np.float64))
+        return np.asarray(act, np.float64), aux
+
+    def _norm(self, name, x):
+        x = self.normalizer.normalize(name, np.asarray(x, np.float64))
+        return torch.as_tensor(np.asarray(x), dtype=torch.float32)[None]
+
+
+def decision_noise(cfg, seed, decision, attempt=0):
+    """Initial DDIM noise (1, T_h, d_action), seeded by (episode seed, attempt, decision
+    index): the same seed gives the same rollout whatever ran before in the process."""
+    s = np.random.SeedSequence([int(seed), int(attempt), int(decision)]).generate_state(2)
+    g = torch.Generator().manual_seed(int(s[0]) << 32 | int(s[1]))
+    return torch.randn((1, int(cfg.T_h), int(cfg.d_action)), generator=g)
+
+
+# ---------------------------------------------------------------------------------------
+# One episode
+# ---------------------------------------------------------------------------------------
+def rollout_episode(policy, normalizer, ckpt, seed, n_infer, n_action, timeout_s,
+                    perturb=(), record=False, *, task=None, use_cache=True,
+                    force_limit_n=None, attempt=0, clamp=None, env=None,
+                    video_size=(320, 240)):
+    """Run the policy in closed loop from the initial scene of `seed` until success, the
+    force abort or the timeout. Returns dict(seed, success, reason, time_s, max_force_n,
+    steps, decisions, decision_ms, clamped, final_tcp_pos[, frames]). With record=True,
+    frames is a list of (wrist rgb, third-person rgb) per control step."""
+    c = collect()
+    task = task or ckpt["task"]
+    n_action = int(n_action)
+    T_h = int(policy.cfg.T_h)
+    if not 1 <= n_action <= T_h:
+        raise RolloutError(f"--n-action {n_action}: must be in 1..T_h={T_h}")
+    kw = {"timeout_s": float(timeout_s)}
+    if force_limit_n is not None:
+        kw["force_limit_n"] = float(force_limit_n)
+    own_env = env is None
+    if own_env:
+        env = c.make_env(task=task, seed=int(seed), image_size=int(ckpt.get("image_size") or
+                         policy.cfg.image_size), perturb=tuple(perturb), **kw)
+    clamp = clamp or Clamp.from_world()
+    runner = PolicyRunner(policy, normalizer, n_infer, use_cache)
+    frames = []
+    try:
+        obs = env.reset()
+        runner.push(obs)
+        if record:
+            frames.append((obs["rgb"].copy(), env.render_third_person(*video_size)))
+        steps = decisions = 0
+        think_s = 0.0
+        if not runner.window.ready:
+            # Step 0 has no pose increment yet and no training pair ends there
+            # (02_preprocess.episode_windows): hold the initial target for one step.
+            obs = env.step(*env.commanded())
+            steps += 1
+            runner.push(obs)
+            if record:
+                frames.append((obs["rgb"].copy(), env.render_third_person(*video_size)))
+        while env.status == "running":
+            t0 = time.perf_counter()
+            act, _ = runner.decide(decision_noise(policy.cfg, seed, decisions, attempt))
+            think_s += time.perf_counter() - t0
+            decisions += 1
+            for j in range(n_action):
+                # Chain from the target actually in force, so a clamped step is not
+                # compounded by the next increment.
+                prev_pos, prev_quat, _ = env.commanded()
+                pos, quat, grip = prep().integrate_actions(act[j:j + 1], np.asarray(prev_pos),
+                                                           np.asarray(prev_quat))
+                pos, quat, grip = clamp(pos[0], quat[0], float(np.ravel(grip)[0]),
+                                        prev_pos, prev_quat)
+                obs = env.step(pos, quat, grip)
+                steps += 1
+                runner.push(obs)
+                if record:
+                    frames.append((obs["rgb"].copy(), env.render_third_person(*video_size)))
+                if env.status != "running":
+                    break
+        out = {
+            "seed": int(seed), "success": env.status == "success", "reason": env.status,
+            "time_s": round(float(env.t), 4), "max_force_n": round(float(env.max_force_n), 4),
+            "steps": steps, "decisions": decisions,
+            "decision_ms": round(1000.0 * think_s / max(decisions, 1), 2),
+            "clamped": clamp.n_clamped, "attempt": int(attempt),
+            "final_tcp_pos": [round(float(v), 6) for v in obs["tcp_pos"]],
+        }
+    finally:
+        if own_env:
+            env.close()
+    if record:
+        out["frames"] = frames
+    return out
+
+
+def rollout_with_cutoff(policy, normalizer, ckpt, seed, n_infer, n_action, cutoff_s,
+                        budget_s=CUTOFF_BUDGET_S, reset_s=RESET_OVERHEAD_S, perturb=(),
+                        **kw):
+    """The cutoff-and-reset wrapper live (Sec. VII-C): restart the episode (same scene,
+    new policy noise) whenever it has not succeeded by cutoff_s, paying reset_s per
+    restart, until success or the total budget is spent."""
+    elapsed, attempts, steps, max_f = 0.0, 0, 0, 0.0
+    reasons = []
+    while True:
+        limit = min(float(cutoff_s), budget_s - elapsed)
+        r = rollout_episode(policy, normalizer, ckpt, seed, n_infer, n_action, limit,
+                            perturb, attempt=attempts, **kw)
+        attempts += 1
+        steps += r["steps"]
+        max_f = max(max_f, r["max_force_n"])
+        reasons.append(r["reason"])
+        if r["success"]:
+            elapsed += r["time_s"]
+            reason = "success"
+            break
+        elapsed += r["time_s"] + reset_s
+        if elapsed >= budget_s - 1e-9:
+            reason = "timeout"
+            break
+    return {"seed": int(seed), "success": reason == "success", "reason": reason,
+            "time_s": round(min(elapsed, budget_s), 4), "max_force_n": round(max_f, 4),
+            "steps": steps, "attempts": attempts, "attempt_reasons": reasons}
+
+
+def write_video(frames, path, fps=None):
+    """mp4 (mp4v): the wrist view, scaled to the third-person height, beside it."""
+    import cv2
+    fps = fps or collect().CONTROL_HZ
+    rows = []
+    for wrist, third in frames:
+        h = third.shape[0]
+        w = cv2.resize(wrist, (h, h), interpolation=cv2.INTER_NEAREST)
+        rows.append(np.concatenate([w, third], axis=1))
+    if not rows:
+        raise RolloutError(f"{path}: no frames to write")
+    H, W = rows[0].shape[:2]
+    tmp = path + ".tmp.mp4"
+    vw = cv2.VideoWriter(tmp, cv2.VideoWriter_fourcc(*"mp4v"), float(fps), (W, H))
+    if not vw.isOpened():
+        raise RolloutError(f"{path}: cv2.VideoWriter (mp4v) could not open")
+    for im in rows:
+        vw.write(cv2.cvtColor(im, cv2.COLOR_RGB2BGR))
+    vw.release()
+    os.replace(tmp, path)
+
+
+# ---------------------------------------------------------------------------------------
+# Evaluation over seeds, with workers and resume
+# ---------------------------------------------------------------------------------------
+_W = {}  # per-worker state: the loaded policy and the settings
+
+
+def _worker_init(settings):
+    torch.set_num_threads(1)
+    policy, normalizer, ckpt, _ = load_checkpoint(settings["ckpt"], settings["task"],
+                                                  settings["extra_mask"])
+    _W.update(settings=settings, policy=policy, normalizer=normalizer, ckpt=ckpt)
+
+
+def _worker_run(seed):
+    s = _W["settings"]
+    record = seed in s["video_seeds"]
+    kw = dict(task=s["task"], use_cache=s["use_cache"], force_limit_n=s["force_limit_n"])
+    if s["cutoff_s"] is not None:
+        r = rollout_with_cutoff(_W["policy"], _W["normalizer"], _W["ckpt"], seed,
+                                s["n_infer"], s["n_action"], s["cutoff_s"],
+                                perturb=s["perturb"], **kw)
+    else:
+        r = rollout_episode(_W["policy"], _W["normalizer"], _W["ckpt"], seed, s["n_infer"],
+                            s["n_action"], s["timeout_s"], s["perturb"], record=record, **kw)
+        if record:
+            os.makedirs(os.path.join(s["out"], "videos"), exist_ok=True)
+            write_video(r.pop("frames"), os.path.join(s["out"], "videos", f"seed_{seed:05d}.mp4"))
+    return r
+
+
+def evaluate(settings, seeds, workers=1, progress=True):
+    """Run the seeds not yet in OUT/results.jsonl, appending each as it finishes.
+    Returns all records (old and new) in seed order."""
+    out = settings["out"]
+    os.makedirs(out, exist_ok=True)
+    res_path = os.path.join(out, "results.jsonl")
+    cfg_path = os.path.join(out, "eval_config.json")
+    fixed = {k: settings[k] for k in ("ckpt", "task", "n_infer", "n_action", "timeout_s",
+                                      "force_limit_n", "perturb", "mask", "use_cache",
+                                      "cutoff_s", "ckpt_step")}
+    if os.path.exists(cfg_path):
+        old = json.load(open(cfg_path))
+        diff = sorted(k for k in fixed if _jsonable(old.get(k)) != _jsonable(fixed[k]))
+        if diff:
+            raise RolloutError(f"{out}: holds results for other settings (differs in {diff}); "
+                               f"use another --out or delete it")
+    write_json(cfg_path, fixed)
+    done = {r["seed"] for r in read_results(res_path)}
+    todo = [s for s in seeds if s not in done]
+    bar = _tqdm(len(todo), progress)
+    if todo:
+        if workers <= 1:
+            _worker_init(settings)
+            it = map(_worker_run, todo)
+            pool = None
+        else:
+            pool = mp.get_context("spawn").Pool(min(workers, len(todo)), _worker_init,
+                                                (settings,))
+            it = pool.imap_unordered(_worker_run, todo)
+        try:
+            for r in it:
+                append_result(res_path, r)
+                bar.update(1)
+                bar.set_postfix_str(f"seed {r['seed']} {r['reason']} {r['time_s']:.1f}s")
+        finally:
+            if pool is not None:
+                pool.terminate()
+                pool.join()
+    bar.close()
+    wanted = set(seeds)
+    return sorted((r for r in read_results(res_path) if r["seed"] in wanted),
+                  key=lambda r: r["seed"])
+
+
+def _tqdm(total, enabled):
+    from tqdm import tqdm
+    return tqdm(total=total, disable=not enabled, desc="episodes", unit="ep")
+
+
+# ---------------------------------------------------------------------------------------
+# Latency (Table III)
+# ---------------------------------------------------------------------------------------
+def machine_description(threads):
+    cpu = platform.processor() or platform.machine()
+    try:
+        for line in open("/proc/cpuinfo"):
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return {"cpu": cpu, "logical_cpus": os.cpu_count(), "torch_threads": threads,
+            "torch": torch.__version__, "device": "cpu", "python": platform.python_version()}
+
+
+def measure_latency(policy, normalizer, ds, n_infer_list=LATENCY_N_INFER,
+                    n_windows=LATENCY_WINDOWS, seed=0, progress=True):
+    """Time one control decision (batch 1) on held-out validation windows, with the
+    frame cache (only the newest frame encoded; the other T_w-1 already cached) and
+    without (all T_w frames encoded), and the first-step z MAE (m) against the
+    demonstrated action. Same windows and same noise for every N_infer."""
+    cfg = policy.cfg
+    val = np.asarray(ds.val_pairs)
+    if val.size == 0:
+        raise RolloutError("--data: the dataset has no validation pairs")
+    rng = np.random.default_rng(seed)
+    pick = rng.choice(val, size=min(n_windows, val.size), replace=False)
+    z_idx = action_z_index()
+    windows = []
+    for p in pick:
+        oi = np.asarray(ds.obs_idx[p])
+        ai = np.asarray(ds.act_idx[p])
+        frames = np.asarray(ds.frames[oi])
+        if frames.shape[1] != int(cfg.image_size):
+            frames = np.stack([prep().preprocess_image(f, int(cfg.image_size)) for f in frames])
+        o_force = torch.as_tensor(normalizer.normalize("force", np.asarray(ds.force[oi], np.float64)),
+                                  dtype=torch.float32)[None]
+        o_pose = torch.as_tensor(normalizer.normalize("pose", np.asarray(ds.pose[oi], np.float64)),
+                                 dtype=torch.float32)[None]
+        with torch.no_grad():
+            old_tokens = policy.encode_frames(frames_to_tensor(frames[:-1]))
+        windows.append({"frames": frames, "force": o_force, "pose": o_pose, "old": old_tokens,
+                        "z_true": float(ds.action[ai[0], z_idx]),
+                        "noise": decision_noise(cfg, seed, int(p))})
+
+    def decide(w, n, cached):
+        if cached:  # the newest frame only; the other T_w-1 come from the cache
+            z_new = policy.encode_frames(frames_to_tensor(w["frames"][-1:]))
+            Z_img = torch.cat([w["old"], z_new])[None]
+        else:
+            Z_img = policy.encode_frames(frames_to_tensor(w["frames"]))[None]
+        Z_fused, _ = policy.fuse(Z_img, w["force"], w["pose"])
+        return policy.sample(Z_fused, n, noise=w["noise"])
+
+    rows = []
+    with torch.no_grad():
+        for _ in range(3):  # warm-up: allocator, oneDNN kernel selection
+            decide(windows[0], max(n_infer_list), True)
+            decide(windows[0], 1, False)
+        for n in _progress(n_infer_list, progress):
+            row = {"n_infer": int(n)}
+            for cached in (True, False):
+                ms, err = [], []
+                for w in windows:
+                    t0 = time.perf_counter()
+                    a = decide(w, n, cached)
+                    ms.append(1000.0 * (time.perf_counter() - t0))
+                    act = normalizer.unnormalize("action", a[0].numpy().astype(np.float64))
+                    err.append(abs(float(act[0, z_idx]) - w["z_true"]))
+                key = "cached" if cached else "uncached"
+                row[f"{key}_ms"] = float(np.mean(ms))
+                row[f"{key}_ms_median"] = float(np.median(ms))
+                row[f"{key}_hz"] = 1000.0 / float(np.mean(ms))
+                if cached:
+                    row["z_mae_m"] = float(np.mean(err))
+            row["cache_speedup"] = row["uncached_ms"] / row["cached_ms"]
+            rows.append(row)
+    return rows
+
+
+def action_z_index():
+    """Index of the z translation increment in the 10-D action (02_preprocess names)."""
+    names = list(prep().ACTION_NAMES)
+    for cand in ("dz", "d_z", "dpos_z", "z"):
+        if cand in names:
+            return names.index(cand)
+    hits = [i for i, n in enumerate(names) if n.lower().endswith("z") and "rot" not in n.lower()]
+    return hits[0] if hits else 2
+
+
+def _progress(it, enabled):
+    from tqdm import tqdm
+    return tqdm(list(it), disable=not enabled, desc="N_infer", unit="N")
+
+
+def write_latency(rows, info, out_dir):
+    """latency.json and latency.md (Table III layout: one column per N_infer)."""
+    os.makedirs(out_dir, exist_ok=True)
+    write_json(os.path.join(out_dir, "latency.json"), {"rows": rows, **info})
+    m = info["machine"]
+    head = "| N_infer | " + " | ".join(str(r["n_infer"]) for r in rows) + " |"
+    sep = "|---|" + "---:|" * len(rows)
+
+    def line(label, key, fmt):
+        return f"| {label} | " + " | ".join(fmt(r[key]) for r in rows) + " |"
+
+    deadline = [r["n_infer"] for r in rows if r["cached_ms"] <= 1000.0 / info["control_hz"]]
+    text = "\n".join([
+        f"Latency of one control decision (batch 1) and first-step z MAE, "
+        f"{info['fusion']} policy, preset image {info['image_size']} px, "
+        f"{info['n_windows']} validation windows of {info['data']}.",
+        f"Machine: {m['cpu']}, {m['logical_cpus']} logical CPUs, torch {m['torch']} "
+        f"with {m['torch_threads']} threads, CPU only.",
+        "",
+        head, sep,
+        line("Avg inference time, frame cache (ms)", "cached_ms", lambda v: f"{v:.1f}"),
+        line("Equiv. max f_infer, frame cache (Hz)", "cached_hz", lambda v: f"{v:.0f}"),
+        line("Avg inference time, no cache (ms)", "uncached_ms", lambda v: f"{v:.1f}"),
+        line("Frame-cache speed-up (x)", "cache_speedup", lambda v: f"{v:.2f}"),
+        line("z MAE x1e-3 (m)", "z_mae_m", lambda v: f"{1e3 * v:.2f}"),
+        "",
+        f"Largest N_infer within the {1000.0 / info['control_hz']:.0f} ms deadline (frame "
+        f"cache): {max(deadline) if deadline else 'none'}.",
+        "",
+    ])
+    write_text(os.path.join(out_dir, "latency.md"), text)
+    return text
+
+
+# ---------------------------------------------------------------------------------------
+# CLI
+# ---------------------------------------------------------------------------------------
+def build_parser():
+    ap = argparse.ArgumentParser(
+        description="Closed-loop evaluation of a trained policy in the 01_collect world, "
+                    "latency table, cutoff-and-reset (paper Sec. VII).")
+    ap.add_argument("--ckpt", help="checkpoint written by 03_train (RUN/ckpt.pt)")
+    ap.add_argument("--out", help="output folder (results.jsonl, summary.json, figures)")
+    ap.add_argument("--episodes", type=int, default=DEFAULT_EPISODES,
+                    help="number of rollouts; seeds SEED .. SEED+EPISODES-1")
+    ap.add_argument("--seed", type=int, default=DEFAULT_SEED,
+                    help="first rollout seed (seed s gives the same scene for every checkpoint)")
+    ap.add_argument("--workers", type=int, default=2,
+                    help="worker processes (each uses one torch thread)")
+    ap.add_argument("--task", default=None,
+                    help="world to evaluate in (default: the checkpoint's task; a different one is an error)")
+    ap.add_argument("--perturb", default="",
+                    help="comma list of visual perturbations: light,distractor,occlusion")
+    ap.add_argument("--mask", default="",
+                    help="comma list of modalities to zero-mask at evaluation, added to the "
+                         "checkpoint's own mask: image,force,pose")
+    ap.add_argument("--n-infer", type=int, default=None,
+                    help="DDIM steps per decision, N_infer (default: the checkpoint config's)")
+    ap.add_argument("--n-action", type=int, default=DEFAULT_N_ACTION,
+                    help=f"actions of each T_h chunk executed before replanning (default {DEFAULT_N_ACTION})")
+    ap.add_argument("--timeout", type=float, default=None,
+                    help="episode timeout in seconds (default 01_collect.TIMEOUT_S = 100)")
+    ap.add_argument("--force-limit", type=float, default=None,
+                    help="safety abort threshold in N on the filtered wrist force (default 01_collect.FORCE_LIMIT_N = 5)")
+    ap.add_argument("--no-cache", action="store_true",
+                    help="re-encode all T_w frames at every decision (for checks; same actions)")
+    ap.add_argument("--video", type=int, nargs="?", const=1, default=0,
+                    help="write an mp4 (wrist view beside third person) of the first N episodes (bare flag: 1)")
+    ap.add_argument("--latency", action="store_true",
+                    help="Table III: time one decision for N_infer=1..10 with and without the frame cache; needs --data")
+    ap.add_argument("--data", help="dataset written by 02_preprocess (for --latency: validation windows)")
+    ap.add_argument("--latency-windows", type=int, default=LATENCY_WINDOWS,
+                    help="validation windows timed per N_infer")
+    ap.add_argument("--threads", type=int, default=2,
+                    help="torch threads for --latency (evaluation workers always use 1)")
+    ap.add_argument("--cutoff", default=None,
+                    help="run the cutoff-and-reset wrapper live: SECONDS, or 'auto' to use the "
+                         "cutoff selected from --cutoff-from's single-attempt results")
+    ap.add_argument("--cutoff-from", default=None,
+                    help="an evaluation folder of single-attempt results (for --cutoff auto)")
+    ap.add_argument("--n-sim", type=int, default=CUTOFF_N_SIM,
+                    help="bootstrap episodes per candidate cutoff")
+    ap.add_argument("--compare", nargs="+", metavar="DIR",
+                    help="overlay the results of several evaluation folders into OUT/compare.png")
+    ap.add_argument("--analyze", action="store_true",
+                    help="recompute summary.json, figures and cutoff.json from OUT/results.jsonl")
+    ap.add_argument("--quiet", action="store_true", help="no progress bars")
+    return ap
+
+
+def resolve_cutoff(args):
+    if args.cutoff is None:
+        return None
+    if args.cutoff == "auto":
+        if not args.cutoff_from:
+            raise RolloutError("--cutoff auto needs --cutoff-from DIR (single-attempt results)")
+        path = os.path.join(args.cutoff_from, "cutoff.json")
+        if not os.path.exists(path):
+            analyze(args.cutoff_from, n_sim=args.n_sim)
+        sel = json.load(open(path))
+        return float(sel["cutoff_s"])
+    try:
+        t = float(args.cutoff)
+    except ValueError:
+        raise RolloutError(f"--cutoff {args.cutoff!r}: expected seconds or 'auto'")
+    if not t > 0:
+        raise RolloutError(f"--cutoff {t}: must be > 0 s")
+    return t
+
+
+def run(args):
+    if not args.out:
+        raise RolloutError("--out is required")
+    if args.compare:
+        table = compare(args.compare, args.out)
+        for label, s in table.items():
+            print(f"{label:32s} {s['successes']}/{s['n']} ({100 * s['success_rate']:.1f}%, "
+                  f"Wilson {100 * s['ci_low']:.1f}-{100 * s['ci_high']:.1f}%)")
+        print(f"wrote {os.path.join(args.out, 'compare.png')}")
+        return
+    if args.analyze:
+        s = analyze(args.out, n_sim=args.n_sim)
+        _print_summary(s, args.out)
+        return
+    if not args.ckpt:
+        raise RolloutError("--ckpt is required (or use --compare / --analyze)")
+    c = collect()
+    perturb = parse_list(args.perturb, set(c.PERTURBATIONS), "--perturb")
+    extra_mask = parse_list(args.mask, {"image", "force", "pose"}, "--mask")
+    if args.latency:
+        if not args.data:
+            raise RolloutError("--latency needs --data DATASET (02_preprocess output)")
+        torch.set_num_threads(args.threads)
+        policy, normalizer, ckpt, mask = load_checkpoint(args.ckpt, args.task, extra_mask)
+        if not os.path.exists(args.data):
+            raise RolloutError(f"--data {args.data}: file not found")
+        ds = prep().load_dataset(args.data)
+        rows = measure_latency(policy, normalizer, ds, n_windows=args.latency_windows,
+                               progress=not args.quiet)
+        info = {"machine": machine_description(torch.get_num_threads()),
+                "fusion": ckpt.get("fusion"), "image_size": int(policy.cfg.image_size),
+                "ckpt": args.ckpt, "data": args.data, "n_windows": args.latency_windows,
+                "control_hz": c.CONTROL_HZ, "mask": list(mask)}
+        print(write_latency(rows, info, args.out))
+        return
+    if args.episodes < 1:
+        raise RolloutError(f"--episodes {args.episodes}: must be >= 1")
+    if args.workers < 1:
+        raise RolloutError(f"--workers {args.workers}: must be >= 1")
+    # Load once here: bad checkpoints fail fast with one line, before any worker starts.
+    policy, normalizer, ckpt, mask = load_checkpoint(args.ckpt, args.task, extra_mask)
+    n_infer = args.n_infer or int(getattr(policy.cfg, "N_infer", 10))
+    if n_infer < 1:
+        raise RolloutError(f"--n-infer {n_infer}: must be >= 1")
+    if not 1 <= args.n_action <= int(policy.cfg.T_h):
+        raise RolloutError(f"--n-action {args.n_action}: must be in 1..T_h={policy.cfg.T_h}")
+    cutoff_s = resolve_cutoff(args)
+    seeds = list(range(args.seed, args.seed + args.episodes))
+    settings = {
+        "ckpt": os.path.abspath(args.ckpt), "ckpt_step": ckpt.get("step"),
+        "task": args.task or ckpt["task"], "n_infer": n_infer, "n_action": args.n_action,
+        "timeout_s": float(args.timeout if args.timeout is not None else c.TIMEOUT_S),
+        "force_limit_n": float(args.force_limit if args.force_limit is not None
+                               else c.FORCE_LIMIT_N),
+        "perturb": list(perturb), "mask": list(mask), "extra_mask": list(extra_mask),
+        "use_cache": not args.no_cache, "cutoff_s": cutoff_s, "out": args.out,
+        "video_seeds": seeds[:args.video] if cutoff_s is None else [],
+        "fusion": ckpt.get("fusion"),
+    }
+    del policy  # the workers load their own copy
+    records = evaluate(settings, seeds, args.workers, progress=not args.quiet)
+    s = analyze(args.out, records, title=f"{ckpt.get('fusion')} {settings['task']} "
+                f"mask={','.join(mask) or '-'} perturb={','.join(perturb) or '-'}",
+                n_sim=args.n_sim)
+    _print_summary(s, args.out)
+
+
+def _print_summary(s, out):
+    def fmt(v):
+        return "-" if v is None else f"{v:.1f}"
+    print(f"{out}: success {s['successes']}/{s['n']} = {100 * s['success_rate']:.1f}% "
+          f"(Wilson 95% {100 * s['ci_low']:.1f}-{100 * s['ci_high']:.1f}%), success-only time "
+          f"mean {fmt(s['success_time_mean_s'])} s, median {fmt(s['success_time_median_s'])} s, "
+          f"failures {s['reasons']}")
+    if "cutoff" in s:
+        cs = s["cutoff"]
+        print(f"cutoff-and-reset: t = {cs['cutoff_s']:g} s -> p99 {_fmt(cs['p_s'])} s at "
+              f"{100 * cs['success_rate']:.1f}% (single attempt: p99 {_fmt(cs['no_cutoff']['p_s'])} s "
+              f"at {100 * cs['no_cutoff']['success_rate']:.1f}%){'' if cs['feasible'] else ' [constraint not met]'}")
+
+
+def main(argv=None):
+    args = build_parser().parse_args(argv)
+    try:
+        run(args)
+    except RolloutError as e:
+        print(f"error: {e}", file=sys.stderr)
+        raise SystemExit(2)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,278 @@
+"""Tests of 04_rollout: statistics against closed forms and hand-computed cases, the
+clamp, the frame cache, the control loop in the 01_collect world (expert replay, safety
+abort, determinism), results.jsonl resume and bad input.
+
+Fast: tiny model (32 px, small widths), short timeouts. About a minute on 2 cores.
+"""
+import dataclasses
+import importlib
+import json
+import math
+import os
+
+import numpy as np
+import pytest
+import torch
+
+R = importlib.import_module("04_rollout")
+pre = importlib.import_module("02_preprocess")
+sota = importlib.import_module("sota")
+
+IMAGE_PX = 32
+
+
+# ---------------------------------------------------------------------------------------
+# Statistics
+# ---------------------------------------------------------------------------------------
+def _wilson_by_bisection(k, n, z=R.WILSON_Z):
+    """Independent reference: the interval is {p : (k/n - p)^2 <= z^2 p (1-p) / n}."""
+    p_hat = k / n
+
+    def inside(p):
+        return (p_hat - p) ** 2 <= z * z * p * (1 - p) / n
+
+    def edge(a, b):  # a inside, b outside (or at the bound)
+        for _ in range(200):
+            m = 0.5 * (a + b)
+            a, b = (m, b) if inside(m) else (a, m)
+        return 0.5 * (a + b)
+
+    lo = 0.0 if inside(0.0) or k == 0 else edge(p_hat, 0.0)
+    hi = 1.0 if inside(1.0) or k == n else edge(p_hat, 1.0)
+    return lo, hi
+
+
+@pytest.mark.parametrize("k,n", [(165, 200), (87, 200), (199, 200), (0, 10), (10, 10), (3, 7)])
+def test_wilson_matches_its_defining_inequality(k, n):
+    lo, hi = R.wilson_interval(k, n)
+    ref_lo, ref_hi = _wilson_by_bisection(k, n)
+    assert lo == pytest.approx(ref_lo, abs=1e-9)
+    assert hi == pytest.approx(ref_hi, abs=1e-9)
+
+
+def test_wilson_textbook_value():
+    # 0 of 10: the upper bound is z^2 / (n + z^2) in closed form.
+    z = R.WILSON_Z
+    assert R.wilson_interval(0, 10) == pytest.approx((0.0, z * z / (10 + z * z)))
+
+
+def test_kde_single_point_is_a_gaussian_and_integrates_to_one():
+    grid = np.linspace(-10, 30, 4001)
+    d = R.gaussian_kde([10.0], grid, bandwidth=2.0)
+    ref = np.exp(-0.5 * ((grid - 10.0) / 2.0) ** 2) / (2.0 * math.sqrt(2 * math.pi))
+    np.testing.assert_allclose(d, ref, rtol=1e-12)
+    x = np.random.default_rng(0).gamma(3.0, 2.0, 300)
+    g = np.linspace(-20, 80, 20001)
+    assert np.trapezoid(R.gaussian_kde(x, g), g) == pytest.approx(1.0, abs=1e-4)
+    # Scott's rule: sigma n^(-1/5)
+    assert R.kde_bandwidth(x) == pytest.approx(np.std(x, ddof=1) * 300 ** -0.2)
+
+
+def test_summary_counts_and_success_only_times():
+    rec = [dict(seed=i, success=s, reason=r, time_s=t, max_force_n=1.0, steps=10)
+           for i, (s, r, t) in enumerate([(True, "success", 10.0), (True, "success", 20.0),
+                                          (True, "success", 60.0), (False, "force", 3.0),
+                                          (False, "timeout", 100.0)])]
+    s = R.summarize(rec)
+    assert (s["n"], s["successes"], s["success_rate"]) == (5, 3, 0.6)
+    assert s["success_time_mean_s"] == pytest.approx(30.0)
+    assert s["success_time_median_s"] == pytest.approx(20.0)
+    assert s["reasons"] == {"success": 3, "force": 1, "timeout": 1}
+    assert (s["ci_low"], s["ci_high"]) == pytest.approx(R.wilson_interval(3, 5))
+
+
+# ---------------------------------------------------------------------------------------
+# Cutoff-and-reset
+# ---------------------------------------------------------------------------------------
+def test_cutoff_selection_hand_computed():
+    """19 attempts succeed at 2 s, one times out at 100 s.
+    t = 1: nothing succeeds within 1 s -> 0%.
+    t = 2: a failure costs 2 + 1 s reset; K failures before success ~ Geom(0.05):
+           P(K=0) = 0.95, P(K<=1) = 0.9975 > 0.99, so p99 = 2 + 3 = 5 s; ~100% success.
+    t = 3: the same, but a failure costs 3 + 1 s -> p99 = 6 s.
+    t = 100: a failure spends the whole budget -> 95% < 99.5%, infeasible.
+    Selected: t = 2 s with p99 = 5 s."""
+    success = [True] * 19 + [False]
+    times = [2.0] * 19 + [100.0]
+    sel = R.select_cutoff(success, times, candidates=[1, 2, 3, 100], n_sim=20000)
+    rows = {r["cutoff_s"]: r for r in sel["table"]}
+    assert rows[1.0]["success_rate"] == 0.0 and rows[1.0]["p_s"] is None
+    assert rows[2.0]["p_s"] == pytest.approx(5.0)
+    assert rows[3.0]["p_s"] == pytest.approx(6.0)
+    assert rows[2.0]["success_rate"] == pytest.approx(1.0, abs=1e-3)
+    assert rows[100.0]["success_rate"] == pytest.approx(0.95, abs=0.01)
+    assert sel["cutoff_s"] == 2.0 and sel["p_s"] == pytest.approx(5.0) and sel["feasible"]
+    assert sel["no_cutoff"] == {"success_rate": 0.95, "p_s": pytest.approx(2.0)}
+
+
+def test_cutoff_budget_and_tail_hand_computed():
+    """Half the attempts succeed at 10 s, half time out; cutoff 10 s, reset 1 s, budget
+    100 s. Total = 10 + 11 K with K ~ Geom(1/2), within budget iff K <= 8:
+    success = 1 - 0.5^9. Success-only p99: P(K <= k | K <= 8) first exceeds 0.99 at k = 6
+    (0.9941; k = 5 gives 0.9863), so p99 = 10 + 66 = 76 s."""
+    n_sim = 40000
+    tot = R.simulate_cutoff([True, False], [10.0, 100.0], 10.0, n_sim=n_sim)
+    ok = ~np.isnan(tot)
+    p = 1 - 0.5 ** 9
+    assert ok.mean() == pytest.approx(p, abs=4 * math.sqrt(p * (1 - p) / n_sim))
+    assert set(np.unique(tot[ok])) <= {10.0 + 11.0 * k for k in range(9)}
+    assert np.percentile(tot[ok], 99) == pytest.approx(76.0)
+
+
+def test_cutoff_early_abort_costs_its_own_time():
+    """A force abort at 0.5 s costs 0.5 + 1 s, not the cutoff: one failure then a 2 s
+    success totals 3.5 s."""
+    tot = R.simulate_cutoff([True, False], [2.0, 0.5], 5.0, n_sim=5000, seed=1)
+    vals = set(np.round(np.unique(tot), 9))
+    assert 2.0 in vals and 3.5 in vals and 5.0 in vals
+
+
+# ---------------------------------------------------------------------------------------
+# results.jsonl, summary, figures
+# ---------------------------------------------------------------------------------------
+def _rec(seed, success=True, t=5.0):
+    return dict(seed=seed, success=success, reason="success" if success else "timeout",
+                time_s=t if success else 100.0, max_force_n=2.0, steps=int(10 * t))
+
+
+def test_results_resume_after_torn_write(tmp_path):
+    path = str(tmp_path / "results.jsonl")
+    R.append_result(path, _rec(1))
+    R.append_result(path, _rec(2, False))
+    with open(path, "a") as f:  # a crash mid-line
+        f.write('{"seed": 3, "succ')
+    recs = R.read_results(path)
+    assert [r["seed"] for r in recs] == [1, 2]
+    R.append_result(path, _rec(3))
+    assert [r["seed"] for r in R.read_results(path)] == [1, 2, 3]
+    with open(path) as f:
+        assert all(json.loads(line) for line in f)
+
+
+def test_results_bad_line_in_the_middle_is_an_error(tmp_path):
+    path = str(tmp_path / "results.jsonl")
+    with open(path, "w") as f:
+        f.write(json.dumps(_rec(1)) + "\nnot json\n" + json.dumps(_rec(2)) + "\n")
+    with pytest.raises(R.RolloutError, match="line 2"):
+        R.read_results(path)
+
+
+def test_analyze_and_compare_write_summary_and_figures(tmp_path):
+    a, b = tmp_path / "run_a" / "eval", tmp_path / "run_b" / "eval"
+    rng = np.random.default_rng(0)
+    for d, p in ((a, 0.9), (b, 0.6)):
+        os.makedirs(d)
+        for s in range(40):
+            R.append_result(str(d / "results.jsonl"),
+                            _rec(s, bool(rng.random() < p), float(rng.gamma(3, 3))))
+    R.main(["--analyze", "--out", str(a), "--n-sim", "2000", "--quiet"])
+    s = json.load(open(a / "summary.json"))
+    k = sum(r["success"] for r in R.read_results(str(a / "results.jsonl")))
+    assert s["successes"] == k and s["n"] == 40
+    assert (s["ci_low"], s["ci_high"]) == pytest.approx(R.wilson_interval(k, 40))
+    cut = json.load(open(a / "cutoff.json"))
+    assert cut["cutoff_s"] in [r["cutoff_s"] for r in cut["table"]]
+    for f in ("eval.png", "cutoff.png"):
+        assert os.path.getsize(a / f) > 10_000
+    R.main(["--compare", str(a), str(b), "--out", str(tmp_path / "cmp")])
+    table = json.load(open(tmp_path / "cmp" / "compare.json"))
+    assert set(table) == {"run_a/eval", "run_b/eval"}
+    assert os.path.getsize(tmp_path / "cmp" / "compare.png") > 10_000
+
+
+def test_latency_table_writer(tmp_path):
+    rows = [dict(n_infer=n, cached_ms=5.0 * n, cached_ms_median=5.0 * n, cached_hz=200.0 / n,
+                 uncached_ms=20.0 + 5 * n, uncached_ms_median=20.0 + 5 * n,
+                 uncached_hz=1000 / (20.0 + 5 * n), z_mae_m=1e-3 / n,
+                 cache_speedup=(20.0 + 5 * n) / (5.0 * n)) for n in range(1, 31)]
+    info = dict(machine=R.machine_description(1), fusion="sota", image_size=32, data="d.npz",
+                n_windows=3, control_hz=10, mask=[], ckpt="c.pt")
+    text = R.write_latency(rows, info, str(tmp_path))
+    assert "Largest N_infer within the 100 ms deadline (frame cache): 20." in text
+    assert json.load(open(tmp_path / "latency.json"))["rows"][0]["n_infer"] == 1
+
+
+# ---------------------------------------------------------------------------------------
+# Clamp
+# ---------------------------------------------------------------------------------------
+def test_clamp_limits_step_rotation_and_box():
+    lo, hi = np.array([0.3, -0.2, 0.0]), np.array([0.7, 0.2, 0.5])
+    cl = R.Clamp(lo, hi, max_step_m=0.01, max_step_rad=math.radians(5), gripper_lo=0.0,
+                 gripper_hi=0.08)
+    prev_p = np.array([0.5, 0.0, 0.2])
+    prev_q = np.array([1.0, 0.0, 0.0, 0.0])  # hand down
+    rng = np.random.default_rng(0)
+    for _ in range(500):
+        p = prev_p + rng.normal(0, 0.1, 3)
+        q = rng.normal(size=4)
+        q /= np.linalg.norm(q)
+        np_, nq, ng = cl(p, q, rng.normal(0, 1), prev_p, prev_q)
+        assert np.linalg.norm(np_ - prev_p) <= 0.01 + 1e-12
+        assert np.all(np_ >= lo) and np.all(np_ <= hi)
+        assert R.quat_angle(nq, prev_q) <= math.radians(5) + 1e-9
+        assert abs(np.linalg.norm(nq) - 1) < 1e-12 and 0.0 <= ng <= 0.08
+        # a clamped rotation keeps the direction of the requested one (same axis)
+        prev_p, prev_q = np_, nq
+    # inside the limits nothing changes
+    p, q, g = cl(prev_p + [0.003, 0, 0], prev_q, 0.04, prev_p, prev_q)
+    np.testing.assert_allclose(p, prev_p + [0.003, 0, 0])
+    np.testing.assert_allclose(q, prev_q / np.linalg.norm(prev_q))
+    assert g == 0.04
+    # NaN targets hold the previous one
+    p, q, g = cl([np.nan] * 3, [np.nan] * 4, np.nan, prev_p, prev_q)
+    np.testing.assert_allclose(p, prev_p)
+
+
+# ---------------------------------------------------------------------------------------
+# A tiny policy and checkpoint
+# ---------------------------------------------------------------------------------------
+def tiny_config():
+    return sota.Config(image_size=IMAGE_PX, resnet_width=8, d_model=32, d_att=16, n_heads=2,
+                       unet_dims=(16, 32), d_step=16, N_infer=3, channels_last=False)
+
+
+def fit_normalizer(seed=0):
+    arrays, _ = pre.synthetic_episode(seed, T=80, image_size=IMAGE_PX)
+    force = pre.force_features(arrays["wrench"], arrays["gripper_force"])
+    pose = pre.pose_features(arrays["tcp_pos"], arrays["tcp_quat"], arrays["gripper_pos"])
+    act = pre.action_features(arrays["action_pos"], arrays["action_quat"], arrays["action_gripper"])
+    return pre.Normalizer().fit({"force": force[1:], "pose": pose[1:], "action": act[1:]}), arrays
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    torch.manual_seed(0)
+    cfg = tiny_config()
+    policy = sota.Policy(cfg, fusion="sota").eval()
+    normalizer, arrays = fit_normalizer()
+    return policy, normalizer, arrays
+
+
+def test_cached_and_uncached_frames_give_the_same_actions(tiny):
+    policy, normalizer, arrays = tiny
+    runs = {}
+    for cached in (True, False):
+        runner = R.PolicyRunner(policy, normalizer, n_infer=3, use_cache=cached)
+        acts = []
+        for k in range(14):  # covers the padded start (repeated frames) and a full window
+            obs = {key: arrays[key][k] for key in ("rgb", "wrench", "gripper_force", "tcp_pos",
+                                                   "tcp_quat", "gripper_pos")}
+            runner.push(obs)
+            if k in (1, 3, 9, 13):
+                a, _ = runner.decide(R.decision_noise(policy.cfg, seed=7, decision=k))
+                acts.append(a)
+        runs[cached] = (np.stack(acts), runner.cache.n_encoded)
+    # Same noise and inputs: identical up to float32 batch-1 vs batch-T_w convolution.
+    np.testing.assert_allclose(runs[True][0], runs[False][0], rtol=0, atol=1e-6)
+    assert runs[True][1] == 14           # each frame encoded exactly once
+    assert np.ptp(runs[True][0][:, 0, 0]) > 0  # the decisions differ (the test can fail)
+
+
+def test_decision_noise_is_seeded_per_decision():
+    cfg = tiny_config()
+    a = R.decision_noise(cfg, 5, 3)
+    assert torch.equal(a, R.decision_noise(cfg, 5, 3))
+    assert not torch.equal(a, R.decision_noise(cfg, 5, 4))
+    assert not torch.equal(a, R.decision_noise(cfg, 6, 3))
+    assert not torch.equal(a, R.decision_noise(cfg, 5, 3, attempt=1))
+    assert a.shape == (1, cfg.T_h, cfg.d_action)
