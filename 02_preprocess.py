@@ -363,14 +363,16 @@ def window_steps(i, T_w=T_W):
 # Normaliser (min-max to [-1, 1], Diffusion Policy's convention)
 # ---------------------------------------------------------------------------------------
 class Normalizer:
-    """Per-dimension min-max to [-1, 1]: x_n = x * scale + offset.
-    A dimension whose range is below RANGE_EPS is not scaled (scale 1) and only shifted
+    """Per-dimension min-max to [-1, 1]: x_n = (x - center) * scale, center = (min+max)/2,
+    scale = 2/(max-min). (Centring first, then scaling, keeps float32 exact to ~1e-7; the
+    algebraically equal x * scale + offset loses digits to cancellation, e.g. a 20 N
+    gripper force with a 0.2 N range.) A dimension whose range is below RANGE_EPS is not scaled (scale 1) and only shifted
     to its centre, as Diffusion Policy does, so it stays near 0 instead of blowing up noise.
     Works on numpy arrays and torch tensors (any leading shape, last axis = dims)."""
 
     def __init__(self, stats=None, range_eps=RANGE_EPS):
         self.range_eps = float(range_eps)
-        self.stats = {}  # name -> dict(min, max, scale, offset) of float64 arrays
+        self.stats = {}  # name -> dict(min, max, center, scale, offset) of float64 arrays
         for name, s in (stats or {}).items():
             self.stats[name] = {k: np.asarray(v, dtype=np.float64) for k, v in s.items()}
 
@@ -386,8 +388,9 @@ class Normalizer:
             rng = hi - lo
             flat = rng < self.range_eps
             scale = np.where(flat, 1.0, 2.0 / np.where(flat, 1.0, rng))
-            offset = np.where(flat, -(lo + hi) / 2, -1.0 - lo * scale)
-            self.stats[name] = {"min": lo, "max": hi, "scale": scale, "offset": offset}
+            center = (lo + hi) / 2
+            self.stats[name] = {"min": lo, "max": hi, "center": center, "scale": scale,
+                                "offset": -center * scale}  # offset: for x * scale + offset users
         return self
 
     def _get(self, name, x):
@@ -396,26 +399,23 @@ class Normalizer:
         s = self.stats[name]
         if type(x).__module__.startswith("torch"):
             import torch
-            return (torch.as_tensor(s["scale"], dtype=x.dtype, device=x.device),
-                    torch.as_tensor(s["offset"], dtype=x.dtype, device=x.device))
+            return (torch.as_tensor(s["center"], dtype=x.dtype, device=x.device),
+                    torch.as_tensor(s["scale"], dtype=x.dtype, device=x.device), x)
         x = np.asarray(x)
         dt = x.dtype if np.issubdtype(x.dtype, np.floating) else np.float64
-        return s["scale"].astype(dt), s["offset"].astype(dt)
+        return s["center"].astype(dt), s["scale"].astype(dt), x.astype(dt, copy=False)
 
     def normalize(self, name, x):
-        scale, offset = self._get(name, x)
-        if not type(x).__module__.startswith("torch"):
-            x = np.asarray(x, dtype=scale.dtype)
-        return x * scale + offset
+        center, scale, x = self._get(name, x)
+        return (x - center) * scale
 
     def unnormalize(self, name, x):
-        scale, offset = self._get(name, x)
-        if not type(x).__module__.startswith("torch"):
-            x = np.asarray(x, dtype=scale.dtype)
-        return (x - offset) / scale
+        center, scale, x = self._get(name, x)
+        return x / scale + center
 
     def to_dict(self):
-        """JSON-serialisable: {"range_eps": e, "stats": {name: {min,max,scale,offset}}}."""
+        """JSON-serialisable: {"range_eps": e, "stats": {name: {min, max, center, scale,
+        offset}}} (lists of floats, one per dimension)."""
         return {"range_eps": self.range_eps,
                 "stats": {n: {k: v.tolist() for k, v in s.items()} for n, s in self.stats.items()}}
 
@@ -424,7 +424,7 @@ class Normalizer:
         if not isinstance(d, dict) or "stats" not in d:
             raise ValueError("Normalizer.from_dict: expected a dict with 'stats'")
         for name, s in d["stats"].items():
-            missing = {"min", "max", "scale", "offset"} - set(s)
+            missing = {"min", "max", "center", "scale"} - set(s)
             if missing:
                 raise ValueError(f"Normalizer.from_dict: '{name}' lacks {sorted(missing)}")
         return cls(d["stats"], d.get("range_eps", RANGE_EPS))
@@ -549,13 +549,18 @@ def _read_episode_local(path):
     return arrays, meta
 
 
+_WARNED_READER = False
+
+
 def _episode_reader():
     """01_collect.load_episode when that stage is importable, else the local reader."""
     try:
         collect = importlib.import_module("01_collect")
         fn = getattr(collect, "load_episode")
     except Exception as e:  # missing, or mid-edit by its owner
-        if not isinstance(e, ModuleNotFoundError):
+        global _WARNED_READER
+        if not isinstance(e, ModuleNotFoundError) and not _WARNED_READER:
+            _WARNED_READER = True
             warnings.warn(f"02_preprocess: using the local episode reader (01_collect: {e})")
         return _read_episode_local
     return fn
