@@ -1,0 +1,996 @@
+"""Stage 1: the simulated world and the scripted demonstrations.
+
+A PyBullet Franka Panda holds a round peg above a square hole with sub-millimetre
+clearance. The arm is torque-driven by an operational-space Cartesian impedance law at
+PHYSICS_HZ = 240 Hz; targets arrive at CONTROL_HZ = 10 Hz (f_infer, paper Table I) and
+are interpolated between. A wrist F/T sensor (the hand joint), the gripper, the TCP pose
+and a wrist RGB camera are logged at 10 Hz. A scripted leader (the "expert") uses the
+hole pose with noise larger than the passive capture range, so that it must find the
+hole by touch: it presses on the rim and walks toward the hole using the centre of
+pressure that the F/T torque reveals. Paper Sec. VII-A (protocol: 5 N safety threshold,
+100 s timeout) and Sec. VII-B (tight peg-in-hole, randomised initial pose, wrist camera).
+
+Frames and signs (used by every later stage):
+- World = PyBullet world, z up, robot base at the origin. Quaternions (x, y, z, w).
+- TCP frame = the peg tip, axes of `panda_hand`: z points along the tool, out of the
+  gripper (down in the world while inserting).
+- `wrench` = [fx, fy, fz, tx, ty, tz], the force and moment that the TOOL EXERTS ON THE
+  ENVIRONMENT, in the TCP frame, about the TCP point, tared at episode start and
+  low-pass filtered (first order, FT_TAU_S = 30 ms, as a real sensor is read). Pressing
+  the peg down on a surface therefore reads fz > 0.
+- Safety force = |(fx, fy, fz)| of that filtered wrench (torques excluded), checked at
+  every physics step against FORCE_LIMIT_N = 5 N.
+
+Run:
+    python 01_collect.py --task peg --episodes 200 --out data/peg --seed 0 --workers 2 \
+        --image-size 80
+writes data/peg/episode_00000.npz ... , summary.json and contact_sheet.png.
+Episode i uses seed (seed + i). Evaluation seeds (04_rollout) start at 1000.
+Expected on a 2-core CPU: about 10-15 s of simulated time per episode and
+roughly 15-25 episodes a minute with two workers at 80 px (see README benchmark).
+"""
+import argparse
+import json
+import math
+import os
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+# ----------------------------------------------------------------------------- config
+SCHEMA_VERSION = 1
+PHASES = ("approach", "search", "insertion", "done")
+CONTROL_HZ = 10                 # f_infer: targets and logging (paper Table I)
+PHYSICS_HZ = 240                # OSC impedance is stable here (REFERENCE.md); 1 kHz is 4x slower
+SUBSTEPS = PHYSICS_HZ // CONTROL_HZ
+FORCE_LIMIT_N = 5.0             # paper's safety threshold, on the filtered |f|
+TIMEOUT_S = 100.0               # paper's timeout
+PERTURBATIONS = ("light", "distractor", "occlusion")
+FT_TAU_S = 0.030                # F/T low-pass time constant (first-order filter)
+
+# Cartesian impedance (TCP frame = world-aligned error, see Robot.control)
+K_TRANS_N_PER_M = 1500.0        # contact force = K x offset: 3 N needs a 2 mm offset
+K_ROT_NM_PER_RAD = 60.0
+ZETA = 1.0                      # critical damping on the task-space error
+K_NULL = 10.0                   # joint-space posture spring in the null space (N m/rad)
+ARM_TORQUE_LIMIT_NM = np.array([87, 87, 87, 87, 12, 12, 12], float)
+Q_REST = np.array([0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.785])   # elbow-up seed, inside limits
+FINGER_FORCE_N = 20.0           # URDF finger effort limit
+
+# Tool: a round peg held as a fixed link of the hand (REFERENCE.md: exact F/T, no slip)
+PEG_RADIUS_M = 0.010
+PEG_LENGTH_M = 0.070
+PEG_MASS_KG = 0.1
+PEG_TIP_IN_HAND_M = 0.145       # hand origin -> peg tip along hand z
+CAMERA_IN_HAND = dict(xyz=(0.07, 0.0, 0.02), pitch_rad=-0.349)   # 7 cm off axis, 20 deg in
+CAMERA_FOV_DEG = 60.0
+
+
+# ----------------------------------------------------------------------------- rotations
+def quat_to_mat(q):
+    x, y, z, w = q
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+
+
+def quat_mul(a, b):
+    ax, ay, az, aw = a
+    bx, by, bz, bw = b
+    return np.array([aw * bx + ax * bw + ay * bz - az * by,
+                     aw * by - ax * bz + ay * bw + az * bx,
+                     aw * bz + ax * by - ay * bx + az * bw,
+                     aw * bw - ax * bx - ay * by - az * bz])
+
+
+def quat_from_axis_angle(axis, angle):
+    axis = np.asarray(axis, float) / np.linalg.norm(axis)
+    return np.r_[axis * math.sin(angle / 2), math.cos(angle / 2)]
+
+
+def rotvec_from_mat(R):
+    """Log map SO(3) -> rotation vector (rad), robust near 0 and pi."""
+    c = np.clip((np.trace(R) - 1) / 2, -1.0, 1.0)
+    angle = math.acos(c)
+    v = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    if angle < 1e-6:
+        return 0.5 * v
+    if angle > math.pi - 1e-4:           # near pi: axis from the symmetric part
+        axis = np.sqrt(np.maximum((np.diag(R) + 1) / 2, 0))
+        axis *= np.sign(v + (v == 0))
+        return axis / (np.linalg.norm(axis) + 1e-12) * angle
+    return v * angle / (2 * math.sin(angle))
+
+
+def slerp(q0, q1, s):
+    q0 = np.asarray(q0, float)
+    q1 = np.asarray(q1, float)
+    d = float(np.dot(q0, q1))
+    if d < 0:
+        q1, d = -q1, -d
+    if d > 0.9995:
+        q = q0 + s * (q1 - q0)
+        return q / np.linalg.norm(q)
+    th = math.acos(d)
+    return (math.sin((1 - s) * th) * q0 + math.sin(s * th) * q1) / math.sin(th)
+
+
+def down_quat(yaw_rad):
+    """Tool pointing straight down (hand z = -world z), rotated by yaw about world z."""
+    q_down = np.array([1.0, 0.0, 0.0, 0.0])            # 180 deg about x
+    return quat_mul(quat_from_axis_angle([0, 0, 1], yaw_rad), q_down)
+
+
+# ----------------------------------------------------------------------------- robot
+def panda_urdf_path():
+    """Write (once, to a cache dir) a Panda URDF with absolute mesh paths, the peg as a
+    fixed link of the hand, a TCP link at the peg tip and a camera link. Visuals are the
+    low-poly collision meshes: the wrist camera never sees the arm, and TinyRenderer's
+    cost is dominated by the stock visual meshes (about 20 ms a frame, REFERENCE.md)."""
+    import pybullet_data
+    src = os.path.join(pybullet_data.getDataPath(), "franka_panda", "panda.urdf")
+    mesh_dir = os.path.join(pybullet_data.getDataPath(), "franka_panda", "meshes")
+    text = open(src).read()
+    text = text.replace("package://meshes/visual/link1.obj", "package://meshes/collision/link1.obj")
+    for name in ("link1", "link2", "link3", "link4", "link5", "link6", "hand", "finger"):
+        text = text.replace(f"package://meshes/visual/{name}.obj",
+                            f"package://meshes/collision/{name}.obj")
+    text = text.replace("package://meshes/", mesh_dir + "/")
+    cx, cy, cz = CAMERA_IN_HAND["xyz"]
+    extra = f"""
+  <link name="peg">
+    <inertial><origin xyz="0 0 {-PEG_LENGTH_M / 2}"/><mass value="{PEG_MASS_KG}"/>
+      <inertia ixx="4.3e-5" ixy="0" ixz="0" iyy="4.3e-5" iyz="0" izz="5e-6"/></inertial>
+    <visual><origin xyz="0 0 {-PEG_LENGTH_M / 2}"/>
+      <geometry><cylinder radius="{PEG_RADIUS_M}" length="{PEG_LENGTH_M}"/></geometry>
+      <material name="peg_blue"><color rgba="0.15 0.35 0.85 1"/></material></visual>
+    <collision><origin xyz="0 0 {-PEG_LENGTH_M / 2}"/>
+      <geometry><cylinder radius="{PEG_RADIUS_M}" length="{PEG_LENGTH_M}"/></geometry></collision>
+  </link>
+  <joint name="peg_joint" type="fixed"><parent link="panda_hand"/><child link="peg"/>
+    <origin xyz="0 0 {PEG_TIP_IN_HAND_M}"/></joint>
+  <link name="tcp"><inertial><mass value="0"/><inertia ixx="0" ixy="0" ixz="0" iyy="0" iyz="0" izz="0"/></inertial></link>
+  <joint name="tcp_joint" type="fixed"><parent link="peg"/><child link="tcp"/><origin xyz="0 0 0"/></joint>
+  <link name="wrist_camera"><inertial><mass value="0"/><inertia ixx="0" ixy="0" ixz="0" iyy="0" iyz="0" izz="0"/></inertial></link>
+  <joint name="wrist_camera_joint" type="fixed"><parent link="panda_hand"/><child link="wrist_camera"/>
+    <origin xyz="{cx} {cy} {cz}" rpy="0 {CAMERA_IN_HAND['pitch_rad']} 0"/></joint>
+</robot>"""
+    text = text.replace("</robot>", extra)
+    import hashlib
+    digest = hashlib.sha1(text.encode()).hexdigest()[:12]
+    path = os.path.join(tempfile.gettempdir(), f"sota_panda_{digest}.urdf")
+    if not os.path.exists(path):
+        tmp = f"{path}.{os.getpid()}.tmp"
+        with open(tmp, "w") as f:
+            f.write(text)
+        os.replace(tmp, path)
+    return path
+
+
+class Robot:
+    """The Panda with the peg, its impedance controller, F/T sensor and wrist camera."""
+
+    def __init__(self, p, cid):
+        self.p, self.cid = p, cid
+        self.id = p.loadURDF(panda_urdf_path(), [0, 0, 0], useFixedBase=True,
+                             flags=p.URDF_USE_IMPLICIT_CYLINDER, physicsClientId=cid)
+        names = {p.getJointInfo(self.id, j, physicsClientId=cid)[1].decode(): j
+                 for j in range(p.getNumJoints(self.id, physicsClientId=cid))}
+        self.arm = [names[f"panda_joint{i}"] for i in range(1, 8)]
+        self.fingers = [names["panda_finger_joint1"], names["panda_finger_joint2"]]
+        self.movable = self.arm + self.fingers           # the 9 DOFs J, M and ID take
+        self.hand_joint = names["panda_hand_joint"]      # F/T sensor here
+        self.peg_link = names["peg_joint"]               # link index = its joint index
+        self.tcp_link = names["tcp_joint"]
+        self.cam_link = names["wrist_camera_joint"]
+        self.hand_link = names["panda_hand_joint"]
+        for j in self.movable:   # default velocity motors off, or they fight the torques
+            p.setJointMotorControl2(self.id, j, p.VELOCITY_CONTROL, force=0, physicsClientId=cid)
+        p.enableJointForceTorqueSensor(self.id, self.hand_joint, True, physicsClientId=cid)
+        # The grasp is rigid (the peg is a fixed link, REFERENCE.md: a friction grasp
+        # slips); the finger motors hold the peg's diameter. Self-collision stays off.
+        self.q_rest = Q_REST.copy()
+        com_in_hand = np.array(p.getDynamicsInfo(self.id, self.hand_link, physicsClientId=cid)[3])
+        self.com_minus_tcp = com_in_hand - np.array([0.0, 0.0, PEG_TIP_IN_HAND_M])   # hand axes
+
+    # --- state
+    def joint_state(self):
+        js = self.p.getJointStates(self.id, self.movable, physicsClientId=self.cid)
+        return np.array([s[0] for s in js]), np.array([s[1] for s in js])
+
+    def tcp_pose(self):
+        ls = self.p.getLinkState(self.id, self.tcp_link, computeLinkVelocity=1,
+                                 computeForwardKinematics=1, physicsClientId=self.cid)
+        return np.array(ls[4]), np.array(ls[5]), np.array(ls[6]), np.array(ls[7])
+
+    def set_joints(self, q_arm, finger_pos):
+        for j, v in zip(self.arm, q_arm):
+            self.p.resetJointState(self.id, j, v, 0.0, physicsClientId=self.cid)
+        for j in self.fingers:
+            self.p.resetJointState(self.id, j, finger_pos, 0.0, physicsClientId=self.cid)
+
+    def ik(self, pos, quat, iters=200):
+        """Damped least-squares IK on the TCP (exact to ~1e-7 from Q_REST, REFERENCE.md;
+        pybullet's own IK gives poses outside the limits)."""
+        p, cid = self.p, self.cid
+        q = self.q_rest.copy()
+        fing = [0.0, 0.0]
+        R_d = quat_to_mat(quat)
+        for _ in range(iters):
+            self.set_joints(q, 0.0)
+            x, qu, _, _ = self.tcp_pose()
+            e = np.r_[pos - x, rotvec_from_mat(R_d @ quat_to_mat(qu).T)]
+            if np.linalg.norm(e) < 1e-8:
+                break
+            lin, ang = p.calculateJacobian(self.id, self.tcp_link, [0, 0, 0],
+                                           list(q) + fing, [0.0] * 9, [0.0] * 9, physicsClientId=cid)
+            J = np.r_[np.array(lin), np.array(ang)][:, :7]
+            dq = J.T @ np.linalg.solve(J @ J.T + 1e-6 * np.eye(6), e)
+            q = q + dq
+        return q
+
+    # --- control: operational-space impedance (REFERENCE.md "Controller law")
+    def torques(self, x_d, R_d, v_ref):
+        """tau = J^T F + N^T tau_0 + h, with
+        F = K e + D (v_ref - v),  e = [x_d - x, log(R_d R^T)],  D = Lambda 2 zeta sqrt(K / diag Lambda),
+        Lambda = (J M^-1 J^T)^-1 the task inertia, h = ID(q, qdot, 0) gravity + Coriolis,
+        N the dynamically consistent null-space projector, tau_0 a joint PD to Q_REST.
+        Damping the tracking error against v_ref (not the absolute velocity) removes the
+        Lambda-coupled force bias while sliding in contact (REFERENCE.md)."""
+        p, cid = self.p, self.cid
+        q, qd = self.joint_state()
+        x, quat, v, w = self.tcp_pose()
+        lin, ang = p.calculateJacobian(self.id, self.tcp_link, [0, 0, 0], list(q), list(qd),
+                                       [0.0] * 9, physicsClientId=cid)
+        J = np.r_[np.array(lin), np.array(ang)][:, :7]
+        M = np.array(p.calculateMassMatrix(self.id, list(q), physicsClientId=cid))[:7, :7]
+        h = np.array(p.calculateInverseDynamics(self.id, list(q), list(qd), [0.0] * 9,
+                                                physicsClientId=cid))[:7]
+        Minv = np.linalg.inv(M)
+        Lam = np.linalg.inv(J @ Minv @ J.T)
+        K = np.r_[[K_TRANS_N_PER_M] * 3, [K_ROT_NM_PER_RAD] * 3]
+        e = np.r_[x_d - x, rotvec_from_mat(R_d @ quat_to_mat(quat).T)]
+        vel_err = v_ref - np.r_[v, w]
+        d_gain = 2 * ZETA * np.sqrt(K / np.diag(Lam))
+        F = K * e + Lam @ (d_gain * vel_err)
+        Jbar = Minv @ J.T @ Lam
+        N = np.eye(7) - J.T @ Jbar.T
+        tau0 = K_NULL * (self.q_rest - q[:7]) - 2 * math.sqrt(K_NULL) * qd[:7]
+        tau = J.T @ F + N @ tau0 + h
+        return np.clip(tau, -ARM_TORQUE_LIMIT_NM, ARM_TORQUE_LIMIT_NM)
+
+    def apply(self, tau, finger_width_m):
+        p, cid = self.p, self.cid
+        p.setJointMotorControlArray(self.id, self.arm, p.TORQUE_CONTROL, forces=list(tau),
+                                    physicsClientId=cid)
+        half = float(np.clip(finger_width_m / 2, 0.0, 0.04))
+        p.setJointMotorControlArray(self.id, self.fingers, p.POSITION_CONTROL,
+                                    targetPositions=[half, half], forces=[FINGER_FORCE_N] * 2,
+                                    physicsClientId=cid)
+
+    def raw_wrench_tcp(self):
+        """Unfiltered, untared wrench [f, tau] in the TCP frame, about the TCP point.
+        PyBullet's hand-joint reading is the force and moment that the parent (arm) puts
+        on the subtree (hand, fingers, peg), in hand axes, with the moment about the
+        hand's centre of mass (checked with applyExternalForce). In statics that equals
+        the force the tool exerts on the environment (plus the tool's weight, tared
+        away), so no sign flip is needed; the moment is carried to the TCP point."""
+        f_t = np.array(self.p.getJointState(self.id, self.hand_joint,
+                                            physicsClientId=self.cid)[2])
+        f, tau = f_t[:3], f_t[3:]
+        return np.r_[f, tau + np.cross(self.com_minus_tcp, f)]
+
+    def gripper(self):
+        js = self.p.getJointStates(self.id, self.fingers, physicsClientId=self.cid)
+        width = js[0][0] + js[1][0]
+        force = 0.5 * (abs(js[0][3]) + abs(js[1][3]))
+        return width, force
+
+
+# ----------------------------------------------------------------------------- tasks
+# A task is one self-contained block: scene + randomisation (build), privileged phase
+# and success rules, the scripted expert, and the visual perturbations. To add a task,
+# subclass Task and register it in TASKS.
+class Task:
+    name = "base"
+    clearance_m = 0.0
+    workspace_lo = np.array([0.35, -0.20, 0.0])    # TCP target box, world frame (m)
+    workspace_hi = np.array([0.75, 0.20, 0.35])
+
+    def __init__(self, env):
+        self.env, self.p, self.cid = env, env.p, env.cid
+
+    def build(self, rng):
+        """Create the scene bodies; return the start (tcp_pos, tcp_quat, gripper_cmd)."""
+        raise NotImplementedError
+
+    def success(self):
+        raise NotImplementedError
+
+    def phase(self):
+        raise NotImplementedError
+
+    def expert(self, rng):
+        raise NotImplementedError
+
+    def add_perturbations(self, kinds, rng):
+        pass
+
+    # helpers shared by tasks
+    def visual_box(self, half_extents, pos, quat, rgba):
+        p, cid = self.p, self.cid
+        vs = p.createVisualShape(p.GEOM_BOX, halfExtents=half_extents, rgbaColor=rgba,
+                                 physicsClientId=cid)
+        return p.createMultiBody(0, -1, vs, pos, quat, physicsClientId=cid)
+
+
+HOLE_COLOR = (0.85, 0.55, 0.20, 1.0)
+HOLE_FLOOR_COLOR = (0.08, 0.08, 0.08, 1.0)
+
+
+class PegTask(Task):
+    """Round peg (r = 10 mm, implicit cylinder) into a square hole built from 4 boxes.
+
+    Why round: a round peg removes the yaw alignment that a square peg needs at
+    sub-millimetre clearance (about 0.6 deg at 0.2 mm, REFERENCE.md), which the policy,
+    seeing only pose increments and an 80 px image, could not estimate; the contact
+    problem (finding and entering the opening) stays. The clearance is the total (hole
+    width minus peg diameter), so the peg centre must come within clearance/2 of the
+    hole centre on each axis before it can drop in.
+    """
+    name = "peg"
+    clearance_m = 0.0002
+    hole_depth_m = 0.035
+    block_half_m = 0.045
+    insert_depth_m = 0.015              # success: peg tip this far below the block top
+    hole_nominal_xy = np.array([0.55, 0.0])
+    hole_range_m = 0.025                # hole centre +-25 mm on x and y
+    hole_yaw_range_rad = math.radians(10)
+    start_range_m = 0.015               # TCP start +-15 mm around the nominal hole
+    start_height_m = (0.04, 0.07)       # TCP start above the block top
+    start_yaw_range_rad = math.radians(10)
+    est_noise_m = 0.003                 # expert's hole estimate: +-3 mm per axis (> capture range)
+    est_yaw_noise_rad = math.radians(1.0)
+    workspace_lo = np.array([0.45, -0.10, 0.0])
+    workspace_hi = np.array([0.65, 0.10, 0.20])
+
+    def build(self, rng):
+        p, cid = self.p, self.cid
+        self.hole_xy = self.hole_nominal_xy + rng.uniform(-self.hole_range_m, self.hole_range_m, 2)
+        self.hole_yaw = rng.uniform(-self.hole_yaw_range_rad, self.hole_yaw_range_rad)
+        self.hole_quat = quat_from_axis_angle([0, 0, 1], self.hole_yaw)
+        self.top_z = self.hole_depth_m
+        w = 2 * PEG_RADIUS_M + self.clearance_m          # opening width
+        self.half_w = w / 2
+        B, D = self.block_half_m, self.hole_depth_m
+        a = (B - w / 2) / 2                              # half thickness of a wall
+        halves = [[B, a, D / 2], [B, a, D / 2], [a, w / 2, D / 2], [a, w / 2, D / 2]]
+        centres = [[0, w / 2 + a, D / 2], [0, -w / 2 - a, D / 2],
+                   [w / 2 + a, 0, D / 2], [-w / 2 - a, 0, D / 2]]
+        col = p.createCollisionShapeArray([p.GEOM_BOX] * 4, halfExtents=halves,
+                                          collisionFramePositions=centres, physicsClientId=cid)
+        vis = p.createVisualShapeArray([p.GEOM_BOX] * 5,
+                                       halfExtents=halves + [[w / 2, w / 2, 0.0005]],
+                                       visualFramePositions=centres + [[0, 0, 0.001]],
+                                       rgbaColors=[HOLE_COLOR] * 4 + [HOLE_FLOOR_COLOR],
+                                       physicsClientId=cid)
+        self.hole_id = p.createMultiBody(0, col, vis, [*self.hole_xy, 0.0], self.hole_quat,
+                                         physicsClientId=cid)
+        p.changeDynamics(self.hole_id, -1, lateralFriction=0.5, restitution=0.0,
+                         physicsClientId=cid)
+        start_xy = self.hole_nominal_xy + rng.uniform(-self.start_range_m, self.start_range_m, 2)
+        start_z = self.top_z + rng.uniform(*self.start_height_m)
+        start_yaw = rng.uniform(-self.start_yaw_range_rad, self.start_yaw_range_rad)
+        self._phase = 0
+        return np.r_[start_xy, start_z], down_quat(start_yaw), 2 * PEG_RADIUS_M
+
+    def tip_in_hole_frame(self):
+        x, _, _, _ = self.env.robot.tcp_pose()
+        d = x[:2] - self.hole_xy
+        c, s = math.cos(self.hole_yaw), math.sin(self.hole_yaw)
+        return np.array([c * d[0] + s * d[1], -s * d[0] + c * d[1], x[2] - self.top_z])
+
+    def success(self):
+        h = self.tip_in_hole_frame()
+        return bool(h[2] <= -self.insert_depth_m and abs(h[0]) < self.half_w
+                    and abs(h[1]) < self.half_w)
+
+    def phase(self):
+        """Privileged phase, never decreasing within an episode."""
+        h = self.tip_in_hole_frame()
+        inside = abs(h[0]) < self.half_w + 1e-4 and abs(h[1]) < self.half_w + 1e-4
+        if self.success():
+            ph = 3
+        elif inside and h[2] < -0.001:
+            ph = 2
+        elif self.p.getContactPoints(self.env.robot.id, self.hole_id, physicsClientId=self.cid):
+            ph = 1
+        else:
+            ph = 0
+        self._phase = max(self._phase, ph)
+        return self._phase
+
+    def expert(self, rng):
+        return PegExpert(self, rng)
+
+    def add_perturbations(self, kinds, rng):
+        p, cid = self.p, self.cid
+        if "distractor" in kinds:
+            # Look-alikes: two loose blue pegs and a decoy hole block, all visual-only,
+            # 7-11 cm from the real hole so they share the wrist camera's view.
+            for i in range(3):
+                ang = rng.uniform(0, 2 * math.pi)
+                rad = rng.uniform(0.07, 0.11)
+                xy = self.hole_xy + rad * np.array([math.cos(ang), math.sin(ang)])
+                if i < 2:
+                    vs = p.createVisualShape(p.GEOM_CYLINDER, radius=PEG_RADIUS_M,
+                                             length=PEG_LENGTH_M, rgbaColor=(0.15, 0.35, 0.85, 1),
+                                             physicsClientId=cid)
+                    q = p.getQuaternionFromEuler([math.pi / 2, 0, rng.uniform(0, math.pi)])
+                    p.createMultiBody(0, -1, vs, [*xy, PEG_RADIUS_M], q, physicsClientId=cid)
+                else:
+                    q = quat_from_axis_angle([0, 0, 1], rng.uniform(-0.5, 0.5))
+                    self.visual_box([0.03, 0.03, self.hole_depth_m / 2], [*xy, self.hole_depth_m / 2],
+                                    q, HOLE_COLOR)
+                    self.visual_box([self.half_w, self.half_w, 0.0005],
+                                    [*xy, self.hole_depth_m + 0.0006], q, HOLE_FLOOR_COLOR)
+        if "occlusion" in kinds:
+            # A grey visual-only plate 2.5 cm above the block, hiding part of the opening.
+            ang = rng.uniform(0, 2 * math.pi)
+            xy = self.hole_xy + 0.022 * np.array([math.cos(ang), math.sin(ang)])
+            self.visual_box([0.02, 0.02, 0.001], [*xy, self.top_z + 0.025],
+                            quat_from_axis_angle([0, 0, 1], ang), (0.5, 0.5, 0.5, 1))
+
+
+class PegExpert:
+    """Scripted leader for the peg: approach the noisy hole estimate, descend slowly to
+    touch, press with a regulated force and walk toward the hole by the centre of
+    pressure read from the F/T torque (a bisection per hole axis), then push in.
+
+    Centre of pressure: when the peg rests on one rim of the opening, the support acts
+    at the peg's edge on that side. With the wrench convention of this file (tool on
+    environment, TCP frame), a support force F at r = (rx, ry) from the tip centre reads
+    fz = F, tx = F ry, ty = -F rx, so r = (-ty / fz, tx / fz): move away from it."""
+
+    press_force_n = 2.5
+    contact_force_n = 1.0
+    drop_m = 0.0008                  # tip below contact height: it entered the opening
+    move_speed_mps = 0.03
+    descend_speed_mps = 0.012
+    touch_speed_mps = 0.002          # last 3 mm before the rim: keeps the filtered spike small
+    insert_speed_mps = 0.008
+    step0_m = 0.0006                 # first bisection step per axis per 0.1 s
+    step_min_m = 0.00005
+    cop_min_m = 0.002                # |CoP| below this: no rim on that axis
+
+    def __init__(self, task, rng):
+        self.task, self.env = task, task.env
+        self.est_xy = task.hole_xy + rng.uniform(-task.est_noise_m, task.est_noise_m, 2)
+        self.est_yaw = task.hole_yaw + rng.uniform(-task.est_yaw_noise_rad, task.est_yaw_noise_rad)
+        pos, quat, grip = self.env.commanded()
+        self.pos, self.quat, self.grip = pos.copy(), quat.copy(), grip
+        self.stage = "move"
+        self.z_contact = None
+        self.step = np.array([self.step0_m, self.step0_m])
+        self.last_dir = np.zeros(2)
+        self.searched = False
+        self.spiral_t = 0.0
+
+    def _hole_to_world(self, v):
+        c, s = math.cos(self.est_yaw), math.sin(self.est_yaw)
+        return np.array([c * v[0] - s * v[1], s * v[0] + c * v[1]])
+
+    def _world_to_hole(self, v):
+        c, s = math.cos(self.est_yaw), math.sin(self.est_yaw)
+        return np.array([c * v[0] + s * v[1], -s * v[0] + c * v[1]])
+
+    def act(self, obs):
+        dt = 1.0 / CONTROL_HZ
+        top = self.task.top_z
+        x = obs["tcp_pos"]
+        f = obs["wrench"]
+        fz = f[2]
+        if self.stage == "move":
+            goal = np.r_[self.est_xy, top + 0.010]
+            d = goal - self.pos
+            n = np.linalg.norm(d)
+            stepn = self.move_speed_mps * dt
+            self.pos = goal.copy() if n <= stepn else self.pos + d / n * stepn
+            if n <= stepn:
+                self.stage = "descend"
+            return self.pos.copy(), self.quat.copy(), self.grip, 0
+        if self.stage == "descend":
+            if x[2] < top - self.drop_m:          # slid in with no rim contact (captured)
+                self.stage = "insert"
+            elif fz > self.contact_force_n:
+                self.stage = "press"
+                self.z_contact = x[2]
+            else:
+                v = self.descend_speed_mps if self.pos[2] > top + 0.003 else self.touch_speed_mps
+                self.pos[2] -= v * dt
+                return self.pos.copy(), self.quat.copy(), self.grip, 0
+        if self.stage == "press":
+            if x[2] < self.z_contact - self.drop_m:
+                self.stage = "insert"
+            else:
+                self.searched = True
+                # force regulation: close 30% of the force error per step via the offset
+                self.pos[2] -= 0.3 * (self.press_force_n - fz) / K_TRANS_N_PER_M
+                if fz > 0.5:
+                    R = quat_to_mat(obs["tcp_quat"])
+                    r_tcp = np.array([-f[4] / fz, f[3] / fz, 0.0])
+                    r_hole = self._world_to_hole((R @ r_tcp)[:2])
+                    dirs = np.where(np.abs(r_hole) > self.cop_min_m, -np.sign(r_hole), 0.0)
+                    flip = (dirs * self.last_dir) < 0
+                    self.step = np.where(flip, np.maximum(self.step / 2, self.step_min_m), self.step)
+                    self.last_dir = np.where(dirs != 0, dirs, self.last_dir)
+                    self.pos[:2] += self._hole_to_world(dirs * self.step)
+                return self.pos.copy(), self.quat.copy(), self.grip, 1
+        if self.stage == "insert":
+            # follow the peg sideways (no side load on the walls), push down with a
+            # bounded lead so the force stays near press_force_n
+            self.pos[:2] = x[:2]
+            self.pos[2] = max(self.pos[2] - self.insert_speed_mps * dt,
+                              x[2] - self.press_force_n / K_TRANS_N_PER_M,
+                              top - self.task.insert_depth_m - 0.005)
+            return self.pos.copy(), self.quat.copy(), self.grip, 2
+        return self.pos.copy(), self.quat.copy(), self.grip, 3
+
+
+TASKS = {"peg": PegTask}
+
+
+# ----------------------------------------------------------------------------- env
+class Env:
+    """One simulated episode at a time. See the module docstring for frames and signs.
+
+    `workspace` = (lo, hi), the box (world frame, m) into which every commanded TCP
+    target is clamped by `step`; the rollout may clamp its own targets with it."""
+
+    def __init__(self, task="peg", seed=0, image_size=80, perturb=(), gui=False,
+                 timeout_s=TIMEOUT_S, force_limit_n=FORCE_LIMIT_N):
+        import pybullet as p
+        if task not in TASKS:
+            raise ValueError(f"unknown task {task!r}; valid tasks: {', '.join(TASKS)}")
+        if isinstance(perturb, str):
+            perturb = tuple(x for x in perturb.split(",") if x)
+        bad = [k for k in perturb if k not in PERTURBATIONS]
+        if bad:
+            raise ValueError(f"unknown perturbation {bad[0]!r}; valid: {', '.join(PERTURBATIONS)}")
+        if int(image_size) < 8:
+            raise ValueError(f"image_size must be >= 8, got {image_size}")
+        self.p = p
+        self.task_name, self.seed, self.image_size = task, int(seed), int(image_size)
+        self.perturb = tuple(perturb)
+        self.timeout_s, self.force_limit_n = float(timeout_s), float(force_limit_n)
+        self.cid = p.connect(p.GUI if gui else p.DIRECT)
+        self.task = TASKS[task](self)
+        self.workspace = (self.task.workspace_lo.copy(), self.task.workspace_hi.copy())
+        self.clearance_m = self.task.clearance_m
+        self.status, self.t, self.max_force_n = "running", 0.0, 0.0
+        self._alpha = 1.0 - math.exp(-1.0 / (PHYSICS_HZ * FT_TAU_S))
+
+    # --- episode
+    def reset(self, seed=None):
+        """Rebuild the world from scratch (bit-identical for a given seed)."""
+        p, cid = self.p, self.cid
+        if seed is not None:
+            self.seed = int(seed)
+        rng_scene = np.random.default_rng([self.seed, 0])
+        self._rng_expert = np.random.default_rng([self.seed, 1])
+        rng_vis = np.random.default_rng([self.seed, 2])
+        p.resetSimulation(physicsClientId=cid)
+        p.setGravity(0, 0, -9.81, physicsClientId=cid)
+        p.setTimeStep(1.0 / PHYSICS_HZ, physicsClientId=cid)
+        p.setPhysicsEngineParameter(numSolverIterations=50, physicsClientId=cid)
+        import pybullet_data
+        self.plane = p.loadURDF(os.path.join(pybullet_data.getDataPath(), "plane.urdf"),
+                                physicsClientId=cid)
+        self.robot = Robot(p, cid)
+        start_pos, start_quat, grip = self.task.build(rng_scene)
+        q = self.robot.ik(start_pos, start_quat)
+        self.robot.set_joints(q, grip / 2)
+        self.robot.q_rest = q.copy()        # null-space posture = the start posture
+        self._light = self._light_params(rng_vis if "light" in self.perturb else None)
+        self.task.add_perturbations(self.perturb, rng_vis)
+        self._cmd = (np.array(start_pos, float), np.array(start_quat, float), float(grip))
+        # settle under the controller, then tare (the tool's weight reads zero)
+        R = quat_to_mat(start_quat)
+        raws = []
+        for i in range(int(0.25 * PHYSICS_HZ)):
+            self.robot.apply(self.robot.torques(start_pos, R, np.zeros(6)), grip)
+            p.stepSimulation(physicsClientId=cid)
+            raws.append(self.robot.raw_wrench_tcp())
+        self._tare = np.mean(raws[-12:], axis=0)
+        self._ft = np.zeros(6)
+        self.status, self.t, self.max_force_n = "running", 0.0, 0.0
+        self._n_phys = 0
+        return self._obs()
+
+    def commanded(self):
+        pos, quat, g = self._cmd
+        return pos.copy(), quat.copy(), g
+
+    def step(self, target_pos, target_quat, gripper_cmd):
+        """Command a new target and advance 1/CONTROL_HZ s. The target is reached by
+        linear (position) and slerp (orientation) interpolation from the previous one,
+        with the interpolation's velocity as the damping reference. Stops early if the
+        filtered |f| exceeds force_limit_n (status "force")."""
+        if self.status != "running":
+            raise RuntimeError(f"step() after the episode ended (status {self.status!r})")
+        p, cid = self.p, self.cid
+        lo, hi = self.workspace
+        pos1 = np.clip(np.asarray(target_pos, float).reshape(3), lo, hi)
+        q1 = np.asarray(target_quat, float).reshape(4)
+        q1 = q1 / np.linalg.norm(q1)
+        g1 = float(gripper_cmd)
+        pos0, q0, g0 = self._cmd
+        if np.dot(q0, q1) < 0:
+            q1 = -q1
+        R0, R1 = quat_to_mat(q0), quat_to_mat(q1)
+        v_ref = np.r_[(pos1 - pos0) * CONTROL_HZ, rotvec_from_mat(R1 @ R0.T) * CONTROL_HZ]
+        for i in range(1, SUBSTEPS + 1):
+            s = i / SUBSTEPS
+            x_d = pos0 + s * (pos1 - pos0)
+            R_d = quat_to_mat(slerp(q0, q1, s))
+            self.robot.apply(self.robot.torques(x_d, R_d, v_ref), g0 + s * (g1 - g0))
+            p.stepSimulation(physicsClientId=cid)
+            self._n_phys += 1
+            self._ft += self._alpha * (self.robot.raw_wrench_tcp() - self._tare - self._ft)
+            fmag = float(np.linalg.norm(self._ft[:3]))
+            self.max_force_n = max(self.max_force_n, fmag)
+            if fmag > self.force_limit_n:
+                self.status = "force"
+                break
+        self._cmd = (pos1, q1, g1)
+        self.t = self._n_phys / PHYSICS_HZ
+        if self.status == "running":
+            if self.task.success():
+                self.status = "success"
+            elif self.t >= self.timeout_s - 1e-9:
+                self.status = "timeout"
+        return self._obs()
+
+    def expert(self):
+        return self.task.expert(self._rng_expert)
+
+    # --- sensors
+    def _obs(self):
+        x, q, _, _ = self.robot.tcp_pose()
+        width, gforce = self.robot.gripper()
+        return dict(rgb=self.render_wrist(), wrench=self._ft.copy(), gripper_force=float(gforce),
+                    tcp_pos=x, tcp_quat=q, gripper_pos=float(width), t=float(self.t),
+                    phase=int(self.task.phase()))
+
+    @staticmethod
+    def _light_params(rng):
+        if rng is None:
+            return dict(lightDirection=[0.4, -0.3, 1.0], lightColor=[1.0, 1.0, 1.0],
+                        lightAmbientCoeff=0.6, lightDiffuseCoeff=0.5, lightSpecularCoeff=0.1)
+        th, ph = rng.uniform(0, 2 * math.pi), rng.uniform(0.1, 1.2)
+        return dict(lightDirection=[math.sin(ph) * math.cos(th), math.sin(ph) * math.sin(th), math.cos(ph)],
+                    lightColor=list(rng.uniform(0.55, 1.0, 3)),
+                    lightAmbientCoeff=float(rng.uniform(0.25, 0.8)),
+                    lightDiffuseCoeff=float(rng.uniform(0.2, 0.8)),
+                    lightSpecularCoeff=float(rng.uniform(0.0, 0.5)))
+
+    def _render(self, eye, target, up, fov_deg, width, height):
+        p = self.p
+        view = p.computeViewMatrix(list(eye), list(target), list(up), physicsClientId=self.cid)
+        proj = p.computeProjectionMatrixFOV(fov_deg, width / height, 0.01, 3.0, physicsClientId=self.cid)
+        img = p.getCameraImage(width, height, view, proj, renderer=p.ER_TINY_RENDERER, shadow=0,
+                               physicsClientId=self.cid, **self._light)
+        return np.asarray(img[2], np.uint8).reshape(height, width, 4)[:, :, :3].copy()
+
+    def render_wrist(self, size=None):
+        """Wrist camera: 7 cm off the tool axis on the hand, tilted 20 deg toward it."""
+        size = size or self.image_size
+        ls = self.p.getLinkState(self.robot.id, self.robot.cam_link, computeForwardKinematics=1,
+                                 physicsClientId=self.cid)
+        eye, R = np.array(ls[4]), quat_to_mat(ls[5])
+        return self._render(eye, eye + 0.1 * R[:, 2], R[:, 0], CAMERA_FOV_DEG, size, size)
+
+    def render_third_person(self, width=320, height=240):
+        target = np.r_[self.task.hole_xy if hasattr(self.task, "hole_xy") else [0.55, 0.0], 0.05]
+        eye = target + np.array([0.35, -0.45, 0.30])
+        return self._render(eye, target, [0, 0, 1], 45.0, int(width), int(height))
+
+    def close(self):
+        if self.cid is not None:
+            try:
+                self.p.disconnect(physicsClientId=self.cid)
+            except Exception:
+                pass
+            self.cid = None
+
+    def __del__(self):
+        self.close()
+
+
+def make_env(task="peg", seed=0, image_size=80, perturb=(), gui=False,
+             timeout_s=TIMEOUT_S, force_limit_n=FORCE_LIMIT_N):
+    """The world for `task`; seed s gives the same initial scene for every caller."""
+    return Env(task, seed, image_size, perturb, gui, timeout_s, force_limit_n)
+
+
+# ----------------------------------------------------------------------------- episodes
+EPISODE_KEYS = ("rgb", "wrench", "gripper_force", "tcp_pos", "tcp_quat", "gripper_pos",
+                "action_pos", "action_quat", "action_gripper", "phase", "t")
+META_KEYS = ("task", "seed", "success", "clearance_m", "image_size", "schema_version", "control_hz")
+
+
+class EpisodeError(ValueError):
+    """An episode file that is missing, unreadable or not in the episode format."""
+
+
+def save_episode(path, arrays, meta):
+    """Write one episode .npz atomically (tmp file + os.replace): a killed run never
+    leaves a half-written episode under the final name."""
+    missing = [k for k in EPISODE_KEYS if k not in arrays]
+    if missing:
+        raise EpisodeError(f"{path}: missing arrays {missing}")
+    tmp = path + ".tmp"
+    with open(tmp, "wb") as f:
+        np.savez_compressed(f, meta=np.array(json.dumps(meta)),
+                            **{k: np.asarray(arrays[k]) for k in EPISODE_KEYS})
+    os.replace(tmp, path)
+
+
+def load_episode(path):
+    """-> (arrays dict, meta dict); EpisodeError with the file and field on bad input."""
+    if not os.path.isfile(path):
+        raise EpisodeError(f"{path}: no such episode file")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            arrays = {k: z[k] for k in z.files if k != "meta"}
+            meta_raw = z["meta"] if "meta" in z.files else None
+    except Exception as e:                       # zipfile/pickle/truncation errors
+        raise EpisodeError(f"{path}: unreadable episode file ({type(e).__name__}: {e})") from None
+    if meta_raw is None:
+        raise EpisodeError(f"{path}: missing field 'meta'")
+    try:
+        meta = json.loads(str(meta_raw))
+    except json.JSONDecodeError:
+        raise EpisodeError(f"{path}: field 'meta' is not a JSON string") from None
+    missing = [k for k in EPISODE_KEYS if k not in arrays] + [k for k in META_KEYS if k not in meta]
+    if missing:
+        raise EpisodeError(f"{path}: missing field {missing[0]!r}")
+    if meta["schema_version"] != SCHEMA_VERSION:
+        raise EpisodeError(f"{path}: schema_version {meta['schema_version']} != {SCHEMA_VERSION}")
+    T = len(arrays["t"])
+    bad = [k for k in EPISODE_KEYS if len(arrays[k]) != T]
+    if bad:
+        raise EpisodeError(f"{path}: field {bad[0]!r} has {len(arrays[bad[0]])} steps, 't' has {T}")
+    return arrays, meta
+
+
+def run_episode(task="peg", seed=0, image_size=80, perturb=(), timeout_s=TIMEOUT_S,
+                force_limit_n=FORCE_LIMIT_N, env=None):
+    """Roll the expert out once. -> (arrays, meta). Step k holds obs_k and action_k;
+    the last step is the terminal observation, its action recorded, never executed."""
+    own = env is None
+    env = env or make_env(task, seed, image_size, perturb, timeout_s=timeout_s,
+                          force_limit_n=force_limit_n)
+    obs = env.reset(seed)
+    expert = env.expert()
+    rec = {k: [] for k in EPISODE_KEYS}
+    n_search = 0
+    while True:
+        pos, quat, grip, ph_expert = expert.act(obs)
+        n_search += ph_expert == 1
+        for k in ("rgb", "wrench", "gripper_force", "tcp_pos", "tcp_quat", "gripper_pos", "t", "phase"):
+            rec[k].append(obs[k])
+        rec["action_pos"].append(pos)
+        rec["action_quat"].append(quat)
+        rec["action_gripper"].append(grip)
+        if env.status != "running":
+            break
+        obs = env.step(pos, quat, grip)
+    arrays = dict(rgb=np.stack(rec["rgb"]).astype(np.uint8),
+                  wrench=np.array(rec["wrench"], np.float32),
+                  gripper_force=np.array(rec["gripper_force"], np.float32),
+                  tcp_pos=np.array(rec["tcp_pos"], np.float64),
+                  tcp_quat=np.array(rec["tcp_quat"], np.float64),
+                  gripper_pos=np.array(rec["gripper_pos"], np.float32),
+                  action_pos=np.array(rec["action_pos"], np.float64),
+                  action_quat=np.array(rec["action_quat"], np.float64),
+                  action_gripper=np.array(rec["action_gripper"], np.float32),
+                  phase=np.array(rec["phase"], np.int8),
+                  t=np.array(rec["t"], np.float64))
+    meta = dict(task=env.task_name, seed=int(env.seed), success=env.status == "success",
+                status=env.status, clearance_m=env.clearance_m, image_size=env.image_size,
+                schema_version=SCHEMA_VERSION, control_hz=CONTROL_HZ, physics_hz=PHYSICS_HZ,
+                perturb=list(env.perturb), max_force_n=float(env.max_force_n),
+                search_steps=int(n_search), steps=len(arrays["t"]), duration_s=float(env.t),
+                force_limit_n=env.force_limit_n, timeout_s=env.timeout_s)
+    if own:
+        env.close()
+    return arrays, meta
+
+
+# ----------------------------------------------------------------------------- collection
+RETRY_SEED_STRIDE = 100_000     # attempt j of episode i uses seed + i + j * RETRY_SEED_STRIDE
+
+
+def episode_path(out, i):
+    return os.path.join(out, f"episode_{i:05d}.npz")
+
+
+def _collect_one(job):
+    """Worker: episode i, retrying with new seeds until the expert succeeds.
+    Each worker process has its own PyBullet DIRECT client (torch is never imported)."""
+    (i, base_seed, task, image_size, perturb, out, keep_failures, max_attempts, timeout_s) = job
+    env = make_env(task, base_seed + i, image_size, perturb, timeout_s=timeout_s)
+    t0 = time.time()
+    failures = []
+    try:
+        for j in range(max_attempts):
+            seed = base_seed + i + j * RETRY_SEED_STRIDE
+            arrays, meta = run_episode(seed=seed, env=env)
+            meta.update(episode=i, attempts=j + 1)
+            if meta["success"]:
+                save_episode(episode_path(out, i), arrays, meta)
+                return dict(i=i, ok=True, attempts=j + 1, steps=meta["steps"], failures=failures,
+                            seconds=time.time() - t0, search_steps=meta["search_steps"],
+                            max_force_n=meta["max_force_n"])
+            failures.append(dict(seed=seed, status=meta["status"]))
+            if keep_failures:
+                save_episode(os.path.join(out, f"failed_{i:05d}_a{j}.npz"), arrays, meta)
+    finally:
+        env.close()
+    return dict(i=i, ok=False, attempts=max_attempts, steps=0, failures=failures,
+                seconds=time.time() - t0, search_steps=0, max_force_n=float("nan"))
+
+
+def existing_episode_ok(path):
+    try:
+        load_episode(path)
+        return True
+    except EpisodeError:
+        return False
+
+
+def contact_sheet(arrays, meta, path, n=12):
+    """A grid of wrist frames over one episode, with time, phase and |f| under each."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    T = len(arrays["t"])
+    idx = np.unique(np.linspace(0, T - 1, min(n, T)).round().astype(int))
+    cols = 6
+    rows = int(math.ceil(len(idx) / cols))
+    fig, axes = plt.subplots(rows, cols, figsize=(2 * cols, 2.2 * rows), squeeze=False)
+    for ax in axes.flat:
+        ax.axis("off")
+    for ax, k in zip(axes.flat, idx):
+        ax.imshow(arrays["rgb"][k], interpolation="nearest")
+        fmag = float(np.linalg.norm(arrays["wrench"][k][:3]))
+        ax.set_title(f"t={arrays['t'][k]:.1f}s {PHASES[int(arrays['phase'][k])]}\n|f|={fmag:.1f} N",
+                     fontsize=8)
+    fig.suptitle(f"{meta['task']} seed {meta['seed']}: wrist camera {meta['image_size']} px "
+                 f"(clearance {meta['clearance_m'] * 1e3:.2f} mm)", fontsize=9)
+    fig.tight_layout()
+    tmp = path + ".tmp.png"
+    fig.savefig(tmp, dpi=100)
+    plt.close(fig)
+    os.replace(tmp, path)
+
+
+def collect(task, episodes, out, seed=0, workers=2, image_size=80, perturb=(),
+            keep_failures=False, max_attempts=5, timeout_s=TIMEOUT_S, progress=True):
+    """Collect `episodes` successful expert episodes into `out` (resumable). -> summary."""
+    from tqdm import tqdm
+    make_env(task, seed, image_size, perturb).close()          # validates names early
+    try:
+        os.makedirs(out, exist_ok=True)
+        probe = os.path.join(out, f".write_test_{os.getpid()}")
+        open(probe, "w").close()
+        os.remove(probe)
+    except OSError as e:
+        raise SystemExit(f"error: output folder {out!r} is not writable ({e.strerror})")
+    todo = [i for i in range(episodes) if not existing_episode_ok(episode_path(out, i))]
+    t0 = time.time()
+    jobs = [(i, seed, task, image_size, tuple(perturb), out, keep_failures, max_attempts, timeout_s)
+            for i in todo]
+    results = []
+    bar = tqdm(total=episodes, initial=episodes - len(todo), desc=f"collect {task}",
+               unit="ep", disable=not progress)
+    if workers > 1 and len(jobs) > 1:
+        import multiprocessing as mp
+        with mp.get_context("spawn").Pool(workers) as pool:
+            for r in pool.imap_unordered(_collect_one, jobs):
+                results.append(r)
+                bar.update(1)
+    else:
+        for job in jobs:
+            results.append(_collect_one(job))
+            bar.update(1)
+    bar.close()
+    seconds = time.time() - t0
+    # The summary covers every episode on disk (earlier runs included) plus this run's
+    # failed attempts, so a resumed collection reports the same totals.
+    metas = []
+    for i in range(episodes):
+        path = episode_path(out, i)
+        if os.path.exists(path):
+            metas.append(load_episode(path)[1])
+    prev = {}
+    sp = os.path.join(out, "summary.json")
+    if os.path.exists(sp) and len(todo) < episodes:
+        try:
+            prev = json.load(open(sp))
+        except (OSError, json.JSONDecodeError):
+            prev = {}
+    attempts = sum(m.get("attempts", 1) for m in metas) + sum(r["attempts"] for r in results if not r["ok"])
+    successes = len(metas)
+    steps = int(sum(m["steps"] for m in metas))
+    search = [m.get("search_steps", 0) for m in metas]
+    summary = dict(task=task, episodes=successes, attempts=int(attempts), successes=successes,
+                   expert_success_rate=successes / max(attempts, 1), steps=steps,
+                   seconds=round(seconds + prev.get("seconds", 0.0) * (len(todo) < episodes), 2),
+                   clearance_m=TASKS[task].clearance_m, image_size=image_size, seed=seed,
+                   perturb=list(perturb), workers=workers, requested=episodes,
+                   failed_episodes=[r["i"] for r in results if not r["ok"]],
+                   failure_status={s: sum(f["status"] == s for r in results for f in r["failures"])
+                                   for s in ("force", "timeout")},
+                   searching_fraction=float(np.mean([s >= 2 for s in search])) if search else 0.0,
+                   mean_steps=steps / max(successes, 1),
+                   max_force_n=max([m["max_force_n"] for m in metas], default=0.0),
+                   schema_version=SCHEMA_VERSION)
+    tmp = sp + ".tmp"
+    with open(tmp, "w") as f:
+        json.dump(summary, f, indent=2)
+    os.replace(tmp, sp)
+    if metas:
+        first = min(i for i in range(episodes) if os.path.exists(episode_path(out, i)))
+        a, m = load_episode(episode_path(out, first))
+        contact_sheet(a, m, os.path.join(out, "contact_sheet.png"))
+    return summary
+
+
+def parse_args(argv=None):
+    ap = argparse.ArgumentParser(description="Collect scripted expert demonstrations in the "
+                                 "PyBullet world (one .npz per episode, summary.json, contact sheet).")
+    ap.add_argument("--task", default="peg", help=f"task name, one of: {', '.join(TASKS)}")
+    ap.add_argument("--episodes", type=int, default=200, help="number of successful episodes to save")
+    ap.add_argument("--out", default="data/peg", help="output folder (created; existing episodes are kept)")
+    ap.add_argument("--seed", type=int, default=0, help="base seed: episode i uses seed+i "
+                    f"(retry j: +j*{RETRY_SEED_STRIDE})")
+    ap.add_argument("--workers", type=int, default=2, help="worker processes (one PyBullet client each)")
+    ap.add_argument("--image-size", type=int, default=80, help="wrist camera size in px (80 quick, 224 paper)")
+    ap.add_argument("--perturb", default="", help=f"comma list of visual perturbations: {','.join(PERTURBATIONS)}")
+    ap.add_argument("--keep-failures", action="store_true", help="also save failed attempts as failed_*.npz")
+    ap.add_argument("--max-attempts", type=int, default=5, help="attempts (new seeds) per episode before giving up")
+    ap.add_argument("--timeout", type=float, default=TIMEOUT_S, help="episode timeout in s")
+    ap.add_argument("--gui", action="store_true", help="watch one episode in the PyBullet GUI (no saving)")
+    ap.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    return ap.parse_args(argv)
+
+
+def main(argv=None):
+    args = parse_args(argv)
+    perturb = tuple(x for x in args.perturb.split(",") if x)
+    if args.task not in TASKS:
+        raise SystemExit(f"error: unknown --task {args.task!r}; valid tasks: {', '.join(TASKS)}")
+    bad = [k for k in perturb if k not in PERTURBATIONS]
+    if bad:
+        raise SystemExit(f"error: unknown --perturb {bad[0]!r}; valid: {', '.join(PERTURBATIONS)}")
+    if args.episodes < 1 or args.workers < 1 or args.image_size < 8 or args.max_attempts < 1:
+        raise SystemExit("error: --episodes, --workers, --max-attempts must be >= 1 and --image-size >= 8")
+    if args.gui:
+        env = make_env(args.task, args.seed, args.image_size, perturb, gui=True, timeout_s=args.timeout)
+        _, meta = run_episode(seed=args.seed, env=env)
+        print(json.dumps(meta))
+        env.close()
+        return 0
+    s = collect(args.task, args.episodes, args.out, args.seed, args.workers, args.image_size, perturb,
+                args.keep_failures, args.max_attempts, args.timeout, progress=not args.no_progress)
+    print(json.dumps(s, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
