@@ -94,6 +94,11 @@ EPISODE_ARRAYS = {
     "phase": (), "t": (),
 }
 
+# The dtypes 01_collect stores the live streams with. ObsWindow rounds live observations
+# the same way, so live features equal dataset features bit for bit.
+STORED_DTYPES = {"wrench": np.float32, "gripper_force": np.float32, "gripper_pos": np.float32,
+                 "tcp_pos": np.float64, "tcp_quat": np.float64}
+
 # Per-step and per-pair arrays stored in dataset.npz: name -> (width, dtype). Used both to
 # write the dataset and to predict its size on disk (`dataset_size_bytes`).
 STEP_ARRAYS = {
@@ -467,8 +472,10 @@ class ObsWindow:
     clipped to >= 1 (the first step with a pose increment). At step 0 there is no increment
     yet and no training pair ends there: the window then repeats step 0 (zero increment);
     `ready` is False until step 1, so a rollout can hold the initial target for step 0.
-    Features are computed by the same functions and cast to float32 like the dataset's,
-    so they are bit-identical to `load_dataset(...)` windows of the same episode."""
+    Live values are first rounded to the dtypes 01_collect stores (STORED_DTYPES, e.g. the
+    wrench as float32), features are computed by the same functions and cast to float32
+    like the dataset's, so they are bit-identical to `load_dataset(...)` windows of the
+    same episode."""
 
     def __init__(self, T_w=T_W, image_size=None):
         self.T_w = int(T_w)
@@ -483,16 +490,16 @@ class ObsWindow:
         for k in ("rgb", "wrench", "gripper_force", "tcp_pos", "tcp_quat", "gripper_pos"):
             if k not in obs:
                 raise KeyError(f"ObsWindow.push: obs lacks '{k}'")
-        rgb = np.asarray(obs["rgb"])
+        rgb = np.array(obs["rgb"], copy=True)  # the env may reuse its buffer
         if self.image_size is not None:
             rgb = preprocess_image(rgb, self.image_size)
         self.step += 1
-        self._hist.append({"rgb": rgb,
-                           "wrench": np.asarray(obs["wrench"], np.float64).reshape(6),
-                           "gripper_force": float(obs["gripper_force"]),
-                           "tcp_pos": np.asarray(obs["tcp_pos"], np.float64).reshape(3),
-                           "tcp_quat": np.asarray(obs["tcp_quat"], np.float64).reshape(4),
-                           "gripper_pos": float(obs["gripper_pos"])})
+        # round as the recorder does (STORED_DTYPES), then compute in float64 like the dataset
+        c = {k: np.asarray(obs[k]).astype(d).astype(np.float64) for k, d in STORED_DTYPES.items()}
+        self._hist.append({"rgb": rgb, "wrench": c["wrench"].reshape(6),
+                           "gripper_force": float(c["gripper_force"]),
+                           "tcp_pos": c["tcp_pos"].reshape(3), "tcp_quat": c["tcp_quat"].reshape(4),
+                           "gripper_pos": float(c["gripper_pos"])})
         # keep step 1 while it can still be padding, and one predecessor for increments
         self._hist = self._hist[-(self.T_w + 1):]
 
@@ -552,18 +559,22 @@ def _read_episode_local(path):
 _WARNED_READER = False
 
 
-def _episode_reader():
-    """01_collect.load_episode when that stage is importable, else the local reader."""
+def _collect_module():
+    """01_collect, or None when it cannot be imported (not there, or mid-edit)."""
+    global _WARNED_READER
     try:
-        collect = importlib.import_module("01_collect")
-        fn = getattr(collect, "load_episode")
-    except Exception as e:  # missing, or mid-edit by its owner
-        global _WARNED_READER
+        return importlib.import_module("01_collect")
+    except Exception as e:
         if not isinstance(e, ModuleNotFoundError) and not _WARNED_READER:
             _WARNED_READER = True
-            warnings.warn(f"02_preprocess: using the local episode reader (01_collect: {e})")
-        return _read_episode_local
-    return fn
+            warnings.warn(f"02_preprocess: 01_collect does not import ({e}); local reader used")
+        return None
+
+
+def _episode_reader():
+    """01_collect.load_episode when that stage is importable, else the local reader
+    (same format, same kinds of errors)."""
+    return getattr(_collect_module(), "load_episode", None) or _read_episode_local
 
 
 def read_episode(path, reader=None):
@@ -692,13 +703,16 @@ def synthetic_episode(seed=0, T=150, image_size=32, task="peg"):
         "rgb": rgb, "wrench": wrench.astype(np.float32),
         "gripper_force": (20.0 + rng.normal(0, 0.05, T)).astype(np.float32),
         "tcp_pos": tcp_pos, "tcp_quat": tcp_quat,
-        "gripper_pos": (0.01 + rng.normal(0, 1e-5, T)),
+        "gripper_pos": (0.01 + rng.normal(0, 1e-5, T)).astype(np.float32),
         "action_pos": tgt, "action_quat": tgt_q,
-        "action_gripper": np.zeros(T),  # 0 = closed on the peg
+        "action_gripper": np.zeros(T, np.float32),  # 0 = closed on the peg
         "phase": phase, "t": t,
     }
-    meta = {"task": task, "seed": int(seed), "success": True, "clearance_m": 0.001,
-            "image_size": S, "schema_version": 1, "control_hz": CONTROL_HZ, "synthetic": True}
+    collect = _collect_module()
+    meta = {"task": task, "seed": int(seed), "success": True, "status": "success",
+            "clearance_m": 0.001, "image_size": S,
+            "schema_version": int(getattr(collect, "SCHEMA_VERSION", 1)),
+            "control_hz": CONTROL_HZ, "steps": T, "synthetic": True}
     return arrays, meta
 
 
@@ -765,89 +779,123 @@ def _atomic_json(path, obj):
     os.replace(tmp, path)
 
 
-def build_dataset(raw_dir, out_path, image_size=None, val_frac=0.1, seed=0, T_w=T_W, T_h=T_H,
-                  keep_failed=False, progress=True):
-    """Episodes of raw_dir (episode_*.npz) -> out_path (.npz) + frames .npy + stats.json.
-    image_size None keeps the episodes' size. The split is by episode (seeded); the
-    normaliser is fitted on the rows the training pairs use. Returns a summary dict."""
-    if not 0.0 <= val_frac < 1.0:
-        raise PreprocessError(f"--val-frac {val_frac}: must be in [0, 1)")
-    if image_size is not None and int(image_size) < 1:
-        raise PreprocessError(f"--image-size {image_size}: must be positive")
-    files = episode_files(raw_dir)
-    reader = _episode_reader()
-    fr_path = frames_path_for(out_path)
-    os.makedirs(os.path.dirname(os.path.abspath(out_path)), exist_ok=True)
+def _read_all(files, reader, tmp_frames, image_size, T_w, T_h, keep_failed, progress):
+    """One pass over the episodes: check them, compute per-step features and window
+    indices, and stream the frames into a .npy file (never all frames in memory)."""
     try:
         from tqdm import tqdm
         it = tqdm(files, desc="episodes", disable=not progress, file=sys.stderr)
     except ImportError:
         it = files
     cols = {k: [] for k in STEP_ARRAYS}
-    obs_l, act_l, pep_l, pst_l = [], [], [], []
+    pairs = {k: [] for k in PAIR_ARRAYS}
     kept, skipped = [], []
-    task = src_size = None
+    task = src_size = S_out = None
     n = 0
-    tmp_frames = fr_path + ".tmp"
     with open(tmp_frames, "wb") as ff:
-        S_out = None
-        header_pos = None
         for path in it:
             arrays, meta = read_episode(path, reader)
             name = os.path.basename(path)
             L, H, W = arrays["rgb"].shape[:3]
             if task is None:
-                task, src_size = meta["task"], (H, W)
+                task, src_size, first = meta["task"], (H, W), name
                 S_out = int(image_size) if image_size is not None else min(H, W)
-                header_pos = ff.tell()
                 _write_npy_header(ff, (0, S_out, S_out, 3), np.uint8)
                 data_pos = ff.tell()
             if meta["task"] != task:
                 raise PreprocessError(f"{name}: task '{meta['task']}' differs from '{task}' "
-                                      f"of {os.path.basename(kept[0] if kept else files[0])} (mixed tasks)")
+                                      f"of {first} (mixed tasks)")
             if (H, W) != src_size:
                 raise PreprocessError(f"{name}: image size {H}x{W} differs from {src_size[0]}x"
-                                      f"{src_size[1]} of the first episode (mixed image sizes)")
+                                      f"{src_size[1]} of {first} (mixed image sizes)")
             if not keep_failed and not meta.get("success", True):
                 skipped.append((name, "failed"))
                 continue
             if L < T_h + 2:
-                skipped.append((name, f"{L} steps < T_h + 2"))
+                skipped.append((name, f"{L} steps < T_h + 2 = {T_h + 2}"))
                 continue
             e = len(kept)
             cols["force"].append(force_features(arrays["wrench"], arrays["gripper_force"]))
             cols["pose"].append(pose_features(arrays["tcp_pos"], arrays["tcp_quat"], arrays["gripper_pos"]))
             cols["action"].append(action_features(arrays["action_pos"], arrays["action_quat"],
                                                   arrays["action_gripper"]))
-            cols["phase"].append(arrays["phase"])
             cols["episode"].append(np.full(L, e))
             cols["step"].append(np.arange(L))
-            for k in ("t", "tcp_pos", "tcp_quat", "action_pos", "action_quat", "action_gripper",
-                      "wrench"):
+            for k in ("phase", "t", "tcp_pos", "tcp_quat", "action_pos", "action_quat",
+                      "action_gripper", "wrench"):
                 cols[k].append(arrays[k])
             o, a = episode_windows(L, T_w, T_h)
-            obs_l.append(o + n)
-            act_l.append(a + n)
-            pep_l.append(np.full(len(o), e))
-            pst_l.append(a[:, 0])
+            pairs["obs_idx"].append(o + n)  # global row indices into the per-step arrays
+            pairs["act_idx"].append(a + n)
+            pairs["pair_episode"].append(np.full(len(o), e))
+            pairs["pair_step"].append(a[:, 0])  # i: last observed step = first action step
             for k in range(L):
                 ff.write(np.ascontiguousarray(preprocess_image(arrays["rgb"][k], S_out)).tobytes())
             n += L
             kept.append(path)
         if not kept:
-            raise PreprocessError(f"--raw {raw_dir}: no usable episode ({len(skipped)} skipped: "
-                                  f"{skipped[:3]}...)")
+            raise PreprocessError(f"no usable episode among {len(files)} ({len(skipped)} skipped, "
+                                  f"e.g. {skipped[0][0]}: {skipped[0][1]}; see --keep-failed)")
+        # fix the frame count in the header; numpy's header has room for any count
         end = ff.tell()
-        ff.seek(header_pos)
+        ff.seek(0)
         _write_npy_header(ff, (n, S_out, S_out, 3), np.uint8)
-        if ff.tell() != data_pos:  # cannot happen with numpy's growth padding; be safe
+        if ff.tell() != data_pos:
             raise PreprocessError("internal: .npy header length changed")
         ff.seek(end)
+    return cols, pairs, kept, skipped, task, src_size, S_out, n
+
+
+def _build_params(files, image_size, val_frac, seed, T_w, T_h, keep_failed):
+    """What a dataset depends on, to tell whether a rebuild is needed."""
+    return {"episode_files": [os.path.basename(f) for f in files],
+            "image_size": None if image_size is None else int(image_size),
+            "val_frac": float(val_frac), "seed": int(seed), "T_w": int(T_w), "T_h": int(T_h),
+            "keep_failed": bool(keep_failed), "schema_version": SCHEMA_VERSION}
+
+
+def dataset_up_to_date(out_path, raw_dir, image_size=None, val_frac=0.1, seed=0, T_w=T_W,
+                       T_h=T_H, keep_failed=False):
+    """True if out_path loads and was built from the same episode files (none newer than
+    it) with the same settings: rerunning the stage then skips the work."""
+    try:
+        files = episode_files(raw_dir)
+        ds = load_dataset(out_path)
+    except PreprocessError:
+        return False
+    want = _build_params(files, image_size, val_frac, seed, T_w, T_h, keep_failed)
+    if ds.meta.get("build_params") != want:
+        return False
+    t_out = os.path.getmtime(out_path)
+    return all(os.path.getmtime(f) <= t_out for f in files)
+
+
+def build_dataset(raw_dir, out_path, image_size=None, val_frac=0.1, seed=0, T_w=T_W, T_h=T_H,
+                  keep_failed=False, progress=True):
+    """Episodes of raw_dir (episode_*.npz) -> out_path (.npz) + frames .npy + stats.json.
+    image_size None keeps the episodes' size. Failed episodes (meta success false) are
+    skipped unless keep_failed, and so are episodes too short for one pair (L < T_h + 2).
+    The split is by episode (seeded); the normaliser is fitted on the rows the training
+    pairs read. Returns a summary dict (counts and bytes on disk)."""
+    if not 0.0 <= val_frac < 1.0:
+        raise PreprocessError(f"--val-frac {val_frac}: must be in [0, 1)")
+    if image_size is not None and int(image_size) < 1:
+        raise PreprocessError(f"--image-size {image_size}: must be positive")
+    files = episode_files(raw_dir)
+    params = _build_params(files, image_size, val_frac, seed, T_w, T_h, keep_failed)
+    reader = _episode_reader()
+    fr_path = frames_path_for(out_path)
+    os.makedirs(os.path.dirname(os.path.abspath(out_path)), exist_ok=True)
+    tmp_frames = fr_path + ".tmp"
+    try:
+        cols, pairs, kept, skipped, task, src_size, S_out, n = _read_all(
+            files, reader, tmp_frames, image_size, T_w, T_h, keep_failed, progress)
+    except BaseException:
+        if os.path.exists(tmp_frames):
+            os.remove(tmp_frames)
+        raise
     step = {k: np.concatenate(v).astype(STEP_ARRAYS[k][1]) for k, v in cols.items()}
-    pairs = {"obs_idx": np.concatenate(obs_l).astype(np.int32),
-             "act_idx": np.concatenate(act_l).astype(np.int32),
-             "pair_episode": np.concatenate(pep_l).astype(np.int32),
-             "pair_step": np.concatenate(pst_l).astype(np.int32)}
+    pairs = {k: np.concatenate(v).astype(PAIR_ARRAYS[k][1]) for k, v in pairs.items()}
     # split by episode, seeded
     E = len(kept)
     n_val = int(round(val_frac * E))
@@ -879,6 +927,7 @@ def build_dataset(raw_dir, out_path, image_size=None, val_frac=0.1, seed=0, T_w=
         "frames_file": os.path.basename(fr_path),
         "n_steps": int(n), "n_pairs": int(len(pairs["obs_idx"])),
         "window_rule": "pair i = 1..L-T_h-1: obs steps max(1, i-T_w+1..i), actions i..i+T_h-1",
+        "build_params": params,
     }
     stats = norm.to_dict()
     tmp = out_path + ".tmp"
@@ -970,6 +1019,8 @@ def main(argv=None):
     ap.add_argument("--size-report", action="store_true",
                     help="only print the predicted size on disk of a 200-episode dataset "
                     "(150 steps each) at 80, 96 and 224 px, and exit")
+    ap.add_argument("--force", action="store_true",
+                    help="rebuild even if the dataset is up to date (same episodes and settings)")
     ap.add_argument("--quiet", action="store_true", help="no progress bar")
     args = ap.parse_args(argv)
     if args.size_report:
@@ -977,6 +1028,12 @@ def main(argv=None):
         return 0
     if not args.raw or not args.out:
         ap.error("--raw and --out are required (or use --size-report)")
+    if not args.force and dataset_up_to_date(args.out, args.raw, args.image_size, args.val_frac,
+                                             args.seed, keep_failed=args.keep_failed):
+        ds = load_dataset(args.out)
+        print(f"{args.out} is up to date ({len(ds.meta['episode_files'])} episodes, "
+              f"{len(ds.force)} steps, {len(ds)} pairs); --force rebuilds it")
+        return 0
     try:
         s = build_dataset(args.raw, args.out, args.image_size, args.val_frac, args.seed,
                           keep_failed=args.keep_failed, progress=not args.quiet)

@@ -372,6 +372,38 @@ def test_obswindow_matches_dataset_windows_exactly(built):
         pp.ObsWindow(8).force()
 
 
+def test_obswindow_rounds_live_values_like_the_recorder(built):
+    """Live obs arrive in float64; 01_collect stores some streams as float32. Values that
+    differ only below float32 resolution must give the same features."""
+    ds = built["ds"]
+    a, _ = pp.read_episode(os.path.join(built["dir"], ds.meta["episode_files"][1]))
+    w = pp.ObsWindow(8, image_size=12)
+    pairs = np.flatnonzero(ds.pair_episode == 1)
+    for k in range(12):
+        obs = {key: a[key][k] for key in a}
+        for key in ("wrench", "gripper_force", "gripper_pos"):
+            x = np.asarray(obs[key], np.float64)
+            obs[key] = x + 1e-3 * np.spacing(np.abs(x).astype(np.float32)).astype(np.float64)
+        w.push(obs)
+        if k >= 1:
+            np.testing.assert_array_equal(w.force(), ds.force[ds.obs_idx[pairs[k - 1]]])
+            np.testing.assert_array_equal(w.pose(), ds.pose[ds.obs_idx[pairs[k - 1]]])
+
+
+def test_episodes_written_by_01_collect_are_read(tmp_path):
+    try:
+        collect = importlib.import_module("01_collect")
+    except ImportError:
+        pytest.skip("01_collect does not import")
+    if not hasattr(collect, "save_episode"):
+        pytest.skip("01_collect has no save_episode yet")
+    for i in range(2):
+        a, m = pp.synthetic_episode(i, 25, S_IMG)
+        collect.save_episode(str(tmp_path / f"episode_{i:05d}.npz"), a, m)
+    s = _build(tmp_path, val_frac=0.5)
+    assert (s["episodes"], s["pairs"]) == (2, 16)
+
+
 # ---------------------------------------------------------------- synthetic episodes
 def test_synthetic_episode_is_in_the_episode_format():
     a, m = pp.synthetic_episode(11, 120, 24)
@@ -432,7 +464,7 @@ def test_wrong_shape_and_length(tmp_path):
     a, m = pp.synthetic_episode(0, 20, S_IMG)
     a["action_quat"] = a["action_quat"][:-1]
     pp.save_synthetic_episode(str(tmp_path / "episode_00000.npz"), a, m)
-    with pytest.raises(pp.PreprocessError, match="action_quat.*shape"):
+    with pytest.raises(pp.PreprocessError, match="episode_00000.npz.*action_quat"):
         _build(tmp_path)
 
 
@@ -480,6 +512,20 @@ def test_cli_builds_and_reports(tmp_path):
     assert "episodes 2" in r.stdout and "steps 70" in r.stdout and "pairs 36" in r.stdout
     assert "on disk" in r.stdout
     assert pp.load_dataset(str(tmp_path / "ds.npz")).frames.shape == (70, 8, 8, 3)
+
+
+def test_cli_skips_an_up_to_date_dataset(tmp_path):
+    write_episodes(str(tmp_path), [(0, 30)])
+    args = ("--raw", str(tmp_path), "--out", str(tmp_path / "ds.npz"), "--val-frac", "0", "--quiet")
+    assert _cli(*args).returncode == 0
+    r = _cli(*args)
+    assert r.returncode == 0 and "up to date" in r.stdout
+    r = _cli(*args, "--image-size", "8")  # other settings: rebuilt
+    assert "episodes 1" in r.stdout
+    write_episodes(str(tmp_path), [(0, 30), (1, 20)])  # a new episode: rebuilt
+    r = _cli(*args, "--image-size", "8")
+    assert "episodes 2" in r.stdout
+    assert "episodes 2" in _cli(*args, "--image-size", "8", "--force").stdout
 
 
 def test_cli_errors_and_help(tmp_path):
