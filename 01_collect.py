@@ -699,7 +699,7 @@ class Env:
         return self._render(eye, target, [0, 0, 1], 45.0, int(width), int(height))
 
     def close(self):
-        if self.cid is not None:
+        if getattr(self, "cid", None) is not None:
             try:
                 self.p.disconnect(physicsClientId=self.cid)
             except Exception:

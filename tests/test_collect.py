@@ -1,0 +1,246 @@
+"""Tests for 01_collect: physics checks of the F/T sensor and the impedance loop against
+independent references (PyBullet contact forces, geometry), the expert on fixed seeds,
+determinism, perturbations, episode I/O and the CLI's bad-input paths. Small images
+(16-32 px) keep the whole file to about a minute on 2 cores."""
+import importlib
+import json
+import math
+import os
+
+import numpy as np
+import pytest
+
+C = importlib.import_module("01_collect")
+
+
+def hold(env, seconds, pos=None, quat=None):
+    """Step the env holding a target; returns the list of observations."""
+    p0, q0, g = env.commanded()
+    pos = p0 if pos is None else pos
+    quat = q0 if quat is None else quat
+    return [env.step(pos, quat, g) for _ in range(int(round(seconds * C.CONTROL_HZ)))]
+
+
+def go(env, target, speed_mps=0.02):
+    """Move the target in a straight line at speed_mps (like the expert), then hold 0.5 s."""
+    p0, q0, g = env.commanded()
+    n = max(1, int(math.ceil(np.linalg.norm(target - p0) / (speed_mps / C.CONTROL_HZ))))
+    for k in range(1, n + 1):
+        env.step(p0 + (target - p0) * k / n, q0, g)
+        assert env.status == "running", env.status
+    return hold(env, 0.5)[-1]
+
+
+def test_contract_constants():
+    assert C.PHASES == ("approach", "search", "insertion", "done")
+    assert C.CONTROL_HZ == 10 and C.PHYSICS_HZ % C.CONTROL_HZ == 0 and C.PHYSICS_HZ >= 240
+    assert C.FORCE_LIMIT_N == 5.0 and C.TIMEOUT_S == 100.0
+    assert C.PERTURBATIONS == ("light", "distractor", "occlusion")
+    assert "peg" in C.TASKS
+    assert C.TASKS["peg"].clearance_m <= 0.001
+
+
+def test_ft_at_rest_after_tare():
+    env = C.make_env("peg", seed=3, image_size=16)
+    obs = env.reset()
+    obs_list = [obs] + hold(env, 1.0)
+    fmag = [np.linalg.norm(o["wrench"][:3]) for o in obs_list]
+    assert max(fmag) < 0.2, max(fmag)
+    # The raw (untared) reading is the tool's weight (hand + fingers + peg, about 1.1 kg),
+    # so the tare removed about 10.9 N: an independent check that the tare did something.
+    raw = env.robot.raw_wrench_tcp()
+    assert 9.5 < np.linalg.norm(raw[:3]) < 12.5
+    env.close()
+
+
+def test_ft_matches_summed_contact_force_with_sign():
+    """Press the peg on the flat block top through a 4 mm impedance offset (about 6 N)."""
+    env = C.make_env("peg", seed=5, image_size=16, force_limit_n=1e3)
+    env.reset()
+    task = env.task
+    _, quat, g = env.commanded()
+    c, s = math.cos(task.hole_yaw), math.sin(task.hole_yaw)
+    spot = task.hole_xy + 0.030 * np.array([c, s])          # on the block top, off the hole
+    go(env, np.r_[spot, task.top_z + 0.005])
+    go(env, np.r_[spot, task.top_z - 0.004], speed_mps=0.002)
+    obs = hold(env, 1.0)[-1]
+    assert env.status == "running"
+    # summed contact force ON the tool (world), from PyBullet's contact solver
+    f_on_tool = np.zeros(3)
+    for cp in env.p.getContactPoints(bodyA=env.robot.id, physicsClientId=env.cid):
+        n_on_a = np.array(cp[7])      # contactNormalOnB points from B to A: pushes A along it
+        f_on_tool += cp[9] * n_on_a + cp[10] * np.array(cp[11]) + cp[12] * np.array(cp[13])
+    assert f_on_tool[2] > 4.0                     # the surface pushes the tool up, ~6 N
+    R = C.quat_to_mat(obs["tcp_quat"])
+    f_world = R @ obs["wrench"][:3]               # tool on environment, so minus f_on_tool
+    assert obs["wrench"][2] > 0                   # documented sign: pushing reads fz > 0
+    np.testing.assert_allclose(f_world, -f_on_tool, atol=0.05 * np.linalg.norm(f_on_tool))
+    # ~K x offset: 1500 N/m x 4 mm = 6 N (the contact's softness takes a little)
+    assert 4.5 < obs["wrench"][2] < 6.5
+    env.close()
+
+
+def test_impedance_step_settles():
+    # a 5 cm jump in one 0.1 s step accelerates the 1.1 kg tool hard enough for the
+    # wrist sensor to read > 5 N of inertia, so the safety stop is lifted here
+    env = C.make_env("peg", seed=1, image_size=16, force_limit_n=1e3)
+    env.reset()
+    p0, q0, g = env.commanded()
+    target = p0 + np.array([0.05, 0.0, 0.0])
+    obs = hold(env, 2.0, target, q0)
+    err_mm = [1e3 * np.linalg.norm(o["tcp_pos"] - target) for o in obs]
+    ang_deg = [math.degrees(np.linalg.norm(C.rotvec_from_mat(
+        C.quat_to_mat(q0) @ C.quat_to_mat(o["tcp_quat"]).T))) for o in obs]
+    assert err_mm[-1] < 1.0 and ang_deg[-1] < 1.0, (err_mm[-1], ang_deg[-1])
+    # no oscillation growth: the last half second is quieter than the one before
+    assert max(err_mm[-5:]) <= max(err_mm[-10:-5]) + 1e-3
+    assert max(err_mm) < 60.0                      # no overshoot beyond the step itself
+    env.close()
+
+
+@pytest.mark.parametrize("seed", [0, 7])
+def test_expert_succeeds_with_phases_and_small_force(seed):
+    arrays, meta = C.run_episode("peg", seed=seed, image_size=16)
+    assert meta["success"], meta
+    assert meta["max_force_n"] < C.FORCE_LIMIT_N
+    ph = arrays["phase"]
+    assert ph[0] == 0 and ph[-1] == 3 and np.all(np.diff(ph) >= 0)
+    assert 2 in ph
+    T = len(arrays["t"])
+    np.testing.assert_allclose(arrays["t"], np.arange(T) / C.CONTROL_HZ, atol=1e-9)
+    assert arrays["rgb"].shape == (T, 16, 16, 3) and arrays["rgb"].dtype == np.uint8
+    # the first action of an episode starts from the commanded start pose
+    assert np.linalg.norm(arrays["action_pos"][0] - arrays["tcp_pos"][0]) < 0.005
+
+
+def test_insertion_depth_is_geometric_truth():
+    """Independent of the success rule: the peg tip ends below the rim by the required
+    depth and laterally within the clearance (no tunnelling through the walls)."""
+    env = C.make_env("peg", seed=2, image_size=16)
+    _, meta = C.run_episode(seed=2, env=env)
+    assert meta["success"]
+    h = env.task.tip_in_hole_frame()
+    assert h[2] <= -env.task.insert_depth_m
+    assert np.all(np.abs(h[:2]) <= env.clearance_m / 2 + 2e-4)   # +0.2 mm soft-contact slack
+    env.close()
+
+
+def test_same_seed_same_episode():
+    a1, m1 = C.run_episode("peg", seed=4, image_size=16)
+    a2, m2 = C.run_episode("peg", seed=4, image_size=16)
+    for k in C.EPISODE_KEYS:
+        assert np.array_equal(a1[k], a2[k]), k
+    a3, _ = C.run_episode("peg", seed=5, image_size=16)
+    assert not np.array_equal(a1["tcp_pos"][0], a3["tcp_pos"][0])
+
+
+def test_reset_reproduces_scene_and_hard_push_trips_force_limit():
+    env = C.make_env("peg", seed=9, image_size=16)
+    o1 = env.reset()
+    hole1 = env.task.hole_xy.copy()
+    p0, q0, g = env.commanded()
+    # a hard push: drive the peg 10 mm into the block top (15 N if it were allowed)
+    c, s = math.cos(env.task.hole_yaw), math.sin(env.task.hole_yaw)
+    spot = env.task.hole_xy + 0.03 * np.array([c, s])
+    go(env, np.r_[spot, env.task.top_z + 0.003])
+    for _ in range(30):
+        env.step(np.r_[spot, env.task.top_z - 0.010], q0, g)
+        if env.status != "running":
+            break
+    assert env.status == "force" and env.max_force_n > C.FORCE_LIMIT_N
+    with pytest.raises(RuntimeError):
+        env.step(p0, q0, g)
+    o2 = env.reset()
+    assert env.status == "running" and env.max_force_n == 0.0
+    assert np.array_equal(hole1, env.task.hole_xy)
+    assert np.array_equal(o1["tcp_pos"], o2["tcp_pos"]) and np.array_equal(o1["rgb"], o2["rgb"])
+    env.close()
+
+
+def test_workspace_clamps_targets():
+    env = C.make_env("peg", seed=0, image_size=16)
+    env.reset()
+    lo, hi = env.workspace
+    _, q, g = env.commanded()
+    env.step(hi + 1.0, q, g)
+    assert np.array_equal(env.commanded()[0], hi)
+    env.close()
+
+
+def test_perturbations_are_seeded_and_visible():
+    def first_frame(perturb, seed=11):
+        env = C.make_env("peg", seed=seed, image_size=32, perturb=perturb)
+        rgb = env.reset()["rgb"]
+        env.close()
+        return rgb
+    clean = first_frame(())
+    for kind in C.PERTURBATIONS:
+        a, b = first_frame((kind,)), first_frame((kind,))
+        assert np.array_equal(a, b), kind
+        assert np.abs(a.astype(int) - clean).mean() > 0.5, kind
+    combo = first_frame("light,distractor,occlusion")
+    assert not np.array_equal(combo, clean)
+
+
+def test_bad_names_give_clear_errors():
+    with pytest.raises(ValueError, match="peg"):
+        C.make_env("nope")
+    with pytest.raises(ValueError, match="occlusion"):
+        C.make_env("peg", perturb=("fog",))
+    with pytest.raises(SystemExit, match="valid tasks: peg"):
+        C.main(["--task", "nope", "--out", "/tmp/unused"])
+    with pytest.raises(SystemExit, match="light"):
+        C.main(["--perturb", "fog", "--out", "/tmp/unused"])
+    with pytest.raises(SystemExit):
+        C.main(["--no-such-flag"])
+
+
+def test_unwritable_output_folder(tmp_path):
+    blocker = tmp_path / "a_file"
+    blocker.write_text("x")
+    with pytest.raises(SystemExit, match="not writable"):
+        C.collect("peg", 1, str(blocker / "sub"), workers=1, image_size=16, progress=False)
+
+
+def test_episode_io_roundtrip_and_errors(tmp_path):
+    arrays, meta = C.run_episode("peg", seed=0, image_size=16)
+    path = str(tmp_path / "ep.npz")
+    C.save_episode(path, arrays, meta)
+    a2, m2 = C.load_episode(path)
+    assert m2 == json.loads(json.dumps(meta))
+    for k in C.EPISODE_KEYS:
+        assert np.array_equal(arrays[k], a2[k])
+    with pytest.raises(C.EpisodeError, match="no such"):
+        C.load_episode(str(tmp_path / "missing.npz"))
+    (tmp_path / "bad.npz").write_bytes(open(path, "rb").read()[:1000])
+    with pytest.raises(C.EpisodeError, match="bad.npz"):
+        C.load_episode(str(tmp_path / "bad.npz"))
+    a3 = dict(arrays)
+    a3.pop("wrench")
+    np.savez(str(tmp_path / "nowrench.npz"), meta=np.array(json.dumps(meta)), **a3)
+    with pytest.raises(C.EpisodeError, match="wrench"):
+        C.load_episode(str(tmp_path / "nowrench.npz"))
+
+
+def test_collect_resumes_after_a_kill(tmp_path):
+    out = str(tmp_path / "d")
+    s1 = C.collect("peg", 2, out, seed=0, workers=1, image_size=16, progress=False)
+    assert s1["episodes"] == 2 and s1["attempts"] >= 2 and os.path.exists(os.path.join(out, "contact_sheet.png"))
+    for key in ("task", "episodes", "attempts", "successes", "expert_success_rate", "steps", "seconds"):
+        assert key in s1
+    p0, p1 = C.episode_path(out, 0), C.episode_path(out, 1)
+    mtime0 = os.stat(p0).st_mtime_ns
+    good1 = open(p1, "rb").read()
+    # a kill mid-way: episode 1 half written under its final name is impossible with
+    # atomic writes, but a leftover .tmp is possible; also simulate a corrupt file.
+    open(p1 + ".tmp", "wb").write(good1[:500])
+    open(p1, "wb").write(good1[:500])
+    s2 = C.collect("peg", 3, out, seed=0, workers=1, image_size=16, progress=False)
+    assert s2["episodes"] == 3
+    assert os.stat(p0).st_mtime_ns == mtime0                 # kept, not redone
+    a1, m1 = C.load_episode(p1)                               # redone, same seed, same data
+    assert m1["seed"] == 1
+    with np.load(p1) as z:
+        assert np.array_equal(z["tcp_pos"], np.load(__import__("io").BytesIO(good1))["tcp_pos"])
+    assert sorted(f for f in os.listdir(out) if f.endswith(".npz")) == \
+        ["episode_00000.npz", "episode_00001.npz", "episode_00002.npz"]
