@@ -1,0 +1,908 @@
+"""03_train.py: train the SO-TA diffusion policy (paper Sec. III-B and Sec. VII-A).
+
+What it does
+    Reads the windowed dataset written by 02_preprocess (`data/TASK/dataset.npz`), builds
+    `sota.Policy(cfg, fusion, mask)` and trains the epsilon-prediction objective
+    (eq. diff_eps) over normalised pose-action chunks y_0 = a_{t:t+T_h-1}, conditioned on
+    Z_fused of the observation window (eq. windowchunk), with the squared-cosine schedule
+    (N_diff = 100, in sota.DiffusionSchedule), AdamW with a cosine schedule after a linear
+    warm-up, gradient clipping, mixed precision on CUDA and EMA weights for evaluation.
+
+    Output, in RUN (= --out):
+        ckpt.pt        model + EMA weights, optimiser, step, full config, normalisation
+                       statistics, feature layout, schema version (written atomically at
+                       intervals and at the end; `--resume` continues from it)
+        meta.json      the human-readable summary of the same (no weights)
+        metrics.jsonl  one line per log interval: step, loss, lr, val_loss, samples_per_s
+        loss.png       the loss curves, drawn at the end
+
+    Later stages read the checkpoint with `load_policy(path)`, which rebuilds the policy
+    from the stored config and checks the schema version and the feature layout.
+
+How it is fast on a 2-core CPU (quick preset; see `bench` and the report numbers)
+    * A batch is drawn as runs of `run_len` consecutive windows of one episode. Windows
+      of a run overlap in T_w - 1 frames, so 8 runs of 8 windows hold about 120 distinct
+      frames instead of 512. Each distinct frame is encoded once by the ResNet and the
+      patch tokens are gathered into (B, T_w, N_patch, d_model) before `fuse`.
+    * Several noise draws per encoded observation (`Policy.loss(..., n_draws)`): an
+      extra draw costs one UNet pass, not another ResNet pass.
+    * channels_last images and weights for the convolutional encoder.
+    * The per-step arrays are small at 80 px, so they are loaded into RAM (memory-mapped
+      otherwise) and normalised once; augmentation is one integer gather per distinct
+      frame in the main process. No DataLoader workers: they would compete with the
+      two compute threads.
+
+Randomness and resume
+    Every random choice of step s (which windows, the image shifts, the diffusion noise
+    and timesteps, dropout) is drawn from generators seeded by (seed, rank, s). So a run
+    killed after step k and resumed from its checkpoint (weights, EMA, optimiser, step)
+    reaches bit-identical weights at step 2k, without storing generator states.
+
+Multi-GPU
+    `torchrun --nproc_per_node N 03_train.py ...` trains with DistributedDataParallel
+    (NCCL on CUDA, gloo on CPU). --batch-size is the global batch; each rank draws its
+    own batch of batch_size / N windows. Rank 0 writes the run directory.
+
+Run
+    .venv/bin/python 03_train.py --data data/peg/dataset.npz --fusion sota \
+        --preset quick --out runs/peg_sota [--steps N] [--resume]
+    .venv/bin/python 03_train.py --data data/peg/dataset.npz --bench 20   # speed figures
+
+Expected (quick preset, 80 px, 2-core CPU): see QUICK_TIME_NOTE below for the measured
+wall time; the loss falls from about 1 to below 0.1 and the EMA policy inserts the peg.
+"""
+import argparse
+import copy
+import dataclasses
+import importlib
+import json
+import math
+import os
+import resource
+import sys
+import time
+from contextlib import nullcontext
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import torch.distributed as dist
+import torch.nn as nn
+
+# ---------------------------------------------------------------------------------------
+# Config
+# ---------------------------------------------------------------------------------------
+SCHEMA_VERSION = 1            # of ckpt.pt / meta.json; load_policy refuses any other
+CKPT_NAME = "ckpt.pt"
+META_NAME = "meta.json"
+METRICS_NAME = "metrics.jsonl"
+CURVE_NAME = "loss.png"
+VAL_NOISE_SEED = 12345        # fixed noise for the validation loss, so lines compare
+MATMUL_FLOPS_REF = 49e9       # fp32 matmul FLOP/s of this 2-core machine (REFERENCE.md)
+IN_RAM_MAX_BYTES = 4 << 30    # --in-ram auto loads the frames when they are below this
+QUICK_TIME_NOTE = "to be measured"  # wall time of the default quick preset, 2 cores
+
+
+@dataclass
+class TrainConfig:
+    """Optimisation and sampling settings (the model's sizes live in sota.Config)."""
+    epochs: int                # training length = epochs * samples_per_epoch windows
+    samples_per_epoch: int     # an 'epoch' is a bookkeeping unit, as in the paper
+    batch_size: int            # B, global over all ranks (paper: 256)
+    run_len: int               # consecutive windows of one episode per run (1 = i.i.d.)
+    lr: float                  # peak learning rate of AdamW
+    warmup_steps: int          # linear warm-up, then cosine decay to 0
+    betas: tuple = (0.95, 0.999)
+    weight_decay: float = 1e-6
+    grad_clip: float = 1.0     # max global grad norm
+    n_draws: int = 4           # noise draws per encoded observation window
+    micro_batch: int = 0       # >0: accumulate gradients over chunks of this many windows
+    aug_shift_px: int = 4      # random shift of +-px per distinct frame (train only)
+    log_every: int = 100       # steps between metrics lines (and validation)
+    ckpt_every: int = 500      # steps between checkpoints
+    val_pairs_max: int = 256   # validation windows (fixed subset, fixed noise)
+    seed: int = 0
+
+    def total_steps(self):
+        return max(1, (self.epochs * self.samples_per_epoch) // self.batch_size)
+
+
+TRAIN_PRESETS = {
+    # Quick: a short CPU run. A higher peak lr and a short warm-up suit the short
+    # schedule; B = 64 as 8 runs of 8 windows (the speed probe's sweet spot).
+    "quick": TrainConfig(epochs=30, samples_per_epoch=4096, batch_size=64, run_len=8,
+                         lr=3e-4, warmup_steps=200, n_draws=4, log_every=100,
+                         ckpt_every=500),
+    # Paper: 4,000 epochs x 8,192 samples, B = 256, lr 1e-4 with 500 warm-up steps
+    # (Diffusion Policy's defaults). micro_batch 32 keeps a 224 px CPU step in memory;
+    # on a GPU pass --micro-batch 0.
+    "paper": TrainConfig(epochs=4000, samples_per_epoch=8192, batch_size=256, run_len=8,
+                         lr=1e-4, warmup_steps=500, n_draws=1, micro_batch=32,
+                         log_every=200, ckpt_every=2000, val_pairs_max=512),
+}
+
+FUSIONS = ("sota", "ca", "concat")
+MASKABLE = ("force", "pose", "image")
+
+
+class TrainError(Exception):
+    """A bad input (file, field or flag); main() prints it as one line and exits 2."""
+
+
+class CheckpointError(TrainError):
+    """A checkpoint that is missing, unreadable, of another schema or layout."""
+
+
+def _stage(name):
+    return importlib.import_module(name)
+
+
+# ---------------------------------------------------------------------------------------
+# Small utilities
+# ---------------------------------------------------------------------------------------
+def parse_mask(text):
+    """'none' | 'force' | 'pose' | 'force,pose' | ... -> sorted tuple of modality names."""
+    if text is None or text.strip().lower() in ("", "none"):
+        return ()
+    names = [t.strip() for t in text.split(",") if t.strip()]
+    bad = [n for n in names if n not in MASKABLE]
+    if bad:
+        raise TrainError(f"--mask: unknown modality {bad[0]!r} (choose from "
+                         f"none or a comma list of {', '.join(MASKABLE)})")
+    return tuple(sorted(set(names)))
+
+
+def _plain(x):
+    """numpy -> python lists/numbers, so checkpoints load with torch weights_only."""
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    if isinstance(x, np.generic):
+        return x.item()
+    if isinstance(x, dict):
+        return {str(k): _plain(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_plain(v) for v in x]
+    return x
+
+
+def atomic_write_text(path, text):
+    tmp = path + ".tmp"
+    with open(tmp, "w") as f:
+        f.write(text)
+    os.replace(tmp, path)
+
+
+def atomic_torch_save(obj, path):
+    tmp = path + ".tmp"
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+def peak_rss_mb():
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # Linux: KiB
+
+
+def step_seed(seed, rank, step, stream):
+    """A 63-bit seed that depends only on (seed, rank, step, stream)."""
+    ss = np.random.SeedSequence([int(seed), int(rank), int(step), int(stream)])
+    return int(ss.generate_state(1, dtype=np.uint64)[0] >> np.uint64(1))
+
+
+def lr_at(step, tcfg, total_steps):
+    """Linear warm-up over warmup_steps, then cosine decay to 0 at total_steps."""
+    warm = min(tcfg.warmup_steps, max(total_steps - 1, 0))
+    if step < warm:
+        return tcfg.lr * (step + 1) / warm
+    progress = (step - warm) / max(1, total_steps - warm)
+    return tcfg.lr * 0.5 * (1.0 + math.cos(math.pi * min(progress, 1.0)))
+
+
+def resolve_device(name):
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name == "cuda" and not torch.cuda.is_available():
+        raise TrainError("--device cuda: no CUDA device is available (use auto or cpu)")
+    return torch.device(name)
+
+
+# ---------------------------------------------------------------------------------------
+# Batches: runs of consecutive windows, distinct frames, augmentation
+# ---------------------------------------------------------------------------------------
+class RunSampler:
+    """Draws batches as runs of `run_len` consecutive windows of one episode.
+
+    The pairs are ordered by (episode, newest observed step). A run starts at any
+    position whose next run_len - 1 pairs are of the same episode (an episode with
+    fewer pairs gives one shorter run). Starts are drawn uniformly with replacement,
+    so a window is drawn with probability proportional to the number of runs covering
+    it: uniform except within run_len - 1 windows of an episode's ends.
+    The batch of step s depends only on (seed, rank, s): resume needs no sampler state.
+    """
+
+    def __init__(self, pairs, obs_idx, episode, run_len, seed=0, rank=0):
+        pairs = np.asarray(pairs, dtype=np.int64)
+        if pairs.size == 0:
+            raise TrainError("the dataset has no training windows")
+        newest = obs_idx[pairs, -1].astype(np.int64)
+        ep = np.asarray(episode)[newest]
+        order = np.lexsort((newest, ep))
+        self.pairs = pairs[order]
+        ep = ep[order]
+        _, first, count = np.unique(ep, return_index=True, return_counts=True)
+        starts, lengths = [], []
+        for f, n in zip(first, count):
+            k = max(n - run_len + 1, 1)
+            starts.append(f + np.arange(k))
+            lengths.append(np.full(k, min(n, run_len)))
+        self.starts = np.concatenate(starts)
+        self.lengths = np.concatenate(lengths)
+        self.run_len, self.seed, self.rank = run_len, seed, rank
+
+    def batch(self, step, batch_size):
+        """(batch_size,) pair ids for `step`, as whole runs (the last one cut to fit)."""
+        rng = np.random.default_rng(step_seed(self.seed, self.rank, step, 0))
+        out, have = [], 0
+        while have < batch_size:
+            n_runs = -(-(batch_size - have) // self.run_len)
+            pick = rng.integers(0, len(self.starts), size=n_runs)
+            for s, n in zip(self.starts[pick], self.lengths[pick]):
+                out.append(self.pairs[s:s + n])
+                have += n
+        return np.concatenate(out)[:batch_size]
+
+    def fixed_runs(self, n_pairs):
+        """A deterministic spread of whole runs (for validation), about n_pairs windows."""
+        n_runs = max(1, min(len(self.starts), -(-n_pairs // self.run_len)))
+        pick = np.unique(np.linspace(0, len(self.starts) - 1, n_runs).round().astype(int))
+        runs = [self.pairs[s:s + n] for s, n in zip(self.starts[pick], self.lengths[pick])]
+        return np.concatenate(runs)[:n_pairs]
+
+
+class Batch:
+    """One batch: the distinct frames and gathers into them.
+
+    img (U, 3, H, W) float in [0, 1], channels_last; inv (B, T_w) long: row of img for
+    each window frame; force (B, T_w, 9), pose (B, T_w, 10), actions (B, T_h, 10),
+    all normalised to [-1, 1] by the training normaliser.
+    """
+
+    def __init__(self, img, inv, force, pose, actions):
+        self.img, self.inv, self.force, self.pose, self.actions = img, inv, force, pose, actions
+
+    def to(self, device, non_blocking=False):
+        return Batch(*(t.to(device, non_blocking=non_blocking) for t in
+                       (self.img, self.inv, self.force, self.pose, self.actions)))
+
+    def split(self, size):
+        """Chunks of `size` windows (for gradient accumulation); frames are re-gathered."""
+        B = self.inv.shape[0]
+        for a in range(0, B, size):
+            inv = self.inv[a:a + size]
+            uniq, sub_inv = torch.unique(inv, return_inverse=True)
+            yield Batch(self.img[uniq], sub_inv, self.force[a:a + size],
+                        self.pose[a:a + size], self.actions[a:a + size])
+
+    def __len__(self):
+        return self.inv.shape[0]
+
+
+def random_shift(frames, max_px, rng):
+    """Shift each frame by an integer (dy, dx) in [-max_px, max_px], replicating the edge.
+
+    frames (U, H, W, 3) uint8 torch. This equals 'pad max_px with edge replication,
+    then a random crop of H x W' (Diffusion Policy / DrQ-style), done as one gather.
+    """
+    U, H, W, _ = frames.shape
+    d = torch.from_numpy(rng.integers(-max_px, max_px + 1, size=(U, 2)))
+    rows = (torch.arange(H)[None, :] + d[:, :1]).clamp_(0, H - 1)     # (U, H)
+    cols = (torch.arange(W)[None, :] + d[:, 1:]).clamp_(0, W - 1)     # (U, W)
+    u = torch.arange(U)[:, None, None]
+    return frames[u, rows[:, :, None], cols[:, None, :]]              # (U, H, W, 3)
+
+
+class BatchMaker:
+    """Holds the per-step arrays (normalised once) and builds Batch objects."""
+
+    def __init__(self, ds, normalizer, in_ram="auto"):
+        frames = ds.frames
+        nbytes = int(np.prod(frames.shape)) * frames.dtype.itemsize
+        if in_ram == "yes" or (in_ram == "auto" and nbytes <= IN_RAM_MAX_BYTES):
+            frames = np.ascontiguousarray(frames)          # one sequential read
+        self.frames, self.frames_in_ram = frames, frames is not ds.frames
+        f32 = lambda x: np.ascontiguousarray(x, dtype=np.float32)
+        self.force = f32(normalizer.normalize("force", np.asarray(ds.force)))
+        self.pose = f32(normalizer.normalize("pose", np.asarray(ds.pose)))
+        self.action = f32(normalizer.normalize("action", np.asarray(ds.action)))
+        self.obs_idx = np.asarray(ds.obs_idx, dtype=np.int64)
+        self.act_idx = np.asarray(ds.act_idx, dtype=np.int64)
+
+    def make(self, pairs, shift_px=0, rng=None):
+        obs = self.obs_idx[pairs]                                  # (B, T_w) step ids
+        act = self.act_idx[pairs]                                  # (B, T_h)
+        uniq, inv = np.unique(obs, return_inverse=True)
+        frames = torch.from_numpy(np.asarray(self.frames[uniq]))   # (U, H, W, 3) uint8
+        if shift_px > 0:
+            frames = random_shift(frames, shift_px, rng)
+        # (U, H, W, 3) -> (U, 3, H, W) is a view whose strides are channels_last.
+        img = frames.permute(0, 3, 1, 2).float().div_(255.0)
+        return Batch(img, torch.from_numpy(inv.reshape(obs.shape)),
+                     torch.from_numpy(self.force[obs]), torch.from_numpy(self.pose[obs]),
+                     torch.from_numpy(self.action[act]))
+
+
+# ---------------------------------------------------------------------------------------
+# The loss of one batch, as a module (so DDP can wrap it)
+# ---------------------------------------------------------------------------------------
+class PolicyLoss(nn.Module):
+    """eq. (diff_eps) for a Batch: encode distinct frames once, gather, fuse, denoise."""
+
+    def __init__(self, policy):
+        super().__init__()
+        self.policy = policy
+
+    def forward(self, img, inv, force, pose, actions, n_draws: int = 1):
+        Z = self.policy.encode_frames(img)            # (U, N_patch, d_model) or (U, d)
+        Z_img = Z[inv]                                # (B, T_w, N_patch, d_model)
+        Z_fused, _ = self.policy.fuse(Z_img, force, pose)   # (B, T_w, d)
+        return self.policy.loss(Z_fused, actions, n_draws=n_draws)
+
+
+@torch.no_grad()
+def validation_loss(policy, maker, pairs, batch_size, n_draws, device, amp):
+    """Mean loss over fixed windows with fixed noise (VAL_NOISE_SEED), eval mode."""
+    if pairs is None or len(pairs) == 0:
+        return None
+    was_training = policy.training
+    policy.eval()
+    loss_fn = PolicyLoss(policy)
+    total, n = 0.0, 0
+    devices = [device] if device.type == "cuda" else []
+    with torch.random.fork_rng(devices=devices):
+        torch.manual_seed(VAL_NOISE_SEED)
+        for a in range(0, len(pairs), batch_size):
+            b = maker.make(pairs[a:a + batch_size]).to(device)
+            with amp():
+                loss = loss_fn(b.img, b.inv, b.force, b.pose, b.actions, n_draws)
+            total += float(loss) * len(b)
+            n += len(b)
+    policy.train(was_training)
+    return total / n
+
+
+# ---------------------------------------------------------------------------------------
+# Checkpoints
+# ---------------------------------------------------------------------------------------
+REQUIRED_KEYS = ("schema_version", "config", "fusion", "mask", "stats", "feature_layout",
+                 "task", "image_size", "step", "model")
+
+
+def _read_checkpoint(path):
+    """torch.load with one-line errors; returns the checkpoint dict (schema checked)."""
+    if os.path.isdir(path):
+        path = os.path.join(path, CKPT_NAME)
+    if not os.path.exists(path):
+        raise CheckpointError(f"{path}: no such checkpoint")
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # truncated, not a zip, pickled foreign objects, ...
+        raise CheckpointError(f"{path}: not a readable checkpoint "
+                              f"({type(e).__name__}: {str(e).splitlines()[0][:120]})")
+    if not isinstance(ckpt, dict) or "schema_version" not in ckpt:
+        raise CheckpointError(f"{path}: not an 03_train checkpoint (no schema_version)")
+    if ckpt["schema_version"] != SCHEMA_VERSION:
+        raise CheckpointError(f"{path}: checkpoint schema_version {ckpt['schema_version']}"
+                              f" is not the supported {SCHEMA_VERSION}; retrain or use "
+                              f"the code version that wrote it")
+    missing = [k for k in REQUIRED_KEYS if k not in ckpt]
+    if missing:
+        raise CheckpointError(f"{path}: checkpoint lacks field {missing[0]!r}")
+    return ckpt, path
+
+
+def _layout_mismatch(a, b, ignore=("T_w", "T_h")):
+    """First field where two feature layouts differ, or None. T_w and T_h are a
+    dataset's choice (checked against the model config instead)."""
+    for k in sorted((set(a) | set(b)) - set(ignore)):
+        if _plain(a.get(k)) != _plain(b.get(k)):
+            return k, a.get(k), b.get(k)
+    return None
+
+
+def load_policy(path, device="cpu", use_ema=True):
+    """Rebuild the trained policy from RUN/ckpt.pt (or RUN).
+
+    Returns (policy in eval mode on `device`, 02_preprocess.Normalizer, ckpt dict).
+    Raises CheckpointError with a one-line message for a missing or corrupt file, another
+    schema version, or a feature layout that differs from 02_preprocess.FEATURE_LAYOUT.
+    """
+    sota, pre = _stage("sota"), _stage("02_preprocess")
+    ckpt, path = _read_checkpoint(path)
+    diff = _layout_mismatch(ckpt["feature_layout"], pre.FEATURE_LAYOUT)
+    if diff:
+        raise CheckpointError(f"{path}: checkpoint feature_layout field {diff[0]!r} is "
+                              f"{diff[1]!r} but 02_preprocess.FEATURE_LAYOUT has {diff[2]!r}")
+    for key in ("T_w", "T_h", "d_force", "d_pose", "d_action"):
+        if ckpt["feature_layout"].get(key) != ckpt["config"].get(key):
+            raise CheckpointError(f"{path}: checkpoint feature_layout {key}="
+                                  f"{ckpt['feature_layout'].get(key)} differs from its model "
+                                  f"config {key}={ckpt['config'].get(key)}")
+    try:
+        cfg = sota.Config.from_dict(ckpt["config"])
+        policy = sota.Policy(cfg, fusion=ckpt["fusion"], mask=tuple(ckpt["mask"]))
+        key = "ema" if use_ema and ckpt.get("ema") is not None else "model"
+        policy.load_state_dict(ckpt[key])
+    except (TypeError, ValueError, KeyError, RuntimeError) as e:
+        raise CheckpointError(f"{path}: checkpoint does not match sota.Policy "
+                              f"({type(e).__name__}: {str(e).splitlines()[0][:160]})")
+    normalizer = pre.Normalizer.from_dict(ckpt["stats"])
+    policy.to(device).eval()
+    return policy, normalizer, ckpt
+
+
+# ---------------------------------------------------------------------------------------
+# Training
+# ---------------------------------------------------------------------------------------
+def _dist_init(device):
+    """(rank, world, local_rank, device) under torchrun; (0, 1, 0, device) otherwise."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world <= 1:
+        return 0, 1, 0, device
+    rank, local_rank = int(os.environ["RANK"]), int(os.environ.get("LOCAL_RANK", 0))
+    if device.type == "cuda":
+        torch.cuda.set_device(local_rank)
+        device = torch.device("cuda", local_rank)
+    if not dist.is_initialized():
+        dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
+    return rank, world, local_rank, device
+
+
+def check_dataset(ds, cfg, data_path, pre):
+    """The dataset must have been built for this model config (one-line errors)."""
+    meta = ds.meta
+    layout = meta.get("feature_layout")
+    if not isinstance(layout, dict):
+        raise TrainError(f"{data_path}: dataset meta has no feature_layout")
+    diff = _layout_mismatch(layout, pre.FEATURE_LAYOUT)
+    if diff:
+        raise TrainError(f"{data_path}: dataset feature_layout field {diff[0]!r} is "
+                         f"{diff[1]!r} but 02_preprocess.FEATURE_LAYOUT has {diff[2]!r}; "
+                         f"rebuild it with 02_preprocess.py")
+    for key in ("d_force", "d_pose", "d_action", "T_w", "T_h"):
+        if key in layout and hasattr(cfg, key) and layout[key] != getattr(cfg, key):
+            raise TrainError(f"{data_path}: dataset feature_layout {key}={layout[key]} "
+                             f"does not match the model config {key}={getattr(cfg, key)}")
+    size = int(meta.get("image_size", ds.frames.shape[1]))
+    if size != cfg.image_size or ds.frames.shape[1:3] != (size, size):
+        raise TrainError(f"{data_path}: dataset image_size {size} (frames "
+                         f"{tuple(ds.frames.shape[1:3])}) does not match the model config "
+                         f"image_size {cfg.image_size}; rebuild with --image-size "
+                         f"{cfg.image_size} or pick the matching --preset")
+
+
+def _truncate_metrics(path, step):
+    """Keep the metrics lines of steps <= step (a resumed run redoes the rest)."""
+    if not os.path.exists(path):
+        return
+    keep = []
+    with open(path) as f:
+        for line in f:
+            try:
+                if json.loads(line)["step"] <= step:
+                    keep.append(line if line.endswith("\n") else line + "\n")
+            except (ValueError, KeyError):
+                pass        # a line cut by a kill
+    atomic_write_text(path, "".join(keep))
+
+
+def plot_curves(metrics_path, png_path, title=""):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    rows = []
+    with open(metrics_path) as f:
+        for line in f:
+            try:
+                rows.append(json.loads(line))
+            except ValueError:
+                pass
+    if not rows:
+        return
+    fig, ax = plt.subplots(figsize=(6, 4))
+    ax.plot([r["step"] for r in rows], [r["loss"] for r in rows], label="train loss")
+    val = [(r["step"], r["val_loss"]) for r in rows if r.get("val_loss") is not None]
+    if val:
+        ax.plot(*zip(*val), "o-", ms=3, label="val loss (EMA, fixed noise)")
+    ax.set_yscale("log")
+    ax.set_xlabel("step")
+    ax.set_ylabel("eps-prediction MSE, eq. (diff_eps)")
+    ax.set_title(title)
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    tmp = png_path + ".tmp"
+    fig.savefig(tmp, format="png", dpi=110)
+    plt.close(fig)
+    os.replace(tmp, png_path)
+
+
+def _num_params(module):
+    return int(sum(p.numel() for p in module.parameters()))
+
+
+def train(data, out, fusion="sota", mask=(), preset="quick", cfg=None, tcfg=None,
+          device="auto", resume=False, steps=None, stop_after=None, threads=None,
+          in_ram="auto", progress=True, argv=None):
+    """Train a policy; returns a dict(step, total_steps, loss, val_loss, policy, ema, ckpt).
+
+    cfg (sota.Config) and tcfg (TrainConfig) default to the preset's. `steps` overrides
+    the preset's length; `stop_after` ends this call after that many steps (with a
+    checkpoint) as if the run had been killed, for time-boxed jobs and resume tests.
+    """
+    sota, pre = _stage("sota"), _stage("02_preprocess")
+    if fusion not in FUSIONS:
+        raise TrainError(f"--fusion: unknown fusion {fusion!r} (choose from {', '.join(FUSIONS)})")
+    mask = parse_mask(",".join(mask)) if not isinstance(mask, str) else parse_mask(mask)
+    if preset not in TRAIN_PRESETS:
+        raise TrainError(f"--preset: unknown preset {preset!r}")
+    cfg = copy.deepcopy(cfg if cfg is not None else sota.PRESETS[preset])
+    tcfg = copy.deepcopy(tcfg if tcfg is not None else TRAIN_PRESETS[preset])
+    total_steps = int(steps) if steps is not None else tcfg.total_steps()
+    if total_steps < 1:
+        raise TrainError(f"--steps must be >= 1 (got {total_steps})")
+
+    device = resolve_device(device) if isinstance(device, str) else device
+    rank, world, local_rank, device = _dist_init(device)
+    is_main = rank == 0
+    if tcfg.batch_size % world:
+        raise TrainError(f"--batch-size {tcfg.batch_size} is not divisible by the "
+                         f"{world} ranks")
+    local_B = tcfg.batch_size // world
+    if threads is None:
+        threads = max(1, (os.cpu_count() or 1) // int(os.environ.get("LOCAL_WORLD_SIZE", world)))
+    if device.type == "cpu":
+        torch.set_num_threads(int(threads))
+
+    # ---- data ---------------------------------------------------------------------------
+    if not os.path.exists(data):
+        raise TrainError(f"--data {data}: no such dataset (build it with 02_preprocess.py)")
+    try:
+        ds = pre.load_dataset(data)
+    except pre.PreprocessError as e:
+        raise TrainError(f"--data: {e}")
+    except (OSError, ValueError, KeyError) as e:
+        raise TrainError(f"--data {data}: cannot load the dataset ({type(e).__name__}: {e})")
+    check_dataset(ds, cfg, data, pre)
+    normalizer = ds.normalizer
+    maker = BatchMaker(ds, normalizer, in_ram=in_ram)
+    sampler = RunSampler(ds.train_pairs, ds.obs_idx, ds.episode, tcfg.run_len,
+                         seed=tcfg.seed, rank=rank)
+    val_pairs = None
+    if len(ds.val_pairs):
+        val_pairs = RunSampler(ds.val_pairs, ds.obs_idx, ds.episode,
+                               tcfg.run_len).fixed_runs(tcfg.val_pairs_max)
+
+    # ---- model, optimiser, EMA ------------------------------------------------------------
+    torch.manual_seed(tcfg.seed)                 # the initial weights
+    policy = sota.Policy(cfg, fusion=fusion, mask=mask).to(device)  # channels_last inside
+    opt = torch.optim.AdamW(policy.parameters(), lr=tcfg.lr, betas=tuple(tcfg.betas),
+                            weight_decay=tcfg.weight_decay)
+    ema = sota.EMA(policy, power=cfg.ema_power, max_decay=cfg.ema_max)
+    cuda = device.type == "cuda"
+    amp_dtype = None
+    if cuda:
+        amp_dtype = torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float16
+    amp = (lambda: torch.autocast("cuda", dtype=amp_dtype)) if cuda else nullcontext
+    scaler = torch.amp.GradScaler("cuda") if amp_dtype == torch.float16 else None
+
+    ckpt_path = os.path.join(out, CKPT_NAME)
+    metrics_path = os.path.join(out, METRICS_NAME)
+    start_step = 0
+    if is_main:
+        os.makedirs(out, exist_ok=True)
+    if os.path.exists(ckpt_path):
+        if not resume:
+            raise TrainError(f"{ckpt_path} exists: pass --resume to continue that run, "
+                             f"or choose another --out")
+        ckpt, _ = _read_checkpoint(ckpt_path)
+        for key, want in (("fusion", fusion), ("mask", list(mask)),
+                          ("config", _plain(dataclasses.asdict(cfg)))):
+            if _plain(ckpt[key]) != _plain(want):
+                raise TrainError(f"--resume: {ckpt_path} was trained with another {key} "
+                                 f"({ckpt[key]!r}, asked {want!r})")
+        policy.load_state_dict(ckpt["model"])
+        ema.model.load_state_dict(ckpt["ema"])
+        ema.step = int(ckpt["ema_step"])
+        opt.load_state_dict(ckpt["optimizer"])
+        if scaler is not None and ckpt.get("scaler"):
+            scaler.load_state_dict(ckpt["scaler"])
+        start_step = int(ckpt["step"])
+        if is_main:
+            _truncate_metrics(metrics_path, start_step)
+        del ckpt
+    elif resume and is_main:
+        print(f"note: --resume but {ckpt_path} does not exist yet; starting afresh",
+              file=sys.stderr)
+
+    loss_fn = PolicyLoss(policy)
+    if world > 1:
+        loss_fn = nn.parallel.DistributedDataParallel(
+            loss_fn, device_ids=[local_rank] if cuda else None)
+    params = [p for p in policy.parameters() if p.requires_grad]
+
+    info = dict(fusion=fusion, mask=list(mask), preset=preset, data=os.path.abspath(data),
+                world_size=world, device=str(device), threads=int(threads),
+                amp=str(amp_dtype) if amp_dtype else None, total_steps=total_steps,
+                n_params=_num_params(policy), frames_in_ram=maker.frames_in_ram,
+                argv=argv)
+
+    def save(step, last_loss, last_val):
+        if not is_main:
+            return
+        ckpt = dict(
+            schema_version=SCHEMA_VERSION, step=step, config=_plain(dataclasses.asdict(cfg)),
+            train_config=_plain(dataclasses.asdict(tcfg)), fusion=fusion, mask=list(mask),
+            stats=_plain(normalizer.to_dict()), feature_layout=_plain(ds.meta["feature_layout"]),
+            task=ds.meta.get("task"), image_size=int(cfg.image_size),
+            model=policy.state_dict(), ema=ema.model.state_dict(), ema_step=ema.step,
+            optimizer=opt.state_dict(), scaler=scaler.state_dict() if scaler else None,
+            info=_plain(info))
+        atomic_torch_save(ckpt, ckpt_path)
+        meta = dict(schema_version=SCHEMA_VERSION, step=step, task=ds.meta.get("task"),
+                    image_size=int(cfg.image_size), loss=last_loss, val_loss=last_val,
+                    config=ckpt["config"], train_config=ckpt["train_config"],
+                    feature_layout=ckpt["feature_layout"], info=ckpt["info"],
+                    dataset_meta={k: v for k, v in _plain(ds.meta).items()
+                                  if k not in ("episodes", "episode_files")},
+                    written_utc=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()))
+        atomic_write_text(os.path.join(out, META_NAME), json.dumps(meta, indent=1) + "\n")
+
+    # ---- loop ----------------------------------------------------------------------------
+    end_step = total_steps if stop_after is None else min(total_steps, start_step + int(stop_after))
+    bar = None
+    if progress and is_main:
+        from tqdm import tqdm
+        bar = tqdm(total=total_steps, initial=start_step, desc=f"train {fusion}",
+                   dynamic_ncols=True, mininterval=1.0)
+    micro = tcfg.micro_batch if 0 < tcfg.micro_batch < local_B else local_B
+    interval_loss, interval_n, interval_t, interval_samples = 0.0, 0, 0.0, 0
+    last_loss, last_val = None, None
+    policy.train()
+    step = start_step
+    while step < end_step:
+        t0 = time.perf_counter()
+        lr = lr_at(step, tcfg, total_steps)
+        for g in opt.param_groups:
+            g["lr"] = lr
+        # Every random draw of this step comes from (seed, rank, step): exact resume.
+        aug_rng = np.random.default_rng(step_seed(tcfg.seed, rank, step, 1))
+        torch.manual_seed(step_seed(tcfg.seed, rank, step, 2))
+        batch = maker.make(sampler.batch(step, local_B), tcfg.aug_shift_px, aug_rng)
+        batch = batch.to(device, non_blocking=cuda)
+        opt.zero_grad(set_to_none=True)
+        chunks = list(batch.split(micro)) if micro < local_B else [batch]
+        step_loss = 0.0
+        for i, b in enumerate(chunks):
+            weight = len(b) / len(batch)
+            sync = nullcontext() if (world == 1 or i == len(chunks) - 1) else loss_fn.no_sync()
+            with sync:
+                with amp():
+                    loss = loss_fn(b.img, b.inv, b.force, b.pose, b.actions, tcfg.n_draws)
+                scaled = loss * weight
+                (scaler.scale(scaled) if scaler else scaled).backward()
+            step_loss += float(loss) * weight
+        if scaler:
+            scaler.unscale_(opt)
+        torch.nn.utils.clip_grad_norm_(params, tcfg.grad_clip)
+        if scaler:
+            scaler.step(opt)
+            scaler.update()
+        else:
+            opt.step()
+        ema.update(policy)
+        step += 1
+        if not math.isfinite(step_loss):
+            raise TrainError(f"loss is {step_loss} at step {step} (lower --lr?)")
+        if cuda:
+            torch.cuda.synchronize()
+        interval_t += time.perf_counter() - t0
+        interval_loss += step_loss
+        interval_n += 1
+        interval_samples += len(batch) * world
+        if bar is not None:
+            bar.update(1)
+            bar.set_postfix(loss=f"{step_loss:.4f}", lr=f"{lr:.2e}", refresh=False)
+
+        if step % tcfg.log_every == 0 or step == end_step:
+            last_loss = interval_loss / interval_n
+            sps = interval_samples / max(interval_t, 1e-9)
+            if is_main:
+                last_val = validation_loss(ema.model, maker, val_pairs, local_B,
+                                           tcfg.n_draws, device, amp)
+                row = dict(step=step, epoch=step * tcfg.batch_size / tcfg.samples_per_epoch,
+                           loss=last_loss, lr=lr, val_loss=last_val, samples_per_s=sps,
+                           peak_rss_mb=peak_rss_mb())
+                with open(metrics_path, "a") as f:
+                    f.write(json.dumps(row) + "\n")
+            interval_loss, interval_n, interval_t, interval_samples = 0.0, 0, 0.0, 0
+        if step % tcfg.ckpt_every == 0 or step == end_step:
+            save(step, last_loss, last_val)
+
+    if bar is not None:
+        bar.close()
+    if world > 1:
+        # All ranks must hold the same weights (DDP averages the gradients).
+        flat = torch.cat([p.detach().double().flatten() for p in policy.parameters()])
+        sums = [torch.zeros(2, dtype=torch.float64, device=device) for _ in range(world)]
+        dist.all_gather(sums, torch.stack([flat.sum(), (flat * flat).sum()]))
+        info["ddp_weights_in_sync"] = bool(all(torch.equal(s, sums[0]) for s in sums))
+        if is_main:
+            save(step, last_loss, last_val)
+        dist.barrier()
+    if is_main and step >= total_steps and os.path.exists(metrics_path):
+        plot_curves(metrics_path, os.path.join(out, CURVE_NAME),
+                    title=f"{ds.meta.get('task', '')} {fusion} mask={'+'.join(mask) or 'none'}")
+    return dict(step=step, total_steps=total_steps, loss=last_loss, val_loss=last_val,
+                policy=policy, ema=ema, info=info)
+
+
+# ---------------------------------------------------------------------------------------
+# CLI
+# ---------------------------------------------------------------------------------------
+def build_parser():
+    p = argparse.ArgumentParser(
+        description="Train the SO-TA diffusion policy (paper Sec. III-B, VII-A).",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--data", required=True, help="dataset.npz written by 02_preprocess.py")
+    p.add_argument("--out", help="run directory (ckpt.pt, meta.json, metrics.jsonl, loss.png)")
+    p.add_argument("--fusion", default="sota", choices=FUSIONS, help="fusion backbone")
+    p.add_argument("--mask", default="none",
+                   help="zero-mask inputs: none, or a comma list of force,pose,image")
+    p.add_argument("--preset", default="quick", choices=sorted(TRAIN_PRESETS),
+                   help="model sizes (sota.PRESETS) and training settings (TRAIN_PRESETS)")
+    p.add_argument("--steps", type=int, help="optimiser steps (overrides epochs x samples)")
+    p.add_argument("--epochs", type=int, help="override the preset's epochs")
+    p.add_argument("--samples-per-epoch", type=int, help="override samples per epoch")
+    p.add_argument("--batch-size", type=int, help="global batch size B (windows)")
+    p.add_argument("--run-len", type=int, help="consecutive windows per run (1 = i.i.d.)")
+    p.add_argument("--micro-batch", type=int,
+                   help="accumulate gradients over chunks of this many windows (0 = off)")
+    p.add_argument("--n-draws", type=int, help="noise draws per encoded window")
+    p.add_argument("--lr", type=float, help="peak learning rate")
+    p.add_argument("--warmup-steps", type=int, help="linear warm-up steps")
+    p.add_argument("--log-every", type=int, help="steps between metrics lines")
+    p.add_argument("--ckpt-every", type=int, help="steps between checkpoints")
+    p.add_argument("--seed", type=int, help="seed of weights, batches, noise")
+    p.add_argument("--model-json",
+                   help="JSON object (or a path to one) of sota.Config fields overriding "
+                        "the preset's model, e.g. '{\"d_model\": 64}'")
+    p.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"),
+                   help="auto = cuda when available")
+    p.add_argument("--threads", type=int,
+                   help="torch CPU threads (default: cores / processes on this node)")
+    p.add_argument("--in-ram", default="auto", choices=("auto", "yes", "no"),
+                   help=f"load frames into RAM (auto: when below {IN_RAM_MAX_BYTES >> 30} GiB)")
+    p.add_argument("--resume", action="store_true",
+                   help="continue the run in --out from its checkpoint")
+    p.add_argument("--stop-after", type=int,
+                   help="stop (with a checkpoint) after this many steps of this call")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--bench", type=int, metavar="N",
+                   help="time N training steps (no run directory) and print JSON figures")
+    return p
+
+
+def _configs_from_args(args):
+    sota = _stage("sota")
+    cfg = copy.deepcopy(sota.PRESETS[args.preset])
+    if args.model_json:
+        text = args.model_json
+        if os.path.exists(text):
+            with open(text) as f:
+                text = f.read()
+        try:
+            over = json.loads(text)
+            assert isinstance(over, dict)
+        except (ValueError, AssertionError):
+            raise TrainError("--model-json: not a JSON object")
+        fields = {f.name for f in dataclasses.fields(cfg)}
+        bad = [k for k in over if k not in fields]
+        if bad:
+            raise TrainError(f"--model-json: sota.Config has no field {bad[0]!r}")
+        cfg = dataclasses.replace(cfg, **over)
+    tcfg = copy.deepcopy(TRAIN_PRESETS[args.preset])
+    for flag, field in (("epochs", "epochs"), ("samples_per_epoch", "samples_per_epoch"),
+                        ("batch_size", "batch_size"), ("run_len", "run_len"),
+                        ("micro_batch", "micro_batch"), ("n_draws", "n_draws"),
+                        ("lr", "lr"), ("warmup_steps", "warmup_steps"),
+                        ("log_every", "log_every"), ("ckpt_every", "ckpt_every"),
+                        ("seed", "seed")):
+        v = getattr(args, flag)
+        if v is not None:
+            if field != "lr" and field != "seed" and field != "micro_batch" and field != "warmup_steps" and v < 1:
+                raise TrainError(f"--{flag.replace('_', '-')} must be >= 1 (got {v})")
+            setattr(tcfg, field, v)
+    return cfg, tcfg
+
+
+def bench(args, cfg, tcfg):
+    """Time training steps on the dataset; prints one JSON line of figures."""
+    sota, pre = _stage("sota"), _stage("02_preprocess")
+    from torch.utils.flop_counter import FlopCounterMode
+    device = resolve_device(args.device)
+    torch.set_num_threads(args.threads or (os.cpu_count() or 1))
+    if not os.path.exists(args.data):
+        raise TrainError(f"--data {args.data}: no such dataset")
+    ds = pre.load_dataset(args.data)
+    check_dataset(ds, cfg, args.data, pre)
+    maker = BatchMaker(ds, ds.normalizer, in_ram=args.in_ram)
+    sampler = RunSampler(ds.train_pairs, ds.obs_idx, ds.episode, tcfg.run_len, tcfg.seed)
+    torch.manual_seed(tcfg.seed)
+    policy = sota.Policy(cfg, fusion=args.fusion, mask=parse_mask(args.mask)).to(device)
+    opt = torch.optim.AdamW(policy.parameters(), lr=tcfg.lr, betas=tuple(tcfg.betas))
+    loss_fn = PolicyLoss(policy)
+    B = tcfg.batch_size
+    micro = tcfg.micro_batch if 0 < tcfg.micro_batch < B else B
+    rng = np.random.default_rng(0)
+
+    def one_step(step):
+        t0 = time.perf_counter()
+        batch = maker.make(sampler.batch(step, B), tcfg.aug_shift_px, rng).to(device)
+        t_data = time.perf_counter() - t0
+        opt.zero_grad(set_to_none=True)
+        for b in (batch.split(micro) if micro < B else [batch]):
+            loss = loss_fn(b.img, b.inv, b.force, b.pose, b.actions, tcfg.n_draws)
+            (loss * len(b) / B).backward()
+        opt.step()
+        return time.perf_counter() - t0, t_data, batch.img.shape[0]
+
+    for s in range(2):                      # warm-up (allocator, caches)
+        one_step(s)
+    times, datas, uniq = [], [], []
+    for s in range(args.bench):
+        t, td, u = one_step(100 + s)
+        times.append(t), datas.append(td), uniq.append(u)
+    with FlopCounterMode(display=False) as fc:
+        one_step(10_000)
+    flops = fc.get_total_flops()
+    step_s = float(np.median(times))
+    res = dict(fusion=args.fusion, preset=args.preset, batch_size=B, run_len=tcfg.run_len,
+               n_draws=tcfg.n_draws, micro_batch=micro, threads=torch.get_num_threads(),
+               steps=args.bench, step_s_median=step_s, step_s_min=float(np.min(times)),
+               data_s_median=float(np.median(datas)),
+               samples_per_s=B / step_s, distinct_frames_mean=float(np.mean(uniq)),
+               flops_per_step=flops, flop_per_s=flops / step_s,
+               fraction_of_matmul_peak=flops / step_s / MATMUL_FLOPS_REF,
+               n_params=_num_params(policy), peak_rss_mb=peak_rss_mb(),
+               frames_in_ram=maker.frames_in_ram)
+    print(json.dumps(res))
+    return res
+
+
+def main(argv=None):
+    args = build_parser().parse_args(argv)
+    try:
+        parse_mask(args.mask)
+        cfg, tcfg = _configs_from_args(args)
+        if args.bench:
+            bench(args, cfg, tcfg)
+            return 0
+        if not args.out:
+            raise TrainError("--out is required (the run directory)")
+        res = train(args.data, args.out, fusion=args.fusion, mask=args.mask,
+                    preset=args.preset, cfg=cfg, tcfg=tcfg, device=args.device,
+                    resume=args.resume, steps=args.steps, stop_after=args.stop_after,
+                    threads=args.threads, in_ram=args.in_ram,
+                    progress=not args.no_progress, argv=list(sys.argv if argv is None else argv))
+    except TrainError as e:
+        raise SystemExit(f"error: {e}")
+    finally:
+        if dist.is_initialized():
+            dist.destroy_process_group()
+    if int(os.environ.get("RANK", "0")) == 0:
+        print(f"step {res['step']}/{res['total_steps']}  loss {res['loss']}  "
+              f"val_loss {res['val_loss']}  -> {os.path.join(args.out, CKPT_NAME)}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
