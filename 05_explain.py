@@ -126,6 +126,7 @@ class Explanation:
     heat: np.ndarray | None      # (T, h, w) eq. (heatmap), None for concat
     fusion: str = "sota"
     note: str = ""               # what the ratios mean for this fusion (concat caveat)
+    gate: np.ndarray | None = None  # (T, 3) the softmax gate w_gate (sota / ca), for contrast
 
     def __post_init__(self):
         T = len(self.frames)
@@ -229,12 +230,14 @@ def _atomic_text(path, text: str):
 
 
 def write_ratios_csv(path, expl: Explanation):
-    """One row per frame. w_* are fractions summing to 1; heat_* describe the heatmap's
-    peak cell (empty for concat)."""
+    """One row per frame. w_* are the eq. (modal_ratio) fractions (sum 1); heat_* describe
+    the heatmap's peak cell; gate_* the frame-wise softmax gate, which the paper notes does
+    not isolate raw-modality contributions (written for contrast). Empty for concat."""
     buf = io.StringIO()
     wr = csv.writer(buf, lineterminator="\n")
     wr.writerow(["step", "t_s", "phase", "phase_name", "w_force", "w_pose", "w_vision",
-                 "heat_max", "heat_peak_row", "heat_peak_col"])
+                 "heat_max", "heat_peak_row", "heat_peak_col", "gate_force", "gate_pose",
+                 "gate_vision"])
     for k in range(len(expl.frames)):
         row = [k, f"{expl.t_s[k]:.3f}", int(expl.phase[k]), phase_name(expl.phase[k])]
         row += [f"{v:.6f}" for v in expl.ratios[k]]
@@ -244,6 +247,7 @@ def write_ratios_csv(path, expl: Explanation):
             row += [f"{hk.max():.6f}", int(i), int(j)]
         else:
             row += ["", "", ""]
+        row += ([f"{v:.6f}" for v in expl.gate[k]] if expl.gate is not None else ["", "", ""])
         wr.writerow(row)
     _atomic_text(path, buf.getvalue())
 
@@ -466,3 +470,302 @@ def write_outputs(expl: Explanation, out_dir, info=None, video=True, fps=CONTROL
         paths["overlay.mp4"] = os.path.join(out_dir, "overlay.mp4")
         write_video(paths["overlay.mp4"], expl, fps, mode=mode)
     return paths
+
+
+# ---- replay: the policy's signals for every step of an episode ---------------------
+def episode_inputs(arrays, image_size, T_w):
+    """Per-step inputs exactly as training builds them (02_preprocess is their one home):
+    frames (T, S, S, 3) uint8 (centre crop + resize), raw force (T, 9) and pose (T, 10)
+    features as float32 (the dataset's dtype), and obs_idx (T, T_w): the steps observed
+    by the window ending at each step (02_preprocess.window_steps: steps before 1 repeat
+    step 1; at step 0 no increment exists yet and the window repeats step 0, a window no
+    training pair contains; its row is explained all the same)."""
+    pre = _stage("02_preprocess")
+    for k in ("rgb", "wrench", "gripper_force", "tcp_pos", "tcp_quat", "gripper_pos"):
+        if k not in arrays:
+            raise ExplainError(f"episode lacks array '{k}'")
+    T = len(arrays["rgb"])
+    if T < 1:
+        raise ExplainError("episode has no steps")
+    frames = np.stack([pre.preprocess_image(np.asarray(f), int(image_size)) for f in arrays["rgb"]])
+    force = pre.force_features(arrays["wrench"], arrays["gripper_force"]).astype(np.float32)
+    pose = pre.pose_features(arrays["tcp_pos"], arrays["tcp_quat"],
+                             arrays["gripper_pos"]).astype(np.float32)
+    obs_idx = np.stack([pre.window_steps(k, int(T_w)) for k in range(T)]).astype(np.int64)
+    return frames, force, pose, obs_idx
+
+
+def _frames_to_tensor(frames):
+    """(N, S, S, 3) uint8 -> (N, 3, S, S) float in [0, 1], as 03_train's BatchMaker does
+    (the model applies its own pixel normalisation)."""
+    import torch
+    return torch.from_numpy(np.ascontiguousarray(frames)).permute(0, 3, 1, 2).float().div_(255.0)
+
+
+def _concat_block_dims(policy):
+    """Widths of [z_vis; z_force; o_pose] in the concat Z_fused (Sec. VI-A)."""
+    cfg = policy.cfg
+    d_vis = int(cfg.d_vis)
+    d_pose = int(cfg.d_pose)
+    d_force = int(policy.d_fused) - d_vis - d_pose
+    return d_vis, d_force, d_pose
+
+
+CONCAT_NOTE = ("concat has no tokens and no patch weights: no heatmap. Its ratios apply "
+               "eq. (modal_ratio) to the concatenated frame feature [z_vis; z_force; o_pose]: "
+               "zeroing a block moves it by that block's norm, so w_m = ||z_m|| / sum ||z_m'||, "
+               "a norm share that ignores how the UNet uses each block and grows with the "
+               "block's width (it is not an influence measure).")
+
+
+def explain_steps(policy, normalizer, frames, force, pose, obs_idx, batch_size=64, progress=False):
+    """The signals of every step, from the window ending there, at its newest frame.
+
+    frames (N, S, S, 3) uint8, force (N, 9), pose (N, 10) raw per-step features, obs_idx
+    (T, T_w) rows of them. Each distinct frame is encoded once, then gathered into
+    (B, T_w, N_patch, d_model) windows, as in training. The checkpoint's mask is applied
+    inside the policy. Returns dict(ratios (T, 3) in MODALITIES order, zeta (T, N_patch),
+    heat (T, h, w), gate (T, 3)); zeta / heat / gate are None for concat."""
+    import torch
+    obs_idx = np.asarray(obs_idx, np.int64)
+    T = len(obs_idx)
+    f32 = lambda x: torch.from_numpy(np.ascontiguousarray(x, dtype=np.float32))
+    o_force_all = f32(normalizer.normalize("force", np.asarray(force, np.float32)))
+    o_pose_all = f32(normalizer.normalize("pose", np.asarray(pose, np.float32)))
+    fusion = policy.fusion
+    out = {"ratios": np.zeros((T, 3)), "zeta": None, "heat": None, "gate": None}
+    bar = None
+    if progress:
+        from tqdm import tqdm
+        bar = tqdm(total=len(frames) + T, desc="explain", dynamic_ncols=True, mininterval=1.0)
+    was_training = policy.training
+    policy.eval()
+    with torch.no_grad():
+        Z_all = []
+        for a in range(0, len(frames), batch_size):
+            Z_all.append(policy.encode_frames(_frames_to_tensor(frames[a:a + batch_size])))
+            if bar is not None:
+                bar.update(min(batch_size, len(frames) - a))
+        Z_all = torch.cat(Z_all)                                        # (N, N_patch, d)
+        zetas, heats, gates = [], [], []
+        for a in range(0, T, batch_size):
+            idx = torch.from_numpy(obs_idx[a:a + batch_size])           # (B, T_w)
+            Z_img = Z_all[idx]                                          # (B, T_w, N_patch, d)
+            o_force, o_pose = o_force_all[idx], o_pose_all[idx]         # (B, T_w, 9 / 10)
+            if fusion == "concat":
+                Z_fused, _ = policy.fuse(Z_img, o_force, o_pose)        # (B, T_w, d_cat)
+                d_vis, d_force, _ = _concat_block_dims(policy)
+                z = Z_fused[:, -1].double()
+                norms = torch.stack([z[:, d_vis:d_vis + d_force].norm(dim=-1),   # force
+                                     z[:, d_vis + d_force:].norm(dim=-1),        # pose
+                                     z[:, :d_vis].norm(dim=-1)], -1)             # vision
+                r = norms / norms.sum(-1, keepdim=True).clamp_min(1e-12)
+            else:
+                ratios_w = policy.modal_ratios(Z_img, o_force, o_pose)  # (B, T_w, 3) eq. (modal_ratio)
+                _, aux = policy.fuse(Z_img, o_force, o_pose)
+                heat_w = policy.heatmap(Z_img, o_force, o_pose, ratios=ratios_w)  # eq. (heatmap)
+                r = ratios_w[:, -1]
+                zetas.append(aux["zeta"][:, -1].double().numpy())
+                gates.append(aux["gate"][:, -1].double().numpy())
+                heats.append(heat_w[:, -1].double().numpy())
+            out["ratios"][a:a + len(idx)] = r.double().numpy()
+            if bar is not None:
+                bar.update(len(idx))
+    policy.train(was_training)
+    if bar is not None:
+        bar.close()
+    if fusion != "concat":
+        out["zeta"], out["heat"], out["gate"] = (np.concatenate(zetas), np.concatenate(heats),
+                                                 np.concatenate(gates))
+    return out
+
+
+def explain_episode(policy, normalizer, arrays, image_size=None, batch_size=64, progress=False):
+    """Replays one episode (01_collect format) through the policy -> Explanation."""
+    image_size = int(image_size or policy.cfg.image_size)
+    frames, force, pose, obs_idx = episode_inputs(arrays, image_size, policy.cfg.T_w)
+    sig = explain_steps(policy, normalizer, frames, force, pose, obs_idx, batch_size, progress)
+    T = len(frames)
+    phase = np.asarray(arrays["phase"], np.int64) if "phase" in arrays else np.zeros(T, np.int64)
+    if "t" in arrays:
+        t_s = np.asarray(arrays["t"], np.float64)
+    else:
+        t_s = np.arange(T) / CONTROL_HZ_FALLBACK
+    expl = Explanation(frames=frames, t_s=t_s, phase=phase, ratios=sig["ratios"],
+                       zeta=sig["zeta"], heat=sig["heat"], fusion=policy.fusion,
+                       note=CONCAT_NOTE if policy.fusion == "concat" else "",
+                       gate=sig["gate"])
+    return expl
+
+
+# ---- live: one closed-loop rollout, explained ----------------------------------------
+class RecordingEnv:
+    """Wraps a 01_collect Env and keeps every observation that reset() and step() return,
+    so that 04_rollout.rollout_episode can run unchanged and we explain what it saw."""
+
+    OBS_KEYS = ("rgb", "wrench", "gripper_force", "tcp_pos", "tcp_quat", "gripper_pos", "t", "phase")
+
+    def __init__(self, env):
+        self._env = env
+        self.observations = []
+
+    def _keep(self, obs):
+        self.observations.append({k: np.array(obs[k], copy=True) for k in self.OBS_KEYS if k in obs})
+        return obs
+
+    def reset(self, *a, **kw):
+        self.observations = []
+        return self._keep(self._env.reset(*a, **kw))
+
+    def step(self, *a, **kw):
+        return self._keep(self._env.step(*a, **kw))
+
+    def __getattr__(self, name):
+        return getattr(self._env, name)
+
+    def arrays(self):
+        """The recorded observations as per-step arrays (the obs part of an episode file)."""
+        if not self.observations:
+            raise ExplainError("the rollout recorded no observations")
+        return {k: np.stack([o[k] for o in self.observations])
+                for k in self.OBS_KEYS if k in self.observations[0]}
+
+
+def run_live(policy, normalizer, ckpt, seed, n_infer, n_action, timeout_s, perturb=()):
+    """One rollout with 04_rollout.rollout_episode; returns (arrays, result dict)."""
+    c, ro = _stage("01_collect"), _stage("04_rollout")
+    task = ckpt.get("task") or "peg"
+    env = c.make_env(task=task, seed=int(seed),
+                     image_size=int(ckpt.get("image_size") or policy.cfg.image_size),
+                     perturb=tuple(perturb), timeout_s=float(timeout_s))
+    rec = RecordingEnv(env)
+    try:
+        result = ro.rollout_episode(policy, normalizer, ckpt, int(seed), int(n_infer),
+                                    int(n_action), float(timeout_s), perturb=tuple(perturb),
+                                    env=rec)
+    finally:
+        env.close()
+    return rec.arrays(), result
+
+
+# ---- CLI ---------------------------------------------------------------------------
+def build_parser():
+    ap = argparse.ArgumentParser(
+        description="OT heatmaps (eq. heatmap) and leave-one-out modal influence ratios "
+                    "(eq. modal_ratio) of a trained policy, frame by frame and by phase.")
+    ap.add_argument("--ckpt", required=True, help="03_train checkpoint (RUN/ckpt.pt or RUN)")
+    ap.add_argument("--episode", help="episode file (01_collect format) to replay; ideally a "
+                                      "validation episode (02_preprocess meta 'val_episodes')")
+    ap.add_argument("--live", action="store_true",
+                    help="instead of --episode, run one closed-loop rollout (04_rollout) and "
+                         "explain the observations the policy saw")
+    ap.add_argument("--out", required=True, help="output folder (created)")
+    ap.add_argument("--seed", type=int, default=1000,
+                    help="--live: scene seed (held-out seeds start at 1000)")
+    ap.add_argument("--n-infer", type=int, default=None,
+                    help="--live: DDIM steps N_infer per decision (default: the config's)")
+    ap.add_argument("--n-action", type=int, default=None,
+                    help="--live: actions executed per chunk (default: 04_rollout's)")
+    ap.add_argument("--timeout-s", type=float, default=None,
+                    help="--live: episode timeout in s (default: 01_collect.TIMEOUT_S)")
+    ap.add_argument("--perturb", default="",
+                    help="--live: comma list of visual perturbations (light,distractor,occlusion)")
+    ap.add_argument("--raw-weights", action="store_true",
+                    help="use the raw training weights instead of the EMA weights")
+    ap.add_argument("--upsample", choices=("nearest", "bilinear"), default="nearest",
+                    help="heatmap upsampling for the overlays: nearest shows the patch cells")
+    ap.add_argument("--batch-size", type=int, default=64, help="windows per fusion pass")
+    ap.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: all)")
+    ap.add_argument("--no-video", action="store_true", help="skip overlay.mp4")
+    ap.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return ap
+
+
+def _load(ckpt_path, use_ema):
+    tr = _stage("03_train")
+    try:
+        return tr.load_policy(ckpt_path, device="cpu", use_ema=use_ema)
+    except tr.CheckpointError as e:
+        raise ExplainError(f"--ckpt: {e}")
+
+
+def _read_episode(path):
+    pre = _stage("02_preprocess")
+    if not os.path.exists(path):
+        raise ExplainError(f"--episode {path}: no such file")
+    try:
+        return pre.read_episode(path)
+    except pre.PreprocessError as e:
+        raise ExplainError(f"--episode: {e}")
+
+
+def run(args):
+    if args.live == bool(args.episode):
+        raise ExplainError("give exactly one of --episode PATH or --live")
+    if args.batch_size < 1:
+        raise ExplainError(f"--batch-size {args.batch_size}: must be >= 1")
+    import torch
+    if args.threads:
+        torch.set_num_threads(int(args.threads))
+    policy, normalizer, ckpt = _load(args.ckpt, use_ema=not args.raw_weights)
+    info = {"ckpt": args.ckpt, "fusion": policy.fusion, "mask": list(policy.mask),
+            "task": ckpt.get("task"), "train_step": int(ckpt.get("step", -1)),
+            "weights": "raw" if args.raw_weights else "ema"}
+    if args.live:
+        c, ro = _stage("01_collect"), _stage("04_rollout")
+        perturb = tuple(x for x in args.perturb.split(",") if x)
+        bad = [x for x in perturb if x not in c.PERTURBATIONS]
+        if bad:
+            raise ExplainError(f"--perturb {bad[0]!r}: not one of {', '.join(c.PERTURBATIONS)}")
+        n_infer = args.n_infer or policy.cfg.N_infer
+        n_action = args.n_action or ro.DEFAULT_N_ACTION
+        timeout_s = args.timeout_s if args.timeout_s is not None else c.TIMEOUT_S
+        try:
+            arrays, result = run_live(policy, normalizer, ckpt, args.seed, n_infer, n_action,
+                                      timeout_s, perturb)
+        except ro.RolloutError as e:
+            raise ExplainError(f"--live: {e}")
+        info.update(episode=f"live rollout, seed {args.seed}", perturb=list(perturb),
+                    rollout={k: v for k, v in result.items() if k != "frames"})
+        print(f"rollout: {result['reason']} after {result['time_s']:.1f} s, "
+              f"{result['steps']} steps, max force {result['max_force_n']:.2f} N")
+    else:
+        arrays, meta = _read_episode(args.episode)
+        info.update(episode=args.episode, episode_meta={k: meta.get(k) for k in
+                    ("task", "seed", "success", "clearance_m", "image_size") if k in meta})
+        if ckpt.get("task") and meta.get("task") and meta["task"] != ckpt["task"]:
+            print(f"warning: --episode is a '{meta['task']}' episode, the checkpoint was "
+                  f"trained on '{ckpt['task']}'", file=sys.stderr)
+    expl = explain_episode(policy, normalizer, arrays, ckpt.get("image_size"),
+                           args.batch_size, progress=not args.no_progress)
+    if policy.fusion == "concat":
+        print(f"note: {CONCAT_NOTE}", file=sys.stderr)
+    os.makedirs(args.out, exist_ok=True)
+    if args.live:
+        buf = io.BytesIO()
+        np.savez_compressed(buf, **arrays)
+        _atomic_bytes(os.path.join(args.out, "live_observations.npz"), buf.getvalue())
+    paths = write_outputs(expl, args.out, info, video=not args.no_video,
+                          fps=CONTROL_HZ_FALLBACK, mode=args.upsample)
+    stats = phase_stats(expl.ratios, expl.phase)
+    print(f"{len(expl.frames)} frames explained ({policy.fusion}); mean share by phase (%):")
+    print(f"  {'phase':10s} {'frames':>6s} " + " ".join(f"{m:>7s}" for m in MODALITIES))
+    for name, s in stats.items():
+        print(f"  {name:10s} {s['frames']:6d} " +
+              " ".join(f"{100 * s[m]['mean']:7.1f}" for m in MODALITIES))
+    print("wrote " + ", ".join(sorted(paths)) + f" in {args.out}")
+    return paths
+
+
+def main(argv=None):
+    args = build_parser().parse_args(argv)
+    try:
+        run(args)
+    except ExplainError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
