@@ -1,37 +1,70 @@
 """sota.py: the SO-TA policy model (Sec. III-B, IV, V and VI of ../shared/SO-TA-paper.tex).
 
 One self-contained file, torch only (no torchvision, no downloaded weights), in the
-paper's reading order:
+paper's reading order (Fig. sota_pipeline, top to bottom):
 
-  1. ResNet-18 with GroupNorm + 2D sinusoidal PE  -> Z_img (B, T_w, N_patch, d_model)
-     (Sec. V-A, block "ResNet + 2D PE" of Fig. sota_pipeline)
+  1. ResNet-18 with GroupNorm + 2D sinusoidal PE -> Z_img (B, T_w, N_patch, d_model)
+     (Sec. V-A; block "ResNet + 2D PE")                        ResNet18GN, sincos_2d,
+                                                               Policy.encode_frames
   2. MLP token encoders -> Z_force, Z_pose (B, T_w, d_model); F/P conditioning
-     projection -> z_fp (B, T_w, d_att)             (Sec. V-A)
-  3. SO-TA OT-based attention: sub-queries, supply gamma (eq. gamma), negative-cosine
-     cost (eq. cost), uniform beta, log-domain Sinkhorn with duals kappa, nu
-     (eq. sota_ot, eq. ot_obj, eq. ot_marginals), tied merge (eq. sota_merge)  (Sec. V-B)
-  4. Baselines with the same interfaces: force-pose-conditioned cross-attention and
-     concatenation (Sec. VI)
-  5. Frame-wise modal Transformer + softmax gate -> Z_frame; sinusoidal time encoding +
-     temporal Transformer -> Z_fused (B, T_w, d_model)  (Sec. V-C)
-  6. Diffusion: 1D conditional UNet with FiLM, squared-cosine DDPM schedule
-     (eq. diff_forward), eps-prediction loss (eq. diff_eps), deterministic DDIM sampler,
-     EMA of the weights (Sec. III-B, VII-A)
-  7. Interpretability: leave-one-out modal ratio (eq. modal_ratio), OT heatmap
-     (eq. heatmap)  (Sec. V-D)
-  8. Presets "paper" (Table I) and "quick" (2-core CPU).
+     projection -> z_fp (B, T_w, d_att) (Sec. V-A)             Policy.force_enc/pose_enc/fp_proj
+  3. SO-TA OT-based attention (Sec. V-B, Fig. sota_compact): sub-queries and supply gamma
+     (eq. gamma), keys/values, negative-cosine cost (eq. cost), uniform beta,
+     log-domain Sinkhorn with duals kappa, nu (eq. sota_ot; eq. ot_obj, ot_marginals),
+     tied merge z_sota = sum_l gamma_l z_sub_l, zeta = sum_l gamma_l Pi_l (eq. sota_merge)
+                                                               SOTAAttention, sinkhorn
+  4. Baselines with the same interfaces (Sec. VI): force-pose-conditioned cross-attention
+     (CrossAttention) and concatenation (Policy(fusion="concat"))
+  5. Frame-wise modal Transformer over [Z_force, Z_pose, Z_sota] + pooled softmax gate
+     -> Z_frame; sinusoidal time encoding + temporal Transformer -> Z_fused (B, T_w, d)
+     (Sec. V-C)                                                Policy._frame, Policy.fuse
+  6. Diffusion (Sec. III-B): 1D conditional UNet with FiLM (ConditionalUnet1D),
+     squared-cosine schedule (DiffusionSchedule, eq. diff_forward), eps-prediction loss
+     (Policy.loss, eq. diff_eps), deterministic DDIM (ddim_sample, Policy.sample), EMA
+  7. Interpretability (Sec. V-D): leave-one-out modal ratio (Policy.modal_ratios,
+     eq. modal_ratio) and the OT heatmap on the patch grid (Policy.heatmap, eq. heatmap)
+  8. Presets: PRESETS["paper"] (Table I) and PRESETS["quick"] (a 2-core CPU).
 
-Run:  .venv/bin/python sota.py            (about 1 minute on a 2-core CPU)
-prints the parameter counts of Table II at the paper preset next to the paper's numbers,
-and the time of one policy forward pass and of one full N_infer sampling at each preset.
+Run:  .venv/bin/python sota.py        (about 1 minute on an idle 2-core CPU; --help)
+prints Table II's parameter counts at the paper preset next to the paper's numbers, and
+the time of one policy forward pass and one full N_infer sampling at each preset.
 
 Symbols (the paper's): B batch, T_w observation window, T_h action horizon, N_patch = h*w
 patches, N_sub sub-queries, d_model backbone width, d_att OT/attention width, gamma the
 supply (row marginal), beta the patch capacity (column marginal), eps_ot the entropic
 temperature, N_ot Sinkhorn iterations, kappa/nu the log-domain duals, Pi the plan, zeta the
 effective patch weights, N_diff training diffusion steps, N_infer inference steps.
-Inputs to the policy are the *normalised* features of 02_preprocess: o_force (B,T_w,9),
-o_pose (B,T_w,10), actions (B,T_h,10) in [-1,1]; images float (N,3,H,W) in [0,1].
+
+Inputs are 02_preprocess's *normalised* features: o_force (B,T_w,9), o_pose (B,T_w,10),
+actions (B,T_h,10) in [-1,1]; images float (N,3,H,W) in [0,1] (the model applies the
+ImageNet mean/std itself). Training de-duplicates frames: encode_frames on the distinct
+frames of a batch, gather into (B,T_w,N_patch,d_model), then fuse, then loss.
+
+Design choices the paper leaves open (all documented again where they are coded):
+- Presets. paper = Table I (224 px, ResNet-18 width 64 with the standard 7x7/2 stem and
+  max-pool -> 7x7 = 49 patches, d_model 512, d_att 256, N_sub 2, eps_ot 0.2, N_ot 5, 4 heads).
+  quick = 80 px, stem 7x7/2 without max-pool -> 5x5 = 25 patches (REFERENCE speed probe:
+  the encoder sets the CPU step time; 5x5 keeps spatial selection meaningful), ResNet width
+  16 (channels 16-32-64-128), d_model 128, d_att 64, 1+1 Transformer layers, UNet
+  [64,128,256], everything else as the paper. 9.0 M parameters.
+- Denoiser condition. FiLM reads Mish([step_emb; flatten(Z_fused)]) as in Diffusion
+  Policy (d_cond = 0). With UNet widths [120,240,480] this gives DP 41.9 M (Table II: 40)
+  and, since the concatenation's flattened Z_fused is 2x wider (d_cat = 512+512+10),
+  70.0 M for concat (Table II: 69); a compact projection (d_cond > 0) could not
+  reproduce the concat row. The FiLM Linear is split into its step part and its
+  Z_fused part; the Z_fused part is computed once per decision (UNet.film_cond).
+- Table II accounting (param_counts): sota/ca "fusion" = everything from the raw inputs to
+  Z_fused including the ResNet (22.2 M; the paper's 21 M only fits with it); concat
+  "fusion" = 0 and its ResNet + force MLP (11.4 M) count in the total only, as the
+  paper's 69 + 0 = 81 implies.
+- zeta = sum_l gamma_l Pi_l sums to sum_l gamma_l^2 (not 1) because Pi's rows sum to
+  gamma; the heatmap (eq. heatmap) normalises it.
+- The frame-wise Transformer gets a learned modality embedding (which token is which);
+  leave-one-out zeroes the token, not its embedding.
+- CA uses n_heads heads of d_att/n_heads with cosine/sqrt(d_head) (n_heads = 1 is the
+  paper's single-query formula); aux zeta = the mean over heads.
+- DDIM uses "trailing" timesteps (the first is always N_diff-1) so any N_infer in
+  1..N_diff starts from pure noise; x0 is clipped to [-1,1] at every step.
 """
 from __future__ import annotations
 
@@ -39,6 +72,7 @@ import argparse
 import copy
 import dataclasses
 import math
+import os
 import time
 from dataclasses import dataclass, field
 
@@ -470,10 +504,8 @@ class Policy(nn.Module):
         super().__init__()
         if fusion not in FUSIONS:
             raise ValueError(f"error: fusion={fusion!r} must be one of {FUSIONS}")
-        bad = sorted(set(mask) - set(MASKABLE))
-        if bad:
-            raise ValueError(f"error: mask {bad} not in {MASKABLE}")
-        self.cfg, self.fusion, self.mask = cfg, fusion, tuple(sorted(set(mask)))
+        self.cfg, self.fusion = cfg, fusion
+        self.set_mask(mask)
         self.schedule = DiffusionSchedule(cfg.N_diff, cfg.cosine_s, cfg.max_beta)
         self.register_buffer("pix_mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("pix_std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
@@ -504,6 +536,13 @@ class Policy(nn.Module):
             self.d_fused = d
         # ---- diffusion denoiser
         self.unet = ConditionalUnet1D(cfg, self.d_fused)
+
+    def set_mask(self, mask):
+        """Change the zero-mask (e.g. an evaluation-time ablation of a trained policy)."""
+        bad = sorted(set(mask) - set(MASKABLE))
+        if bad:
+            raise ValueError(f"error: mask {bad} not in {MASKABLE}")
+        self.mask = tuple(sorted(set(mask)))
 
     # -------------------------------------------------------------- vision
     def encode_frames(self, img):
@@ -688,66 +727,97 @@ TABLE_II_M = {"sota": (40, 21, 61), "ca": (40, 21, 61), "concat": (69, 0, 81)}
 
 
 def _time_ms(fn, reps):
-    fn()                                   # warm-up
+    """(min, median) wall time of fn() in ms after one warm-up call. The minimum is the
+    better estimate on a machine shared with other jobs; the median shows the spread."""
+    fn()
     ts = []
     for _ in range(reps):
         t0 = time.perf_counter()
         fn()
-        ts.append(time.perf_counter() - t0)
+        ts.append(1e3 * (time.perf_counter() - t0))
     ts.sort()
-    return 1e3 * ts[len(ts) // 2]
+    return ts[0], ts[len(ts) // 2]
+
+
+def time_policy(cfg: Config, fusion="sota", reps=5):
+    """Times one decision's pieces at batch 1 (ms, (min, median)). Returns a dict."""
+    pol = Policy(cfg, fusion).eval()
+    S = cfg.image_size
+    g = torch.Generator().manual_seed(0)
+    frames = torch.rand(1, cfg.T_w, 3, S, S, generator=g)
+    of = torch.randn(1, cfg.T_w, cfg.d_force, generator=g)
+    op = torch.randn(1, cfg.T_w, cfg.d_pose, generator=g)
+    noise = torch.randn(1, cfg.T_h, cfg.d_action, generator=g)
+    s = torch.tensor([cfg.N_diff - 1])
+    with torch.no_grad():
+        Z_img = pol.encode_frames(frames[0]).unsqueeze(0)            # (1, T_w, N_patch, d)
+        films = pol.unet.film_cond(pol.fuse(Z_img, of, op)[0])
+
+        def forward():          # encode all T_w frames + fuse + one denoiser step
+            Z_fused, _ = pol.encode_obs(frames, of, op)
+            return pol.unet(noise, s, pol.unet.film_cond(Z_fused))
+
+        def sample_cached():    # rollout with a frame cache: only the newest frame is new
+            z_new = pol.encode_frames(frames[0, -1:]).unsqueeze(0)
+            Z_fused, _ = pol.fuse(torch.cat([Z_img[:, 1:], z_new], 1), of, op)
+            return pol.sample(Z_fused, cfg.N_infer, noise=noise)
+
+        out = {
+            "encode_Tw": _time_ms(lambda: pol.encode_frames(frames[0]), reps),
+            "encode_1": _time_ms(lambda: pol.encode_frames(frames[0, -1:]), reps),
+            "fuse": _time_ms(lambda: pol.fuse(Z_img, of, op), reps),
+            "unet_step": _time_ms(lambda: pol.unet(noise, s, films), reps),
+            "forward": _time_ms(forward, reps),
+            "sample_all": _time_ms(lambda: pol.sample(pol.encode_obs(frames, of, op)[0],
+                                                      cfg.N_infer, noise=noise), reps),
+            "sample_cached": _time_ms(sample_cached, reps),
+        }
+    out["params_m"] = sum(p.numel() for p in pol.parameters()) / 1e6
+    return out
 
 
 def main():
-    ap = argparse.ArgumentParser(description="Print Table II parameter counts and CPU timings.")
+    ap = argparse.ArgumentParser(description="Print Table II parameter counts (paper preset) "
+                                             "and CPU timings of one decision at each preset.")
     ap.add_argument("--threads", type=int, default=2, help="torch CPU threads (default 2)")
-    ap.add_argument("--reps", type=int, default=5, help="timing repetitions, median reported")
+    ap.add_argument("--reps", type=int, default=15, help="timed repetitions at the quick preset")
+    ap.add_argument("--reps-paper", type=int, default=3, help="timed repetitions at the paper preset")
     ap.add_argument("--presets", nargs="+", default=["quick", "paper"], choices=sorted(PRESETS),
                     help="presets to time")
     args = ap.parse_args()
+    if args.threads < 1 or args.reps < 1 or args.reps_paper < 1:
+        raise SystemExit("error: --threads, --reps and --reps-paper must be >= 1")
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
+    load = os.getloadavg()[0]
+    print(f"torch {torch.__version__}, {os.cpu_count()} CPUs, load average {load:.1f} "
+          f"(timings on a shared machine: trust the minima)\n")
 
-    print("Table II at the paper preset (M parameters; paper's value in brackets)")
+    print("Table II, paper preset, M parameters (paper's value in brackets)")
     print(f"{'fusion':8s} {'DP':>12s} {'fusion':>12s} {'encoders':>9s} {'total':>12s}")
     for fu in FUSIONS:
-        with torch.device("meta"):
+        with torch.device("meta"):          # counts only: no memory, no init time
             c = param_counts(Policy(PRESETS["paper"], fu))
         pd, pf, pt = TABLE_II_M[fu]
         print(f"{fu:8s} {c['dp']/1e6:6.1f} [{pd:3d}] {c['fusion']/1e6:6.1f} [{pf:3d}] "
               f"{c['encoders']/1e6:9.1f} {c['total']/1e6:6.1f} [{pt:3d}]")
+    print("(sota/ca: fusion includes the ResNet-18-GN, 11.2 M; concat: ResNet + force MLP are "
+          "'encoders', counted in the total only, as Table II does)")
 
-    print(f"\nTimings, batch 1, SO-TA, {args.threads} threads, median of {args.reps} (ms)")
+    print(f"\nTimings of one decision, SO-TA, batch 1, {args.threads} thread(s), ms as min / median")
     for name in args.presets:
         cfg = PRESETS[name]
-        pol = Policy(cfg, "sota").eval()
-        S = cfg.image_size
-        frames = torch.rand(1, cfg.T_w, 3, S, S)
-        of, op = torch.randn(1, cfg.T_w, cfg.d_force), torch.randn(1, cfg.T_w, cfg.d_pose)
-        noise = torch.randn(1, cfg.T_h, cfg.d_action)
-        with torch.no_grad():
-            Z_img = pol.encode_frames(frames[0]).unsqueeze(0)
-            Z_fused, _ = pol.fuse(Z_img, of, op)
-            films = pol.unet.film_cond(Z_fused)
-            s = torch.tensor([cfg.N_diff - 1])
-            t_enc_all = _time_ms(lambda: pol.encode_frames(frames[0]), args.reps)
-            t_enc_1 = _time_ms(lambda: pol.encode_frames(frames[0, -1:]), args.reps)
-            t_fuse = _time_ms(lambda: pol.fuse(Z_img, of, op), args.reps)
-            t_unet = _time_ms(lambda: pol.unet(noise, s, films), args.reps)
-            t_fwd = _time_ms(lambda: pol.unet(noise, s, pol.unet.film_cond(pol.encode_obs(frames, of, op)[0])),
-                             args.reps)
-            t_samp = _time_ms(lambda: pol.sample(pol.encode_obs(frames, of, op)[0], cfg.N_infer, noise=noise),
-                              args.reps)
-            t_samp_c = _time_ms(lambda: pol.sample(pol.fuse(
-                torch.cat([Z_img[:, 1:], pol.encode_frames(frames[0, -1:]).unsqueeze(0)], 1), of, op)[0],
-                cfg.N_infer, noise=noise), args.reps)
-        n = sum(p.numel() for p in pol.parameters()) / 1e6
-        print(f"{name} ({S} px, grid {cfg.grid[0]}x{cfg.grid[1]}, {n:.1f} M params):")
-        print(f"  encode T_w={cfg.T_w} frames {t_enc_all:8.1f} | encode newest frame {t_enc_1:7.1f} | "
-              f"fuse {t_fuse:6.1f} | one UNet step {t_unet:6.1f}")
-        print(f"  forward pass (encode T_w frames + fuse + 1 UNet step) {t_fwd:8.1f}")
-        print(f"  full sampling N_infer={cfg.N_infer}: all frames {t_samp:8.1f} | "
-              f"newest frame only (frame cache) {t_samp_c:8.1f}")
+        t = time_policy(cfg, "sota", args.reps if name == "quick" else args.reps_paper)
+        f = lambda k: f"{t[k][0]:7.1f} / {t[k][1]:7.1f}"
+        print(f"{name}: {cfg.image_size} px, grid {cfg.grid[0]}x{cfg.grid[1]}, "
+              f"{t['params_m']:.1f} M params, N_infer = {cfg.N_infer}")
+        print(f"  encode T_w = {cfg.T_w} frames        {f('encode_Tw')}")
+        print(f"  encode the newest frame        {f('encode_1')}")
+        print(f"  fuse (tokens -> Z_fused)       {f('fuse')}")
+        print(f"  one UNet denoising step        {f('unet_step')}")
+        print(f"  forward pass (all frames + fuse + 1 step)   {f('forward')}")
+        print(f"  full sampling, all T_w frames encoded       {f('sample_all')}")
+        print(f"  full sampling, frame cache (newest frame)   {f('sample_cached')}")
 
 
 if __name__ == "__main__":
