@@ -59,8 +59,13 @@ T_H = 16                   # action chunk length T_h (Table I)
 SCHEMA = "sota-dataset"
 SCHEMA_VERSION = 1         # bump when the dataset layout or the features change
 RANGE_EPS = 1e-4           # min-max: dims whose range is below this are not scaled
-FORCE_EPS_N = 1e-6         # |f| below this: direction defined as zeros
-TORQUE_EPS_NM = 1e-6       # |tau| below this: direction defined as zeros
+# Direction floors: direction = v / max(|v|, floor). Above the floor it is the unit vector;
+# below it shrinks smoothly to 0, so a sub-noise vector (free air) gives ~0 instead of a
+# random unit vector, and a zero vector gives zeros (never NaN). Measured on 01_collect
+# peg episodes: free-air |f| median 1-2 mN (max 0.17 N while moving), contact 0.6-2 N;
+# free-air |tau| ~1e-4 N m, contact 5-17 mN m.
+FORCE_FLOOR_N = 0.05
+TORQUE_FLOOR_NM = 0.002
 CONTROL_HZ = 10            # f_infer; 01_collect's value (kept here for synthetic data)
 PHASES = ("approach", "search", "insertion", "done")  # same labels as 01_collect
 
@@ -80,6 +85,7 @@ FEATURE_LAYOUT = {
     "d_action": len(ACTION_NAMES),
     "T_w": T_W,
     "T_h": T_H,
+    "direction_floor": {"force_n": FORCE_FLOOR_N, "torque_nm": TORQUE_FLOOR_NM},
     "frames": {"wrench": "tcp", "translation_increment": "world",
                "rotation_increment": "world (left): dR_k = R_k R_{k-1}^T",
                "rot6d": "first two columns of dR (Zhou et al. 2019), Gram-Schmidt back"},
@@ -238,17 +244,17 @@ def force_features(wrench, gripper_force):
     """(..., 6) wrench [fx, fy, fz, tx, ty, tz] (N, N m; TCP frame) and (...) gripper force
     (N) -> (..., 9) float64: |f|, f/|f|, |tau|, tau/|tau|, gripper force.
     The magnitude/direction split keeps the scale out of the direction (Sec. VII-A,
-    "scale-stabilised"). A vector below FORCE_EPS_N / TORQUE_EPS_NM has direction zeros."""
+    "scale-stabilised"). The direction is v / max(|v|, floor) (FORCE_FLOOR_N,
+    TORQUE_FLOOR_NM): the unit vector for any real contact, fading to 0 for vectors in
+    the sensor noise, whose direction means nothing; a zero vector gives zeros."""
     w = np.asarray(wrench, dtype=np.float64)
     g = np.asarray(gripper_force, dtype=np.float64)
     if w.shape[-1] != 6 or w.shape[:-1] != g.shape:
         raise ValueError(f"force_features: wrench {w.shape} and gripper_force {g.shape} do not match")
     out = []
-    for v, eps in ((w[..., 0:3], FORCE_EPS_N), (w[..., 3:6], TORQUE_EPS_NM)):
+    for v, floor in ((w[..., 0:3], FORCE_FLOOR_N), (w[..., 3:6], TORQUE_FLOOR_NM)):
         n = _norm(v)
-        ok = (n > eps)[..., None]
-        d = np.where(ok, v / np.where(ok, n[..., None], 1.0), 0.0)
-        out += [n[..., None], d]
+        out += [n[..., None], v / np.maximum(n, floor)[..., None]]
     out.append(g[..., None])
     return np.concatenate(out, axis=-1)
 

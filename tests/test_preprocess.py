@@ -105,18 +105,28 @@ def test_noisy_rot6d_maps_to_a_valid_rotation():
 def test_force_features_reference_values_and_zero_vectors():
     w = np.array([[3.0, 0.0, -4.0, 0.0, 0.0, 0.0],
                   [0.0, 0.0, 0.0, 0.0, 1.0, 0.0],
-                  [0.0, 0.0, 0.0, 0.0, 0.0, 0.0]])
-    f = pp.force_features(w, np.array([20.0, 0.0, 5.0]))
-    assert f.shape == (3, 9) and np.all(np.isfinite(f))
+                  [0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+                  [0.003, 0.0, -0.004, 0.0, 0.0, 0.0005]])  # below the direction floors
+    f = pp.force_features(w, np.array([20.0, 0.0, 5.0, 1.0]))
+    assert f.shape == (4, 9) and np.all(np.isfinite(f))
     np.testing.assert_allclose(f[0], [5, 0.6, 0, -0.8, 0, 0, 0, 0, 20])
     np.testing.assert_allclose(f[1], [0, 0, 0, 0, 1, 0, 1, 0, 0])
     np.testing.assert_allclose(f[2], [0, 0, 0, 0, 0, 0, 0, 0, 5])
-    # magnitude x direction gives back the wrench
+    ff, ft = pp.FORCE_FLOOR_N, pp.TORQUE_FLOOR_NM
+    np.testing.assert_allclose(f[3], [0.005, 0.003 / ff, 0, -0.004 / ff, 0.0005, 0, 0, 0.0005 / ft, 1])
+    # above the floors: magnitude x direction gives back the wrench, directions are unit
     rng = np.random.default_rng(4)
     w = rng.normal(0, 3, (50, 6))
+    w[:, :3] *= np.maximum(1, ff * 1.01 / np.linalg.norm(w[:, :3], axis=1))[:, None]
+    w[:, 3:] *= np.maximum(1, ft * 1.01 / np.linalg.norm(w[:, 3:], axis=1))[:, None]
     f = pp.force_features(w, np.zeros(50))
     np.testing.assert_allclose(f[:, 0:1] * f[:, 1:4], w[:, :3], atol=1e-12)
     np.testing.assert_allclose(f[:, 4:5] * f[:, 5:8], w[:, 3:], atol=1e-12)
+    np.testing.assert_allclose(np.linalg.norm(f[:, 1:4], axis=1), 1, atol=1e-12)
+    # continuous across the floor (no jump from zeros to a unit vector)
+    v = np.array([[0, 0, ff * (1 - 1e-9), 0, 0, 0], [0, 0, ff * (1 + 1e-9), 0, 0, 0]])
+    d = pp.force_features(v, np.zeros(2))[:, 3]
+    assert abs(d[0] - d[1]) < 1e-8 and abs(d[1] - 1) < 1e-8
     assert len(pp.FORCE_NAMES) == pp.FEATURE_LAYOUT["d_force"] == 9
 
 
