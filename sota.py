@@ -74,7 +74,7 @@ import dataclasses
 import math
 import os
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import torch
 import torch.nn as nn
@@ -139,6 +139,14 @@ class Config:
             raise ValueError("error: d_model must be divisible by 4 (2D sinusoidal PE)")
         if not 1 <= self.N_infer <= self.N_diff:
             raise ValueError(f"error: N_infer={self.N_infer} must be in 1..N_diff={self.N_diff}")
+        if any(d % self.unet_groups for d in self.unet_dims):
+            raise ValueError(f"error: unet_dims={self.unet_dims} must be divisible by "
+                             f"unet_groups={self.unet_groups}")
+        if self.T_h % 2 ** (len(self.unet_dims) - 1):
+            raise ValueError(f"error: T_h={self.T_h} must be divisible by "
+                             f"2^(len(unet_dims)-1)={2 ** (len(self.unet_dims) - 1)} (UNet levels)")
+        if self.grid[0] < 1:
+            raise ValueError(f"error: image_size={self.image_size} is too small for the ResNet")
 
     @classmethod
     def from_dict(cls, d: dict) -> "Config":
@@ -213,7 +221,12 @@ def sinkhorn(cost, gamma, beta, eps, n_iters):
 
 # ----------------------------------------------------------------------------- vision
 def _gn(c, group_channels):
-    return nn.GroupNorm(max(1, c // group_channels), c)
+    """GroupNorm with about c // group_channels groups (Diffusion Policy: c // 16), rounded
+    down to a divisor of c."""
+    g = max(1, c // group_channels)
+    while c % g:
+        g -= 1
+    return nn.GroupNorm(g, c)
 
 
 class BasicBlock(nn.Module):

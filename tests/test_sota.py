@@ -224,6 +224,14 @@ def test_masking_removes_the_modality(fusion):
         assert torch.allclose(a, b, atol=1e-6), m
     with pytest.raises(ValueError):
         sota.Policy(TINY, fusion, mask=("vision",))
+    # set_mask at evaluation time (04_rollout's ablations) acts like the constructor's mask
+    pol = sota.Policy(TINY, fusion)
+    with torch.no_grad():
+        a = pol.fuse(_Z_img(pol, frames), o_force, o_pose)[0]
+        pol.set_mask(("force",))
+        b = pol.fuse(_Z_img(pol, frames), o_force, o_pose)[0]
+        c = pol.fuse(_Z_img(pol, frames), o_force * 0, o_pose)[0]
+    assert (a - b).abs().max() > 1e-5 and torch.allclose(b, c, atol=1e-6)
 
 
 def test_patch_grid_follows_input_size():
@@ -364,6 +372,10 @@ def test_config_round_trip_and_errors():
         sota.Config.from_dict({"d_modle": 3})
     with pytest.raises(ValueError):
         sota.Config(N_infer=0)
+    with pytest.raises(ValueError, match="T_h"):
+        sota.Config(T_h=10)
+    with pytest.raises(ValueError, match="unet_groups"):
+        sota.Config(unet_dims=(60, 120, 240))
     with pytest.raises(ValueError):
         sota.Policy(TINY, "film")
 
