@@ -163,14 +163,24 @@ def upsample_heatmap(heat, size_px, mode="nearest"):
     return cv2.resize(np.asarray(heat, np.float32), (size_px, size_px), interpolation=interp)
 
 
-def overlay_heatmap(rgb, heat, vmax, alpha=OVERLAY_ALPHA, cmap=HEATMAP_CMAP, mode="nearest"):
-    """RGB (S, S, 3) uint8 blended with the colour-mapped heatmap (h, w); the colour scale
-    is [0, vmax], shared across an episode so that the w_vision scaling stays visible."""
+def overlay_heatmap(rgb, heat, vmax, alpha=OVERLAY_ALPHA, cmap=HEATMAP_CMAP, mode="nearest",
+                    vmin=0.0):
+    """RGB (S, S, 3) uint8 blended with the colour-mapped heatmap (h, w). The colour scale
+    [vmin, vmax] is shared across an episode (heat_range), so the w_vision scaling stays
+    visible from frame to frame."""
     import matplotlib
-    up = upsample_heatmap(heat, rgb.shape[0], mode) / max(float(vmax), 1e-12)
+    up = (upsample_heatmap(heat, rgb.shape[0], mode) - vmin) / max(float(vmax) - vmin, 1e-12)
     colour = matplotlib.colormaps[cmap](np.clip(up, 0.0, 1.0))[..., :3] * 255.0
     out = (1.0 - alpha) * rgb.astype(np.float64) + alpha * colour
     return np.clip(np.rint(out), 0, 255).astype(np.uint8)
+
+
+def heat_range(heat):
+    """(vmin, vmax) of the colour scale: the episode's range of eq. (heatmap) values. A
+    near-uniform zeta (an untrained or image-blind policy) otherwise paints every cell the
+    same colour; the colour bar gives the absolute values."""
+    lo, hi = float(np.min(heat)), float(np.max(heat))
+    return (lo, hi) if hi > lo else (0.0, max(hi, 1e-12))
 
 
 # ---- phases ------------------------------------------------------------------------
@@ -314,8 +324,11 @@ def panel_axes(fig):
 def _draw_bars(ax, ratios_k, stats_p=None):
     x = np.arange(len(MODALITIES))
     ax.bar(x, 100 * np.asarray(ratios_k), color=[MODALITY_COLOURS[m] for m in MODALITIES])
-    for xi, v in zip(x, ratios_k):
-        ax.text(xi, 100 * v + 2, f"{100 * v:.1f}", ha="center", fontsize=7)
+    top = 100 * np.asarray(ratios_k, float)
+    if stats_p is not None:
+        top = np.maximum(top, [100 * (stats_p[m]["mean"] + stats_p[m]["std"]) for m in MODALITIES])
+    for xi, v, y in zip(x, ratios_k, top):
+        ax.text(xi, y + 2, f"{100 * v:.1f}", ha="center", fontsize=7)
     if stats_p is not None:  # the phase's mean and std as a black tick with error bar
         ax.errorbar(x, [100 * stats_p[m]["mean"] for m in MODALITIES],
                     yerr=[100 * stats_p[m]["std"] for m in MODALITIES],
@@ -336,7 +349,7 @@ def make_explain_figure(expl: Explanation, reps=None, stats=None, mode="nearest"
     rows = 3 if expl.heat is not None else 2
     fig, axes = plt.subplots(rows, len(cols), figsize=(2.4 * len(cols) + 0.6, 2.3 * rows),
                              squeeze=False)
-    vmax = float(expl.heat.max()) if expl.heat is not None else 1.0
+    vmin, vmax = heat_range(expl.heat) if expl.heat is not None else (0.0, 1.0)
     for c, (p, k) in enumerate(cols):
         ax = axes[0, c]
         ax.imshow(expl.frames[k])
@@ -344,7 +357,7 @@ def make_explain_figure(expl: Explanation, reps=None, stats=None, mode="nearest"
         ax.axis("off")
         if expl.heat is not None:
             ax = axes[1, c]
-            ax.imshow(overlay_heatmap(expl.frames[k], expl.heat[k], vmax, mode=mode))
+            ax.imshow(overlay_heatmap(expl.frames[k], expl.heat[k], vmax, mode=mode, vmin=vmin))
             ax.set_title(f"eq. (heatmap), peak {expl.heat[k].max():.3f}", fontsize=7)
             ax.axis("off")
         _draw_bars(axes[rows - 1, c], expl.ratios[k], stats.get(phase_name(p)))
@@ -353,7 +366,7 @@ def make_explain_figure(expl: Explanation, reps=None, stats=None, mode="nearest"
     if expl.heat is not None:
         import matplotlib
         sm = matplotlib.cm.ScalarMappable(cmap=HEATMAP_CMAP,
-                                          norm=matplotlib.colors.Normalize(0.0, vmax))
+                                          norm=matplotlib.colors.Normalize(vmin, vmax))
         fig.colorbar(sm, ax=list(axes[1]), fraction=0.04, pad=0.02)
     fig.suptitle(f"{expl.fusion}: OT heatmap and modal influence ratios by phase", fontsize=9)
     return fig
@@ -407,12 +420,12 @@ def video_frames(expl: Explanation, size_px=VIDEO_PANEL_PX, mode="nearest"):
     """Yields BGR frames: RGB | heatmap overlay (not for concat) | ratio bars, with the
     time and phase written on the first panel."""
     import cv2
-    vmax = float(expl.heat.max()) if expl.heat is not None else 1.0
+    vmin, vmax = heat_range(expl.heat) if expl.heat is not None else (0.0, 1.0)
     for k in range(len(expl.frames)):
         rgb = expl.frames[k]
         panels = [rgb]
         if expl.heat is not None:
-            panels.append(overlay_heatmap(rgb, expl.heat[k], vmax, mode=mode))
+            panels.append(overlay_heatmap(rgb, expl.heat[k], vmax, mode=mode, vmin=vmin))
         panels = [cv2.resize(pn, (size_px, size_px), interpolation=cv2.INTER_NEAREST)[..., ::-1]
                   for pn in panels]
         panels.append(_bar_panel(expl.ratios[k], size_px))
