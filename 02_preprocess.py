@@ -19,8 +19,18 @@ Run (from the repository root):
     .venv/bin/python 02_preprocess.py --raw data/peg --out data/peg/dataset.npz --image-size 80
     .venv/bin/python 02_preprocess.py --size-report          # disk size, 96 and 224 px
 
-It prints episodes, steps, pairs and the size on disk. 200 episodes of ~150 steps at
-80 px take about 30 s on a 2-core CPU (reading the episode npz files dominates).
+It prints episodes, steps, pairs and the size on disk, e.g. for 3 real 01_collect
+episodes: "episodes 3 (skipped 0), steps 196, pairs 145 (train 97, val 48), image 64 px".
+Reading the compressed episode files dominates: about 30 episodes/s at 80 px on a 2-core
+CPU, so 200 episodes take ~10 s (20 synthetic 150-step episodes: 0.5 s at 80 px, 0.9 s
+at 96 px, 3.9 s at 224 px). Rerunning with the same episodes and settings skips the work.
+
+Size on disk (frames are N x S x S x 3 bytes; features ~380 B a step, indices ~110 B a
+pair). Measured on 20 synthetic 150-step episodes and scaled x10 to 200 episodes
+(30,000 steps, 26,600 pairs); the layout prediction (`--size-report`) agrees to 0.1%:
+     80 px: 0.59 GB     96 px: 0.84 GB     224 px: 4.53 GB
+(the paper's 32,974 steps at 224 px: 4.96 GB of frames). Copying T_w = 8 frames into
+every pair instead would take 5.9 GB at 96 px and 32 GB at 224 px.
 
 Output (all loadable with plain numpy, no need for this script):
 
@@ -375,14 +385,21 @@ def window_steps(i, T_w=T_W):
 # ---------------------------------------------------------------------------------------
 class Normalizer:
     """Per-dimension min-max to [-1, 1]: x_n = (x - center) * scale, center = (min+max)/2,
-    scale = 2/(max-min). (Centring first, then scaling, keeps float32 exact to ~1e-7; the
-    algebraically equal x * scale + offset loses digits to cancellation, e.g. a 20 N
-    gripper force with a 0.2 N range.) A dimension whose range is below RANGE_EPS is not scaled (scale 1) and only shifted
-    to its centre, as Diffusion Policy does, so it stays near 0 instead of blowing up noise.
+    scale = 2/(max-min). Centring first, then scaling, keeps float32 exact to ~1e-7; the
+    algebraically equal x * scale + offset loses digits to cancellation (a 20 N gripper
+    force with a 0.2 N range loses 1e-5).
+
+    A "flat" dimension, whose range is below RANGE_EPS, is not scaled (scale 1), only
+    shifted to its centre, as Diffusion Policy does, so its noise is not blown up.
+    With hold_flat (default), `unnormalize` also returns the training constant (the centre)
+    for a flat dimension, ignoring the network's output there: a flat dimension carries
+    no information, and unscaled, a denoiser's residual error of ~1e-2 would become raw
+    units, e.g. a 0.01 rad rotation increment per step where the expert never rotated.
     Works on numpy arrays and torch tensors (any leading shape, last axis = dims)."""
 
-    def __init__(self, stats=None, range_eps=RANGE_EPS):
+    def __init__(self, stats=None, range_eps=RANGE_EPS, hold_flat=True):
         self.range_eps = float(range_eps)
+        self.hold_flat = bool(hold_flat)
         self.stats = {}  # name -> dict(min, max, center, scale, offset) of float64 arrays
         for name, s in (stats or {}).items():
             self.stats[name] = {k: np.asarray(v, dtype=np.float64) for k, v in s.items()}
@@ -408,26 +425,33 @@ class Normalizer:
         if name not in self.stats:
             raise KeyError(f"Normalizer has no statistics for '{name}' (has {sorted(self.stats)})")
         s = self.stats[name]
+        flat = (s["max"] - s["min"]) < self.range_eps
+        inv = np.where(flat & self.hold_flat, 0.0, 1.0 / s["scale"])  # unnormalize gain
         if type(x).__module__.startswith("torch"):
             import torch
-            return (torch.as_tensor(s["center"], dtype=x.dtype, device=x.device),
-                    torch.as_tensor(s["scale"], dtype=x.dtype, device=x.device), x)
+            return tuple(torch.as_tensor(v, dtype=x.dtype, device=x.device)
+                         for v in (s["center"], s["scale"], inv)) + (x,)
         x = np.asarray(x)
         dt = x.dtype if np.issubdtype(x.dtype, np.floating) else np.float64
-        return s["center"].astype(dt), s["scale"].astype(dt), x.astype(dt, copy=False)
+        return s["center"].astype(dt), s["scale"].astype(dt), inv.astype(dt), x.astype(dt, copy=False)
+
+    def flat(self, name):
+        """(D,) bool: the dimensions of `name` that are not scaled."""
+        s = self.stats[name]
+        return (s["max"] - s["min"]) < self.range_eps
 
     def normalize(self, name, x):
-        center, scale, x = self._get(name, x)
+        center, scale, _, x = self._get(name, x)
         return (x - center) * scale
 
     def unnormalize(self, name, x):
-        center, scale, x = self._get(name, x)
-        return x / scale + center
+        center, _, inv, x = self._get(name, x)
+        return x * inv + center
 
     def to_dict(self):
-        """JSON-serialisable: {"range_eps": e, "stats": {name: {min, max, center, scale,
-        offset}}} (lists of floats, one per dimension)."""
-        return {"range_eps": self.range_eps,
+        """JSON-serialisable: {"range_eps": e, "hold_flat": b, "stats": {name: {min, max,
+        center, scale, offset}}} (lists of floats, one per dimension)."""
+        return {"range_eps": self.range_eps, "hold_flat": self.hold_flat,
                 "stats": {n: {k: v.tolist() for k, v in s.items()} for n, s in self.stats.items()}}
 
     @classmethod
@@ -438,7 +462,7 @@ class Normalizer:
             missing = {"min", "max", "center", "scale"} - set(s)
             if missing:
                 raise ValueError(f"Normalizer.from_dict: '{name}' lacks {sorted(missing)}")
-        return cls(d["stats"], d.get("range_eps", RANGE_EPS))
+        return cls(d["stats"], d.get("range_eps", RANGE_EPS), d.get("hold_flat", True))
 
 
 # ---------------------------------------------------------------------------------------

@@ -233,8 +233,16 @@ def test_normalizer_min_max_flat_dims_and_round_trip():
     y = n.normalize("pose", x)
     np.testing.assert_allclose([y[:, 0].min(), y[:, 0].max()], [-1, 1], atol=1e-12)
     np.testing.assert_allclose(y[:, 1], 0.0)  # flat: shifted to its centre, not scaled
-    np.testing.assert_allclose(y[:, 2], x[:, 2] - (x[:, 2].min() + x[:, 2].max()) / 2, atol=1e-15)
-    np.testing.assert_allclose(n.unnormalize("pose", y), x, atol=1e-12)
+    centre = (x[:, 2].min() + x[:, 2].max()) / 2
+    np.testing.assert_allclose(y[:, 2], x[:, 2] - centre, atol=1e-15)
+    np.testing.assert_array_equal(n.flat("pose"), [False, True, True])
+    back = n.unnormalize("pose", y)
+    np.testing.assert_allclose(back[:, 0], x[:, 0], atol=1e-12)
+    # flat dims come back as the training constant, whatever the network says there
+    np.testing.assert_allclose(n.unnormalize("pose", y + 0.05)[:, 1:], np.tile([5.0, centre], (100, 1)))
+    loose = pp.Normalizer(hold_flat=False).fit({"pose": x})
+    np.testing.assert_allclose(loose.unnormalize("pose", y), x, atol=1e-12)
+    assert pp.Normalizer.from_dict(json.loads(json.dumps(loose.to_dict()))).hold_flat is False
     m = pp.Normalizer.from_dict(json.loads(json.dumps(n.to_dict())))
     np.testing.assert_array_equal(m.normalize("pose", x), y)
     torch = pytest.importorskip("torch")
