@@ -72,14 +72,14 @@ DEFAULT_N_ACTION = 4            # actions executed per chunk before replanning (
 DEFAULT_EPISODES = 200          # paper protocol: about 200 rollouts per condition
 DEFAULT_SEED = 1000             # first held-out seed (01_collect demonstrations use 0..)
 # Clamp on each commanded target, relative to the previous commanded target. The expert
-# moves at most a few cm/s (contact motions <= 5 mm/s, REFERENCE.md), i.e. a few mm per
-# 0.1 s control period; these limits leave room for that and stop a wild chunk from
-# slamming the peg into the table at the 1,500 N/m impedance.
-MAX_STEP_TRANSLATION_M = 0.010  # per control step (0.1 s), i.e. 10 cm/s
-MAX_STEP_ROTATION_RAD = math.radians(5.0)  # per control step, i.e. 50 deg/s
-# Fallback workspace box (world frame, m) used only when 01_collect does not export one.
-FALLBACK_WORKSPACE_LO_M = (0.25, -0.35, 0.0)
-FALLBACK_WORKSPACE_HI_M = (0.85, 0.35, 0.60)
+# moves at most 3 cm/s and never rotates after the start (01_collect PegExpert). Measured
+# with a wild policy (random chunks, all clamped) in free air: 1 cm + 5 deg per step made
+# the tool's inertia alone read 5-8 N on the filtered F/T (a spurious safety abort);
+# 5 mm + 1 deg per step kept it at 1.7-2.4 N (8 seeds).
+MAX_STEP_TRANSLATION_M = 0.005  # per control step (0.1 s), i.e. 5 cm/s
+MAX_STEP_ROTATION_RAD = math.radians(1.0)  # per control step, i.e. 10 deg/s
+# The workspace box is the task's (01_collect: env.workspace, world frame, m).
+GRIPPER_RANGE_M = (0.0, 0.08)   # Panda finger opening command (two fingers of 0-0.04 m)
 
 WILSON_Z = 1.959963984540054    # two-sided 95% normal quantile
 # Cutoff-and-reset (Sec. VII-C): a 1 s reset overhead, the 100 s budget, minimise the
@@ -482,26 +482,6 @@ def quat_angle(q_a, q_b):
     return 2.0 * math.acos(min(1.0, d))
 
 
-def workspace_box():
-    """(lo, hi) in the world frame (m) from 01_collect, else the fallback above."""
-    c = collect()
-    for lo_name, hi_name in (("WORKSPACE_LO_M", "WORKSPACE_HI_M"), ("WORKSPACE_LO", "WORKSPACE_HI")):
-        if hasattr(c, lo_name) and hasattr(c, hi_name):
-            return np.asarray(getattr(c, lo_name), float), np.asarray(getattr(c, hi_name), float)
-    if hasattr(c, "WORKSPACE_M"):
-        box = np.asarray(c.WORKSPACE_M, float)
-        return box[0], box[1]
-    return np.asarray(FALLBACK_WORKSPACE_LO_M), np.asarray(FALLBACK_WORKSPACE_HI_M)
-
-
-def gripper_range():
-    c = collect()
-    for lo_name, hi_name in (("GRIPPER_MIN", "GRIPPER_MAX"), ("GRIPPER_CMD_MIN", "GRIPPER_CMD_MAX")):
-        if hasattr(c, lo_name) and hasattr(c, hi_name):
-            return float(getattr(c, lo_name)), float(getattr(c, hi_name))
-    return 0.0, 0.08  # Panda finger opening (m), two fingers of 0-0.04 m
-
-
 class Clamp:
     """Limits on each commanded target, relative to the previous commanded target:
     |dp| <= max_step_m, rotation angle <= max_step_rad, p inside the workspace box,
@@ -517,10 +497,10 @@ class Clamp:
         self.n_clamped = 0  # how many targets were changed (logged per episode)
 
     @classmethod
-    def from_world(cls):
-        lo, hi = workspace_box()
-        g_lo, g_hi = gripper_range()
-        return cls(lo, hi, gripper_lo=g_lo, gripper_hi=g_hi)
+    def from_env(cls, env):
+        """The task's workspace box (01_collect Env.workspace) and the default step limits."""
+        lo, hi = env.workspace
+        return cls(lo, hi, gripper_lo=GRIPPER_RANGE_M[0], gripper_hi=GRIPPER_RANGE_M[1])
 
     def __call__(self, pos, quat, gripper, prev_pos, prev_quat):
         pos = np.asarray(pos, float)
@@ -736,7 +716,7 @@ def rollout_episode(policy, normalizer, ckpt, seed, n_infer, n_action, timeout_s
     if own_env:
         env = c.make_env(task=task, seed=int(seed), image_size=int(ckpt.get("image_size") or
                          policy.cfg.image_size), perturb=tuple(perturb), **kw)
-    clamp = clamp or Clamp.from_world()
+    clamp = clamp or Clamp.from_env(env)
     runner = PolicyRunner(policy, normalizer, n_infer, use_cache)
     frames = []
     try:
@@ -941,7 +921,8 @@ def measure_latency(policy, normalizer, ds, n_infer_list=LATENCY_N_INFER,
     """Time one control decision (batch 1) on held-out validation windows, with the
     frame cache (only the newest frame encoded; the other T_w-1 already cached) and
     without (all T_w frames encoded), and the first-step z MAE (m) against the
-    demonstrated action. Same windows and same noise for every N_infer."""
+    demonstrated action. Same windows and same noise for every N_infer.
+    Returns (rows, pairs): one row per N_infer, and the validation pair indices used."""
     cfg = policy.cfg
     val = np.asarray(ds.val_pairs)
     if val.size == 0:
@@ -998,7 +979,7 @@ def measure_latency(policy, normalizer, ds, n_infer_list=LATENCY_N_INFER,
                     row["z_mae_m"] = float(np.mean(err))
             row["cache_speedup"] = row["uncached_ms"] / row["cached_ms"]
             rows.append(row)
-    return rows
+    return rows, [int(p) for p in pick]
 
 
 def action_z_index():
@@ -1153,12 +1134,12 @@ def run(args):
         if not os.path.exists(args.data):
             raise RolloutError(f"--data {args.data}: file not found")
         ds = prep().load_dataset(args.data)
-        rows = measure_latency(policy, normalizer, ds, n_windows=args.latency_windows,
-                               progress=not args.quiet)
+        rows, pairs = measure_latency(policy, normalizer, ds, n_windows=args.latency_windows,
+                                      progress=not args.quiet)
         info = {"machine": machine_description(torch.get_num_threads()),
                 "fusion": ckpt.get("fusion"), "image_size": int(policy.cfg.image_size),
                 "ckpt": args.ckpt, "data": args.data, "n_windows": args.latency_windows,
-                "control_hz": c.CONTROL_HZ, "mask": list(mask)}
+                "control_hz": c.CONTROL_HZ, "mask": list(mask), "pairs": pairs}
         print(write_latency(rows, info, args.out))
         return
     if args.episodes < 1:

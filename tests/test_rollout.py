@@ -21,6 +21,16 @@ sota = importlib.import_module("sota")
 IMAGE_PX = 32
 
 
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    """One torch thread, as each evaluation worker uses: with six people sharing two
+    cores, two threads per process mostly wait on each other. Restored afterwards."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 # ---------------------------------------------------------------------------------------
 # Statistics
 # ---------------------------------------------------------------------------------------
@@ -276,3 +286,144 @@ def test_decision_noise_is_seeded_per_decision():
     assert not torch.equal(a, R.decision_noise(cfg, 6, 3))
     assert not torch.equal(a, R.decision_noise(cfg, 5, 3, attempt=1))
     assert a.shape == (1, cfg.T_h, cfg.d_action)
+
+
+# ---------------------------------------------------------------------------------------
+# The control loop in the 01_collect world
+# ---------------------------------------------------------------------------------------
+C = importlib.import_module("01_collect")
+train = importlib.import_module("03_train")
+CKPT_STUB = {"task": "peg", "image_size": IMAGE_PX}
+
+
+class IdentityNormalizer:
+    def normalize(self, name, x):
+        return x
+
+    def unnormalize(self, name, x):
+        return x
+
+
+class FixedChunkPolicy:
+    """A real tiny policy (encoder and fusion run), whose sampler returns a given chunk."""
+
+    def __init__(self, policy, chunk_fn):
+        self.inner, self.cfg, self.chunk_fn = policy, policy.cfg, chunk_fn
+        self.n_calls = 0
+
+    def encode_frames(self, img):
+        return self.inner.encode_frames(img)
+
+    def fuse(self, *a):
+        return self.inner.fuse(*a)
+
+    def sample(self, Z_fused, n_infer, noise=None, generator=None):
+        self.n_calls += 1
+        return torch.as_tensor(self.chunk_fn(noise), dtype=torch.float32)
+
+
+class SpyEnv:
+    """Records each (previous target, new target) that the rollout sends to env.step."""
+
+    def __init__(self, env):
+        self.env, self.sent = env, []
+
+    def __getattr__(self, k):
+        return getattr(self.env, k)
+
+    def step(self, pos, quat, grip):
+        prev = self.env.commanded()
+        self.sent.append((prev, (np.array(pos), np.array(quat), float(grip))))
+        return self.env.step(pos, quat, grip)
+
+
+def test_replayed_expert_actions_succeed_through_the_rollout_path():
+    """Expert episode -> action_features -> integrate_actions + clamp -> env.step, from the
+    same seed: the episode succeeds as the expert's did (checks the action encoding end
+    to end and that the clamp leaves expert motions alone)."""
+    seed = 1000
+    env = C.make_env("peg", seed=seed, image_size=IMAGE_PX)
+    obs = env.reset()
+    start_pos, start_quat, _ = env.commanded()
+    expert = env.expert()
+    targets = []
+    while env.status == "running":
+        pos, quat, grip, _ = expert.act(obs)
+        targets.append((pos, quat, grip))
+        obs = env.step(pos, quat, grip)
+    expert_status, expert_t = env.status, env.t
+    env.close()
+    assert expert_status == "success"
+    act = pre.action_features(np.stack([t[0] for t in targets]), np.stack([t[1] for t in targets]),
+                              np.array([t[2] for t in targets]), start_pos, start_quat)
+    env = C.make_env("peg", seed=seed, image_size=IMAGE_PX)
+    env.reset()
+    clamp = R.Clamp.from_env(env)
+    k = 0
+    while env.status == "running":
+        prev_pos, prev_quat, _ = env.commanded()
+        pos, quat, grip = pre.integrate_actions(act[k:k + 1], prev_pos, prev_quat)
+        pos, quat, grip = clamp(pos[0], quat[0], float(grip[0]), prev_pos, prev_quat)
+        np.testing.assert_allclose(pos, targets[k][0], atol=1e-9)
+        env.step(pos, quat, grip)
+        k += 1
+    assert env.status == "success" and env.t == pytest.approx(expert_t)
+    assert clamp.n_clamped == 0
+    env.close()
+
+
+def test_wild_policy_never_leaves_the_clamp_limits(tiny):
+    policy, normalizer, _ = tiny
+    rng = np.random.default_rng(0)
+    wild = FixedChunkPolicy(policy, lambda noise: rng.normal(0, 1e3, (1, 16, 10)))
+    env = SpyEnv(C.make_env("peg", seed=1001, image_size=IMAGE_PX, timeout_s=2.0,
+                            force_limit_n=1e9))
+    r = R.rollout_episode(wild, normalizer, CKPT_STUB, 1001, n_infer=1, n_action=4,
+                          timeout_s=2.0, env=env)
+    lo, hi = env.workspace
+    assert len(env.sent) == r["steps"] >= 15 and r["clamped"] > 0
+    for (p0, q0, _), (p1, q1, g1) in env.sent:
+        assert np.linalg.norm(p1 - p0) <= R.MAX_STEP_TRANSLATION_M + 1e-9
+        assert R.quat_angle(q1, q0) <= R.MAX_STEP_ROTATION_RAD + 1e-7
+        assert np.all(p1 >= lo - 1e-12) and np.all(p1 <= hi + 1e-12)
+        assert R.GRIPPER_RANGE_M[0] <= g1 <= R.GRIPPER_RANGE_M[1]
+    env.close()
+
+
+def _push_down_chunk(dz_m):
+    eye6 = np.array([1.0, 0, 0, 0, 1.0, 0])  # 6D of the identity (first two columns)
+
+    def chunk(noise):
+        a = np.zeros((1, 16, 10))
+        a[..., 2] = dz_m
+        a[..., 3:9] = eye6
+        a[..., 9] = 2 * C.PEG_RADIUS_M
+        return a
+    return chunk
+
+
+def test_safety_abort_fires_when_the_force_threshold_is_crossed(tiny):
+    """Driving the peg down at 1 cm per step into the block: the filtered force crosses
+    5 N and the episode ends with reason 'force' long before the timeout. With the limit
+    out of reach, the same motion runs into the timeout instead."""
+    policy, _, _ = tiny
+    down = FixedChunkPolicy(policy, _push_down_chunk(-0.01))
+    r = R.rollout_episode(down, IdentityNormalizer(), CKPT_STUB, 1002, n_infer=1, n_action=4,
+                          timeout_s=5.0, force_limit_n=C.FORCE_LIMIT_N)
+    assert r["reason"] == "force" and not r["success"]
+    assert r["max_force_n"] > C.FORCE_LIMIT_N and r["time_s"] < 2.0
+    r2 = R.rollout_episode(down, IdentityNormalizer(), CKPT_STUB, 1002, n_infer=1, n_action=4,
+                           timeout_s=1.5, force_limit_n=1e6)
+    assert r2["reason"] == "timeout" and r2["max_force_n"] > C.FORCE_LIMIT_N
+
+
+def test_same_seed_same_outcome(tiny):
+    policy, normalizer, _ = tiny
+    # force limit out of reach: an untrained policy may bump into the block
+    runs = [R.rollout_episode(policy, normalizer, CKPT_STUB, s, n_infer=2, n_action=4,
+                              timeout_s=2.0, force_limit_n=1e6) for s in (1003, 1003, 1004)]
+    drop = ("decision_ms",)
+    a, b, c = ({k: v for k, v in r.items() if k not in drop} for r in runs)
+    assert a == b
+    assert a["final_tcp_pos"] != c["final_tcp_pos"]
+    assert a["steps"] == 20 and a["decisions"] == 5  # hold at step 0, then 19 policy steps
