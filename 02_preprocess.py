@@ -762,13 +762,14 @@ def frames_path_for(out_path):
     return base + ".frames.npy"
 
 
-def dataset_size_bytes(n_steps, n_pairs, image_size):
+def dataset_size_bytes(n_steps, n_pairs, image_size, T_w=T_W, T_h=T_H):
     """Predicted size on disk of the dataset (frames file + npz payload), from the layout
     tables STEP_ARRAYS / PAIR_ARRAYS. Returns dict(frames, features, total) in bytes.
     Excludes the npz/zip headers and the meta JSON (a few kB)."""
     frames = n_steps * image_size * image_size * 3 + 128  # + .npy header
     feats = sum(n_steps * w * np.dtype(d).itemsize for w, d in STEP_ARRAYS.values())
-    feats += sum(n_pairs * w * np.dtype(d).itemsize for w, d in PAIR_ARRAYS.values())
+    widths = {"obs_idx": T_w, "act_idx": T_h}
+    feats += sum(n_pairs * widths.get(k, w) * np.dtype(d).itemsize for k, (w, d) in PAIR_ARRAYS.items())
     feats += n_pairs * 4  # train_pairs + val_pairs (int32), together one entry per pair
     return {"frames": frames, "features": feats, "total": frames + feats}
 
@@ -972,7 +973,7 @@ def build_dataset(raw_dir, out_path, image_size=None, val_frac=0.1, seed=0, T_w=
             "train_pairs": int(len(train_pairs)), "val_pairs": int(len(val_pairs)),
             "image_size": int(S_out), "frames_bytes": os.path.getsize(fr_path),
             "npz_bytes": os.path.getsize(out_path), "disk_bytes": disk,
-            "predicted": dataset_size_bytes(n, meta["n_pairs"], S_out)}
+            "predicted": dataset_size_bytes(n, meta["n_pairs"], S_out, T_w, T_h)}
 
 
 class Dataset:
@@ -1044,6 +1045,10 @@ def main(argv=None):
     ap.add_argument("--val-frac", type=float, default=0.1,
                     help="fraction of episodes held out for validation (default 0.1)")
     ap.add_argument("--seed", type=int, default=0, help="seed of the train/val split")
+    ap.add_argument("--T-w", dest="T_w", type=int, default=T_W,
+                    help=f"observation window length T_w (default {T_W}, Table I)")
+    ap.add_argument("--T-h", dest="T_h", type=int, default=T_H,
+                    help=f"action chunk length T_h (default {T_H}, Table I)")
     ap.add_argument("--keep-failed", action="store_true",
                     help="also use episodes whose meta says success=false")
     ap.add_argument("--size-report", action="store_true",
@@ -1058,21 +1063,25 @@ def main(argv=None):
         return 0
     if not args.raw or not args.out:
         ap.error("--raw and --out are required (or use --size-report)")
+    if args.T_w < 1 or args.T_h < 1:
+        raise SystemExit(f"error: --T-w {args.T_w} / --T-h {args.T_h}: must be positive")
     if not args.force and dataset_up_to_date(args.out, args.raw, args.image_size, args.val_frac,
-                                             args.seed, keep_failed=args.keep_failed):
+                                             args.seed, args.T_w, args.T_h, args.keep_failed):
         ds = load_dataset(args.out)
         print(f"{args.out} is up to date ({len(ds.meta['episode_files'])} episodes, "
               f"{len(ds.force)} steps, {len(ds)} pairs); --force rebuilds it")
         return 0
     try:
         s = build_dataset(args.raw, args.out, args.image_size, args.val_frac, args.seed,
-                          keep_failed=args.keep_failed, progress=not args.quiet)
+                          args.T_w, args.T_h, keep_failed=args.keep_failed,
+                          progress=not args.quiet)
     except PreprocessError as e:
         raise SystemExit(f"error: {e}")
     print(f"episodes {s['episodes']} (skipped {s['skipped']}), steps {s['steps']}, pairs "
           f"{s['pairs']} (train {s['train_pairs']}, val {s['val_pairs']}), image {s['image_size']} px")
     print(f"on disk: frames {_fmt_bytes(s['frames_bytes'])} + npz {_fmt_bytes(s['npz_bytes'])} = "
-          f"{_fmt_bytes(s['disk_bytes'])} (frames memory-mapped when loaded)")
+          f"{_fmt_bytes(s['disk_bytes'])}; memory when loaded: {_fmt_bytes(s['npz_bytes'])} "
+          f"(frames memory-mapped), {_fmt_bytes(s['disk_bytes'])} with frames in RAM")
     print(f"wrote {args.out}, {frames_path_for(args.out)}, "
           f"{os.path.join(os.path.dirname(os.path.abspath(args.out)), 'stats.json')}")
     return 0
