@@ -49,8 +49,9 @@ Run (after 03_train):
       --episode data/peg/episode_00007.npz --out runs/peg_sota/explain
   .venv/bin/python 05_explain.py --ckpt runs/peg_sota/ckpt.pt --live --seed 1000 \
       --out runs/peg_sota/explain_live
-Expected: a few seconds for a 150-step episode with the quick preset on a 2-core CPU
-(one encoder pass per frame, four fusion passes per window), plus the rollout with --live.
+Expected: about 7 s of wall time for a 60-step episode with the quick preset on a 2-core
+CPU (imports and the figures dominate; the policy part is one encoder pass per frame and
+a few fusion passes per window, under 1 s), plus the rollout itself with --live.
 """
 from __future__ import annotations
 
@@ -275,7 +276,8 @@ def phases_markdown(stats, info):
     if info.get("note"):
         lines += ["", f"Note: {info['note']}"]
     lines += ["", "Shares in percent of eq. (modal_ratio): ours = mean (std) over the phase's "
-              "frames; paper = Sec. VII-B, Fig. peg_explain (peg-in-hole, real robot).", "",
+              "frames; paper = the SO-TA policy of Sec. VII-B, Fig. peg_explain (peg-in-hole, "
+              "real robot, its own demonstrations).", "",
               "| phase | frames | force ours | force paper | pose ours | pose paper "
               "| vision ours | vision paper |",
               "|---|---|---|---|---|---|---|---|"]
@@ -321,7 +323,9 @@ def panel_axes(fig):
     return [ax for ax in fig.axes if ax.get_label() != "<colorbar>"]
 
 
-def _draw_bars(ax, ratios_k, stats_p=None):
+def _draw_bars(ax, ratios_k, stats_p=None, paper_pct=None, legend=False):
+    """The frame's ratios as bars, the phase's mean (std) as black ticks, the paper's
+    numbers for the phase (where it gives them) as grey diamonds."""
     x = np.arange(len(MODALITIES))
     ax.bar(x, 100 * np.asarray(ratios_k), color=[MODALITY_COLOURS[m] for m in MODALITIES])
     top = 100 * np.asarray(ratios_k, float)
@@ -333,6 +337,12 @@ def _draw_bars(ax, ratios_k, stats_p=None):
         ax.errorbar(x, [100 * stats_p[m]["mean"] for m in MODALITIES],
                     yerr=[100 * stats_p[m]["std"] for m in MODALITIES],
                     fmt="_", color="k", ms=14, capsize=3, label="phase mean (std)")
+    if paper_pct:
+        known = [(xi, paper_pct[m]) for xi, m in zip(x, MODALITIES) if paper_pct.get(m) is not None]
+        if known:
+            ax.plot(*zip(*known), "D", color="0.5", ms=4, mfc="none", label="paper (SO-TA)")
+    if legend:
+        ax.legend(fontsize=6, loc="upper left", frameon=False)
     ax.set_xticks(x, MODALITIES, fontsize=7)
     ax.set_ylim(0, 100)
     ax.tick_params(labelsize=7)
@@ -360,7 +370,8 @@ def make_explain_figure(expl: Explanation, reps=None, stats=None, mode="nearest"
             ax.imshow(overlay_heatmap(expl.frames[k], expl.heat[k], vmax, mode=mode, vmin=vmin))
             ax.set_title(f"eq. (heatmap), peak {expl.heat[k].max():.3f}", fontsize=7)
             ax.axis("off")
-        _draw_bars(axes[rows - 1, c], expl.ratios[k], stats.get(phase_name(p)))
+        _draw_bars(axes[rows - 1, c], expl.ratios[k], stats.get(phase_name(p)),
+                   PAPER_PEG_PCT.get(phase_name(p)), legend=(c == 0))
         if c == 0:
             axes[rows - 1, c].set_ylabel("share (%)", fontsize=7)
     if expl.heat is not None:
@@ -430,8 +441,10 @@ def video_frames(expl: Explanation, size_px=VIDEO_PANEL_PX, mode="nearest"):
                   for pn in panels]
         panels.append(_bar_panel(expl.ratios[k], size_px))
         frame = np.ascontiguousarray(np.concatenate(panels, axis=1))
-        cv2.putText(frame, f"t={expl.t_s[k]:.1f}s {phase_name(expl.phase[k])}", (4, 16),
-                    cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1)
+        label = f"t={expl.t_s[k]:.1f}s {phase_name(expl.phase[k])}"
+        (tw, th), _ = cv2.getTextSize(label, cv2.FONT_HERSHEY_SIMPLEX, 0.45, 1)
+        cv2.rectangle(frame, (0, 0), (tw + 8, th + 10), (0, 0, 0), -1)   # dark box: readable on any image
+        cv2.putText(frame, label, (4, th + 5), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1)
         yield frame
 
 
