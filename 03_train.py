@@ -531,12 +531,13 @@ def _num_params(module):
 
 def train(data, out, fusion="sota", mask=(), preset="quick", cfg=None, tcfg=None,
           device="auto", resume=False, steps=None, stop_after=None, threads=None,
-          in_ram="auto", progress=True, argv=None):
+          in_ram="auto", progress=True, argv=None, callback=None):
     """Train a policy; returns a dict(step, total_steps, loss, val_loss, policy, ema, ckpt).
 
     cfg (sota.Config) and tcfg (TrainConfig) default to the preset's. `steps` overrides
     the preset's length; `stop_after` ends this call after that many steps (with a
     checkpoint) as if the run had been killed, for time-boxed jobs and resume tests.
+    callback(step, policy, ema), if given, runs after every optimiser step (tests, probes).
     """
     sota, pre = _stage("sota"), _stage("02_preprocess")
     if fusion not in FUSIONS:
@@ -689,7 +690,7 @@ def train(data, out, fusion="sota", mask=(), preset="quick", cfg=None, tcfg=None
                     loss = loss_fn(b.img, b.inv, b.force, b.pose, b.actions, tcfg.n_draws)
                 scaled = loss * weight
                 (scaler.scale(scaled) if scaler else scaled).backward()
-            step_loss += float(loss) * weight
+            step_loss += float(loss.detach()) * weight
         if scaler:
             scaler.unscale_(opt)
         torch.nn.utils.clip_grad_norm_(params, tcfg.grad_clip)
@@ -700,6 +701,8 @@ def train(data, out, fusion="sota", mask=(), preset="quick", cfg=None, tcfg=None
             opt.step()
         ema.update(policy)
         step += 1
+        if callback is not None:
+            callback(step, policy, ema)
         if not math.isfinite(step_loss):
             raise TrainError(f"loss is {step_loss} at step {step} (lower --lr?)")
         if cuda:

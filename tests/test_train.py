@@ -1,0 +1,327 @@
+"""Tests of 03_train.py on a tiny synthetic dataset (32 px, 4 episodes) and a tiny model.
+
+Run: .venv/bin/python -m pytest -q tests/test_train.py   (about a minute on 2 cores)
+
+Independent references: the EMA formula of Diffusion Policy evaluated by hand on the
+recorded weight trajectory, np.pad(mode="edge") + slicing for the shift augmentation,
+the closed-form warm-up/cosine schedule, an uninterrupted run for resume, a fresh
+process for checkpoint loading.
+"""
+import importlib
+import json
+import math
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+tr = importlib.import_module("03_train")
+pre = importlib.import_module("02_preprocess")
+sota = importlib.import_module("sota")
+
+# resnet_width >= 16: torch 2.13's CPU GroupNorm backward on channels_last tensors with
+# fewer than 16 channels corrupts the heap on AVX-512 machines (seen here; width 8 crashes).
+TINY = {"image_size": 32, "resnet_width": 16, "d_model": 32, "d_att": 16,
+        "unet_dims": [32, 64], "d_step": 16, "n_heads": 2}
+
+
+def tiny_cfg():
+    return sota.Config.from_dict({**sota.dataclasses.asdict(sota.Config()), **TINY})
+
+
+def tiny_tcfg(**kw):
+    base = dict(epochs=1, samples_per_epoch=1000, batch_size=16, run_len=8, lr=3e-3,
+                warmup_steps=3, n_draws=4, log_every=5, ckpt_every=1000, val_pairs_max=32)
+    base.update(kw)
+    return tr.TrainConfig(**base)
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    """4 synthetic episodes of 40 steps at 32 px -> dataset.npz (1 episode held out)."""
+    root = tmp_path_factory.mktemp("train_data")
+    raw = root / "raw"
+    raw.mkdir()
+    for i in range(4):
+        arrays, meta = pre.synthetic_episode(seed=i, T=40, image_size=32)
+        pre.save_synthetic_episode(str(raw / f"episode_{i:05d}.npz"), arrays, meta)
+    out = root / "dataset.npz"
+    pre.build_dataset(str(raw), str(out), image_size=32, val_frac=0.25, seed=0, progress=False)
+    return str(out)
+
+
+@pytest.fixture(scope="module")
+def trained(data, tmp_path_factory):
+    """60 steps of the tiny model (shared by the loss, load and bad-checkpoint tests)."""
+    out = str(tmp_path_factory.mktemp("run") / "tiny")
+    # total 1000 steps, stopped after 60: the lr stays near its peak for the whole test
+    res = tr.train(data, out, fusion="sota", cfg=tiny_cfg(), tcfg=tiny_tcfg(),
+                   steps=1000, stop_after=60, threads=1, progress=False)
+    return out, res
+
+
+def read_metrics(run):
+    with open(os.path.join(run, tr.METRICS_NAME)) as f:
+        return [json.loads(line) for line in f]
+
+
+# --------------------------------------------------------------------------- training
+def test_loss_falls(trained):
+    run, res = trained
+    rows = read_metrics(run)
+    assert [r["step"] for r in rows] == list(range(5, 61, 5))
+    first, last = rows[0], rows[-1]
+    # from ~1 (an untrained eps-predictor) to clearly lower within 60 steps (measured:
+    # val 1.00 -> 0.75, train 1.07 -> 0.72)
+    assert last["val_loss"] < 0.88 * first["val_loss"], (first, last)
+    assert last["loss"] < 0.88 * first["loss"], (first, last)
+    assert all(math.isfinite(r["loss"]) and r["samples_per_s"] > 0 for r in rows)
+    assert res["step"] == 60 and res["total_steps"] == 1000
+
+
+def test_ema_matches_formula(data, tmp_path):
+    """e_1 = w_1; e_k = d_{k-1} e_{k-1} + (1 - d_{k-1}) w_k, d_j = min(0.9999, 1-(1+j)^-0.75)."""
+    cfg = tiny_cfg()
+    traj = []
+
+    def record(step, policy, ema):
+        traj.append(([p.detach().clone() for p in policy.parameters()],
+                     [p.detach().clone() for p in ema.model.parameters()]))
+
+    tr.train(data, str(tmp_path / "ema"), cfg=cfg, tcfg=tiny_tcfg(), steps=4,
+             threads=1, progress=False, callback=record)
+    assert len(traj) == 4
+    ref = [w.clone() for w in traj[0][0]]      # decay(0) = 0: the first update copies
+    for k, (w, e) in enumerate(traj):
+        if k > 0:
+            d = min(cfg.ema_max, 1.0 - (1.0 + k) ** -cfg.ema_power)
+            ref = [d * r + (1 - d) * wi for r, wi in zip(ref, w)]
+        for r, ei in zip(ref, e):
+            torch.testing.assert_close(ei, r, rtol=1e-5, atol=1e-7)
+    # and the EMA is not just the model
+    assert any(not torch.equal(a, b) for a, b in zip(traj[-1][0], traj[-1][1]))
+
+
+def _state(run):
+    ck = torch.load(os.path.join(run, tr.CKPT_NAME), map_location="cpu", weights_only=True)
+    return ck
+
+
+def test_resume_is_exact(data, tmp_path):
+    kw = dict(fusion="ca", mask=("pose",), cfg=tiny_cfg(), tcfg=tiny_tcfg(log_every=2),
+              steps=8, threads=1, progress=False)
+    a, b = str(tmp_path / "a"), str(tmp_path / "b")
+    tr.train(data, a, **kw)                                   # uninterrupted: 8 steps
+    tr.train(data, b, stop_after=4, **kw)                     # "killed" after 4 ...
+    assert _state(b)["step"] == 4
+    with open(os.path.join(b, tr.METRICS_NAME), "a") as f:    # ... lines a kill leaves
+        f.write(json.dumps({"step": 6, "loss": 9.0}) + "\n" + '{"step": 7, "lo')
+    with pytest.raises(tr.TrainError, match="--resume"):
+        tr.train(data, b, **kw)                               # refuses to overwrite
+    tr.train(data, b, resume=True, **kw)                      # ... and resumed to 8
+    sa, sb = _state(a), _state(b)
+    assert sa["step"] == sb["step"] == 8
+    for key in ("model", "ema"):
+        assert sa[key].keys() == sb[key].keys()
+        for name in sa[key]:
+            assert torch.equal(sa[key][name], sb[key][name]), (key, name)
+    opt_a, opt_b = sa["optimizer"]["state"], sb["optimizer"]["state"]
+    assert all(torch.equal(opt_a[i]["exp_avg_sq"], opt_b[i]["exp_avg_sq"]) for i in opt_a)
+    ma, mb = read_metrics(a), read_metrics(b)
+    assert [r["step"] for r in mb] == [2, 4, 6, 8]
+    for ra, rb in zip(ma, mb):
+        assert ra["loss"] == rb["loss"] and ra["val_loss"] == rb["val_loss"]
+    assert os.path.exists(os.path.join(b, tr.CURVE_NAME))
+    meta = json.load(open(os.path.join(b, tr.META_NAME)))
+    assert meta["step"] == 8 and meta["info"]["fusion"] == "ca"
+    assert meta["info"]["mask"] == ["pose"]
+
+
+def _window_inputs(data):
+    ds = pre.load_dataset(data)
+    maker = tr.BatchMaker(ds, ds.normalizer)
+    return maker.make(np.asarray(ds.val_pairs[:4]))
+
+
+SAMPLE_SCRIPT = r"""
+import importlib, sys, numpy as np, torch
+torch.set_num_threads(1)
+sys.path.insert(0, sys.argv[1])
+tr = importlib.import_module("03_train"); pre = importlib.import_module("02_preprocess")
+policy, normalizer, ckpt = tr.load_policy(sys.argv[2])
+ds = pre.load_dataset(sys.argv[3])
+b = tr.BatchMaker(ds, normalizer).make(np.asarray(ds.val_pairs[:4]))
+noise = torch.from_numpy(np.load(sys.argv[4]))
+with torch.no_grad():
+    Z_fused, _ = policy.fuse(policy.encode_frames(b.img)[b.inv], b.force, b.pose)
+    a = policy.sample(Z_fused, n_infer=5, noise=noise)
+np.save(sys.argv[5], a.numpy())
+print(ckpt["step"], ckpt["fusion"])
+"""
+
+
+def test_checkpoint_reloads_in_fresh_process(data, trained, tmp_path):
+    run, res = trained
+    torch.set_num_threads(1)
+    ema_policy = res["ema"].model.eval()
+    b = _window_inputs(data)
+    noise = torch.randn(4, 16, 10, generator=torch.Generator().manual_seed(0))
+    with torch.no_grad():
+        Z_fused, _ = ema_policy.fuse(ema_policy.encode_frames(b.img)[b.inv], b.force, b.pose)
+        want = ema_policy.sample(Z_fused, n_infer=5, noise=noise).numpy()
+    np.save(tmp_path / "noise.npy", noise.numpy())
+    out = subprocess.run([sys.executable, "-c", SAMPLE_SCRIPT, ROOT, run, data,
+                          str(tmp_path / "noise.npy"), str(tmp_path / "a.npy")],
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.split()[-2:] == ["60", "sota"]
+    got = np.load(tmp_path / "a.npy")
+    assert got.shape == (4, 16, 10) and np.all(np.abs(got) <= 1.0)
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-6)
+    # the raw (non-EMA) weights are also stored and differ from the EMA ones
+    raw, normalizer, ck = tr.load_policy(run, use_ema=False)
+    assert any(not torch.equal(p, q) for p, q in zip(raw.parameters(), ema_policy.parameters()))
+    assert normalizer.to_dict() == pre.load_dataset(data).normalizer.to_dict()
+    for key in ("schema_version", "config", "fusion", "mask", "stats", "feature_layout",
+                "task", "image_size", "step"):
+        assert key in ck
+    assert ck["image_size"] == 32 and ck["task"] == "peg"
+
+
+def test_ddp_two_gloo_processes(data, tmp_path):
+    out = str(tmp_path / "ddp")
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node",
+           "2", os.path.join(ROOT, "03_train.py"), "--data", data, "--out", out,
+           "--steps", "3", "--batch-size", "16", "--log-every", "3", "--threads", "1",
+           "--model-json", json.dumps(TINY), "--no-progress"]
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=180, env=env, cwd=ROOT)
+    assert r.returncode == 0, r.stderr[-3000:]
+    ck = _state(out)
+    assert ck["step"] == 3
+    assert ck["info"]["world_size"] == 2 and ck["info"]["ddp_weights_in_sync"] is True
+    rows = read_metrics(out)
+    assert [row["step"] for row in rows] == [3] and math.isfinite(rows[0]["loss"])
+
+
+# --------------------------------------------------------------------------- pieces
+def test_sampler_draws_runs_of_consecutive_windows(data):
+    ds = pre.load_dataset(data)
+    s = tr.RunSampler(ds.train_pairs, ds.obs_idx, ds.episode, run_len=8, seed=3)
+    b1, b2 = s.batch(7, 16), s.batch(7, 16)
+    assert np.array_equal(b1, b2) and not np.array_equal(b1, s.batch(8, 16))
+    assert set(b1) <= set(ds.train_pairs.tolist())
+    for run in b1.reshape(2, 8):
+        newest = ds.obs_idx[run, -1]
+        assert np.all(np.diff(newest) == 1)                    # consecutive windows
+        assert len(set(ds.episode[newest])) == 1               # of one episode
+    # two runs of 8 windows share frames: far fewer than 16 * T_w distinct frames
+    assert len(np.unique(ds.obs_idx[b1])) <= 2 * (8 + 8 - 1)
+    other_rank = tr.RunSampler(ds.train_pairs, ds.obs_idx, ds.episode, 8, seed=3, rank=1)
+    assert not np.array_equal(other_rank.batch(7, 16), b1)
+
+
+def test_batch_gathers_distinct_frames(data):
+    ds = pre.load_dataset(data)
+    maker = tr.BatchMaker(ds, ds.normalizer)
+    pairs = np.asarray(ds.train_pairs[:8])
+    b = maker.make(pairs)
+    frames = torch.from_numpy(np.asarray(ds.frames[ds.obs_idx[pairs]]))  # (B, T_w, H, W, 3)
+    rebuilt = (b.img[b.inv].permute(0, 1, 3, 4, 2) * 255).round().to(torch.uint8)
+    assert torch.equal(rebuilt, frames)
+    assert b.img.is_contiguous(memory_format=torch.channels_last)
+    ref_force = ds.normalizer.normalize("force", ds.force[ds.obs_idx[pairs]])
+    np.testing.assert_allclose(b.force.numpy(), ref_force, rtol=1e-6, atol=1e-6)
+    ref_act = ds.normalizer.normalize("action", ds.action[ds.act_idx[pairs]])
+    np.testing.assert_allclose(b.actions.numpy(), ref_act, rtol=1e-6, atol=1e-6)
+    # gradient-accumulation chunks hold the same windows
+    parts = list(b.split(3))
+    assert [len(p) for p in parts] == [3, 3, 2]
+    assert torch.equal(torch.cat([p.img[p.inv] for p in parts]), b.img[b.inv])
+
+
+def test_random_shift_is_edge_pad_and_crop():
+    rng = np.random.default_rng(0)
+    x = rng.integers(0, 256, size=(5, 12, 10, 3), dtype=np.uint8)
+    out = tr.random_shift(torch.from_numpy(x), 4, np.random.default_rng(1)).numpy()
+    d = np.random.default_rng(1).integers(-4, 5, size=(5, 2))   # the same draws
+    for u in range(5):
+        padded = np.pad(x[u], ((4, 4), (4, 4), (0, 0)), mode="edge")
+        dy, dx = d[u] + 4
+        np.testing.assert_array_equal(out[u], padded[dy:dy + 12, dx:dx + 10])
+
+
+def test_lr_schedule_closed_form():
+    t = tr.TrainConfig(epochs=1, samples_per_epoch=1, batch_size=1, run_len=1, lr=1e-3,
+                       warmup_steps=10)
+    assert tr.lr_at(0, t, 110) == pytest.approx(1e-4)
+    assert tr.lr_at(9, t, 110) == pytest.approx(1e-3)
+    assert tr.lr_at(10, t, 110) == pytest.approx(1e-3)
+    assert tr.lr_at(60, t, 110) == pytest.approx(0.5e-3)
+    assert tr.lr_at(109, t, 110) == pytest.approx(1e-3 * 0.5 * (1 + math.cos(math.pi * 0.99)))
+
+
+# --------------------------------------------------------------------------- bad input
+def _main_error(argv, capsys=None):
+    with pytest.raises(SystemExit) as e:
+        tr.main(argv)
+    return e.value.code
+
+
+def test_missing_dataset(tmp_path):
+    code = _main_error(["--data", str(tmp_path / "nope.npz"), "--out", str(tmp_path / "r")])
+    assert isinstance(code, str) and code.startswith("error:") and "nope.npz" in code
+    assert "\n" not in code
+
+
+def test_layout_mismatch(data, tmp_path):
+    base = ["--data", data, "--out", str(tmp_path / "r"), "--threads", "1", "--steps", "1"]
+    code = _main_error(base + ["--model-json", json.dumps({**TINY, "d_force": 8})])
+    assert code.startswith("error:") and "d_force" in code and "9" in code and "8" in code
+    code = _main_error(base + ["--model-json", json.dumps({**TINY, "T_w": 4})])
+    assert code.startswith("error:") and "T_w" in code
+    code = _main_error(base)                                   # quick preset is 80 px
+    assert code.startswith("error:") and "image_size" in code and "80" in code
+    code = _main_error(base + ["--model-json", '{"d_modle": 3}'])
+    assert code.startswith("error:") and "d_modle" in code
+    assert not os.path.exists(os.path.join(tmp_path, "r", tr.CKPT_NAME))
+
+
+def test_unknown_fusion_and_mask(data, tmp_path, capsys):
+    base = ["--data", data, "--out", str(tmp_path / "r")]
+    assert _main_error(base + ["--fusion", "transformer"]) == 2
+    assert "invalid choice" in capsys.readouterr().err
+    code = _main_error(base + ["--mask", "torque"])
+    assert code.startswith("error:") and "torque" in code
+    assert tr.parse_mask("pose,force") == ("force", "pose") and tr.parse_mask("none") == ()
+    with pytest.raises(tr.TrainError):
+        tr.train(data, str(tmp_path / "r"), fusion="mlp", cfg=tiny_cfg())
+
+
+def test_bad_checkpoints(trained, tmp_path):
+    run, _ = trained
+    ck = _state(run)
+    ck["schema_version"] = 99
+    other = str(tmp_path / "other.pt")
+    torch.save(ck, other)
+    with pytest.raises(tr.CheckpointError, match="schema_version 99"):
+        tr.load_policy(other)
+    ck["schema_version"] = tr.SCHEMA_VERSION
+    ck["feature_layout"] = dict(ck["feature_layout"], d_force=7)
+    torch.save(ck, other)
+    with pytest.raises(tr.CheckpointError, match="d_force"):
+        tr.load_policy(other)
+    bad = tmp_path / "corrupt.pt"
+    bad.write_bytes(b"this is not a checkpoint" * 10)
+    with pytest.raises(tr.CheckpointError, match="not a readable checkpoint"):
+        tr.load_policy(str(bad))
+    with pytest.raises(tr.CheckpointError, match="no such checkpoint"):
+        tr.load_policy(str(tmp_path / "missing.pt"))
+    with open(os.path.join(run, tr.CKPT_NAME), "rb") as f:     # truncated by a crash
+        (tmp_path / "cut.pt").write_bytes(f.read()[:5000])
+    with pytest.raises(tr.CheckpointError, match="not a readable checkpoint"):
+        tr.load_policy(str(tmp_path / "cut.pt"))
