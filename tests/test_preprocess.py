@@ -197,6 +197,8 @@ def test_window_count_rule_random_lengths():
             assert a.max() == L - 2, "the terminal step's action is never a target"
             assert np.all(o[:, -1] == a[:, 0]), "the chunk starts at the last observed step"
             assert np.all(np.diff(a, axis=1) == 1)
+    o, a = pp.episode_windows(30, T_w=2, T_h=8)  # other sizes: L - T_h - 1 pairs
+    assert o.shape == (21, 2) and a.shape == (21, 8) and a.max() == 28 and o.min() == 1
     # the paper's totals: any 198 lengths summing to 32,974 steps give 29,608 pairs
     for n_ep, steps, pairs in ((198, 32974, 29608), (199, 35374, 31991)):
         L = np.full(n_ep, steps // n_ep)
@@ -265,6 +267,22 @@ def test_normalised_training_windows_lie_in_unit_box(built):
     rows = np.unique(ds.obs_idx[tp])
     np.testing.assert_allclose(ds.normalizer.stats["force"]["min"], ds.force[rows].min(0), rtol=1e-6)
     np.testing.assert_allclose(ds.normalizer.stats["force"]["max"], ds.force[rows].max(0), rtol=1e-6)
+
+
+def test_statistics_ignore_validation_episodes(tmp_path):
+    write_episodes(str(tmp_path), [(0, 30), (1, 30), (2, 30)])
+    s1 = _build(tmp_path, val_frac=0.34, seed=1)
+    ds1 = pp.load_dataset(str(tmp_path / "d.npz"))
+    val_file = ds1.meta["val_episodes"][0]
+    a, m = pp.read_episode(val_file)
+    a["wrench"] = a["wrench"] * 100  # an extreme validation episode
+    pp.save_synthetic_episode(val_file, a, m)
+    _build(tmp_path, val_frac=0.34, seed=1)
+    ds2 = pp.load_dataset(str(tmp_path / "d.npz"))
+    assert ds2.meta["val_episodes"] == [val_file] and s1["val_pairs"] == 13
+    val_rows = np.unique(ds2.obs_idx[ds2.val_pairs])
+    assert ds2.force[val_rows, 0].max() > 10 * ds2.normalizer.stats["force"]["max"][0]
+    assert ds2.normalizer.to_dict() == ds1.normalizer.to_dict()
 
 
 # ---------------------------------------------------------------- images
