@@ -270,7 +270,7 @@ def _fmt_pct(x):
 def phases_markdown(stats, info):
     """phases.md: our per-phase mean (std) in percent next to the paper's peg numbers."""
     lines = [f"# Modal influence ratios by phase ({info.get('fusion', '?')})", ""]
-    for key in ("ckpt", "episode", "task", "frames", "mask"):
+    for key in ("ckpt", "episode", "episode_split", "task", "frames", "mask", "weights"):
         if key in info:
             lines.append(f"- {key}: {info[key]}")
     if info.get("note"):
@@ -725,6 +725,25 @@ def _read_episode(path):
         raise ExplainError(f"--episode: {e}")
 
 
+def episode_split(episode_path, ckpt):
+    """'train' or 'val' when the checkpoint's dataset (ckpt info 'data') lists the episode,
+    else 'unknown'. The paper replays a held-out demonstration: a training episode shows
+    what the policy memorised."""
+    data = (ckpt.get("info") or {}).get("data")
+    if not data or not os.path.isfile(data):
+        return "unknown"
+    try:
+        with np.load(data, allow_pickle=False) as z:
+            meta = json.loads(str(z["meta"][()]))
+    except Exception:
+        return "unknown"
+    name = os.path.basename(os.path.abspath(episode_path))
+    for split in ("train", "val"):
+        if name in {os.path.basename(str(x)) for x in meta.get(f"{split}_episodes", [])}:
+            return split
+    return "unknown"
+
+
 def run(args):
     if args.live == bool(args.episode):
         raise ExplainError("give exactly one of --episode PATH or --live")
@@ -759,6 +778,10 @@ def run(args):
         arrays, meta = _read_episode(args.episode)
         info.update(episode=args.episode, episode_meta={k: meta.get(k) for k in
                     ("task", "seed", "success", "clearance_m", "image_size") if k in meta})
+        info["episode_split"] = episode_split(args.episode, ckpt)
+        if info["episode_split"] == "train":
+            print(f"note: {os.path.basename(args.episode)} is in the checkpoint's training "
+                  f"split; the paper explains a held-out demonstration", file=sys.stderr)
         if ckpt.get("task") and meta.get("task") and meta["task"] != ckpt["task"]:
             print(f"warning: --episode is a '{meta['task']}' episode, the checkpoint was "
                   f"trained on '{ckpt['task']}'", file=sys.stderr)

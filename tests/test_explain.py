@@ -174,6 +174,10 @@ def test_replay_equals_the_training_windows(tmp_path):
     pre.build_dataset(str(raw), out, image_size=IMAGE_PX, val_frac=0.5, seed=0, T_w=3, T_h=8,
                       progress=False)
     ds = pre.load_dataset(out)
+    for split in ("train", "val"):   # the split a replayed episode came from
+        for path in ds.meta[f"{split}_episodes"]:
+            assert ex.episode_split(path, {"info": {"data": out}}) == split
+    assert ex.episode_split(str(raw / "episode_00000.npz"), {"info": {}}) == "unknown"
     policy = make_policy("sota", seed=2)
     ep = int(ds.episode[ds.obs_idx[0, -1]])
     arrays, _ = pre.read_episode(str(raw / ds.meta["episode_files"][ep]))
