@@ -50,6 +50,15 @@ Frames of the features (why):
   * rotation increments: the world-frame (left) increment dR_k = R_k R_{k-1}^T, so that
     R_k = dR_k R_{k-1}, encoded as its first two columns (6D, Zhou et al. 2019) and
     mapped back with Gram-Schmidt.
+
+Choices the paper leaves open (each documented where it is made):
+  * windows: L - 17 pairs per episode (`episode_windows`, with a diagram);
+  * F/T direction: v / max(|v|, floor), a unit vector in contact and ~0 in free air,
+    where the direction of a few-mN sensor reading is noise (`force_features`);
+  * min-max: a dimension with range < 1e-4 is only centred, not scaled (Diffusion
+    Policy), and unnormalising returns its training constant (`Normalizer`);
+  * only successful episodes are used unless --keep-failed; episodes shorter than
+    T_h + 2 steps have no pair and are skipped.
 """
 import argparse
 import glob
