@@ -351,7 +351,8 @@ def plot_eval(runs, path, title=""):
     ax0.set_ylabel("success rate (%), Wilson 95%")
     ax1.set_xlabel("completion time, successes only (s)")
     ax1.set_ylabel("density (1/s)")
-    ax1.legend(fontsize=8)
+    if ax1.get_legend_handles_labels()[0]:
+        ax1.legend(fontsize=8)
     if title:
         fig.suptitle(title, fontsize=10)
     fig.tight_layout()
@@ -393,7 +394,8 @@ def plot_cutoff(sel, success, time_s, path):
                  label=f"cutoff {sel['cutoff_s']:g} s ({100 * sel['success_rate']:.1f}%)")
     ax1.set_xlabel("total time to success (s)")
     ax1.set_ylabel("density (1/s)")
-    ax1.legend(fontsize=8)
+    if ax1.get_legend_handles_labels()[0]:
+        ax1.legend(fontsize=8)
     fig.tight_layout()
     _savefig(fig, path)
     plt.close(fig)
@@ -1036,6 +1038,7 @@ def write_latency(rows, info, out_dir):
 # ---------------------------------------------------------------------------------------
 def build_parser():
     ap = argparse.ArgumentParser(
+        allow_abbrev=False,  # "--episode 3" is a typo, not --episodes
         description="Closed-loop evaluation of a trained policy in the 01_collect world, "
                     "latency table, cutoff-and-reset (paper Sec. VII).")
     ap.add_argument("--ckpt", help="checkpoint written by 03_train (RUN/ckpt.pt)")

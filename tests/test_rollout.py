@@ -427,3 +427,93 @@ def test_same_seed_same_outcome(tiny):
     assert a == b
     assert a["final_tcp_pos"] != c["final_tcp_pos"]
     assert a["steps"] == 20 and a["decisions"] == 5  # hold at step 0, then 19 policy steps
+
+
+# ---------------------------------------------------------------------------------------
+# Checkpoints, the evaluation CLI, resume, bad input
+# ---------------------------------------------------------------------------------------
+def save_tiny_checkpoint(path, policy, normalizer, task="peg", layout=None):
+    """A checkpoint in 03_train's format (the keys load_policy reads)."""
+    ckpt = dict(schema_version=train.SCHEMA_VERSION, step=0,
+                config=train._plain(dataclasses.asdict(policy.cfg)), fusion=policy.fusion,
+                mask=list(policy.mask), stats=train._plain(normalizer.to_dict()),
+                feature_layout=train._plain(layout or pre.FEATURE_LAYOUT), task=task,
+                image_size=int(policy.cfg.image_size), model=policy.state_dict(), ema=None)
+    torch.save(ckpt, path)
+    return path
+
+
+@pytest.fixture(scope="module")
+def ckpt_path(tiny, tmp_path_factory):
+    policy, normalizer, _ = tiny
+    return save_tiny_checkpoint(str(tmp_path_factory.mktemp("ckpt") / "ckpt.pt"), policy, normalizer)
+
+
+def _main_error(argv, capsys):
+    with pytest.raises(SystemExit) as e:
+        R.main(argv)
+    assert e.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error: ") and "\n" not in err  # one clear line
+    return err
+
+
+def test_bad_checkpoints_give_one_line_errors(tiny, tmp_path, capsys):
+    policy, normalizer, _ = tiny
+    out = str(tmp_path / "eval")
+    err = _main_error(["--ckpt", str(tmp_path / "nope.pt"), "--out", out], capsys)
+    assert "nope.pt" in err
+    bad = tmp_path / "corrupt.pt"
+    bad.write_bytes(os.urandom(2000))
+    assert "corrupt.pt" in _main_error(["--ckpt", str(bad), "--out", out], capsys)
+    wipe = save_tiny_checkpoint(str(tmp_path / "wipe.pt"), policy, normalizer, task="wipe")
+    assert "task 'wipe'" in _main_error(["--ckpt", wipe, "--out", out], capsys)
+    layout = json.loads(json.dumps(pre.FEATURE_LAYOUT))
+    layout["d_force"] = 6
+    lay = save_tiny_checkpoint(str(tmp_path / "layout.pt"), policy, normalizer, layout=layout)
+    assert "feature_layout" in _main_error(["--ckpt", lay, "--out", out], capsys)
+
+
+def test_bad_flags_give_one_line_errors(ckpt_path, tmp_path, capsys):
+    out = str(tmp_path / "eval")
+    assert "--perturb" in _main_error(["--ckpt", ckpt_path, "--out", out, "--perturb", "fog"], capsys)
+    assert "--mask" in _main_error(["--ckpt", ckpt_path, "--out", out, "--mask", "sound"], capsys)
+    assert "not 'wipe'" in _main_error(["--ckpt", ckpt_path, "--out", out, "--task", "wipe"], capsys)
+    assert "--n-action" in _main_error(["--ckpt", ckpt_path, "--out", out, "--n-action", "17"], capsys)
+    assert "--cutoff" in _main_error(["--ckpt", ckpt_path, "--out", out, "--cutoff", "soon"], capsys)
+    with pytest.raises(SystemExit):  # argparse: an unknown flag is an error
+        R.main(["--ckpt", ckpt_path, "--out", out, "--episode", "3"])
+
+
+def test_evaluation_appends_resumes_and_matches_across_workers(ckpt_path, tmp_path, monkeypatch):
+    """Two seeds in-process, then two more seeds with 2 spawned workers: only the new
+    seeds run, and a seed re-run in a worker process gives the same record."""
+    out = str(tmp_path / "eval")
+    base = ["--ckpt", ckpt_path, "--out", out, "--seed", "1000", "--timeout", "1.0",
+            "--n-infer", "2", "--quiet", "--n-sim", "500", "--mask", "force"]
+    R.main(base + ["--episodes", "2", "--workers", "1"])
+    first = open(os.path.join(out, "results.jsonl")).read()
+    assert len(first.splitlines()) == 2
+    R.main(base + ["--episodes", "4", "--workers", "2"])
+    recs = R.read_results(os.path.join(out, "results.jsonl"))
+    assert open(os.path.join(out, "results.jsonl")).read().startswith(first)
+    assert sorted(r["seed"] for r in recs) == [1000, 1001, 1002, 1003]
+    s = json.load(open(os.path.join(out, "summary.json")))
+    assert s["n"] == 4 and s["config"]["mask"] == ["force"]
+    # a rerun does nothing new
+    calls = []
+    monkeypatch.setattr(R, "_worker_run", lambda seed: calls.append(seed))
+    R.main(base + ["--episodes", "4", "--workers", "1"])
+    assert calls == []
+    monkeypatch.undo()
+    # seed 1002 ran in a spawned worker; in this process it gives the same record
+    R.main(["--ckpt", ckpt_path, "--out", str(tmp_path / "again"), "--seed", "1002",
+            "--episodes", "1", "--timeout", "1.0", "--n-infer", "2", "--quiet",
+            "--n-sim", "500", "--mask", "force", "--workers", "1"])
+    again = R.read_results(str(tmp_path / "again" / "results.jsonl"))[0]
+    drop = ("decision_ms",)
+    assert {k: v for k, v in again.items() if k not in drop} == \
+        {k: v for k, v in next(r for r in recs if r["seed"] == 1002).items() if k not in drop}
+    # other settings into the same folder are refused
+    with pytest.raises(R.RolloutError, match="other settings"):
+        R.run(R.build_parser().parse_args(base[:-2] + ["--episodes", "4", "--workers", "1"]))
