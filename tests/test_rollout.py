@@ -517,3 +517,72 @@ def test_evaluation_appends_resumes_and_matches_across_workers(ckpt_path, tmp_pa
     # other settings into the same folder are refused
     with pytest.raises(R.RolloutError, match="other settings"):
         R.run(R.build_parser().parse_args(base[:-2] + ["--episodes", "4", "--workers", "1"]))
+
+
+# ---------------------------------------------------------------------------------------
+# Latency (Table III), video, the live cutoff wrapper
+# ---------------------------------------------------------------------------------------
+def test_latency_on_validation_windows(tiny, ckpt_path, tmp_path):
+    """The table's z MAE is the first-step z error of the cached decision; recomputed here
+    through sota's own un-deduplicated path (Policy.encode_obs) with the same noise."""
+    policy, normalizer, _ = tiny
+    raw = tmp_path / "raw"
+    os.makedirs(raw)
+    for i in range(4):
+        arrays, meta = pre.synthetic_episode(i, T=40, image_size=IMAGE_PX)
+        pre.save_synthetic_episode(str(raw / f"episode_{i:05d}.npz"), arrays, meta)
+    data = str(tmp_path / "dataset.npz")
+    pre.build_dataset(str(raw), data, val_frac=0.25, seed=0, progress=False)
+    ds = pre.load_dataset(data)
+    rows, pairs = R.measure_latency(policy, normalizer, ds, n_infer_list=(1, 3), n_windows=3,
+                                    progress=False)
+    assert [r["n_infer"] for r in rows] == [1, 3] and len(pairs) == 3
+    assert set(pairs) <= set(np.asarray(ds.val_pairs).tolist())
+    z = pre.ACTION_NAMES.index("dtarget_z_m")
+    for row in rows:
+        errs = []
+        for p in pairs:
+            w = ds.window(p)
+            frames = torch.from_numpy(np.asarray(w["frames"])).permute(0, 3, 1, 2).float()[None] / 255
+            f = torch.as_tensor(normalizer.normalize("force", np.asarray(w["force"], np.float64)),
+                                dtype=torch.float32)[None]
+            q = torch.as_tensor(normalizer.normalize("pose", np.asarray(w["pose"], np.float64)),
+                                dtype=torch.float32)[None]
+            with torch.no_grad():
+                Z_fused, _ = policy.encode_obs(frames, f, q)
+                a = policy.sample(Z_fused, row["n_infer"], noise=R.decision_noise(policy.cfg, 0, p))
+            act = normalizer.unnormalize("action", a[0].numpy().astype(np.float64))
+            errs.append(abs(act[0, z] - float(w["action"][0, z])))
+        assert row["z_mae_m"] == pytest.approx(np.mean(errs), rel=1e-4, abs=1e-9)
+        assert row["cached_ms"] > 0 and row["uncached_ms"] > 0
+    R.main(["--ckpt", ckpt_path, "--latency", "--data", data, "--latency-windows", "2",
+            "--threads", "1", "--out", str(tmp_path / "lat"), "--quiet"])
+    md = open(tmp_path / "lat" / "latency.md").read()
+    assert "| N_infer | 1 | 2 | 3 | 4 | 5 | 6 | 7 | 8 | 9 | 10 |" in md and "threads" in md
+
+
+def test_video_is_written(ckpt_path, tmp_path):
+    import cv2
+    out = tmp_path / "vid"
+    R.main(["--ckpt", ckpt_path, "--out", str(out), "--seed", "1005", "--episodes", "1",
+            "--timeout", "0.5", "--video", "--workers", "1", "--quiet", "--n-sim", "200"])
+    cap = cv2.VideoCapture(str(out / "videos" / "seed_01005.mp4"))
+    n = 0
+    while True:
+        ok, frame = cap.read()
+        if not ok:
+            break
+        n += 1
+        assert frame.shape == (240, 240 + 320, 3)
+    steps = R.read_results(str(out / "results.jsonl"))[0]["steps"]
+    assert n == steps + 1  # the reset observation, then one frame per step
+
+
+def test_cutoff_wrapper_live_restarts_until_the_budget(tiny):
+    """An untrained policy never succeeds: with a 1 s cutoff, 1 s resets and a 5 s budget
+    the wrapper makes attempts of 1, 1, 1 s (+1 s reset each; the third ends at 5 s)."""
+    policy, normalizer, _ = tiny
+    r = R.rollout_with_cutoff(policy, normalizer, CKPT_STUB, 1006, 1, 4, cutoff_s=1.0,
+                              budget_s=5.0, force_limit_n=1e6)
+    assert (r["success"], r["reason"], r["attempts"], r["time_s"]) == (False, "timeout", 3, 5.0)
+    assert r["attempt_reasons"] == ["timeout"] * 3
