@@ -379,7 +379,10 @@ def make_explain_figure(expl: Explanation, reps=None, stats=None, mode="nearest"
         sm = matplotlib.cm.ScalarMappable(cmap=HEATMAP_CMAP,
                                           norm=matplotlib.colors.Normalize(vmin, vmax))
         fig.colorbar(sm, ax=list(axes[1]), fraction=0.04, pad=0.02)
-    fig.suptitle(f"{expl.fusion}: OT heatmap and modal influence ratios by phase", fontsize=9)
+    title = (f"{expl.fusion}: OT heatmap (eq. heatmap) and modal influence ratios by phase"
+             if expl.heat is not None else
+             f"{expl.fusion}: no patch weights, so no heatmap; block norm shares by phase")
+    fig.suptitle(title, fontsize=9, y=1.0)
     return fig
 
 
