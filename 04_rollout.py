@@ -704,7 +704,9 @@ def rollout_episode(policy, normalizer, ckpt, seed, n_infer, n_action, timeout_s
     """Run the policy in closed loop from the initial scene of `seed` until success, the
     force abort or the timeout. Returns dict(seed, success, reason, time_s, max_force_n,
     steps, decisions, decision_ms, clamped, final_tcp_pos[, frames]). With record=True,
-    frames is a list of (wrist rgb, third-person rgb) per control step."""
+    frames is a list of (wrist rgb, third-person rgb) per control step.
+    env: an already made 01_collect Env (e.g. 05_explain's recording wrapper); its own
+    timeout and force limit then apply, and the caller closes it."""
     c = collect()
     task = task or ckpt["task"]
     n_action = int(n_action)
@@ -999,6 +1001,14 @@ def _progress(it, enabled):
     return tqdm(list(it), disable=not enabled, desc="N_infer", unit="N")
 
 
+def _policy_desc(info):
+    n = info.get("n_params")
+    size = f"{n / 1e6:.1f} M parameters, " if n else ""
+    if info.get("trained", True):
+        return f"{size}checkpoint {info.get('ckpt')}"
+    return f"{size}untrained '{info.get('preset')}' preset: timings only, no z MAE"
+
+
 def write_latency(rows, info, out_dir):
     """latency.json and latency.md (Table III layout: one column per N_infer)."""
     os.makedirs(out_dir, exist_ok=True)
@@ -1013,17 +1023,19 @@ def write_latency(rows, info, out_dir):
     deadline = [r["n_infer"] for r in rows if r["cached_ms"] <= 1000.0 / info["control_hz"]]
     text = "\n".join([
         f"Latency of one control decision (batch 1) and first-step z MAE, "
-        f"{info['fusion']} policy, preset image {info['image_size']} px, "
+        f"{info['fusion']} policy ({_policy_desc(info)}), {info['image_size']} px, "
         f"{info['n_windows']} validation windows of {info['data']}.",
         f"Machine: {m['cpu']}, {m['logical_cpus']} logical CPUs, torch {m['torch']} "
         f"with {m['torch_threads']} threads, CPU only.",
         "",
         head, sep,
         line("Avg inference time, frame cache (ms)", "cached_ms", lambda v: f"{v:.1f}"),
+        line("Median inference time, frame cache (ms)", "cached_ms_median", lambda v: f"{v:.1f}"),
         line("Equiv. max f_infer, frame cache (Hz)", "cached_hz", lambda v: f"{v:.0f}"),
         line("Avg inference time, no cache (ms)", "uncached_ms", lambda v: f"{v:.1f}"),
         line("Frame-cache speed-up (x)", "cache_speedup", lambda v: f"{v:.2f}"),
-        line("z MAE x1e-3 (m)", "z_mae_m", lambda v: f"{1e3 * v:.2f}"),
+        line("z MAE x1e-3 (m)", "z_mae_m",
+             (lambda v: f"{1e3 * v:.2f}") if info.get("trained", True) else (lambda v: "-")),
         "",
         f"Largest N_infer within the {1000.0 / info['control_hz']:.0f} ms deadline (frame "
         f"cache): {max(deadline) if deadline else 'none'}.",
@@ -1073,6 +1085,11 @@ def build_parser():
     ap.add_argument("--data", help="dataset written by 02_preprocess (for --latency: validation windows)")
     ap.add_argument("--latency-windows", type=int, default=LATENCY_WINDOWS,
                     help="validation windows timed per N_infer")
+    ap.add_argument("--latency-preset", default=None,
+                    help="--latency with an untrained policy of this sota.PRESETS size (quick, "
+                         "paper) instead of --ckpt: timings only")
+    ap.add_argument("--fusion", default="sota", choices=("sota", "ca", "concat"),
+                    help="fusion of the untrained --latency-preset policy")
     ap.add_argument("--threads", type=int, default=2,
                     help="torch threads for --latency (evaluation workers always use 1)")
     ap.add_argument("--cutoff", default=None,
@@ -1124,27 +1141,14 @@ def run(args):
         s = analyze(args.out, n_sim=args.n_sim)
         _print_summary(s, args.out)
         return
-    if not args.ckpt:
-        raise RolloutError("--ckpt is required (or use --compare / --analyze)")
     c = collect()
     perturb = parse_list(args.perturb, set(c.PERTURBATIONS), "--perturb")
     extra_mask = parse_list(args.mask, {"image", "force", "pose"}, "--mask")
     if args.latency:
-        if not args.data:
-            raise RolloutError("--latency needs --data DATASET (02_preprocess output)")
-        torch.set_num_threads(args.threads)
-        policy, normalizer, ckpt, mask = load_checkpoint(args.ckpt, args.task, extra_mask)
-        if not os.path.exists(args.data):
-            raise RolloutError(f"--data {args.data}: file not found")
-        ds = prep().load_dataset(args.data)
-        rows, pairs = measure_latency(policy, normalizer, ds, n_windows=args.latency_windows,
-                                      progress=not args.quiet)
-        info = {"machine": machine_description(torch.get_num_threads()),
-                "fusion": ckpt.get("fusion"), "image_size": int(policy.cfg.image_size),
-                "ckpt": args.ckpt, "data": args.data, "n_windows": args.latency_windows,
-                "control_hz": c.CONTROL_HZ, "mask": list(mask), "pairs": pairs}
-        print(write_latency(rows, info, args.out))
+        run_latency(args, extra_mask)
         return
+    if not args.ckpt:
+        raise RolloutError("--ckpt is required (or use --compare / --analyze)")
     if args.episodes < 1:
         raise RolloutError(f"--episodes {args.episodes}: must be >= 1")
     if args.workers < 1:
@@ -1175,6 +1179,43 @@ def run(args):
                 f"mask={','.join(mask) or '-'} perturb={','.join(perturb) or '-'}",
                 n_sim=args.n_sim)
     _print_summary(s, args.out)
+
+
+def run_latency(args, extra_mask):
+    """--latency: with --ckpt, the trained policy; with --latency-preset, an untrained
+    policy of that sota.PRESETS size (timings only: the z MAE is then meaningless)."""
+    if not args.data:
+        raise RolloutError("--latency needs --data DATASET (02_preprocess output)")
+    if not os.path.exists(args.data):
+        raise RolloutError(f"--data {args.data}: file not found")
+    if bool(args.ckpt) == bool(args.latency_preset):
+        raise RolloutError("--latency needs exactly one of --ckpt or --latency-preset")
+    torch.set_num_threads(args.threads)
+    try:
+        ds = prep().load_dataset(args.data)
+    except prep().PreprocessError as e:
+        raise RolloutError(str(e))
+    if args.ckpt:
+        policy, normalizer, ckpt, mask = load_checkpoint(args.ckpt, args.task, extra_mask)
+        fusion, trained = ckpt.get("fusion"), True
+    else:
+        sota = stage("sota")
+        if args.latency_preset not in sota.PRESETS:
+            raise RolloutError(f"--latency-preset {args.latency_preset!r}: one of "
+                               f"{sorted(sota.PRESETS)}")
+        torch.manual_seed(0)
+        fusion, mask, trained = args.fusion, tuple(extra_mask), False
+        policy = sota.Policy(sota.PRESETS[args.latency_preset], fusion=fusion, mask=mask).eval()
+        normalizer = ds.normalizer
+    rows, pairs = measure_latency(policy, normalizer, ds, n_windows=args.latency_windows,
+                                  progress=not args.quiet)
+    n_params = sum(p.numel() for p in policy.parameters())
+    info = {"machine": machine_description(torch.get_num_threads()), "fusion": fusion,
+            "image_size": int(policy.cfg.image_size), "ckpt": args.ckpt,
+            "preset": args.latency_preset, "trained": trained, "n_params": n_params,
+            "data": args.data, "n_windows": len(pairs), "control_hz": collect().CONTROL_HZ,
+            "mask": list(mask), "pairs": pairs}
+    print(write_latency(rows, info, args.out))
 
 
 def _print_summary(s, out):
