@@ -58,6 +58,8 @@ K_NULL = 10.0                   # joint-space posture spring in the null space (
 ARM_TORQUE_LIMIT_NM = np.array([87, 87, 87, 87, 12, 12, 12], float)
 Q_REST = np.array([0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.785])   # elbow-up seed, inside limits
 FINGER_FORCE_N = 20.0           # URDF finger effort limit
+_K_TASK = np.array([K_TRANS_N_PER_M] * 3 + [K_ROT_NM_PER_RAD] * 3)
+_ZERO3, _ZERO9 = [0.0] * 3, [0.0] * 9
 
 # Tool: a round peg held as a fixed link of the hand (REFERENCE.md: exact F/T, no slip)
 PEG_RADIUS_M = 0.010
@@ -241,26 +243,30 @@ class Robot:
         Damping the tracking error against v_ref (not the absolute velocity) removes the
         Lambda-coupled force bias while sliding in contact (REFERENCE.md)."""
         p, cid = self.p, self.cid
-        q, qd = self.joint_state()
-        x, quat, v, w = self.tcp_pose()
-        lin, ang = p.calculateJacobian(self.id, self.tcp_link, [0, 0, 0], list(q), list(qd),
-                                       [0.0] * 9, physicsClientId=cid)
-        J = np.r_[np.array(lin), np.array(ang)][:, :7]
-        M = np.array(p.calculateMassMatrix(self.id, list(q), physicsClientId=cid))[:7, :7]
-        h = np.array(p.calculateInverseDynamics(self.id, list(q), list(qd), [0.0] * 9,
-                                                physicsClientId=cid))[:7]
+        js = p.getJointStates(self.id, self.movable, physicsClientId=cid)
+        q = [s[0] for s in js]
+        qd = [s[1] for s in js]
+        ls = p.getLinkState(self.id, self.tcp_link, computeLinkVelocity=1,
+                            computeForwardKinematics=1, physicsClientId=cid)
+        lin, ang = p.calculateJacobian(self.id, self.tcp_link, _ZERO3, q, qd, _ZERO9,
+                                       physicsClientId=cid)
+        J = np.array(lin + ang)[:, :7]                                    # (6, 7)
+        M = np.array(p.calculateMassMatrix(self.id, q, physicsClientId=cid))[:7, :7]
+        h = np.array(p.calculateInverseDynamics(self.id, q, qd, _ZERO9, physicsClientId=cid)[:7])
         Minv = np.linalg.inv(M)
         Lam = np.linalg.inv(J @ Minv @ J.T)
-        K = np.r_[[K_TRANS_N_PER_M] * 3, [K_ROT_NM_PER_RAD] * 3]
-        e = np.r_[x_d - x, rotvec_from_mat(R_d @ quat_to_mat(quat).T)]
-        vel_err = v_ref - np.r_[v, w]
-        d_gain = 2 * ZETA * np.sqrt(K / np.diag(Lam))
-        F = K * e + Lam @ (d_gain * vel_err)
+        e = np.empty(6)
+        e[:3] = x_d - np.array(ls[4])
+        e[3:] = rotvec_from_mat(R_d @ quat_to_mat(ls[5]).T)
+        vel_err = v_ref - np.array(ls[6] + ls[7])
+        d_gain = 2 * ZETA * np.sqrt(_K_TASK / np.diag(Lam))
+        F = _K_TASK * e + Lam @ (d_gain * vel_err)
         Jbar = Minv @ J.T @ Lam
         N = np.eye(7) - J.T @ Jbar.T
-        tau0 = K_NULL * (self.q_rest - q[:7]) - 2 * math.sqrt(K_NULL) * qd[:7]
+        qa, qda = np.array(q[:7]), np.array(qd[:7])
+        tau0 = K_NULL * (self.q_rest - qa) - 2 * math.sqrt(K_NULL) * qda
         tau = J.T @ F + N @ tau0 + h
-        return np.clip(tau, -ARM_TORQUE_LIMIT_NM, ARM_TORQUE_LIMIT_NM)
+        return np.minimum(np.maximum(tau, -ARM_TORQUE_LIMIT_NM), ARM_TORQUE_LIMIT_NM)
 
     def apply(self, tau, finger_width_m):
         p, cid = self.p, self.cid
@@ -281,7 +287,9 @@ class Robot:
         f_t = np.array(self.p.getJointState(self.id, self.hand_joint,
                                             physicsClientId=self.cid)[2])
         f, tau = f_t[:3], f_t[3:]
-        return np.r_[f, tau + np.cross(self.com_minus_tcp, f)]
+        r = self.com_minus_tcp
+        f_t[3:] = tau + (r[1] * f[2] - r[2] * f[1], r[2] * f[0] - r[0] * f[2], r[0] * f[1] - r[1] * f[0])
+        return f_t
 
     def gripper(self):
         js = self.p.getJointStates(self.id, self.fingers, physicsClientId=self.cid)
@@ -342,7 +350,7 @@ class PegTask(Task):
     hole centre on each axis before it can drop in.
     """
     name = "peg"
-    clearance_m = 0.0002
+    clearance_m = 0.0001
     hole_depth_m = 0.035
     block_half_m = 0.045
     insert_depth_m = 0.015              # success: peg tip this far below the block top
@@ -352,7 +360,7 @@ class PegTask(Task):
     start_range_m = 0.015               # TCP start +-15 mm around the nominal hole
     start_height_m = (0.04, 0.07)       # TCP start above the block top
     start_yaw_range_rad = math.radians(10)
-    est_noise_m = 0.003                 # expert's hole estimate: +-3 mm per axis (> capture range)
+    est_noise_m = 0.004                 # expert's hole estimate: +-4 mm per axis (> capture range)
     est_yaw_noise_rad = math.radians(1.0)
     workspace_lo = np.array([0.45, -0.10, 0.0])
     workspace_hi = np.array([0.65, 0.10, 0.20])
@@ -462,7 +470,7 @@ class PegExpert:
     descend_speed_mps = 0.012
     touch_speed_mps = 0.002          # last 3 mm before the rim: keeps the filtered spike small
     insert_speed_mps = 0.008
-    step0_m = 0.0006                 # first bisection step per axis per 0.1 s
+    step0_m = 0.0008                 # first bisection step per axis per 0.1 s
     step_min_m = 0.00005
     cop_min_m = 0.002                # |CoP| below this: no rim on that axis
 
@@ -551,7 +559,7 @@ class Env:
     target is clamped by `step`; the rollout may clamp its own targets with it."""
 
     def __init__(self, task="peg", seed=0, image_size=80, perturb=(), gui=False,
-                 timeout_s=TIMEOUT_S, force_limit_n=FORCE_LIMIT_N):
+                 timeout_s=TIMEOUT_S, force_limit_n=FORCE_LIMIT_N, clearance_m=None):
         import pybullet as p
         if task not in TASKS:
             raise ValueError(f"unknown task {task!r}; valid tasks: {', '.join(TASKS)}")
@@ -568,6 +576,9 @@ class Env:
         self.timeout_s, self.force_limit_n = float(timeout_s), float(force_limit_n)
         self.cid = p.connect(p.GUI if gui else p.DIRECT)
         self.task = TASKS[task](self)
+        if clearance_m is not None:          # experiments only; the task's default otherwise
+            self.task.clearance_m = float(clearance_m)
+        self.render_enabled = True           # False: rgb is all zeros (physics benchmarks)
         self.workspace = (self.task.workspace_lo.copy(), self.task.workspace_hi.copy())
         self.clearance_m = self.task.clearance_m
         self.status, self.t, self.max_force_n = "running", 0.0, 0.0
@@ -608,6 +619,8 @@ class Env:
         self._ft = np.zeros(6)
         self.status, self.t, self.max_force_n = "running", 0.0, 0.0
         self._n_phys = 0
+        # (max filtered |f|, max raw |f|) over each control step's physics steps, N
+        self.force_log = []
         return self._obs()
 
     def commanded(self):
@@ -632,6 +645,7 @@ class Env:
             q1 = -q1
         R0, R1 = quat_to_mat(q0), quat_to_mat(q1)
         v_ref = np.r_[(pos1 - pos0) * CONTROL_HZ, rotvec_from_mat(R1 @ R0.T) * CONTROL_HZ]
+        step_max, step_raw = 0.0, 0.0
         for i in range(1, SUBSTEPS + 1):
             s = i / SUBSTEPS
             x_d = pos0 + s * (pos1 - pos0)
@@ -639,13 +653,17 @@ class Env:
             self.robot.apply(self.robot.torques(x_d, R_d, v_ref), g0 + s * (g1 - g0))
             p.stepSimulation(physicsClientId=cid)
             self._n_phys += 1
-            self._ft += self._alpha * (self.robot.raw_wrench_tcp() - self._tare - self._ft)
+            raw = self.robot.raw_wrench_tcp() - self._tare
+            self._ft += self._alpha * (raw - self._ft)
             fmag = float(np.linalg.norm(self._ft[:3]))
+            step_max = max(step_max, fmag)
+            step_raw = max(step_raw, float(np.linalg.norm(raw[:3])))
             self.max_force_n = max(self.max_force_n, fmag)
             if fmag > self.force_limit_n:
                 self.status = "force"
                 break
         self._cmd = (pos1, q1, g1)
+        self.force_log.append((step_max, step_raw))
         self.t = self._n_phys / PHYSICS_HZ
         if self.status == "running":
             if self.task.success():
@@ -688,6 +706,8 @@ class Env:
     def render_wrist(self, size=None):
         """Wrist camera: 7 cm off the tool axis on the hand, tilted 20 deg toward it."""
         size = size or self.image_size
+        if not self.render_enabled:
+            return np.zeros((size, size, 3), np.uint8)
         ls = self.p.getLinkState(self.robot.id, self.robot.cam_link, computeForwardKinematics=1,
                                  physicsClientId=self.cid)
         eye, R = np.array(ls[4]), quat_to_mat(ls[5])
@@ -711,9 +731,9 @@ class Env:
 
 
 def make_env(task="peg", seed=0, image_size=80, perturb=(), gui=False,
-             timeout_s=TIMEOUT_S, force_limit_n=FORCE_LIMIT_N):
+             timeout_s=TIMEOUT_S, force_limit_n=FORCE_LIMIT_N, clearance_m=None):
     """The world for `task`; seed s gives the same initial scene for every caller."""
-    return Env(task, seed, image_size, perturb, gui, timeout_s, force_limit_n)
+    return Env(task, seed, image_size, perturb, gui, timeout_s, force_limit_n, clearance_m)
 
 
 # ----------------------------------------------------------------------------- episodes
@@ -768,19 +788,22 @@ def load_episode(path):
 
 
 def run_episode(task="peg", seed=0, image_size=80, perturb=(), timeout_s=TIMEOUT_S,
-                force_limit_n=FORCE_LIMIT_N, env=None):
+                force_limit_n=FORCE_LIMIT_N, env=None, clearance_m=None):
     """Roll the expert out once. -> (arrays, meta). Step k holds obs_k and action_k;
     the last step is the terminal observation, its action recorded, never executed."""
     own = env is None
     env = env or make_env(task, seed, image_size, perturb, timeout_s=timeout_s,
-                          force_limit_n=force_limit_n)
+                          force_limit_n=force_limit_n, clearance_m=clearance_m)
     obs = env.reset(seed)
     expert = env.expert()
     rec = {k: [] for k in EPISODE_KEYS}
     n_search = 0
+    first_contact = None
     while True:
         pos, quat, grip, ph_expert = expert.act(obs)
         n_search += ph_expert == 1
+        if first_contact is None and obs["phase"] >= 1:
+            first_contact = len(rec["t"])
         for k in ("rgb", "wrench", "gripper_force", "tcp_pos", "tcp_quat", "gripper_pos", "t", "phase"):
             rec[k].append(obs[k])
         rec["action_pos"].append(pos)
@@ -800,11 +823,16 @@ def run_episode(task="peg", seed=0, image_size=80, perturb=(), timeout_s=TIMEOUT
                   action_gripper=np.array(rec["action_gripper"], np.float32),
                   phase=np.array(rec["phase"], np.int8),
                   t=np.array(rec["t"], np.float64))
+    # first-contact spike: the largest force in the 0.5 s around the first contact step
+    k0 = first_contact if first_contact is not None else len(env.force_log)
+    window = env.force_log[max(k0 - 2, 0):k0 + 5]
+    spike = np.max(window, axis=0) if window else np.zeros(2)
     meta = dict(task=env.task_name, seed=int(env.seed), success=env.status == "success",
                 status=env.status, clearance_m=env.clearance_m, image_size=env.image_size,
                 schema_version=SCHEMA_VERSION, control_hz=CONTROL_HZ, physics_hz=PHYSICS_HZ,
                 perturb=list(env.perturb), max_force_n=float(env.max_force_n),
-                search_steps=int(n_search), steps=len(arrays["t"]), duration_s=float(env.t),
+                search_steps=int(n_search), contact_spike_n=float(spike[0]),
+                contact_spike_raw_n=float(spike[1]), steps=len(arrays["t"]), duration_s=float(env.t),
                 force_limit_n=env.force_limit_n, timeout_s=env.timeout_s)
     if own:
         env.close()
@@ -822,8 +850,9 @@ def episode_path(out, i):
 def _collect_one(job):
     """Worker: episode i, retrying with new seeds until the expert succeeds.
     Each worker process has its own PyBullet DIRECT client (torch is never imported)."""
-    (i, base_seed, task, image_size, perturb, out, keep_failures, max_attempts, timeout_s) = job
-    env = make_env(task, base_seed + i, image_size, perturb, timeout_s=timeout_s)
+    (i, base_seed, task, image_size, perturb, out, keep_failures, max_attempts, timeout_s,
+     clearance_m) = job
+    env = make_env(task, base_seed + i, image_size, perturb, timeout_s=timeout_s, clearance_m=clearance_m)
     t0 = time.time()
     failures = []
     try:
@@ -880,7 +909,7 @@ def contact_sheet(arrays, meta, path, n=12):
 
 
 def collect(task, episodes, out, seed=0, workers=2, image_size=80, perturb=(),
-            keep_failures=False, max_attempts=5, timeout_s=TIMEOUT_S, progress=True):
+            keep_failures=False, max_attempts=5, timeout_s=TIMEOUT_S, progress=True, clearance_m=None):
     """Collect `episodes` successful expert episodes into `out` (resumable). -> summary."""
     from tqdm import tqdm
     make_env(task, seed, image_size, perturb).close()          # validates names early
@@ -893,8 +922,8 @@ def collect(task, episodes, out, seed=0, workers=2, image_size=80, perturb=(),
         raise SystemExit(f"error: output folder {out!r} is not writable ({e.strerror})")
     todo = [i for i in range(episodes) if not existing_episode_ok(episode_path(out, i))]
     t0 = time.time()
-    jobs = [(i, seed, task, image_size, tuple(perturb), out, keep_failures, max_attempts, timeout_s)
-            for i in todo]
+    jobs = [(i, seed, task, image_size, tuple(perturb), out, keep_failures, max_attempts, timeout_s,
+             clearance_m) for i in todo]
     results = []
     bar = tqdm(total=episodes, initial=episodes - len(todo), desc=f"collect {task}",
                unit="ep", disable=not progress)
@@ -931,7 +960,8 @@ def collect(task, episodes, out, seed=0, workers=2, image_size=80, perturb=(),
     summary = dict(task=task, episodes=successes, attempts=int(attempts), successes=successes,
                    expert_success_rate=successes / max(attempts, 1), steps=steps,
                    seconds=round(seconds + prev.get("seconds", 0.0) * (len(todo) < episodes), 2),
-                   clearance_m=TASKS[task].clearance_m, image_size=image_size, seed=seed,
+                   clearance_m=clearance_m if clearance_m is not None else TASKS[task].clearance_m,
+                   image_size=image_size, seed=seed,
                    perturb=list(perturb), workers=workers, requested=episodes,
                    failed_episodes=[r["i"] for r in results if not r["ok"]],
                    failure_status={s: sum(f["status"] == s for r in results for f in r["failures"])
@@ -951,6 +981,120 @@ def collect(task, episodes, out, seed=0, workers=2, image_size=80, perturb=(),
     return summary
 
 
+# ----------------------------------------------------------------------------- benchmarks
+def _bench_one(job):
+    """One expert episode, no saving: its outcome and force/search statistics."""
+    task, seed, clearance_m = job
+    env = make_env(task, seed, 8, clearance_m=clearance_m)
+    env.render_enabled = False
+    _, meta = run_episode(seed=seed, env=env)
+    env.close()
+    return meta
+
+
+def measure_capture_range(task="peg", clearance_m=None, offsets_mm=(0.5, 1.0, 1.2, 1.5, 2.0, 3.0),
+                          seeds=(0, 1, 2)):
+    """Passive capture: the expert is told the hole pose offset by d (along a hole axis
+    and along the diagonal) and only presses, with no walking. Returns {d_mm: fraction
+    that slid in within 3 s of touching}."""
+    out = {}
+    for d_mm in offsets_mm:
+        caught = []
+        for seed in seeds:
+            for ang in (0.0, math.pi / 4):
+                env = make_env(task, seed, 8, clearance_m=clearance_m)
+                env.render_enabled = False
+                obs = env.reset()
+                ex = env.expert()
+                th = env.task.hole_yaw + ang
+                ex.est_xy = env.task.hole_xy + d_mm * 1e-3 * np.array([math.cos(th), math.sin(th)])
+                ex.step[:] = 0.0
+                ex.step_min_m = 0.0
+                n_press = 0
+                while env.status == "running" and n_press < 30 and ex.stage != "insert":
+                    pos, quat, grip, _ = ex.act(obs)
+                    n_press += ex.stage == "press"
+                    obs = env.step(pos, quat, grip)
+                caught.append(ex.stage == "insert" or env.status == "success")
+                env.close()
+        out[float(d_mm)] = float(np.mean(caught))
+    return out
+
+
+def measure_impact(task="peg", speed_mps=0.02, seed=0):
+    """Descend onto the flat block top (off the hole) at speed_mps, stop the target at
+    the first step whose filtered fz exceeds 1 N (as the expert does), hold 1 s.
+    -> (max filtered |f|, max raw |f|) in N, the safety stop lifted to see the peak.
+    Shows that the 5 N limit catches a careless approach while the expert's 2 mm/s
+    touch stays far below it."""
+    env = make_env(task, seed, 8, force_limit_n=1e6)
+    env.render_enabled = False
+    env.reset()
+    t = env.task
+    p0, q, g = env.commanded()
+    spot = np.r_[t.hole_xy + 0.03 * np.array([math.cos(t.hole_yaw), math.sin(t.hole_yaw)]),
+                 t.top_z + 0.004]
+    for k in range(1, 31):                                 # 3 s to get above the spot
+        env.step(p0 + (spot - p0) * k / 30, q, g)
+    env.force_log = []
+    z = spot[2]
+    obs = env.step(spot, q, g)
+    while obs["wrench"][2] < 1.0 and z > t.top_z - 0.02:
+        z -= speed_mps / CONTROL_HZ
+        obs = env.step(np.r_[spot[:2], z], q, g)
+    for _ in range(10):
+        env.step(np.r_[spot[:2], z], q, g)
+    log = np.array(env.force_log)
+    env.close()
+    return float(log[:, 0].max()), float(log[:, 1].max())
+
+
+def benchmark(task="peg", n_seeds=100, workers=2, seed=0, clearance_m=None, speed_episodes=3):
+    """Everything the README's benchmark table reports; prints progress, returns a dict."""
+    from tqdm import tqdm
+    t0 = time.time()
+    jobs = [(task, seed + i, clearance_m) for i in range(n_seeds)]
+    if workers > 1:
+        import multiprocessing as mp
+        with mp.get_context("spawn").Pool(workers) as pool:
+            metas = list(tqdm(pool.imap(_bench_one, jobs), total=n_seeds, desc="expert"))
+    else:
+        metas = [_bench_one(j) for j in tqdm(jobs, desc="expert")]
+    t_expert = time.time() - t0
+    ok = [m for m in metas if m["success"]]
+    res = dict(task=task, clearance_m=clearance_m if clearance_m is not None else TASKS[task].clearance_m,
+               n_seeds=n_seeds, seeds=[seed, seed + n_seeds - 1], workers=workers,
+               expert_success_rate=len(ok) / n_seeds,
+               failures={m["seed"]: m["status"] for m in metas if not m["success"]},
+               searching_fraction=float(np.mean([m["search_steps"] >= 2 for m in ok])),
+               steps_mean=float(np.mean([m["steps"] for m in ok])),
+               steps_median=float(np.median([m["steps"] for m in ok])),
+               steps_max=int(max(m["steps"] for m in ok)),
+               max_force_n=float(max(m["max_force_n"] for m in ok)),
+               max_force_p50_n=float(np.median([m["max_force_n"] for m in ok])),
+               contact_spike_max_n=float(max(m["contact_spike_n"] for m in ok)),
+               contact_spike_mean_n=float(np.mean([m["contact_spike_n"] for m in ok])),
+               contact_spike_raw_max_n=float(max(m["contact_spike_raw_n"] for m in ok)),
+               expert_wall_s=round(t_expert, 1))
+    # physics real-time factor without rendering, one process
+    t1 = time.time()
+    sim = sum(_bench_one((task, seed + 10_000 + i, clearance_m))["duration_s"] for i in range(speed_episodes))
+    res["physics_realtime_factor"] = sim / (time.time() - t1)
+    # full episodes (physics + rendering + compressed save) per minute on one core
+    with tempfile.TemporaryDirectory() as d:
+        for size in (96, 224):
+            t1 = time.time()
+            for i in range(speed_episodes):
+                a, m = run_episode(task, seed + 20_000 + i, size, clearance_m=clearance_m)
+                save_episode(os.path.join(d, f"e{i}.npz"), a, m)
+            res[f"episodes_per_min_per_core_{size}px"] = 60 * speed_episodes / (time.time() - t1)
+    res["capture_range"] = measure_capture_range(task, clearance_m)
+    # (filtered, raw) peak |f| in N when touching the block top at each approach speed
+    res["impact_peak_n"] = {f"{v * 1e3:.0f}mm_s": measure_impact(task, v) for v in (0.002, 0.01, 0.02, 0.05)}
+    res["seconds"] = round(time.time() - t0, 1)
+    return res
+
+
 def parse_args(argv=None):
     ap = argparse.ArgumentParser(description="Collect scripted expert demonstrations in the "
                                  "PyBullet world (one .npz per episode, summary.json, contact sheet).")
@@ -965,6 +1109,10 @@ def parse_args(argv=None):
     ap.add_argument("--keep-failures", action="store_true", help="also save failed attempts as failed_*.npz")
     ap.add_argument("--max-attempts", type=int, default=5, help="attempts (new seeds) per episode before giving up")
     ap.add_argument("--timeout", type=float, default=TIMEOUT_S, help="episode timeout in s")
+    ap.add_argument("--clearance-mm", type=float, default=None,
+                    help="override the task's total clearance in mm (experiments; default: the task's)")
+    ap.add_argument("--benchmark", action="store_true", help="measure expert success over --episodes "
+                    "seeds, speed, capture range and forces; writes OUT/benchmark.json, saves no episodes")
     ap.add_argument("--gui", action="store_true", help="watch one episode in the PyBullet GUI (no saving)")
     ap.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     return ap.parse_args(argv)
@@ -980,14 +1128,27 @@ def main(argv=None):
         raise SystemExit(f"error: unknown --perturb {bad[0]!r}; valid: {', '.join(PERTURBATIONS)}")
     if args.episodes < 1 or args.workers < 1 or args.image_size < 8 or args.max_attempts < 1:
         raise SystemExit("error: --episodes, --workers, --max-attempts must be >= 1 and --image-size >= 8")
+    clearance_m = None if args.clearance_mm is None else args.clearance_mm * 1e-3
+    if clearance_m is not None and not 0.0 <= clearance_m < 0.01:
+        raise SystemExit(f"error: --clearance-mm must be in [0, 10), got {args.clearance_mm}")
+    if args.benchmark:
+        res = benchmark(args.task, args.episodes, args.workers, args.seed, clearance_m)
+        print(json.dumps(res, indent=2))
+        os.makedirs(args.out, exist_ok=True)
+        with open(os.path.join(args.out, "benchmark.json.tmp"), "w") as f:
+            json.dump(res, f, indent=2)
+        os.replace(os.path.join(args.out, "benchmark.json.tmp"), os.path.join(args.out, "benchmark.json"))
+        return 0
     if args.gui:
-        env = make_env(args.task, args.seed, args.image_size, perturb, gui=True, timeout_s=args.timeout)
+        env = make_env(args.task, args.seed, args.image_size, perturb, gui=True,
+                       timeout_s=args.timeout, clearance_m=clearance_m)
         _, meta = run_episode(seed=args.seed, env=env)
         print(json.dumps(meta))
         env.close()
         return 0
     s = collect(args.task, args.episodes, args.out, args.seed, args.workers, args.image_size, perturb,
-                args.keep_failures, args.max_attempts, args.timeout, progress=not args.no_progress)
+                args.keep_failures, args.max_attempts, args.timeout, progress=not args.no_progress,
+                clearance_m=clearance_m)
     print(json.dumps(s, indent=2))
     return 0
 
