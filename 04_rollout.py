@@ -422,7 +422,9 @@ def analyze(out_dir, records=None, title="", n_sim=CUTOFF_N_SIM):
         raise RolloutError(f"{path}: no episodes")
     cfg_path = os.path.join(out_dir, "eval_config.json")
     cfg = json.load(open(cfg_path)) if os.path.exists(cfg_path) else {}
-    summary = summarize(records, {"config": cfg})
+    top = {k: cfg[k] for k in ("task", "fusion", "mask", "perturb", "n_infer", "n_action",
+                               "timeout_s", "force_limit_n", "cutoff_s") if k in cfg}
+    summary = summarize(records, {"config": cfg, **top})
     write_json(os.path.join(out_dir, "summary.json"), summary)
     plot_eval([(title or os.path.basename(os.path.normpath(out_dir)), records)],
               os.path.join(out_dir, "eval.png"), title)
@@ -464,17 +466,8 @@ def _label(d):
 # ---------------------------------------------------------------------------------------
 # Clamp: workspace box, max translation and rotation per step
 # ---------------------------------------------------------------------------------------
-def _quat_mul(a, b):
-    """Hamilton product, (x, y, z, w) order."""
-    ax, ay, az, aw = a
-    bx, by, bz, bw = b
-    return np.array([aw * bx + ax * bw + ay * bz - az * by,
-                     aw * by - ax * bz + ay * bw + az * bx,
-                     aw * bz + ax * by - ay * bx + az * bw,
-                     aw * bw - ax * bx - ay * by - az * bz])
-
-
 def _quat_conj(q):
+    """Inverse of a unit quaternion, (x, y, z, w) order."""
     return np.array([-q[0], -q[1], -q[2], q[3]])
 
 
@@ -504,7 +497,9 @@ class Clamp:
         lo, hi = env.workspace
         return cls(lo, hi, gripper_lo=GRIPPER_RANGE_M[0], gripper_hi=GRIPPER_RANGE_M[1])
 
-    def __call__(self, pos, quat, gripper, prev_pos, prev_quat):
+    def __call__(self, pos, quat, gripper, prev_pos, prev_quat, prev_gripper=None):
+        """-> (pos (3,), quat (4,), gripper float) within the limits. A non-finite part
+        of the request holds the previous target's."""
         pos = np.asarray(pos, float)
         prev_pos = np.asarray(prev_pos, float)
         if not np.all(np.isfinite(pos)):
@@ -522,7 +517,8 @@ class Clamp:
         if not np.all(np.isfinite(quat)) or np.linalg.norm(quat) < 1e-9:
             quat = prev_quat.copy()
         quat = quat / np.linalg.norm(quat)
-        q_rel = _quat_mul(quat, _quat_conj(prev_quat))  # world-frame increment
+        quat_mul = prep().quat_multiply  # Hamilton product, (x, y, z, w)
+        q_rel = quat_mul(quat, _quat_conj(prev_quat))  # world-frame (left) increment
         if q_rel[3] < 0:
             q_rel = -q_rel
         angle = 2.0 * math.atan2(float(np.linalg.norm(q_rel[:3])), float(q_rel[3]))
@@ -530,10 +526,12 @@ class Clamp:
             axis = q_rel[:3] / np.linalg.norm(q_rel[:3])
             h = 0.5 * self.max_step_rad
             q_rel = np.concatenate([axis * math.sin(h), [math.cos(h)]])
-            quat = _quat_mul(q_rel, prev_quat)
+            quat = quat_mul(q_rel, prev_quat)  # same axis, angle cut to the limit
         new_quat = quat / np.linalg.norm(quat)
 
-        g = float(gripper) if np.isfinite(gripper) else self.gripper_lo
+        g = float(gripper)
+        if not np.isfinite(g):
+            g = self.gripper_lo if prev_gripper is None else float(prev_gripper)
         new_g = min(max(g, self.gripper_lo), self.gripper_hi)
         if (not np.allclose(new_pos, pos)) or angle > self.max_step_rad or new_g != g:
             self.n_clamped += 1
@@ -746,11 +744,11 @@ def rollout_episode(policy, normalizer, ckpt, seed, n_infer, n_action, timeout_s
             for j in range(n_action):
                 # Chain from the target actually in force, so a clamped step is not
                 # compounded by the next increment.
-                prev_pos, prev_quat, _ = env.commanded()
+                prev_pos, prev_quat, prev_grip = env.commanded()
                 pos, quat, grip = prep().integrate_actions(act[j:j + 1], np.asarray(prev_pos),
                                                            np.asarray(prev_quat))
                 pos, quat, grip = clamp(pos[0], quat[0], float(np.ravel(grip)[0]),
-                                        prev_pos, prev_quat)
+                                        prev_pos, prev_quat, prev_grip)
                 obs = env.step(pos, quat, grip)
                 steps += 1
                 runner.push(obs)
@@ -864,7 +862,7 @@ def evaluate(settings, seeds, workers=1, progress=True):
     cfg_path = os.path.join(out, "eval_config.json")
     fixed = {k: settings[k] for k in ("ckpt", "task", "n_infer", "n_action", "timeout_s",
                                       "force_limit_n", "perturb", "mask", "use_cache",
-                                      "cutoff_s", "ckpt_step")}
+                                      "cutoff_s", "ckpt_step", "fusion")}
     if os.path.exists(cfg_path):
         old = json.load(open(cfg_path))
         diff = sorted(k for k in fixed if _jsonable(old.get(k)) != _jsonable(fixed[k]))

@@ -221,7 +221,17 @@ def test_clamp_limits_step_rotation_and_box():
         assert np.all(np_ >= lo) and np.all(np_ <= hi)
         assert R.quat_angle(nq, prev_q) <= math.radians(5) + 1e-9
         assert abs(np.linalg.norm(nq) - 1) < 1e-12 and 0.0 <= ng <= 0.08
-        # a clamped rotation keeps the direction of the requested one (same axis)
+        # a clamped rotation keeps the axis of the requested one
+        want = pre.quat_multiply(q, R._quat_conj(prev_q))
+        got = pre.quat_multiply(nq, R._quat_conj(prev_q))
+        want, got = want * np.sign(want[3]), got * np.sign(got[3])
+        assert np.dot(want[:3], got[:3]) / np.linalg.norm(want[:3]) / np.linalg.norm(got[:3]) \
+            == pytest.approx(1.0, abs=1e-9)
+        # a clamped step keeps the direction of the requested one unless the box cut it
+        if np.all(np_ > lo) and np.all(np_ < hi):
+            d_want, d_got = p - prev_p, np_ - prev_p
+            assert np.dot(d_want, d_got) / np.linalg.norm(d_want) / np.linalg.norm(d_got) \
+                == pytest.approx(1.0, abs=1e-9)
         prev_p, prev_q = np_, nq
     # inside the limits nothing changes
     p, q, g = cl(prev_p + [0.003, 0, 0], prev_q, 0.04, prev_p, prev_q)
@@ -229,8 +239,10 @@ def test_clamp_limits_step_rotation_and_box():
     np.testing.assert_allclose(q, prev_q / np.linalg.norm(prev_q))
     assert g == 0.04
     # NaN targets hold the previous one
-    p, q, g = cl([np.nan] * 3, [np.nan] * 4, np.nan, prev_p, prev_q)
+    p, q, g = cl([np.nan] * 3, [np.nan] * 4, np.nan, prev_p, prev_q, 0.03)
     np.testing.assert_allclose(p, prev_p)
+    np.testing.assert_allclose(q, prev_q / np.linalg.norm(prev_q))
+    assert g == 0.03
 
 
 # ---------------------------------------------------------------------------------------
