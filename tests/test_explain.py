@@ -96,10 +96,10 @@ def test_heatmap_of_synthetic_zeta_sits_on_its_cell_scaled_by_ratio():
     import matplotlib
     rgb = np.full((IMAGE_PX, IMAGE_PX, 3), 100, np.uint8)
     ov = ex.overlay_heatmap(rgb, heat[0], vmax=0.3, alpha=0.5, cmap="jet")
-    for inside, value in ((True, 1.0), (False, 0.0)):
+    for where, value in ((cell, 1.0), (~cell, 0.0)):
         c = np.asarray(matplotlib.colormaps["jet"](value)[:3]) * 255
         want = np.rint(0.5 * 100 + 0.5 * c)
-        np.testing.assert_allclose(ov[cell if inside else ~cell], np.broadcast_to(want, (int((cell if inside else ~cell).sum()), 3)), atol=1)
+        np.testing.assert_allclose(ov[where], np.broadcast_to(want, (int(where.sum()), 3)), atol=1)
 
 
 def test_policy_heatmap_matches_eq_heatmap_on_the_pipelines_grid(episode, normalizer):
