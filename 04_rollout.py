@@ -370,17 +370,19 @@ def plot_cutoff(sel, success, time_s, path):
     p = np.array([np.nan if r["p_s"] is None else r["p_s"] for r in tab])
     rate = np.array([r["success_rate"] for r in tab])
     feas = rate >= sel["min_success"]
-    ax0.plot(t, p, color="C0", label=f"p{sel['percentile']:g} total time")
-    ax0.plot(t[feas], p[feas], ".", color="C0", ms=3)
+    q = f"p{sel['percentile']:g}"
+    ax0.plot(t, p, color="0.7", lw=1, label=f"{q}, success < {100 * sel['min_success']:g}%")
+    ax0.plot(t, np.where(feas, p, np.nan), color="C0", lw=1.5,
+             label=f"{q}, success >= {100 * sel['min_success']:g}%")
     ax0.axvline(sel["cutoff_s"], color="k", ls="--", lw=1,
-                label=f"selected t = {sel['cutoff_s']:g} s (p{sel['percentile']:g} {_fmt(sel['p_s'])} s)")
+                label=f"selected t = {sel['cutoff_s']:.1f} s ({q} {_fmt(sel['p_s'])} s)")
     ax0.set_xlabel("cutoff t (s)")
     ax0.set_ylabel("success-only total time (s)")
     ax0b = ax0.twinx()
     ax0b.plot(t, 100 * rate, color="C1", lw=1)
     ax0b.axhline(100 * sel["min_success"], color="C1", ls=":", lw=1)
     ax0b.set_ylabel("success rate (%)", color="C1")
-    ax0.legend(fontsize=8, loc="upper right")
+    ax0.legend(fontsize=7, loc="lower right")
     tot = simulate_cutoff(success, time_s, sel["cutoff_s"], sel["n_sim"], sel["budget_s"],
                           sel["reset_overhead_s"], sel["seed"])
     tot = tot[~np.isnan(tot)]
@@ -391,7 +393,7 @@ def plot_cutoff(sel, success, time_s, path):
                  label=f"single attempt ({100 * sel['no_cutoff']['success_rate']:.1f}%)")
     if tot.size:
         ax1.plot(grid, gaussian_kde(tot, grid), color="C0",
-                 label=f"cutoff {sel['cutoff_s']:g} s ({100 * sel['success_rate']:.1f}%)")
+                 label=f"cutoff {sel['cutoff_s']:.1f} s ({100 * sel['success_rate']:.1f}%)")
     ax1.set_xlabel("total time to success (s)")
     ax1.set_ylabel("density (1/s)")
     if ax1.get_legend_handles_labels()[0]:

@@ -184,6 +184,9 @@ def test_analyze_and_compare_write_summary_and_figures(tmp_path):
     assert cut["cutoff_s"] in [r["cutoff_s"] for r in cut["table"]]
     for f in ("eval.png", "cutoff.png"):
         assert os.path.getsize(a / f) > 10_000
+    # --cutoff auto takes the selected cutoff of a single-attempt folder
+    args = R.build_parser().parse_args(["--cutoff", "auto", "--cutoff-from", str(a)])
+    assert R.resolve_cutoff(args) == cut["cutoff_s"]
     R.main(["--compare", str(a), str(b), "--out", str(tmp_path / "cmp")])
     table = json.load(open(tmp_path / "cmp" / "compare.json"))
     assert set(table) == {"run_a/eval", "run_b/eval"}
