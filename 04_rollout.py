@@ -430,7 +430,9 @@ def analyze(out_dir, records=None, title="", n_sim=CUTOFF_N_SIM):
     write_json(os.path.join(out_dir, "summary.json"), summary)
     plot_eval([(title or os.path.basename(os.path.normpath(out_dir)), records)],
               os.path.join(out_dir, "eval.png"), title)
-    if cfg.get("cutoff_s") is None:  # single attempts: the input of the wrapper
+    if cfg.get("cutoff_s") is None and any(r["success"] for r in records):
+        # single attempts are the input of the wrapper (with no success there is no
+        # cutoff to select)
         success = [r["success"] for r in records]
         times = [r["time_s"] for r in records]
         sel = select_cutoff(success, times, n_sim=n_sim)
@@ -1116,6 +1118,9 @@ def resolve_cutoff(args):
         path = os.path.join(args.cutoff_from, "cutoff.json")
         if not os.path.exists(path):
             analyze(args.cutoff_from, n_sim=args.n_sim)
+        if not os.path.exists(path):
+            raise RolloutError(f"--cutoff-from {args.cutoff_from}: no single-attempt success "
+                               f"there, so no cutoff to select")
         sel = json.load(open(path))
         return float(sel["cutoff_s"])
     try:
