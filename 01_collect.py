@@ -1,33 +1,57 @@
-"""Stage 1: the simulated world and the scripted demonstrations.
+"""Stage 1: the simulated world and the scripted demonstrations (paper Sec. VII-A, VII-B).
 
-A PyBullet Franka Panda holds a round peg above a square hole with sub-millimetre
-clearance. The arm is torque-driven by an operational-space Cartesian impedance law at
-PHYSICS_HZ = 240 Hz; targets arrive at CONTROL_HZ = 10 Hz (f_infer, paper Table I) and
-are interpolated between. A wrist F/T sensor (the hand joint), the gripper, the TCP pose
-and a wrist RGB camera are logged at 10 Hz. A scripted leader (the "expert") uses the
-hole pose with noise larger than the passive capture range, so that it must find the
-hole by touch: it presses on the rim and walks toward the hole using the centre of
-pressure that the F/T torque reveals. Paper Sec. VII-A (protocol: 5 N safety threshold,
-100 s timeout) and Sec. VII-B (tight peg-in-hole, randomised initial pose, wrist camera).
+A PyBullet Franka Panda holds a round peg above a square hole of 0.1 mm total clearance
+(the paper's is "below 0.2 mm"). The arm is torque-driven by an operational-space
+Cartesian impedance law at PHYSICS_HZ = 240 Hz; targets arrive at CONTROL_HZ = 10 Hz
+(f_infer, Table I) and are interpolated in between. A wrist F/T sensor (the hand joint),
+the gripper, the TCP pose and a wrist RGB camera are logged at 10 Hz. A scripted leader
+knows the hole only to +-4 mm, three times the passive capture range, so it has to find
+the hole by touch: it presses on the rim and walks toward the opening along the centre
+of pressure that the F/T torque reveals. The safety rule is the paper's 5 N, and the
+timeout its 100 s.
 
-Frames and signs (used by every later stage):
+Frames and signs (every later stage relies on these):
 - World = PyBullet world, z up, robot base at the origin. Quaternions (x, y, z, w).
-- TCP frame = the peg tip, axes of `panda_hand`: z points along the tool, out of the
-  gripper (down in the world while inserting).
-- `wrench` = [fx, fy, fz, tx, ty, tz], the force and moment that the TOOL EXERTS ON THE
-  ENVIRONMENT, in the TCP frame, about the TCP point, tared at episode start and
-  low-pass filtered (first order, FT_TAU_S = 30 ms, as a real sensor is read). Pressing
-  the peg down on a surface therefore reads fz > 0.
+- TCP frame = the peg tip, with the axes of `panda_hand`: z points along the tool, out of
+  the gripper (down in the world while inserting).
+- `wrench` = [fx, fy, fz, tx, ty, tz]: the force and moment that the TOOL EXERTS ON THE
+  ENVIRONMENT, in the TCP frame, about the TCP point. It is tared at episode start (the
+  tool's 1.1 kg weight reads zero) and low-pass filtered as a real sensor is read
+  (first order, FT_TAU_S = 30 ms, updated at 240 Hz). Pressing the peg down reads fz > 0.
 - Safety force = |(fx, fy, fz)| of that filtered wrench (torques excluded), checked at
-  every physics step against FORCE_LIMIT_N = 5 N.
+  every physics step against FORCE_LIMIT_N = 5 N. Env.status becomes "force" and the
+  step stops. Inertia counts too: a 5 cm jump in one 0.1 s step trips it.
+- `Env.workspace` = (lo, hi): every commanded TCP target is clamped into this world box.
+
+Design, and the measurements behind it (`--benchmark`, 200 seeds, 2 workers on a shared
+2-core machine; README has the table):
+- Controller: F = K e + Lambda D (v_ref - v), tau = J^T F + N^T tau_0 + h (Robot.torques).
+  K = 1500 N/m and 60 N m/rad: 2.5 N of press force is a 1.7 mm offset.
+- Peg: a fixed link of a generated Panda URDF (in the temp dir; the F/T then equals the
+  contact force, with no slip). Round (r = 10 mm, URDF_USE_IMPLICIT_CYLINDER, no 1 mm
+  hull margin), because yaw is not observable from pose increments and an 80 px image.
+- Passive capture range at 0.1 mm: the peg slides in by itself from offsets up to
+  1.2 mm, not from 1.5 mm. Expert estimate noise +-4 mm per axis, so 97.5% of the
+  demonstrations contain an F/T-guided walk.
+- Expert success 200/200 at 0.1 mm. Episodes are about 6.4 s (64 steps, at most 71).
+  Filtered |f|: median episode maximum 1.9 N, largest 3.7 N. Touching the block top
+  at 2 mm/s (the expert's last 3 mm) peaks at 1.2 N filtered (2.1 N raw). At 10 mm/s
+  it peaks at 1.9 N filtered but 14.9 N raw, which a raw 5 N limit would wrongly trip.
+  At 20 mm/s it is 6.5 N and at 50 mm/s 10.2 N (raw 29 and 77 N), and the limit trips.
+  A hard push trips it (tests).
+- Speed on one core (shared machine): about 40 episodes/min at 96 px and 19 at 224 px.
+  Physics runs about 8x real time without rendering.
 
 Run:
     python 01_collect.py --task peg --episodes 200 --out data/peg --seed 0 --workers 2 \
         --image-size 80
-writes data/peg/episode_00000.npz ... , summary.json and contact_sheet.png.
-Episode i uses seed (seed + i). Evaluation seeds (04_rollout) start at 1000.
-Expected on a 2-core CPU: about 10-15 s of simulated time per episode and
-roughly 15-25 episodes a minute with two workers at 80 px (see README benchmark).
+writes data/peg/episode_00000.npz ... (one per successful episode, atomic), summary.json
+and contact_sheet.png, in about 3-5 min on 2 cores. Rerunning skips episodes already on
+disk. Episode i uses seed (seed + i), and its retry j uses seed + i + 100000 j.
+Evaluation seeds (04_rollout) start at 1000, so they never repeat a training scene of
+runs below 1000 episodes.
+    python 01_collect.py --benchmark --episodes 200 --workers 2 --out runs/collect_bench
+measures everything above (about 3 min).
 """
 import argparse
 import json
@@ -66,7 +90,7 @@ PEG_RADIUS_M = 0.010
 PEG_LENGTH_M = 0.070
 PEG_MASS_KG = 0.1
 PEG_TIP_IN_HAND_M = 0.145       # hand origin -> peg tip along hand z
-CAMERA_IN_HAND = dict(xyz=(0.07, 0.0, 0.02), pitch_rad=-0.349)   # 7 cm off axis, 20 deg in
+CAMERA_IN_HAND = dict(xyz=(0.08, 0.0, 0.06), pitch_rad=-0.5236)  # 8 cm off axis, 30 deg in
 CAMERA_FOV_DEG = 60.0
 
 
@@ -484,8 +508,7 @@ class PegExpert:
         self.z_contact = None
         self.step = np.array([self.step0_m, self.step0_m])
         self.last_dir = np.zeros(2)
-        self.searched = False
-        self.spiral_t = 0.0
+        self.walk_steps = 0               # steps with a lateral, F/T-guided move
 
     def _hole_to_world(self, v):
         c, s = math.cos(self.est_yaw), math.sin(self.est_yaw)
@@ -524,7 +547,6 @@ class PegExpert:
             if x[2] < self.z_contact - self.drop_m:
                 self.stage = "insert"
             else:
-                self.searched = True
                 # force regulation: close 30% of the force error per step via the offset
                 self.pos[2] -= 0.3 * (self.press_force_n - fz) / K_TRANS_N_PER_M
                 if fz > 0.5:
@@ -536,6 +558,7 @@ class PegExpert:
                     self.step = np.where(flip, np.maximum(self.step / 2, self.step_min_m), self.step)
                     self.last_dir = np.where(dirs != 0, dirs, self.last_dir)
                     self.pos[:2] += self._hole_to_world(dirs * self.step)
+                    self.walk_steps += bool(np.any(dirs != 0))
                 return self.pos.copy(), self.quat.copy(), self.grip, 1
         if self.stage == "insert":
             # follow the peg sideways (no side load on the walls), push down with a
@@ -704,7 +727,10 @@ class Env:
         return np.asarray(img[2], np.uint8).reshape(height, width, 4)[:, :, :3].copy()
 
     def render_wrist(self, size=None):
-        """Wrist camera: 7 cm off the tool axis on the hand, tilted 20 deg toward it."""
+        """Wrist camera on the hand, 8 cm off the tool axis, 8.5 cm above the peg tip,
+        tilted 30 deg toward the axis, 60 deg FOV, no shadows. The hole is in view at
+        every start pose; once the peg is right above it, the peg hides the opening (as
+        on a real wrist camera) and the block's edges remain."""
         size = size or self.image_size
         if not self.render_enabled:
             return np.zeros((size, size, 3), np.uint8)
@@ -831,7 +857,8 @@ def run_episode(task="peg", seed=0, image_size=80, perturb=(), timeout_s=TIMEOUT
                 status=env.status, clearance_m=env.clearance_m, image_size=env.image_size,
                 schema_version=SCHEMA_VERSION, control_hz=CONTROL_HZ, physics_hz=PHYSICS_HZ,
                 perturb=list(env.perturb), max_force_n=float(env.max_force_n),
-                search_steps=int(n_search), contact_spike_n=float(spike[0]),
+                search_steps=int(n_search), walk_steps=int(getattr(expert, "walk_steps", 0)),
+                contact_spike_n=float(spike[0]),
                 contact_spike_raw_n=float(spike[1]), steps=len(arrays["t"]), duration_s=float(env.t),
                 force_limit_n=env.force_limit_n, timeout_s=env.timeout_s)
     if own:
@@ -956,7 +983,7 @@ def collect(task, episodes, out, seed=0, workers=2, image_size=80, perturb=(),
     attempts = sum(m.get("attempts", 1) for m in metas) + sum(r["attempts"] for r in results if not r["ok"])
     successes = len(metas)
     steps = int(sum(m["steps"] for m in metas))
-    search = [m.get("search_steps", 0) for m in metas]
+    search = [m.get("walk_steps", 0) for m in metas]
     summary = dict(task=task, episodes=successes, attempts=int(attempts), successes=successes,
                    expert_success_rate=successes / max(attempts, 1), steps=steps,
                    seconds=round(seconds + prev.get("seconds", 0.0) * (len(todo) < episodes), 2),
@@ -966,7 +993,7 @@ def collect(task, episodes, out, seed=0, workers=2, image_size=80, perturb=(),
                    failed_episodes=[r["i"] for r in results if not r["ok"]],
                    failure_status={s: sum(f["status"] == s for r in results for f in r["failures"])
                                    for s in ("force", "timeout")},
-                   searching_fraction=float(np.mean([s >= 2 for s in search])) if search else 0.0,
+                   searching_fraction=float(np.mean([s >= 1 for s in search])) if search else 0.0,
                    mean_steps=steps / max(successes, 1),
                    max_force_n=max([m["max_force_n"] for m in metas], default=0.0),
                    schema_version=SCHEMA_VERSION)
@@ -1066,7 +1093,8 @@ def benchmark(task="peg", n_seeds=100, workers=2, seed=0, clearance_m=None, spee
                n_seeds=n_seeds, seeds=[seed, seed + n_seeds - 1], workers=workers,
                expert_success_rate=len(ok) / n_seeds,
                failures={m["seed"]: m["status"] for m in metas if not m["success"]},
-               searching_fraction=float(np.mean([m["search_steps"] >= 2 for m in ok])),
+               searching_fraction=float(np.mean([m["walk_steps"] >= 1 for m in ok])),
+               walk_steps_mean=float(np.mean([m["walk_steps"] for m in ok])),
                steps_mean=float(np.mean([m["steps"] for m in ok])),
                steps_median=float(np.median([m["steps"] for m in ok])),
                steps_max=int(max(m["steps"] for m in ok)),
