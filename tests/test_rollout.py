@@ -496,6 +496,9 @@ def test_bad_flags_give_one_line_errors(ckpt_path, tmp_path, capsys):
     assert "not 'wipe'" in _main_error(["--ckpt", ckpt_path, "--out", out, "--task", "wipe"], capsys)
     assert "--n-action" in _main_error(["--ckpt", ckpt_path, "--out", out, "--n-action", "17"], capsys)
     assert "--cutoff" in _main_error(["--ckpt", ckpt_path, "--out", out, "--cutoff", "soon"], capsys)
+    assert "--data" in _main_error(["--ckpt", ckpt_path, "--out", out, "--latency"], capsys)
+    assert "--data" in _main_error(["--ckpt", ckpt_path, "--out", out, "--latency", "--data",
+                                    str(tmp_path / "none.npz")], capsys)
     with pytest.raises(SystemExit):  # argparse: an unknown flag is an error
         R.main(["--ckpt", ckpt_path, "--out", out, "--episode", "3"])
 
