@@ -13,6 +13,15 @@ Two interpretability signals of Sec. V-D, computed for every frame of one episod
   patches and scaled by the visual share, reshaped into the h x w patch grid,
       zeta_heatmap_{n,p} = w^sota_n * zeta_{n,p} / sum_p' zeta_{n,p'} .
 
+What the heatmap can show: the Sinkhorn of sota.py ends with the column update, so
+every column of Pi sums to beta_p = 1/N_patch exactly, and zeta_p / beta_p =
+sum_l gamma_l (Pi_{l,p} / beta_p) is a weighted average of the supplies gamma_l. Its
+contrast across patches is therefore bounded by the spread of gamma: with N_sub = 2 and
+gamma near (0.5, 0.5) the map is flat to a few percent whatever the plan does (measured:
+zeta / beta in [0.49, 0.51] after a short training run). phases.json reports this
+contrast per phase (`zeta_contrast`, (max - min) / mean over the patches), and the
+overlays use the episode's own colour range so that such small differences stay visible.
+
 Replay (the paper's protocol, Fig. peg_explain): a recorded demonstration (ideally a
 validation episode, never trained on) is fed through the policy exactly as in training:
 per-step features from 02_preprocess, the T_w observation window ending at each step,
@@ -211,10 +220,17 @@ def representative_frames(phase, phases=EXPLAINED_PHASES):
     return reps
 
 
-def phase_stats(ratios, phase):
+def zeta_contrast(zeta):
+    """(max - min) / mean of each frame's patch weights: 0 for a uniform zeta. (T,)"""
+    zeta = np.asarray(zeta, np.float64)
+    return (zeta.max(-1) - zeta.min(-1)) / np.maximum(zeta.mean(-1), 1e-12)
+
+
+def phase_stats(ratios, phase, zeta=None):
     """Per phase present: frame count and mean / std / median / p10 / p90 of each ratio
-    (fractions in [0, 1]). Keys are phase names."""
+    (fractions in [0, 1]); with zeta, also the mean zeta_contrast. Keys are phase names."""
     ratios, phase = np.asarray(ratios, np.float64), np.asarray(phase)
+    contrast = zeta_contrast(zeta) if zeta is not None else None
     out = {}
     for p in sorted(set(phase.tolist())):
         r = ratios[phase == p]
@@ -225,6 +241,8 @@ def phase_stats(ratios, phase):
                    "p10": float(np.percentile(r[:, i], 10)),
                    "p90": float(np.percentile(r[:, i], 90))}
                for i, m in enumerate(MODALITIES)}}
+        if contrast is not None:
+            out[phase_name(p)]["zeta_contrast"] = float(contrast[phase == p].mean())
     return out
 
 
@@ -288,6 +306,11 @@ def phases_markdown(stats, info):
             cells.append(f"{100 * s[m]['mean']:.1f} ({100 * s[m]['std']:.1f})")
             cells.append(_fmt_pct(paper.get(m)) if name in PAPER_PEG_PCT else "n/a")
         lines.append("| " + " | ".join(cells) + " |")
+    contrast = {n: s["zeta_contrast"] for n, s in stats.items() if "zeta_contrast" in s}
+    if contrast:
+        lines += ["", "Heatmap contrast, (max - min) / mean of zeta over the patches (0 = "
+                  "uniform; bounded by the spread of the supply gamma, see 05_explain.py): "
+                  + ", ".join(f"{n} {100 * c:.1f}%" for n, c in contrast.items()) + "."]
     missing = [p for p in PAPER_PEG_PCT if p not in stats]
     if missing:
         lines += ["", f"Phases absent from this episode: {', '.join(missing)}."]
@@ -354,7 +377,7 @@ def make_explain_figure(expl: Explanation, reps=None, stats=None, mode="nearest"
     std). Returns the matplotlib figure: 3 (concat: 2) panels per column."""
     plt = _plt()
     reps = representative_frames(expl.phase) if reps is None else reps
-    stats = phase_stats(expl.ratios, expl.phase) if stats is None else stats
+    stats = phase_stats(expl.ratios, expl.phase, expl.zeta) if stats is None else stats
     cols = list(reps.items())
     rows = 3 if expl.heat is not None else 2
     fig, axes = plt.subplots(rows, len(cols), figsize=(2.4 * len(cols) + 0.6, 2.3 * rows),
@@ -484,7 +507,7 @@ def write_outputs(expl: Explanation, out_dir, info=None, video=True, fps=CONTROL
         info.setdefault("note", expl.note)
     reps = representative_frames(expl.phase)
     info["representative_frames"] = {phase_name(p): int(k) for p, k in reps.items()}
-    stats = phase_stats(expl.ratios, expl.phase)
+    stats = phase_stats(expl.ratios, expl.phase, expl.zeta)
     paths = {n: os.path.join(out_dir, n) for n in
              ("ratios.csv", "phases.json", "phases.md", "explain.png", "ratios_time.png")}
     write_ratios_csv(paths["ratios.csv"], expl)

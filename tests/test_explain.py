@@ -331,3 +331,21 @@ def test_bad_input_is_one_clear_error(tmp_path, normalizer, capsys):
     assert "--episode" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         ex.main(["--ckpt", ckpt, "--episode", "x", "--out", out, "--typo"])
+
+
+def test_zeta_contrast_is_bounded_by_the_supply_spread(episode, normalizer):
+    """The documented limit of eq. (heatmap): Pi's columns sum to beta exactly, so
+    zeta_p / beta_p is a gamma-weighted average and lies in [min gamma, max gamma]."""
+    assert ex.zeta_contrast(np.full((1, 9), 0.5))[0] == 0.0
+    assert ex.zeta_contrast(np.array([[1.0, 2.0, 3.0]]))[0] == pytest.approx(1.0)
+    policy = make_policy("sota", seed=4)
+    frames, force, pose, obs_idx = ex.episode_inputs(episode[0], IMAGE_PX, policy.cfg.T_w)
+    with torch.no_grad():
+        Z = policy.encode_frames(ex._frames_to_tensor(frames))
+        i = torch.from_numpy(obs_idx)
+        n = lambda k, x: torch.from_numpy(np.asarray(normalizer.normalize(k, x), np.float32))[i]
+        _, aux = policy.fuse(Z[i], n("force", force), n("pose", pose))
+    gamma, zeta = aux["gamma"].numpy(), aux["zeta"].numpy()
+    ratio = zeta * policy.cfg.N_patch                     # zeta_p / beta_p
+    assert (ratio >= gamma.min(-1, keepdims=True) - 1e-5).all()
+    assert (ratio <= gamma.max(-1, keepdims=True) + 1e-5).all()
