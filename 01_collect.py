@@ -478,8 +478,8 @@ class PegTask(Task):
 
 
 class PegExpert:
-    """Scripted leader for the peg: approach the noisy hole estimate, descend slowly to
-    touch, press with a regulated force and walk toward the hole by the centre of
+    """Scripted leader for the peg: approach the noisy hole estimate proportionally,
+    touching down at 3 mm/s, press with a regulated force and walk toward the hole by the centre of
     pressure read from the F/T torque (a bisection per hole axis), then push in.
 
     Centre of pressure: when the peg rests on one rim of the opening, the support acts
@@ -490,9 +490,10 @@ class PegExpert:
     press_force_n = 2.5
     contact_force_n = 1.0
     drop_m = 0.0008                  # tip below contact height: it entered the opening
-    move_speed_mps = 0.03
-    descend_speed_mps = 0.012
-    touch_speed_mps = 0.002          # last 3 mm before the rim: keeps the filtered spike small
+    xy_gain = 0.15                   # fraction of the xy error closed per 0.1 s step
+    z_gain = 0.10                    # fraction of the height above the rim closed per step
+    max_step_m = 0.003               # at most 30 mm/s
+    touch_speed_mps = 0.003          # z speed floor: the speed at first touch (1.2-1.6 N filtered)
     insert_speed_mps = 0.008
     step0_m = 0.0008                 # first bisection step per axis per 0.1 s
     step_min_m = 0.00005
@@ -504,7 +505,7 @@ class PegExpert:
         self.est_yaw = task.hole_yaw + rng.uniform(-task.est_yaw_noise_rad, task.est_yaw_noise_rad)
         pos, quat, grip = self.env.commanded()
         self.pos, self.quat, self.grip = pos.copy(), quat.copy(), grip
-        self.stage = "move"
+        self.stage = "approach"
         self.z_contact = None
         self.step = np.array([self.step0_m, self.step0_m])
         self.last_dir = np.zeros(2)
@@ -524,24 +525,25 @@ class PegExpert:
         x = obs["tcp_pos"]
         f = obs["wrench"]
         fz = f[2]
-        if self.stage == "move":
-            goal = np.r_[self.est_xy, top + 0.010]
-            d = goal - self.pos
-            n = np.linalg.norm(d)
-            stepn = self.move_speed_mps * dt
-            self.pos = goal.copy() if n <= stepn else self.pos + d / n * stepn
-            if n <= stepn:
-                self.stage = "descend"
-            return self.pos.copy(), self.quat.copy(), self.grip, 0
-        if self.stage == "descend":
+        if self.stage == "approach":
+            # Proportional approach, like visual servoing: each step closes a fixed
+            # fraction of the remaining error (so the speed decays smoothly and the next
+            # increment is predictable from the last ones), with a speed floor on z that
+            # sets the touch speed.
+            d_xy = self.est_xy - self.pos[:2]
+            step_xy = self.xy_gain * d_xy
+            n = np.linalg.norm(step_xy)
+            if n > self.max_step_m:
+                step_xy *= self.max_step_m / n
+            dz = min(max(self.z_gain * (self.pos[2] - top), self.touch_speed_mps * dt), self.max_step_m)
             if x[2] < top - self.drop_m:          # slid in with no rim contact (captured)
                 self.stage = "insert"
             elif fz > self.contact_force_n:
                 self.stage = "press"
                 self.z_contact = x[2]
             else:
-                v = self.descend_speed_mps if self.pos[2] > top + 0.003 else self.touch_speed_mps
-                self.pos[2] -= v * dt
+                self.pos[:2] += step_xy
+                self.pos[2] -= dz
                 return self.pos.copy(), self.quat.copy(), self.grip, 0
         if self.stage == "press":
             if x[2] < self.z_contact - self.drop_m:
