@@ -80,6 +80,33 @@ def test_ft_matches_summed_contact_force_with_sign():
     env.close()
 
 
+def test_ft_moment_about_tcp_matches_r_cross_f():
+    """A known external force at a known point of the peg: the tared, filtered wrench
+    must read (-F, -(r x F)) in the TCP frame (tool on environment, about the TCP)."""
+    env = C.make_env("peg", seed=6, image_size=16)
+    env.reset()
+    p, rob = env.p, env.robot
+    pos, quat, g = env.commanded()
+    R = C.quat_to_mat(quat)
+    r_tcp = np.array([0.004, -0.003, -0.030])         # TCP frame: 3 cm up the peg, off axis
+    F_tcp = np.array([1.5, 2.0, -3.0])                 # on the tool, TCP frame
+    ft = np.zeros(6)
+    tare = env._tare
+    for i in range(C.PHYSICS_HZ):                      # 1 s under the same controller
+        rob.apply(rob.torques(pos, R, np.zeros(6)), g)
+        x, q, _, _ = rob.tcp_pose()
+        Rw = C.quat_to_mat(q)
+        p.applyExternalForce(rob.id, rob.peg_link, list(Rw @ F_tcp), list(x + Rw @ r_tcp),
+                             p.WORLD_FRAME, physicsClientId=env.cid)
+        p.stepSimulation(physicsClientId=env.cid)
+        ft += env._alpha * (rob.raw_wrench_tcp() - tare - ft)
+    np.testing.assert_allclose(ft[:3], -F_tcp, atol=0.03)
+    # the 0.07 N m moment tilts the tool by ~1 mrad against the 60 N m/rad stiffness, which
+    # moves the tool's tared weight (10.9 N at ~0.1 m) by ~1.3e-3 N m: a real effect
+    np.testing.assert_allclose(ft[3:], -np.cross(r_tcp, F_tcp), atol=2.5e-3)
+    env.close()
+
+
 def test_impedance_step_settles():
     # a 5 cm jump in one 0.1 s step accelerates the 1.1 kg tool hard enough for the
     # wrist sensor to read > 5 N of inertia, so the safety stop is lifted here
@@ -121,7 +148,7 @@ def test_insertion_depth_is_geometric_truth():
     assert meta["success"]
     h = env.task.tip_in_hole_frame()
     assert h[2] <= -env.task.insert_depth_m
-    assert np.all(np.abs(h[:2]) <= env.clearance_m / 2 + 2e-4)   # +0.2 mm soft-contact slack
+    assert np.all(np.abs(h[:2]) <= env.clearance_m / 2 + 3e-5)   # +0.03 mm soft-contact slack
     env.close()
 
 
