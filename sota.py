@@ -674,7 +674,10 @@ class Policy(nn.Module):
         return ratios.view(B, T, 3)
 
     def heatmap(self, Z_img, o_force, o_pose, ratios=None):
-        """eq. (heatmap): w_sota * zeta / sum_p zeta on the patch grid -> (B, T_w, h, w)."""
+        """eq. (heatmap): w_sota * zeta / sum_p zeta on the patch grid -> (B, T_w, h, w).
+        ratios: modal_ratios(...) if already computed (saves a pass)."""
+        if self.fusion == "concat":
+            raise ValueError("error: heatmap needs patch weights zeta (sota or ca)")
         _, aux = self.fuse(Z_img, o_force, o_pose)
         if ratios is None:
             ratios = self.modal_ratios(Z_img, o_force, o_pose)

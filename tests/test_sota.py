@@ -378,6 +378,12 @@ def test_config_round_trip_and_errors():
         sota.Config(unet_dims=(60, 120, 240))
     with pytest.raises(ValueError):
         sota.Policy(TINY, "film")
+    pc = sota.Policy(TINY, "concat")
+    frames, o_force, o_pose, _ = _inputs(TINY)
+    Z = _Z_img(pc, frames)
+    for fn in (pc.modal_ratios, pc.heatmap):
+        with pytest.raises(ValueError, match="sota or ca"):
+            fn(Z, o_force, o_pose)
 
 
 def test_paper_preset_parameter_counts_match_table_II():
