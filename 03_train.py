@@ -69,6 +69,10 @@ import torch
 import torch.distributed as dist
 import torch.nn as nn
 
+import sota                                   # the model (Policy, Config, PRESETS, EMA)
+
+pre = importlib.import_module("02_preprocess")  # dataset, Normalizer, FEATURE_LAYOUT
+
 # ---------------------------------------------------------------------------------------
 # Config
 # ---------------------------------------------------------------------------------------
@@ -121,20 +125,16 @@ TRAIN_PRESETS = {
                          log_every=200, ckpt_every=2000, val_pairs_max=512),
 }
 
-FUSIONS = ("sota", "ca", "concat")
-MASKABLE = ("force", "pose", "image")
+FUSIONS = sota.FUSIONS                        # ("sota", "ca", "concat")
+MASKABLE = sota.MASKABLE                      # ("force", "pose", "image")
 
 
 class TrainError(Exception):
-    """A bad input (file, field or flag); main() prints it as one line and exits 2."""
+    """A bad input (file, field or flag); main() prints it as one line and exits 1."""
 
 
 class CheckpointError(TrainError):
     """A checkpoint that is missing, unreadable, of another schema or layout."""
-
-
-def _stage(name):
-    return importlib.import_module(name)
 
 
 # ---------------------------------------------------------------------------------------
@@ -415,7 +415,6 @@ def load_policy(path, device="cpu", use_ema=True):
     Raises CheckpointError with a one-line message for a missing or corrupt file, another
     schema version, or a feature layout that differs from 02_preprocess.FEATURE_LAYOUT.
     """
-    sota, pre = _stage("sota"), _stage("02_preprocess")
     ckpt, path = _read_checkpoint(path)
     diff = _layout_mismatch(ckpt["feature_layout"], pre.FEATURE_LAYOUT)
     if diff:
@@ -469,7 +468,7 @@ def _dist_init(device):
     return rank, world, local_rank, device
 
 
-def check_dataset(ds, cfg, data_path, pre):
+def check_dataset(ds, cfg, data_path):
     """The dataset must have been built for this model config (one-line errors)."""
     meta = ds.meta
     layout = meta.get("feature_layout")
@@ -552,14 +551,24 @@ def _num_params(module):
 def train(data, out, fusion="sota", mask=(), preset="quick", cfg=None, tcfg=None,
           device="auto", resume=False, steps=None, stop_after=None, threads=None,
           in_ram="auto", progress=True, argv=None, callback=None):
-    """Train a policy; returns a dict(step, total_steps, loss, val_loss, policy, ema, ckpt).
+    """Train a policy; returns a dict(step, total_steps, loss, val_loss, policy, ema, info).
 
     cfg (sota.Config) and tcfg (TrainConfig) default to the preset's. `steps` overrides
     the preset's length; `stop_after` ends this call after that many steps (with a
     checkpoint) as if the run had been killed, for time-boxed jobs and resume tests.
     callback(step, policy, ema), if given, runs after every optimiser step (tests, probes).
+    The torch thread count is set for the run and restored afterwards.
     """
-    sota, pre = _stage("sota"), _stage("02_preprocess")
+    threads_before = torch.get_num_threads()
+    try:
+        return _train(data, out, fusion, mask, preset, cfg, tcfg, device, resume, steps,
+                      stop_after, threads, in_ram, progress, argv, callback)
+    finally:
+        torch.set_num_threads(threads_before)
+
+
+def _train(data, out, fusion, mask, preset, cfg, tcfg, device, resume, steps, stop_after,
+           threads, in_ram, progress, argv, callback):
     if fusion not in FUSIONS:
         raise TrainError(f"--fusion: unknown fusion {fusion!r} (choose from {', '.join(FUSIONS)})")
     mask = parse_mask(",".join(mask)) if not isinstance(mask, str) else parse_mask(mask)
@@ -592,7 +601,7 @@ def train(data, out, fusion="sota", mask=(), preset="quick", cfg=None, tcfg=None
         raise TrainError(f"--data: {e}")
     except (OSError, ValueError, KeyError) as e:
         raise TrainError(f"--data {data}: cannot load the dataset ({type(e).__name__}: {e})")
-    check_dataset(ds, cfg, data, pre)
+    check_dataset(ds, cfg, data)
     normalizer = ds.normalizer
     maker = BatchMaker(ds, normalizer, in_ram=in_ram)
     sampler = RunSampler(ds.train_pairs, ds.obs_idx, ds.episode, tcfg.run_len,
@@ -819,7 +828,6 @@ def build_parser():
 
 
 def _configs_from_args(args):
-    sota = _stage("sota")
     cfg = copy.deepcopy(sota.PRESETS[args.preset])
     if args.model_json:
         text = args.model_json
@@ -853,14 +861,13 @@ def _configs_from_args(args):
 
 def bench(args, cfg, tcfg):
     """Time training steps on the dataset; prints one JSON line of figures."""
-    sota, pre = _stage("sota"), _stage("02_preprocess")
     from torch.utils.flop_counter import FlopCounterMode
     device = resolve_device(args.device)
     torch.set_num_threads(args.threads or _n_cores())
     if not os.path.exists(args.data):
         raise TrainError(f"--data {args.data}: no such dataset")
     ds = pre.load_dataset(args.data)
-    check_dataset(ds, cfg, args.data, pre)
+    check_dataset(ds, cfg, args.data)
     maker = BatchMaker(ds, ds.normalizer, in_ram=args.in_ram)
     sampler = RunSampler(ds.train_pairs, ds.obs_idx, ds.episode, tcfg.run_len, tcfg.seed)
     torch.manual_seed(tcfg.seed)
