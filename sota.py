@@ -214,8 +214,11 @@ def sinkhorn(cost, gamma, beta, eps, n_iters):
         nu = torch.zeros_like(log_beta)
         kappa = torch.zeros_like(log_gamma)
         for _ in range(n_iters):
+            # kappa_l <- log gamma_l - log sum_p exp(-C_lp / eps_ot + nu_p)
             kappa = log_gamma - torch.logsumexp(log_K + nu.unsqueeze(-2), dim=-1)
+            # nu_p <- log beta_p - log sum_l exp(-C_lp / eps_ot + kappa_l)
             nu = log_beta - torch.logsumexp(log_K + kappa.unsqueeze(-1), dim=-2)
+        # Pi_lp = exp(kappa_l - C_lp / eps_ot + nu_p)
         return torch.exp(kappa.unsqueeze(-1) + log_K + nu.unsqueeze(-2))
 
 

@@ -161,6 +161,32 @@ def test_zeta_is_gamma_weighted_plan_and_conditioning_is_live():
     assert (zf - zeta).abs().max() > 1e-4 and (zp - zeta).abs().max() > 1e-4
 
 
+def test_sota_attention_against_independent_computation():
+    """eq. (gamma), (cost), (sota_ot), (sota_merge) recomputed from the module's weights in
+    float64 with the dense reference solver (converged: N_ot = 500)."""
+    torch.manual_seed(1)
+    cfg = dataclasses.replace(TINY, N_ot=500)
+    att = sota.SOTAAttention(cfg)
+    n, P = 3, 9
+    z_fp, Z_img = torch.randn(n, cfg.d_att), torch.randn(n, P, cfg.d_model)
+    with torch.no_grad():
+        z_sota, aux = att(z_fp, Z_img)
+        W = {k: (getattr(att, k).weight.double(), getattr(att, k).bias.double())
+             for k in ("proj_qry", "proj_gamma", "proj_key", "proj_val")}
+    lin = lambda k, x: x.double() @ W[k][0].T + W[k][1]
+    for i in range(n):
+        q = lin("proj_qry", z_fp[i]).view(cfg.N_sub, cfg.d_att)
+        gamma = torch.softmax(lin("proj_gamma", z_fp[i]), -1)
+        k, v = lin("proj_key", Z_img[i]), lin("proj_val", Z_img[i])
+        C = -(q / q.norm(dim=-1, keepdim=True)) @ (k / k.norm(dim=-1, keepdim=True)).T
+        Pi = dense_sinkhorn_f64(C, gamma, torch.full((P,), 1.0 / P, dtype=torch.float64), cfg.eps_ot)
+        z_sub = Pi @ v                                          # (N_sub, d_att) messages
+        ref = (gamma[:, None] * z_sub).sum(0)                   # tied merge
+        assert torch.allclose(aux["gamma"][i].double(), gamma, atol=1e-6)
+        assert torch.allclose(aux["Pi"][i].double(), Pi, atol=1e-6)
+        assert torch.allclose(z_sota[i].double(), ref, atol=1e-5)
+
+
 def test_ca_weights_are_softmax_over_patches():
     torch.manual_seed(0)
     pol = sota.Policy(TINY, "ca")
