@@ -54,6 +54,7 @@ runs below 1000 episodes.
 measures everything above (about 3 min).
 """
 import argparse
+import hashlib
 import json
 import math
 import os
@@ -74,7 +75,7 @@ TIMEOUT_S = 100.0               # paper's timeout
 PERTURBATIONS = ("light", "distractor", "occlusion")
 FT_TAU_S = 0.030                # F/T low-pass time constant (first-order filter)
 
-# Cartesian impedance (TCP frame = world-aligned error, see Robot.control)
+# Cartesian impedance at the TCP, errors in world axes (Robot.torques)
 K_TRANS_N_PER_M = 1500.0        # contact force = K x offset: 3 N needs a 2 mm offset
 K_ROT_NM_PER_RAD = 60.0
 ZETA = 1.0                      # critical damping on the task-space error
@@ -160,7 +161,6 @@ def panda_urdf_path():
     src = os.path.join(pybullet_data.getDataPath(), "franka_panda", "panda.urdf")
     mesh_dir = os.path.join(pybullet_data.getDataPath(), "franka_panda", "meshes")
     text = open(src).read()
-    text = text.replace("package://meshes/visual/link1.obj", "package://meshes/collision/link1.obj")
     for name in ("link1", "link2", "link3", "link4", "link5", "link6", "hand", "finger"):
         text = text.replace(f"package://meshes/visual/{name}.obj",
                             f"package://meshes/collision/{name}.obj")
@@ -185,7 +185,6 @@ def panda_urdf_path():
     <origin xyz="{cx} {cy} {cz}" rpy="0 {CAMERA_IN_HAND['pitch_rad']} 0"/></joint>
 </robot>"""
     text = text.replace("</robot>", extra)
-    import hashlib
     digest = hashlib.sha1(text.encode()).hexdigest()[:12]
     path = os.path.join(tempfile.gettempdir(), f"sota_panda_{digest}.urdf")
     if not os.path.exists(path):
@@ -223,10 +222,6 @@ class Robot:
         self.com_minus_tcp = com_in_hand - np.array([0.0, 0.0, PEG_TIP_IN_HAND_M])   # hand axes
 
     # --- state
-    def joint_state(self):
-        js = self.p.getJointStates(self.id, self.movable, physicsClientId=self.cid)
-        return np.array([s[0] for s in js]), np.array([s[1] for s in js])
-
     def tcp_pose(self):
         ls = self.p.getLinkState(self.id, self.tcp_link, computeLinkVelocity=1,
                                  computeForwardKinematics=1, physicsClientId=self.cid)
@@ -316,6 +311,8 @@ class Robot:
         return f_t
 
     def gripper(self):
+        """-> (opening width m, finger motor force N). The peg grasp is rigid (a fixed
+        link), so the force reads ~0 for the peg; it is logged for tasks that grip."""
         js = self.p.getJointStates(self.id, self.fingers, physicsClientId=self.cid)
         width = js[0][0] + js[1][0]
         force = 0.5 * (abs(js[0][3]) + abs(js[1][3]))

@@ -40,6 +40,28 @@ def test_contract_constants():
     assert C.TASKS["peg"].clearance_m <= 0.001
 
 
+def test_rotation_helpers_against_pybullet():
+    import pybullet as p
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        q = rng.normal(size=4)
+        q /= np.linalg.norm(q)
+        R = C.quat_to_mat(q)
+        np.testing.assert_allclose(R, np.array(p.getMatrixFromQuaternion(q)).reshape(3, 3), atol=1e-12)
+        axis = rng.normal(size=3)
+        axis /= np.linalg.norm(axis)
+        angle = rng.uniform(0.0, math.pi - 0.01)
+        qa = C.quat_from_axis_angle(axis, angle)
+        np.testing.assert_allclose(C.rotvec_from_mat(C.quat_to_mat(qa)), axis * angle, atol=1e-9)
+        qb = C.quat_mul(qa, q)
+        np.testing.assert_allclose(C.quat_to_mat(qb), C.quat_to_mat(qa) @ R, atol=1e-12)
+        half = C.slerp(q, qb, 0.5)       # halfway = half the relative rotation
+        np.testing.assert_allclose(C.quat_to_mat(half), C.quat_to_mat(C.quat_from_axis_angle(axis, angle / 2)) @ R,
+                                   atol=1e-9)
+    # the tool-down orientation points the hand's z axis at the floor
+    np.testing.assert_allclose(C.quat_to_mat(C.down_quat(0.3))[:, 2], [0, 0, -1], atol=1e-12)
+
+
 def test_ft_at_rest_after_tare():
     env = C.make_env("peg", seed=3, image_size=16)
     obs = env.reset()
@@ -271,3 +293,20 @@ def test_collect_resumes_after_a_kill(tmp_path):
         assert np.array_equal(z["tcp_pos"], np.load(__import__("io").BytesIO(good1))["tcp_pos"])
     assert sorted(f for f in os.listdir(out) if f.endswith(".npz")) == \
         ["episode_00000.npz", "episode_00001.npz", "episode_00002.npz"]
+
+
+def test_failed_attempts_counted_not_saved_unless_asked(tmp_path):
+    # a 0.3 s timeout makes every attempt fail (status "timeout")
+    out = str(tmp_path / "f")
+    s = C.collect("peg", 1, out, workers=1, image_size=16, max_attempts=2, timeout_s=0.3,
+                  progress=False)
+    assert s["episodes"] == 0 and s["attempts"] == 2 and s["expert_success_rate"] == 0.0
+    assert s["failure_status"]["timeout"] == 2 and s["failed_episodes"] == [0]
+    assert not [f for f in os.listdir(out) if f.endswith(".npz")]
+    out2 = str(tmp_path / "g")
+    C.collect("peg", 1, out2, workers=1, image_size=16, max_attempts=2, timeout_s=0.3,
+              keep_failures=True, progress=False)
+    kept = sorted(f for f in os.listdir(out2) if f.endswith(".npz"))
+    assert kept == ["failed_00000_a0.npz", "failed_00000_a1.npz"]
+    a, m = C.load_episode(os.path.join(out2, kept[1]))
+    assert not m["success"] and m["status"] == "timeout" and m["seed"] == C.RETRY_SEED_STRIDE
