@@ -31,9 +31,14 @@ Design, and the measurements behind it (`--benchmark`, 200 seeds, 2 workers on a
   contact force, with no slip). Round (r = 10 mm, URDF_USE_IMPLICIT_CYLINDER, no 1 mm
   hull margin), because yaw is not observable from pose increments and an 80 px image.
 - Passive capture range at 0.1 mm: the peg slides in by itself from offsets up to
-  1.2 mm, not from 1.5 mm. Expert estimate noise +-4 mm per axis, so 97.5% of the
-  demonstrations contain an F/T-guided walk.
-- Expert success 200/200 at 0.1 mm. Episodes are about 6.4 s (64 steps, at most 71).
+  1.2 mm, not from 1.5 mm. Bullet's contact model rounds the cylinder's rim, which then
+  acts like a ~1 mm edge fillet that guides the peg over the wall's edge. The expert's
+  estimate noise is +-4 mm per axis, so 97.5% of the demonstrations contain an
+  F/T-guided walk.
+- Clearance: 0.1 mm (total). The expert succeeded 200/200 here. At 0.05 mm it made
+  98/100 and at 0.02 mm 99/100; every failure was a jam 1.9 mm deep with the peg 0.03 mm
+  inside a wall. That overlap is the size of the contact's own penetration, so below
+  0.1 mm the contact model, not the task, decides the outcome. Episodes are about 6.4 s (64 steps, at most 71).
   Filtered |f|: median episode maximum 1.9 N, largest 3.7 N. Touching the block top
   at 2 mm/s (the expert's last 3 mm) peaks at 1.2 N filtered (2.1 N raw). At 10 mm/s
   it peaks at 1.9 N filtered but 14.9 N raw, which a raw 5 N limit would wrongly trip.
