@@ -93,6 +93,7 @@ CUTOFF_GRID_S = 1.0             # candidate cutoffs: every second plus every suc
 
 LATENCY_N_INFER = tuple(range(1, 11))  # Table III columns
 LATENCY_WINDOWS = 20            # validation windows timed per N_infer
+LATENCY_REPEATS = 2             # timings per window and N_infer
 REASONS = ("success", "force", "timeout")
 
 
@@ -923,7 +924,7 @@ def machine_description(threads):
 
 
 def measure_latency(policy, normalizer, ds, n_infer_list=LATENCY_N_INFER,
-                    n_windows=LATENCY_WINDOWS, seed=0, progress=True):
+                    n_windows=LATENCY_WINDOWS, repeats=LATENCY_REPEATS, seed=0, progress=True):
     """Time one control decision (batch 1) on held-out validation windows, with the
     frame cache (only the newest frame encoded; the other T_w-1 already cached) and
     without (all T_w frames encoded), and the first-step z MAE (m) against the
@@ -969,21 +970,27 @@ def measure_latency(policy, normalizer, ds, n_infer_list=LATENCY_N_INFER,
             decide(windows[0], 1, False)
         for n in _progress(n_infer_list, progress):
             row = {"n_infer": int(n)}
+            ms = {True: [], False: []}
+            err = []
+            for w in windows:
+                # Cached and uncached alternate, so load from other processes on a shared
+                # machine hits both alike; the min is the closest to an idle machine.
+                for r in range(repeats):
+                    for cached in (True, False):
+                        t0 = time.perf_counter()
+                        a = decide(w, n, cached)
+                        ms[cached].append(1000.0 * (time.perf_counter() - t0))
+                        if cached and r == 0:
+                            act = normalizer.unnormalize("action", a[0].numpy().astype(np.float64))
+                            err.append(abs(float(act[0, z_idx]) - w["z_true"]))
             for cached in (True, False):
-                ms, err = [], []
-                for w in windows:
-                    t0 = time.perf_counter()
-                    a = decide(w, n, cached)
-                    ms.append(1000.0 * (time.perf_counter() - t0))
-                    act = normalizer.unnormalize("action", a[0].numpy().astype(np.float64))
-                    err.append(abs(float(act[0, z_idx]) - w["z_true"]))
                 key = "cached" if cached else "uncached"
-                row[f"{key}_ms"] = float(np.mean(ms))
-                row[f"{key}_ms_median"] = float(np.median(ms))
-                row[f"{key}_hz"] = 1000.0 / float(np.mean(ms))
-                if cached:
-                    row["z_mae_m"] = float(np.mean(err))
-            row["cache_speedup"] = row["uncached_ms"] / row["cached_ms"]
+                row[f"{key}_ms"] = float(np.mean(ms[cached]))
+                row[f"{key}_ms_median"] = float(np.median(ms[cached]))
+                row[f"{key}_ms_min"] = float(np.min(ms[cached]))
+                row[f"{key}_hz"] = 1000.0 / float(np.mean(ms[cached]))  # Table III's row
+            row["z_mae_m"] = float(np.mean(err))
+            row["cache_speedup"] = row["uncached_ms_median"] / row["cached_ms_median"]
             rows.append(row)
     return rows, [int(p) for p in pick]
 
@@ -1001,6 +1008,10 @@ def action_z_index():
 def _progress(it, enabled):
     from tqdm import tqdm
     return tqdm(list(it), disable=not enabled, desc="N_infer", unit="N")
+
+
+def _fmt_hz(v):
+    return f"{v:.0f}" if v >= 10 else f"{v:.1f}"
 
 
 def _policy_desc(info):
@@ -1022,6 +1033,8 @@ def write_latency(rows, info, out_dir):
     def line(label, key, fmt):
         return f"| {label} | " + " | ".join(fmt(r[key]) for r in rows) + " |"
 
+    by_n = {r["n_infer"]: {k: (r[f"{k}_ms_median"], r.get(f"{k}_ms_min", math.nan))
+                           for k in ("cached", "uncached")} for r in rows}
     deadline = [r["n_infer"] for r in rows if r["cached_ms"] <= 1000.0 / info["control_hz"]]
     text = "\n".join([
         f"Latency of one control decision (batch 1) and first-step z MAE, "
@@ -1032,15 +1045,20 @@ def write_latency(rows, info, out_dir):
         "",
         head, sep,
         line("Avg inference time, frame cache (ms)", "cached_ms", lambda v: f"{v:.1f}"),
-        line("Median inference time, frame cache (ms)", "cached_ms_median", lambda v: f"{v:.1f}"),
-        line("Equiv. max f_infer, frame cache (Hz)", "cached_hz", lambda v: f"{v:.0f}"),
+        line("Equiv. max f_infer, frame cache (Hz)", "cached_hz", _fmt_hz),
+        line("Median / min, frame cache (ms)", "n_infer",
+             lambda n: "{:.1f} / {:.1f}".format(*by_n[n]["cached"])),
         line("Avg inference time, no cache (ms)", "uncached_ms", lambda v: f"{v:.1f}"),
-        line("Frame-cache speed-up (x)", "cache_speedup", lambda v: f"{v:.2f}"),
+        line("Median / min, no cache (ms)", "n_infer",
+             lambda n: "{:.1f} / {:.1f}".format(*by_n[n]["uncached"])),
+        line("Frame-cache speed-up, medians (x)", "cache_speedup", lambda v: f"{v:.2f}"),
         line("z MAE x1e-3 (m)", "z_mae_m",
              (lambda v: f"{1e3 * v:.2f}") if info.get("trained", True) else (lambda v: "-")),
         "",
-        f"Largest N_infer within the {1000.0 / info['control_hz']:.0f} ms deadline (frame "
-        f"cache): {max(deadline) if deadline else 'none'}.",
+        f"Largest N_infer whose average decision (frame cache) fits the "
+        f"{1000.0 / info['control_hz']:.0f} ms deadline: {max(deadline) if deadline else 'none'}.",
+        f"Timing: {info.get('repeats', 1)} runs per window, cached and uncached alternating; "
+        f"on a machine shared with other jobs, the min is the closest to an idle machine.",
         "",
     ])
     write_text(os.path.join(out_dir, "latency.md"), text)
@@ -1087,6 +1105,8 @@ def build_parser():
     ap.add_argument("--data", help="dataset written by 02_preprocess (for --latency: validation windows)")
     ap.add_argument("--latency-windows", type=int, default=LATENCY_WINDOWS,
                     help="validation windows timed per N_infer")
+    ap.add_argument("--latency-repeats", type=int, default=LATENCY_REPEATS,
+                    help="timings per window and N_infer")
     ap.add_argument("--latency-preset", default=None,
                     help="--latency with an untrained policy of this sota.PRESETS size (quick, "
                          "paper) instead of --ckpt: timings only")
@@ -1213,13 +1233,13 @@ def run_latency(args, extra_mask):
         policy = sota.Policy(sota.PRESETS[args.latency_preset], fusion=fusion, mask=mask).eval()
         normalizer = ds.normalizer
     rows, pairs = measure_latency(policy, normalizer, ds, n_windows=args.latency_windows,
-                                  progress=not args.quiet)
+                                  repeats=args.latency_repeats, progress=not args.quiet)
     n_params = sum(p.numel() for p in policy.parameters())
     info = {"machine": machine_description(torch.get_num_threads()), "fusion": fusion,
             "image_size": int(policy.cfg.image_size), "ckpt": args.ckpt,
             "preset": args.latency_preset, "trained": trained, "n_params": n_params,
             "data": args.data, "n_windows": len(pairs), "control_hz": collect().CONTROL_HZ,
-            "mask": list(mask), "pairs": pairs}
+            "mask": list(mask), "pairs": pairs, "repeats": args.latency_repeats}
     print(write_latency(rows, info, args.out))
 
 

@@ -194,14 +194,15 @@ def test_analyze_and_compare_write_summary_and_figures(tmp_path):
 
 
 def test_latency_table_writer(tmp_path):
-    rows = [dict(n_infer=n, cached_ms=5.0 * n, cached_ms_median=5.0 * n, cached_hz=200.0 / n,
-                 uncached_ms=20.0 + 5 * n, uncached_ms_median=20.0 + 5 * n,
-                 uncached_hz=1000 / (20.0 + 5 * n), z_mae_m=1e-3 / n,
-                 cache_speedup=(20.0 + 5 * n) / (5.0 * n)) for n in range(1, 31)]
+    rows = [dict(n_infer=n, cached_ms=5.0 * n, cached_ms_median=5.0 * n, cached_ms_min=4.0 * n,
+                 cached_hz=200.0 / n, uncached_ms=20.0 + 5 * n, uncached_ms_median=20.0 + 5 * n,
+                 uncached_ms_min=19.0 + 5 * n, uncached_hz=1000 / (20.0 + 5 * n),
+                 z_mae_m=1e-3 / n, cache_speedup=(20.0 + 5 * n) / (5.0 * n)) for n in range(1, 31)]
     info = dict(machine=R.machine_description(1), fusion="sota", image_size=32, data="d.npz",
                 n_windows=3, control_hz=10, mask=[], ckpt="c.pt")
     text = R.write_latency(rows, info, str(tmp_path))
-    assert "Largest N_infer within the 100 ms deadline (frame cache): 20." in text
+    assert "fits the 100 ms deadline: 20." in text
+    assert "| Median / min, frame cache (ms) | 5.0 / 4.0 | 10.0 / 8.0 |" in text
     assert json.load(open(tmp_path / "latency.json"))["rows"][0]["n_infer"] == 1
 
 
