@@ -28,7 +28,9 @@ fit the 100 ms deadline of a real 10 Hz loop.
 
 Commands (expected times on the shared 2-core CPU, quick preset, 80 px):
     # evaluation: results.jsonl, summary.json, eval.png (success bar + time KDE),
-    # cutoff.json + cutoff.png; about 10-20 s of CPU per episode and worker
+    # cutoff.json + cutoff.png. Measured: 0.5 s of wall time per simulated second and
+    # worker (N_infer = 10, n_action = 4, one thread each, machine shared): a 10 s success
+    # costs 5 s, a 100 s timeout 50 s; 200 episodes on 2 workers take 10-30 min.
     python 04_rollout.py --ckpt runs/peg_sota/ckpt.pt --episodes 200 --seed 1000 \\
         --workers 2 --out runs/peg_sota/eval
     # visual perturbations, modality zero-masking at evaluation time
@@ -36,8 +38,11 @@ Commands (expected times on the shared 2-core CPU, quick preset, 80 px):
     python 04_rollout.py --ckpt ... --mask force --out runs/peg_sota/eval_mask_force
     # an mp4 of the first episode (wrist view beside a third-person view)
     python 04_rollout.py --ckpt ... --episodes 1 --video --out runs/peg_sota/video
-    # Table III: latency vs N_infer with and without the frame cache (about 1-3 min)
+    # Table III: latency vs N_infer with and without the frame cache (about 1 min at
+    # the quick preset; the paper preset, untrained, timings only: about 6 min)
     python 04_rollout.py --ckpt ... --latency --data data/peg/dataset.npz --out ...
+    python 04_rollout.py --latency --latency-preset paper --data data/peg/dataset.npz \
+        --latency-windows 5 --out runs/latency_paper
     # cutoff-and-reset run live (auto: the cutoff selected from single-attempt results)
     python 04_rollout.py --ckpt ... --cutoff auto --cutoff-from runs/peg_sota/eval \\
         --out runs/peg_sota/eval_cutoff
