@@ -453,11 +453,11 @@ class PegTask(Task):
     def add_perturbations(self, kinds, rng):
         p, cid = self.p, self.cid
         if "distractor" in kinds:
-            # Look-alikes: two loose blue pegs and a decoy hole block, all visual-only,
-            # 7-11 cm from the real hole so they share the wrist camera's view.
+            # Look-alikes: two loose blue pegs (7-11 cm from the hole) and a decoy hole
+            # block (11-13 cm), all visual-only, in the wrist camera's view at the start.
             for i in range(3):
                 ang = rng.uniform(0, 2 * math.pi)
-                rad = rng.uniform(0.07, 0.11)
+                rad = rng.uniform(0.07, 0.11) if i < 2 else rng.uniform(0.11, 0.13)
                 xy = self.hole_xy + rad * np.array([math.cos(ang), math.sin(ang)])
                 if i < 2:
                     vs = p.createVisualShape(p.GEOM_CYLINDER, radius=PEG_RADIUS_M,
@@ -582,8 +582,14 @@ TASKS = {"peg": PegTask}
 class Env:
     """One simulated episode at a time. See the module docstring for frames and signs.
 
-    `workspace` = (lo, hi), the box (world frame, m) into which every commanded TCP
-    target is clamped by `step`; the rollout may clamp its own targets with it."""
+    obs (from reset and step) = dict(
+        rgb (H, W, 3) uint8 wrist image,   wrench (6,) tared + filtered, TCP frame,
+        gripper_force float N,             tcp_pos (3,) world m,  tcp_quat (4,) xyzw,
+        gripper_pos float (opening, m),    t float (s since reset),
+        phase int (PHASES index, from privileged state, never decreasing)).
+    `status` in {"running", "success", "force", "timeout"}; `max_force_n` the largest
+    filtered |f| so far; `workspace` = (lo, hi), the world box (m) into which `step`
+    clamps every commanded TCP target (the rollout may clamp with it too)."""
 
     def __init__(self, task="peg", seed=0, image_size=80, perturb=(), gui=False,
                  timeout_s=TIMEOUT_S, force_limit_n=FORCE_LIMIT_N, clearance_m=None):
@@ -663,8 +669,12 @@ class Env:
             raise RuntimeError(f"step() after the episode ended (status {self.status!r})")
         p, cid = self.p, self.cid
         lo, hi = self.workspace
-        pos1 = np.clip(np.asarray(target_pos, float).reshape(3), lo, hi)
+        pos1 = np.asarray(target_pos, float).reshape(3)
         q1 = np.asarray(target_quat, float).reshape(4)
+        if not (np.all(np.isfinite(pos1)) and np.all(np.isfinite(q1)) and np.linalg.norm(q1) > 1e-6
+                and math.isfinite(float(gripper_cmd))):
+            raise ValueError(f"step(): non-finite or zero target {pos1}, {q1}, {gripper_cmd}")
+        pos1 = np.clip(pos1, lo, hi)
         q1 = q1 / np.linalg.norm(q1)
         g1 = float(gripper_cmd)
         pos0, q0, g0 = self._cmd
@@ -1000,6 +1010,7 @@ def collect(task, episodes, out, seed=0, workers=2, image_size=80, perturb=(),
                    searching_fraction=float(np.mean([s >= 1 for s in search])) if search else 0.0,
                    mean_steps=steps / max(successes, 1),
                    max_force_n=max([m["max_force_n"] for m in metas], default=0.0),
+                   contact_spike_max_n=max([m.get("contact_spike_n", 0.0) for m in metas], default=0.0),
                    schema_version=SCHEMA_VERSION)
     tmp = sp + ".tmp"
     with open(tmp, "w") as f:

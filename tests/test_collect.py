@@ -207,12 +207,14 @@ def test_reset_reproduces_scene_and_hard_push_trips_force_limit():
 
 
 def test_workspace_clamps_targets():
-    env = C.make_env("peg", seed=0, image_size=16)
+    env = C.make_env("peg", seed=0, image_size=16, force_limit_n=1e3)   # a violent jump
     env.reset()
     lo, hi = env.workspace
     _, q, g = env.commanded()
     env.step(hi + 1.0, q, g)
     assert np.array_equal(env.commanded()[0], hi)
+    with pytest.raises(ValueError, match="non-finite"):
+        env.step(np.array([np.nan, 0, 0]), q, g)
     env.close()
 
 
