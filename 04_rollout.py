@@ -441,7 +441,9 @@ def analyze(out_dir, records=None, title="", n_sim=CUTOFF_N_SIM):
         # cutoff to select)
         success = [r["success"] for r in records]
         times = [r["time_s"] for r in records]
-        sel = select_cutoff(success, times, n_sim=n_sim)
+        # the single attempts' timeout is the budget of the wrapped episode
+        sel = select_cutoff(success, times, n_sim=n_sim,
+                            budget_s=float(cfg.get("timeout_s") or CUTOFF_BUDGET_S))
         write_json(os.path.join(out_dir, "cutoff.json"), sel)
         plot_cutoff(sel, success, times, os.path.join(out_dir, "cutoff.png"))
         summary["cutoff"] = {k: sel[k] for k in ("cutoff_s", "p_s", "success_rate", "feasible",
@@ -851,9 +853,10 @@ def _worker_run(seed):
     record = seed in s["video_seeds"]
     kw = dict(task=s["task"], use_cache=s["use_cache"], force_limit_n=s["force_limit_n"])
     if s["cutoff_s"] is not None:
+        # the episode's timeout is the wrapper's total budget (100 s in the paper)
         r = rollout_with_cutoff(_W["policy"], _W["normalizer"], _W["ckpt"], seed,
                                 s["n_infer"], s["n_action"], s["cutoff_s"],
-                                perturb=s["perturb"], **kw)
+                                budget_s=s["timeout_s"], perturb=s["perturb"], **kw)
     else:
         r = rollout_episode(_W["policy"], _W["normalizer"], _W["ckpt"], seed, s["n_infer"],
                             s["n_action"], s["timeout_s"], s["perturb"], record=record, **kw)
@@ -1185,9 +1188,13 @@ def run(args):
         raise RolloutError(f"--workers {args.workers}: must be >= 1")
     # Load once here: bad checkpoints fail fast with one line, before any worker starts.
     policy, normalizer, ckpt, mask = load_checkpoint(args.ckpt, args.task, extra_mask)
-    n_infer = args.n_infer or int(getattr(policy.cfg, "N_infer", 10))
-    if n_infer < 1:
-        raise RolloutError(f"--n-infer {n_infer}: must be >= 1")
+    n_infer = int(policy.cfg.N_infer) if args.n_infer is None else args.n_infer
+    if not 1 <= n_infer <= int(policy.cfg.N_diff):
+        raise RolloutError(f"--n-infer {n_infer}: must be in 1..N_diff={policy.cfg.N_diff}")
+    if args.timeout is not None and not args.timeout > 0:
+        raise RolloutError(f"--timeout {args.timeout}: must be > 0 s")
+    if args.force_limit is not None and not args.force_limit > 0:
+        raise RolloutError(f"--force-limit {args.force_limit}: must be > 0 N")
     if not 1 <= args.n_action <= int(policy.cfg.T_h):
         raise RolloutError(f"--n-action {args.n_action}: must be in 1..T_h={policy.cfg.T_h}")
     cutoff_s = resolve_cutoff(args)

@@ -497,6 +497,8 @@ def test_bad_flags_give_one_line_errors(ckpt_path, tmp_path, capsys):
     assert "not 'wipe'" in _main_error(["--ckpt", ckpt_path, "--out", out, "--task", "wipe"], capsys)
     assert "--n-action" in _main_error(["--ckpt", ckpt_path, "--out", out, "--n-action", "17"], capsys)
     assert "--cutoff" in _main_error(["--ckpt", ckpt_path, "--out", out, "--cutoff", "soon"], capsys)
+    assert "--n-infer" in _main_error(["--ckpt", ckpt_path, "--out", out, "--n-infer", "0"], capsys)
+    assert "--timeout" in _main_error(["--ckpt", ckpt_path, "--out", out, "--timeout", "-1"], capsys)
     assert "--data" in _main_error(["--ckpt", ckpt_path, "--out", out, "--latency"], capsys)
     assert "--data" in _main_error(["--ckpt", ckpt_path, "--out", out, "--latency", "--data",
                                     str(tmp_path / "none.npz")], capsys)
