@@ -798,7 +798,9 @@ def time_policy(cfg: Config, fusion="sota", reps=5):
 def main():
     ap = argparse.ArgumentParser(description="Print Table II parameter counts (paper preset) "
                                              "and CPU timings of one decision at each preset.")
-    ap.add_argument("--threads", type=int, default=2, help="torch CPU threads (default 2)")
+    ap.add_argument("--threads", type=int, default=1,
+                    help="torch CPU threads (default 1: on a shared 2-core machine, 2 threads "
+                         "stall on each other's barriers and time the other jobs)")
     ap.add_argument("--reps", type=int, default=15, help="timed repetitions at the quick preset")
     ap.add_argument("--reps-paper", type=int, default=3, help="timed repetitions at the paper preset")
     ap.add_argument("--presets", nargs="+", default=["quick", "paper"], choices=sorted(PRESETS),
