@@ -62,7 +62,7 @@ def test_sinkhorn_matches_float64_dense_reference(eps, n_iters):
 def test_sinkhorn_marginal_error_at_paper_N_ot():
     """At N_ot = 5, eps_ot = 0.2 (Table I): the last update is the column update, so the
     column sums are exact (float32 rounding) and the rows carry the error. Measured max
-    row error over 64 random 2x49 problems: about 3e-3 (reported in the README)."""
+    row error over 64 random 2x49 problems: 4.0e-3 (reported in the README)."""
     C, gamma, beta = _problem(batch=(64,), seed=1)
     Pi = sota.sinkhorn(C.float(), gamma.float(), beta.float(), 0.2, 5).double()
     row_err = (Pi.sum(-1) - gamma).abs().max().item()
@@ -423,3 +423,22 @@ def test_paper_preset_parameter_counts_match_table_II():
             assert abs(c["fusion"] / 1e6 - fu_m) <= 0.15 * fu_m, (fusion, c)
         else:
             assert c["fusion"] == 0
+
+
+@pytest.mark.parametrize("fusion", sota.FUSIONS)
+def test_bf16_autocast_forward_and_loss_are_finite(fusion):
+    """The mixed-precision path of 03_train (autocast), here as CPU bf16: finite loss and
+    gradients; SO-TA's Pi and zeta stay float32."""
+    torch.manual_seed(0)
+    pol = sota.Policy(TINY, fusion)
+    frames, o_force, o_pose, actions = _inputs(TINY)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        Z_fused, aux = pol.fuse(_Z_img(pol, frames), o_force, o_pose)
+        loss = pol.loss(Z_fused, actions, n_draws=2)
+    loss.float().backward()
+    assert torch.isfinite(loss)
+    assert all(torch.isfinite(p.grad).all() for p in pol.parameters() if p.grad is not None)
+    if fusion == "sota":
+        assert aux["Pi"].dtype == torch.float32 and aux["zeta"].dtype == torch.float32
+        assert torch.allclose(aux["Pi"].sum(-2), torch.full_like(aux["Pi"][..., 0, :], 1 / TINY.N_patch),
+                              atol=1e-6)
