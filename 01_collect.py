@@ -33,19 +33,20 @@ Design, and the measurements behind it (`--benchmark`, 200 seeds, 2 workers on a
 - Passive capture range at 0.1 mm: the peg slides in by itself from offsets up to
   1.2 mm, not from 1.5 mm. Bullet's contact model rounds the cylinder's rim, which then
   acts like a ~1 mm edge fillet that guides the peg over the wall's edge. The expert's
-  estimate noise is +-4 mm per axis, so 97.5% of the demonstrations contain an
+  estimate noise is +-4 mm per axis, so 98% of the demonstrations (of 200) contain an
   F/T-guided walk.
 - Clearance: 0.1 mm (total). The expert succeeded 200/200 here. At 0.05 mm it made
   98/100 and at 0.02 mm 99/100; every failure was a jam 1.9 mm deep with the peg 0.03 mm
   inside a wall. That overlap is the size of the contact's own penetration, so below
-  0.1 mm the contact model, not the task, decides the outcome. Episodes are about 6.4 s (64 steps, at most 71).
-  Filtered |f|: median episode maximum 1.9 N, largest 3.7 N. Touching the block top
-  at 2 mm/s (the expert's last 3 mm) peaks at 1.2 N filtered (2.1 N raw). At 10 mm/s
-  it peaks at 1.9 N filtered but 14.9 N raw, which a raw 5 N limit would wrongly trip.
-  At 20 mm/s it is 6.5 N and at 50 mm/s 10.2 N (raw 29 and 77 N), and the limit trips.
-  A hard push trips it (tests).
-- Speed on one core (shared machine): about 40 episodes/min at 96 px and 19 at 224 px.
-  Physics runs about 8x real time without rendering.
+  0.1 mm the contact model, not the task, decides the outcome.
+- Episodes last about 6.5 s (65 steps, at most 72); on average 4.2 of those steps
+  walk by touch. Filtered |f|: median episode maximum 1.8 N, largest 3.7 N (pressing
+  while walking). Touching the block top at the expert's 3 mm/s peaks at 1.2 N
+  filtered (3.7 N raw). At 10 mm/s it peaks at 1.9 N filtered but 14.9 N raw, which a
+  raw 5 N limit would wrongly trip. At 20 and 50 mm/s it reaches 6.5 and 10.2 N
+  filtered (29 and 77 N raw), and the limit trips. A hard push trips it too (tests).
+- Speed on one core of a shared 2-core machine: 40-60 episodes/min at 96 px and 19-27
+  at 224 px. Physics runs 6-8x real time without rendering (more on an idle machine).
 
 Run:
     python 01_collect.py --task peg --episodes 200 --out data/peg --seed 0 --workers 2 \
@@ -1133,7 +1134,8 @@ def benchmark(task="peg", n_seeds=100, workers=2, seed=0, clearance_m=None, spee
             res[f"episodes_per_min_per_core_{size}px"] = 60 * speed_episodes / (time.time() - t1)
     res["capture_range"] = measure_capture_range(task, clearance_m)
     # (filtered, raw) peak |f| in N when touching the block top at each approach speed
-    res["impact_peak_n"] = {f"{v * 1e3:.0f}mm_s": measure_impact(task, v) for v in (0.002, 0.01, 0.02, 0.05)}
+    res["impact_peak_n"] = {f"{v * 1e3:.0f}mm_s": measure_impact(task, v)
+                            for v in (PegExpert.touch_speed_mps, 0.01, 0.02, 0.05)}
     res["seconds"] = round(time.time() - t0, 1)
     return res
 

@@ -312,3 +312,14 @@ def test_failed_attempts_counted_not_saved_unless_asked(tmp_path):
     assert kept == ["failed_00000_a0.npz", "failed_00000_a1.npz"]
     a, m = C.load_episode(os.path.join(out2, kept[1]))
     assert not m["success"] and m["status"] == "timeout" and m["seed"] == C.RETRY_SEED_STRIDE
+
+
+def test_parallel_workers_write_the_same_episodes(tmp_path):
+    out = str(tmp_path / "par")
+    s = C.collect("peg", 2, out, seed=20, workers=2, image_size=16, progress=False)
+    assert s["episodes"] == 2
+    a, m = C.load_episode(C.episode_path(out, 1))
+    ref, _ = C.run_episode("peg", seed=21, image_size=16)
+    assert m["seed"] == 21
+    for k in C.EPISODE_KEYS:
+        assert np.array_equal(a[k], ref[k]), k
