@@ -1003,6 +1003,49 @@ def measure_latency(policy, normalizer, ds, n_infer_list=LATENCY_N_INFER,
     return rows, [int(p) for p in pick]
 
 
+def time_components(policy, ds, n_reps=10, seed=0):
+    """The parts of one decision, each the minimum over n_reps runs (robust to other
+    jobs on a shared machine): encoding the newest frame, encoding all T_w frames, the
+    fusion, and the sampler at N_infer = 1 and 10. A decision with the frame cache then
+    costs about encode_frame + fuse + sample_1 + (N_infer - 1) * ddim_step."""
+    cfg = policy.cfg
+    p = int(np.asarray(ds.val_pairs)[0])
+    oi = np.asarray(ds.obs_idx[p])
+    frames = np.asarray(ds.frames[oi])
+    if frames.shape[1] != int(cfg.image_size):
+        frames = np.stack([prep().preprocess_image(f, int(cfg.image_size)) for f in frames])
+    x_all, x_new = frames_to_tensor(frames), frames_to_tensor(frames[-1:])
+    o_force = torch.zeros(1, int(cfg.T_w), int(cfg.d_force))
+    o_pose = torch.zeros(1, int(cfg.T_w), int(cfg.d_pose))
+    noise = decision_noise(cfg, seed, p)
+
+    def best(fn):
+        ts = []
+        for _ in range(n_reps):
+            t0 = time.perf_counter()
+            fn()
+            ts.append(1000.0 * (time.perf_counter() - t0))
+        return float(min(ts))
+
+    with torch.no_grad():
+        Z_img = policy.encode_frames(x_all)[None]
+        Z_fused, _ = policy.fuse(Z_img, o_force, o_pose)
+        out = {"encode_frame_ms": best(lambda: policy.encode_frames(x_new)),
+               "encode_window_ms": best(lambda: policy.encode_frames(x_all)),
+               "fuse_ms": best(lambda: policy.fuse(Z_img, o_force, o_pose)),
+               "sample_1_ms": best(lambda: policy.sample(Z_fused, 1, noise=noise)),
+               "sample_10_ms": best(lambda: policy.sample(Z_fused, 10, noise=noise))}
+    out["ddim_step_ms"] = (out["sample_10_ms"] - out["sample_1_ms"]) / 9.0
+    out["n_reps"] = n_reps
+    return out
+
+
+def component_model_ms(comp, n_infer, cached=True):
+    """Decision time predicted from time_components (ms)."""
+    enc = comp["encode_frame_ms"] if cached else comp["encode_window_ms"]
+    return enc + comp["fuse_ms"] + comp["sample_1_ms"] + (n_infer - 1) * comp["ddim_step_ms"]
+
+
 def action_z_index():
     """Index of the z translation increment in the 10-D action (02_preprocess names)."""
     names = list(prep().ACTION_NAMES)
@@ -1016,6 +1059,25 @@ def action_z_index():
 def _progress(it, enabled):
     from tqdm import tqdm
     return tqdm(list(it), disable=not enabled, desc="N_infer", unit="N")
+
+
+def _component_lines(info):
+    comp = info.get("components")
+    if not comp:
+        return []
+    dl = 1000.0 / info["control_hz"]
+    model = {n: component_model_ms(comp, n) for n in range(1, 11)}
+    fits = [n for n, v in model.items() if v <= dl]
+    return [
+        "",
+        f"Parts of a decision, each the min of {comp['n_reps']} runs (ms): newest frame "
+        f"{comp['encode_frame_ms']:.1f}, all T_w frames {comp['encode_window_ms']:.1f}, fusion "
+        f"{comp['fuse_ms']:.1f}, sampler at N_infer=1 {comp['sample_1_ms']:.1f}, each further "
+        f"DDIM step {comp['ddim_step_ms']:.1f}.",
+        "Predicted with the frame cache (ms): " + ", ".join(
+            f"N={n} {v:.0f}" for n, v in model.items()) +
+        f"; largest N_infer within {dl:.0f} ms by this model: {max(fits) if fits else 'none'}.",
+    ]
 
 
 def _fmt_hz(v):
@@ -1067,6 +1129,7 @@ def write_latency(rows, info, out_dir):
         f"{1000.0 / info['control_hz']:.0f} ms deadline: {max(deadline) if deadline else 'none'}.",
         f"Timing: {info.get('repeats', 1)} runs per window, cached and uncached alternating; "
         f"on a machine shared with other jobs, the min is the closest to an idle machine.",
+        *_component_lines(info),
         "",
     ])
     write_text(os.path.join(out_dir, "latency.md"), text)
@@ -1246,12 +1309,14 @@ def run_latency(args, extra_mask):
         normalizer = ds.normalizer
     rows, pairs = measure_latency(policy, normalizer, ds, n_windows=args.latency_windows,
                                   repeats=args.latency_repeats, progress=not args.quiet)
+    components = time_components(policy, ds)
     n_params = sum(p.numel() for p in policy.parameters())
     info = {"machine": machine_description(torch.get_num_threads()), "fusion": fusion,
             "image_size": int(policy.cfg.image_size), "ckpt": args.ckpt,
             "preset": args.latency_preset, "trained": trained, "n_params": n_params,
             "data": args.data, "n_windows": len(pairs), "control_hz": collect().CONTROL_HZ,
-            "mask": list(mask), "pairs": pairs, "repeats": args.latency_repeats}
+            "mask": list(mask), "pairs": pairs, "repeats": args.latency_repeats,
+            "components": components}
     print(write_latency(rows, info, args.out))
 
 

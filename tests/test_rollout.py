@@ -579,6 +579,9 @@ def test_latency_on_validation_windows(tiny, ckpt_path, tmp_path):
     R.main(["--ckpt", ckpt_path, "--latency", "--data", data, "--latency-windows", "2",
             "--threads", "1", "--out", str(tmp_path / "lat"), "--quiet"])
     md = open(tmp_path / "lat" / "latency.md").read()
+    comp = json.load(open(tmp_path / "lat" / "latency.json"))["components"]
+    assert R.component_model_ms(comp, 3) == pytest.approx(
+        comp["encode_frame_ms"] + comp["fuse_ms"] + comp["sample_1_ms"] + 2 * comp["ddim_step_ms"])
     assert "| N_infer | 1 | 2 | 3 | 4 | 5 | 6 | 7 | 8 | 9 | 10 |" in md and "threads" in md
 
 
