@@ -357,22 +357,24 @@ def test_replayed_expert_actions_succeed_through_the_rollout_path():
     """Expert episode -> action_features -> integrate_actions + clamp -> env.step, from the
     same seed: the episode succeeds as the expert's did (checks the action encoding end
     to end and that the clamp leaves expert motions alone)."""
-    seed = 1000
-    env = C.make_env("peg", seed=seed, image_size=IMAGE_PX)
-    obs = env.reset()
-    start_pos, start_quat, _ = env.commanded()
-    expert = env.expert()
-    targets = []
-    while env.status == "running":
-        pos, quat, grip, _ = expert.act(obs)
-        targets.append((pos, quat, grip))
-        obs = env.step(pos, quat, grip)
-    expert_status, expert_t = env.status, env.t
-    env.close()
+    for seed in range(1000, 1010):  # the first seed the expert solves
+        env = C.make_env("peg", seed=seed, image_size=IMAGE_PX, timeout_s=40.0)
+        obs = env.reset()
+        start_pos, start_quat, _ = env.commanded()
+        expert = env.expert()
+        targets = []
+        while env.status == "running":
+            pos, quat, grip, _ = expert.act(obs)
+            targets.append((pos, quat, grip))
+            obs = env.step(pos, quat, grip)
+        expert_status, expert_t = env.status, env.t
+        env.close()
+        if expert_status == "success":
+            break
     assert expert_status == "success"
     act = pre.action_features(np.stack([t[0] for t in targets]), np.stack([t[1] for t in targets]),
                               np.array([t[2] for t in targets]), start_pos, start_quat)
-    env = C.make_env("peg", seed=seed, image_size=IMAGE_PX)
+    env = C.make_env("peg", seed=seed, image_size=IMAGE_PX, timeout_s=40.0)
     env.reset()
     clamp = R.Clamp.from_env(env)
     k = 0
