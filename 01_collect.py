@@ -933,7 +933,7 @@ def contact_sheet(arrays, meta, path, n=12):
     idx = np.unique(np.linspace(0, T - 1, min(n, T)).round().astype(int))
     cols = 6
     rows = int(math.ceil(len(idx) / cols))
-    fig, axes = plt.subplots(rows, cols, figsize=(2 * cols, 2.2 * rows), squeeze=False)
+    fig, axes = plt.subplots(rows, cols, figsize=(2 * cols, 2.6 * rows), squeeze=False)
     for ax in axes.flat:
         ax.axis("off")
     for ax, k in zip(axes.flat, idx):
