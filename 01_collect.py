@@ -224,6 +224,7 @@ class Robot:
         # The grasp is rigid (the peg is a fixed link, REFERENCE.md: a friction grasp
         # slips); the finger motors hold the peg's diameter. Self-collision stays off.
         self.q_rest = Q_REST.copy()
+        self._finger_cmd = None
         com_in_hand = np.array(p.getDynamicsInfo(self.id, self.hand_link, physicsClientId=cid)[3])
         self.com_minus_tcp = com_in_hand - np.array([0.0, 0.0, PEG_TIP_IN_HAND_M])   # hand axes
 
@@ -250,7 +251,7 @@ class Robot:
             self.set_joints(q, 0.0)
             x, qu, _, _ = self.tcp_pose()
             e = np.r_[pos - x, rotvec_from_mat(R_d @ quat_to_mat(qu).T)]
-            if np.linalg.norm(e) < 1e-8:
+            if np.linalg.norm(e) < 1e-7:        # the link-state precision floor is ~1e-8
                 break
             lin, ang = p.calculateJacobian(self.id, self.tcp_link, [0, 0, 0],
                                            list(q) + fing, [0.0] * 9, [0.0] * 9, physicsClientId=cid)
@@ -286,11 +287,10 @@ class Robot:
         vel_err = v_ref - np.array(ls[6] + ls[7])
         d_gain = 2 * ZETA * np.sqrt(_K_TASK / np.diag(Lam))
         F = _K_TASK * e + Lam @ (d_gain * vel_err)
-        Jbar = Minv @ J.T @ Lam
-        N = np.eye(7) - J.T @ Jbar.T
         qa, qda = np.array(q[:7]), np.array(qd[:7])
         tau0 = K_NULL * (self.q_rest - qa) - 2 * math.sqrt(K_NULL) * qda
-        tau = J.T @ F + N @ tau0 + h
+        # N^T tau_0 with N^T = I - J^T Lambda J M^-1 (dynamically consistent), as vectors
+        tau = J.T @ (F - Lam @ (J @ (Minv @ tau0))) + tau0 + h
         return np.minimum(np.maximum(tau, -ARM_TORQUE_LIMIT_NM), ARM_TORQUE_LIMIT_NM)
 
     def apply(self, tau, finger_width_m):
@@ -298,9 +298,11 @@ class Robot:
         p.setJointMotorControlArray(self.id, self.arm, p.TORQUE_CONTROL, forces=list(tau),
                                     physicsClientId=cid)
         half = float(np.clip(finger_width_m / 2, 0.0, 0.04))
-        p.setJointMotorControlArray(self.id, self.fingers, p.POSITION_CONTROL,
-                                    targetPositions=[half, half], forces=[FINGER_FORCE_N] * 2,
-                                    physicsClientId=cid)
+        if half != self._finger_cmd:          # a position motor keeps its target
+            p.setJointMotorControlArray(self.id, self.fingers, p.POSITION_CONTROL,
+                                        targetPositions=[half, half], forces=[FINGER_FORCE_N] * 2,
+                                        physicsClientId=cid)
+            self._finger_cmd = half
 
     def raw_wrench_tcp(self):
         """Unfiltered, untared wrench [f, tau] in the TCP frame, about the TCP point.
