@@ -1183,8 +1183,10 @@ def build_parser():
                          "paper) instead of --ckpt: timings only")
     ap.add_argument("--fusion", default="sota", choices=("sota", "ca", "concat"),
                     help="fusion of the untrained --latency-preset policy")
-    ap.add_argument("--threads", type=int, default=2,
-                    help="torch threads for --latency (evaluation workers always use 1)")
+    ap.add_argument("--threads", type=int, default=1,
+                    help="torch threads for --latency (evaluation workers always use 1). "
+                         "Default 1: on a machine shared with other jobs, 2 threads measured "
+                         "2-5x slower than 1; use 2 on an idle 2-core machine")
     ap.add_argument("--cutoff", default=None,
                     help="run the cutoff-and-reset wrapper live: SECONDS, or 'auto' to use the "
                          "cutoff selected from --cutoff-from's single-attempt results")
