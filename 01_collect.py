@@ -45,14 +45,16 @@ Design, and the measurements behind it (`--benchmark`, 200 seeds, 2 workers on a
   filtered (3.7 N raw). At 10 mm/s it peaks at 1.9 N filtered but 14.9 N raw, which a
   raw 5 N limit would wrongly trip. At 20 and 50 mm/s it reaches 6.5 and 10.2 N
   filtered (29 and 77 N raw), and the limit trips. A hard push trips it too (tests).
-- Speed on one core of a shared 2-core machine: 40-60 episodes/min at 96 px and 19-27
-  at 224 px. Physics runs 6-8x real time without rendering (more on an idle machine).
+- Speed on one core of a shared 2-core machine (load 5-7): 60-80 episodes/min at 96 px
+  and 24-27 at 224 px. Without rendering, physics runs 6-16x real time in wall time and
+  about 27x per CPU second (the controller costs ~0.1 ms and a Bullet step ~0.03 ms).
 
 Run:
     python 01_collect.py --task peg --episodes 200 --out data/peg --seed 0 --workers 2 \
         --image-size 80
 writes data/peg/episode_00000.npz ... (one per successful episode, atomic), summary.json
-and contact_sheet.png, in about 3-5 min on 2 cores. Rerunning skips episodes already on
+and contact_sheet.png: 3 min on the shared 2-core machine (about 1 min when idle),
+5.5 MB at 80 px. Rerunning skips episodes already on
 disk. Episode i uses seed (seed + i), and its retry j uses seed + i + 100000 j.
 Evaluation seeds (04_rollout) start at 1000, so they never repeat a training scene of
 runs below 1000 episodes.
@@ -1123,9 +1125,11 @@ def benchmark(task="peg", n_seeds=100, workers=2, seed=0, clearance_m=None, spee
                contact_spike_raw_max_n=float(max(m["contact_spike_raw_n"] for m in ok)),
                expert_wall_s=round(t_expert, 1))
     # physics real-time factor without rendering, one process
-    t1 = time.time()
+    t1, c1 = time.time(), time.process_time()
     sim = sum(_bench_one((task, seed + 10_000 + i, clearance_m))["duration_s"] for i in range(speed_episodes))
     res["physics_realtime_factor"] = sim / (time.time() - t1)
+    # the same per CPU second of this process: what an idle core would give
+    res["physics_realtime_factor_cpu"] = sim / (time.process_time() - c1)
     # full episodes (physics + rendering + compressed save) per minute on one core
     with tempfile.TemporaryDirectory() as d:
         for size in (96, 224):
