@@ -24,7 +24,13 @@ Default n_action = 4: in the learnability probe of REFERENCE.md, executing 4 of 
 
 The simulation is synchronous: physics waits while the policy thinks, so the success
 rates do not depend on this CPU's speed. `--latency` measures whether the decision would
-fit the 100 ms deadline of a real 10 Hz loop.
+fit the 100 ms deadline of a real 10 Hz loop. Measured on this shared 2-core Xeon, one
+torch thread, frame cache on (min-of-runs parts / measured average):
+  quick preset (80 px, 9 M parameters): 8 ms at N_infer = 1 to 56-67 ms at 10, so every
+      N_infer fits; the cache saves 1.3-2.3x (12 ms of re-encoding 7 frames);
+  paper preset (224 px, 64 M): 63-82 ms at N_infer = 1, 140-170 ms at 10; the largest
+      N_infer within 100 ms is 3 (measured) to 5 (parts model); the cache saves 2.3-3.5x
+      (the 224 px ResNet costs 35 ms a frame, 229 ms for the window).
 
 Commands (expected times on the shared 2-core CPU, quick preset, 80 px):
     # evaluation: results.jsonl, summary.json, eval.png (success bar + time KDE),
@@ -41,7 +47,7 @@ Commands (expected times on the shared 2-core CPU, quick preset, 80 px):
     # Table III: latency vs N_infer with and without the frame cache (about 1 min at
     # the quick preset; the paper preset, untrained, timings only: about 6 min)
     python 04_rollout.py --ckpt ... --latency --data data/peg/dataset.npz --out ...
-    python 04_rollout.py --latency --latency-preset paper --data data/peg/dataset.npz \
+    python 04_rollout.py --latency --latency-preset paper --data data/peg/dataset.npz \\
         --latency-windows 5 --out runs/latency_paper
     # cutoff-and-reset run live (auto: the cutoff selected from single-attempt results)
     python 04_rollout.py --ckpt ... --cutoff auto --cutoff-from runs/peg_sota/eval \\
