@@ -612,3 +612,40 @@ def test_cutoff_wrapper_live_restarts_until_the_budget(tiny):
                               budget_s=5.0, force_limit_n=1e6)
     assert (r["success"], r["reason"], r["attempts"], r["time_s"]) == (False, "timeout", 3, 5.0)
     assert r["attempt_reasons"] == ["timeout"] * 3
+
+
+def test_live_runner_sees_what_training_saw(tiny, tmp_path):
+    """Train/serve skew check: feeding a recorded episode's observations one by one to the
+    rollout's PolicyRunner (ObsWindow, normaliser, frame cache) gives, at step i, the
+    decision that the dataset's pair ending at step i gives through sota's own path."""
+    policy, normalizer, _ = tiny
+    raw = tmp_path / "raw"
+    os.makedirs(raw)
+    arrays, meta = pre.synthetic_episode(11, T=40, image_size=IMAGE_PX)
+    pre.save_synthetic_episode(str(raw / "episode_00000.npz"), arrays, meta)
+    data = str(tmp_path / "dataset.npz")
+    pre.build_dataset(str(raw), data, val_frac=0.0, seed=0, progress=False)
+    ds = pre.load_dataset(data)
+    by_step = {int(s): p for p, s in enumerate(np.asarray(ds.pair_step))}
+    runner = R.PolicyRunner(policy, normalizer, n_infer=2, use_cache=True)
+    checked = 0
+    for k in range(22):
+        runner.push({key: arrays[key][k] for key in ("rgb", "wrench", "gripper_force",
+                                                     "tcp_pos", "tcp_quat", "gripper_pos")})
+        if k not in (1, 2, 9, 21):
+            continue
+        noise = R.decision_noise(policy.cfg, 0, k)
+        live, _ = runner.decide(noise)
+        w = ds.window(by_step[k])
+        frames = torch.from_numpy(np.asarray(w["frames"])).permute(0, 3, 1, 2).float()[None] / 255
+        f = torch.as_tensor(normalizer.normalize("force", np.asarray(w["force"], np.float64)),
+                            dtype=torch.float32)[None]
+        q = torch.as_tensor(normalizer.normalize("pose", np.asarray(w["pose"], np.float64)),
+                            dtype=torch.float32)[None]
+        with torch.no_grad():
+            Z_fused, _ = policy.encode_obs(frames, f, q)
+            a = policy.sample(Z_fused, 2, noise=noise)
+        ref = normalizer.unnormalize("action", a[0].numpy().astype(np.float64))
+        np.testing.assert_allclose(live, ref, rtol=0, atol=1e-6)
+        checked += 1
+    assert checked == 4
