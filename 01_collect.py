@@ -358,6 +358,9 @@ class Task:
     def add_perturbations(self, kinds, rng):
         pass
 
+    def privileged(self):
+        return {}
+
     # helpers shared by tasks
     def visual_box(self, half_extents, pos, quat, rgba):
         p, cid = self.p, self.cid
@@ -454,6 +457,10 @@ class PegTask(Task):
 
     def expert(self, rng):
         return PegExpert(self, rng)
+
+    def privileged(self):
+        return dict(hole_xy=self.hole_xy.copy(), hole_yaw=float(self.hole_yaw), top_z=float(self.top_z),
+                    half_width_m=float(self.half_w), tip_in_hole=self.tip_in_hole_frame())
 
     def add_perturbations(self, kinds, rng):
         p, cid = self.p, self.cid
@@ -716,6 +723,11 @@ class Env:
 
     def expert(self):
         return self.task.expert(self._rng_expert)
+
+    def privileged(self):
+        """Ground truth the policy never sees (for analysis, e.g. 05_explain): for the peg,
+        hole_xy (world m), hole_yaw (rad), top_z, half_width_m, tip_in_hole (hole frame)."""
+        return self.task.privileged()
 
     # --- sensors
     def _obs(self):

@@ -202,6 +202,7 @@ def test_reset_reproduces_scene_and_hard_push_trips_force_limit():
     o2 = env.reset()
     assert env.status == "running" and env.max_force_n == 0.0
     assert np.array_equal(hole1, env.task.hole_xy)
+    assert np.array_equal(env.privileged()["hole_xy"], hole1)
     assert np.array_equal(o1["tcp_pos"], o2["tcp_pos"]) and np.array_equal(o1["rgb"], o2["rgb"])
     env.close()
 
@@ -231,6 +232,11 @@ def test_perturbations_are_seeded_and_visible():
         assert np.abs(a.astype(int) - clean).mean() > 0.5, kind
     combo = first_frame("light,distractor,occlusion")
     assert not np.array_equal(combo, clean)
+    # visual only: the physics of a perturbed episode is the clean one's, bit for bit
+    a, _ = C.run_episode("peg", seed=11, image_size=16, perturb=C.PERTURBATIONS)
+    b, _ = C.run_episode("peg", seed=11, image_size=16)
+    assert np.array_equal(a["tcp_pos"], b["tcp_pos"]) and np.array_equal(a["wrench"], b["wrench"])
+    assert not np.array_equal(a["rgb"], b["rgb"])
 
 
 def test_bad_names_give_clear_errors():
