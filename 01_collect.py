@@ -1051,6 +1051,24 @@ def _bench_one(job):
     return meta
 
 
+def _bench_no_touch(job):
+    """The expert with its F/T walk switched off (it presses where its +-4 mm estimate
+    says and waits): succeeds only when the estimate falls inside the capture range."""
+    task, seed, clearance_m = job
+    env = make_env(task, seed, 8, clearance_m=clearance_m, timeout_s=10.0)
+    env.render_enabled = False
+    obs = env.reset()
+    ex = env.expert()
+    ex.step[:] = 0.0
+    ex.step_min_m = 0.0
+    while env.status == "running":
+        pos, quat, grip, _ = ex.act(obs)
+        obs = env.step(pos, quat, grip)
+    ok = env.status == "success"
+    env.close()
+    return ok
+
+
 def measure_capture_range(task="peg", clearance_m=None, offsets_mm=(0.5, 1.0, 1.2, 1.5, 2.0, 3.0),
                           seeds=(0, 1, 2)):
     """Passive capture: the expert is told the hole pose offset by d (along a hole axis
@@ -1113,13 +1131,19 @@ def benchmark(task="peg", n_seeds=100, workers=2, seed=0, clearance_m=None, spee
     from tqdm import tqdm
     t0 = time.time()
     jobs = [(task, seed + i, clearance_m) for i in range(n_seeds)]
+    import multiprocessing as mp
     if workers > 1:
-        import multiprocessing as mp
         with mp.get_context("spawn").Pool(workers) as pool:
             metas = list(tqdm(pool.imap(_bench_one, jobs), total=n_seeds, desc="expert"))
     else:
         metas = [_bench_one(j) for j in tqdm(jobs, desc="expert")]
     t_expert = time.time() - t0
+    blind_jobs = jobs[:min(n_seeds, 50)]
+    if workers > 1:
+        with mp.get_context("spawn").Pool(workers) as pool:
+            blind = list(pool.imap(_bench_no_touch, blind_jobs))
+    else:
+        blind = [_bench_no_touch(j) for j in blind_jobs]
     ok = [m for m in metas if m["success"]]
     res = dict(task=task, clearance_m=clearance_m if clearance_m is not None else TASKS[task].clearance_m,
                n_seeds=n_seeds, seeds=[seed, seed + n_seeds - 1], workers=workers,
@@ -1135,7 +1159,9 @@ def benchmark(task="peg", n_seeds=100, workers=2, seed=0, clearance_m=None, spee
                contact_spike_max_n=float(max(m["contact_spike_n"] for m in ok)),
                contact_spike_mean_n=float(np.mean([m["contact_spike_n"] for m in ok])),
                contact_spike_raw_max_n=float(max(m["contact_spike_raw_n"] for m in ok)),
-               expert_wall_s=round(t_expert, 1))
+               expert_wall_s=round(t_expert, 1),
+               # same seeds, F/T walk off: how often the estimate alone is good enough
+               no_touch_success_rate=float(np.mean(blind)), no_touch_seeds=len(blind))
     # physics real-time factor without rendering, one process
     t1, c1 = time.time(), time.process_time()
     sim = sum(_bench_one((task, seed + 10_000 + i, clearance_m))["duration_s"] for i in range(speed_episodes))
