@@ -443,6 +443,45 @@ def load_policy(path, device="cpu", use_ema=True):
 # ---------------------------------------------------------------------------------------
 # Training
 # ---------------------------------------------------------------------------------------
+def mixed_precision(device):
+    """(dtype, autocast context factory, GradScaler or None). CUDA: bf16 autocast where
+    the GPU has it (no scaler needed), else fp16 with a GradScaler. CPU: fp32 (bf16
+    autocast on this CPU: see the report). sota.sinkhorn stays fp32 under autocast."""
+    if device.type != "cuda":
+        return None, nullcontext, None
+    dtype = torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float16
+    scaler = torch.amp.GradScaler("cuda") if dtype == torch.float16 else None
+    return dtype, (lambda: torch.autocast("cuda", dtype=dtype)), scaler
+
+
+def train_step(loss_fn, policy, opt, ema, batch, tcfg, micro, amp, scaler=None, ddp=False):
+    """One optimiser step on `batch`: eq. (diff_eps) loss (accumulated over chunks of
+    `micro` windows), backward, global-norm clipping, AdamW, EMA. Returns the loss."""
+    opt.zero_grad(set_to_none=True)
+    chunks = list(batch.split(micro)) if micro < len(batch) else [batch]
+    step_loss = 0.0
+    for i, b in enumerate(chunks):
+        weight = len(b) / len(batch)     # the mean over the whole batch
+        # DDP all-reduces the gradients once, on the last chunk
+        sync = loss_fn.no_sync() if ddp and i < len(chunks) - 1 else nullcontext()
+        with sync:
+            with amp():
+                loss = loss_fn(b.img, b.inv, b.force, b.pose, b.actions, tcfg.n_draws)
+            scaled = loss * weight
+            (scaler.scale(scaled) if scaler else scaled).backward()
+        step_loss += float(loss.detach()) * weight
+    if scaler:
+        scaler.unscale_(opt)
+    torch.nn.utils.clip_grad_norm_(policy.parameters(), tcfg.grad_clip)
+    if scaler:
+        scaler.step(opt)
+        scaler.update()
+    else:
+        opt.step()
+    ema.update(policy)
+    return step_loss
+
+
 def make_optimizer(policy, tcfg):
     """AdamW (Diffusion Policy's betas and weight decay). The fused kernel took 13 ms a
     step for the 9 M-parameter quick model against 45 ms for the default (foreach), one
@@ -617,11 +656,7 @@ def _train(data, out, fusion, mask, preset, cfg, tcfg, device, resume, steps, st
     opt = make_optimizer(policy, tcfg)
     ema = sota.EMA(policy, power=cfg.ema_power, max_decay=cfg.ema_max)
     cuda = device.type == "cuda"
-    amp_dtype = None
-    if cuda:
-        amp_dtype = torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float16
-    amp = (lambda: torch.autocast("cuda", dtype=amp_dtype)) if cuda else nullcontext
-    scaler = torch.amp.GradScaler("cuda") if amp_dtype == torch.float16 else None
+    amp_dtype, amp, scaler = mixed_precision(device)
 
     ckpt_path = os.path.join(out, CKPT_NAME)
     metrics_path = os.path.join(out, METRICS_NAME)
@@ -662,7 +697,6 @@ def _train(data, out, fusion, mask, preset, cfg, tcfg, device, resume, steps, st
         loss_fn = nn.parallel.DistributedDataParallel(
             loss_fn, device_ids=[local_rank] if cuda else None,
             find_unused_parameters="image" in mask)
-    params = [p for p in policy.parameters() if p.requires_grad]
 
     info = dict(fusion=fusion, mask=list(mask), preset=preset, data=os.path.abspath(data),
                 world_size=world, device=str(device), threads=int(threads),
@@ -712,27 +746,8 @@ def _train(data, out, fusion, mask, preset, cfg, tcfg, device, resume, steps, st
         torch.manual_seed(step_seed(tcfg.seed, rank, step, 2))
         batch = maker.make(sampler.batch(step, local_B), tcfg.aug_shift_px, aug_rng)
         batch = batch.to(device, non_blocking=cuda)
-        opt.zero_grad(set_to_none=True)
-        chunks = list(batch.split(micro)) if micro < local_B else [batch]
-        step_loss = 0.0
-        for i, b in enumerate(chunks):
-            weight = len(b) / len(batch)
-            sync = nullcontext() if (world == 1 or i == len(chunks) - 1) else loss_fn.no_sync()
-            with sync:
-                with amp():
-                    loss = loss_fn(b.img, b.inv, b.force, b.pose, b.actions, tcfg.n_draws)
-                scaled = loss * weight
-                (scaler.scale(scaled) if scaler else scaled).backward()
-            step_loss += float(loss.detach()) * weight
-        if scaler:
-            scaler.unscale_(opt)
-        torch.nn.utils.clip_grad_norm_(params, tcfg.grad_clip)
-        if scaler:
-            scaler.step(opt)
-            scaler.update()
-        else:
-            opt.step()
-        ema.update(policy)
+        step_loss = train_step(loss_fn, policy, opt, ema, batch, tcfg, micro, amp, scaler,
+                               ddp=world > 1)
         step += 1
         if callback is not None:
             callback(step, policy, ema)
@@ -750,6 +765,10 @@ def _train(data, out, fusion, mask, preset, cfg, tcfg, device, resume, steps, st
 
         if step % tcfg.log_every == 0 or step == end_step:
             last_loss = interval_loss / interval_n
+            if world > 1:                # the mean over ranks (each saw its own batch)
+                t = torch.tensor([last_loss], dtype=torch.float64, device=device)
+                dist.all_reduce(t)
+                last_loss = float(t) / world
             sps = interval_samples / max(interval_t, 1e-9)
             if is_main:
                 last_val = validation_loss(ema.model, maker, val_pairs, local_B,
@@ -873,7 +892,10 @@ def bench(args, cfg, tcfg):
     torch.manual_seed(tcfg.seed)
     policy = sota.Policy(cfg, fusion=args.fusion, mask=parse_mask(args.mask)).to(device)
     opt = make_optimizer(policy, tcfg)
+    ema = sota.EMA(policy, power=cfg.ema_power, max_decay=cfg.ema_max)
     loss_fn = PolicyLoss(policy)
+    cuda = device.type == "cuda"
+    _, amp, scaler = mixed_precision(device)
     B = tcfg.batch_size
     micro = tcfg.micro_batch if 0 < tcfg.micro_batch < B else B
     rng = np.random.default_rng(0)
@@ -882,11 +904,9 @@ def bench(args, cfg, tcfg):
         t0, c0 = time.perf_counter(), time.process_time()
         batch = maker.make(sampler.batch(step, B), tcfg.aug_shift_px, rng).to(device)
         t_data = time.perf_counter() - t0
-        opt.zero_grad(set_to_none=True)
-        for b in (batch.split(micro) if micro < B else [batch]):
-            loss = loss_fn(b.img, b.inv, b.force, b.pose, b.actions, tcfg.n_draws)
-            (loss * len(b) / B).backward()
-        opt.step()
+        train_step(loss_fn, policy, opt, ema, batch, tcfg, micro, amp, scaler)
+        if cuda:
+            torch.cuda.synchronize()
         return time.perf_counter() - t0, t_data, batch.img.shape[0], time.process_time() - c0
 
     # FLOPs are counted (matmuls and convolutions, forward + backward) on an untimed
