@@ -1214,6 +1214,10 @@ def resolve_cutoff(args):
     if args.cutoff == "auto":
         if not args.cutoff_from:
             raise RolloutError("--cutoff auto needs --cutoff-from DIR (single-attempt results)")
+        cfg_path = os.path.join(args.cutoff_from, "eval_config.json")
+        if os.path.exists(cfg_path) and json.load(open(cfg_path)).get("cutoff_s") is not None:
+            raise RolloutError(f"--cutoff-from {args.cutoff_from}: holds wrapped (cutoff) "
+                               f"results; select from a single-attempt evaluation")
         path = os.path.join(args.cutoff_from, "cutoff.json")
         if not os.path.exists(path):
             analyze(args.cutoff_from, n_sim=args.n_sim)
