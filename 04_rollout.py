@@ -352,7 +352,7 @@ def plot_eval(runs, path, title=""):
         err = [[rate - 100 * s["ci_low"]], [100 * s["ci_high"] - rate]]
         ax0.bar(i, rate, color=c, yerr=err, capsize=4)
         ax0.text(i, 2, f"{s['successes']}/{s['n']}", ha="center", va="bottom", fontsize=8,
-                 color="white")
+                 color="white" if rate > 12 else "black")
         times = [r["time_s"] for r in rec if r["success"]]
         if times:
             ax1.plot(grid, gaussian_kde(times, grid), color=c, label=f"{label} (n={len(times)})")
