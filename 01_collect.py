@@ -492,9 +492,12 @@ class PegTask(Task):
 
 
 class PegExpert:
-    """Scripted leader for the peg: approach the noisy hole estimate proportionally,
-    touching down at 3 mm/s, press with a regulated force and walk toward the hole by the centre of
-    pressure read from the F/T torque (a bisection per hole axis), then push in.
+    """Scripted leader for the peg. It knows the hole's xy to +-4 mm and its yaw to
+    +-1 deg (like a coarse camera estimate), and the block's height exactly (it stands
+    on the table). Stages: approach the estimate proportionally, touching down at
+    3 mm/s; press with a regulated 2.5 N and walk toward the opening along the centre
+    of pressure read from the F/T torque (0.8 mm a step per hole axis, halved when it
+    overshoots); once the tip drops 0.8 mm, push in at 8 mm/s with a bounded force.
 
     Centre of pressure: when the peg rests on one rim of the opening, the support acts
     at the peg's edge on that side. With the wrench convention of this file (tool on
