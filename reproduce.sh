@@ -1,0 +1,99 @@
+#!/usr/bin/env bash
+# The quick end-to-end reproduction on `peg` (README "Main job"), stage by stage:
+#   01 collect expert demonstrations -> 02 preprocess -> 03 train SO-TA (quick preset)
+#   -> 04 evaluate on held-out seeds -> 05 explain one held-out episode,
+# then a final report with each stage's share of the wall time.
+#
+#   bash reproduce.sh              # the quick reproduction (SO-TA only)
+#   bash reproduce.sh baselines    # then CA and concatenation on the same data and
+#                                  # seeds, and the SO-TA checkpoint with force / image
+#                                  # zero-masked at evaluation (longer)
+#
+# Every stage is resumable: rerunning the script skips what is already on disk.
+# Knobs (environment variables): EPISODES (demonstrations), EVAL_EPISODES (rollouts),
+# EVAL_SEED (first held-out seed), IMAGE_SIZE, DATA, RUNS, STEPS (training steps; empty
+# keeps the preset's), PY (python interpreter).
+set -euo pipefail
+cd "$(dirname "$0")"
+
+PY=${PY:-.venv/bin/python}
+EPISODES=${EPISODES:-200}
+EVAL_EPISODES=${EVAL_EPISODES:-200}
+EVAL_SEED=${EVAL_SEED:-1000}
+IMAGE_SIZE=${IMAGE_SIZE:-80}
+DATA=${DATA:-data/peg}
+RUNS=${RUNS:-runs}
+STEPS=${STEPS:-}
+WORKERS=${WORKERS:-2}
+MODE=${1:-quick}
+case "$MODE" in quick|baselines) ;; *) echo "error: unknown mode '$MODE' (use: quick, baselines)" >&2; exit 2;; esac
+
+TIMES_FILE="$RUNS/reproduce_times.tsv"
+mkdir -p "$RUNS"
+: > "$TIMES_FILE.new"
+stage() {  # stage NAME COMMAND... : run, time, and record the stage
+  local name=$1; shift
+  echo; echo "=== [$name] $*"
+  local t0=$SECONDS
+  "$@"
+  echo -e "$name\t$((SECONDS - t0))" >> "$TIMES_FILE.new"
+  echo "=== [$name] done in $((SECONDS - t0)) s"
+}
+steps_flag=(); [ -n "$STEPS" ] && steps_flag=(--steps "$STEPS")
+
+train_and_eval() {  # train_and_eval FUSION
+  local f=$1
+  stage "train_$f" "$PY" 03_train.py --data "$DATA/dataset.npz" --fusion "$f" --preset quick \
+        --out "$RUNS/peg_$f" "${steps_flag[@]}" --resume
+  stage "eval_$f" "$PY" 04_rollout.py --ckpt "$RUNS/peg_$f/ckpt.pt" --episodes "$EVAL_EPISODES" \
+        --seed "$EVAL_SEED" --workers "$WORKERS" --out "$RUNS/peg_$f/eval"
+}
+
+stage collect "$PY" 01_collect.py --task peg --episodes "$EPISODES" --out "$DATA" --seed 0 \
+      --workers "$WORKERS" --image-size "$IMAGE_SIZE"
+stage preprocess "$PY" 02_preprocess.py --raw "$DATA" --out "$DATA/dataset.npz" --image-size "$IMAGE_SIZE"
+train_and_eval sota
+# Explain a validation episode (never trained on): the dataset records the split.
+EXPLAIN_EP=$("$PY" -c "import importlib,sys; d=importlib.import_module('02_preprocess').load_dataset(sys.argv[1]); print(d.meta['val_episodes'][0])" "$DATA/dataset.npz")
+stage explain "$PY" 05_explain.py --ckpt "$RUNS/peg_sota/ckpt.pt" --episode "$EXPLAIN_EP" \
+      --out "$RUNS/peg_sota/explain"
+
+if [ "$MODE" = baselines ]; then
+  train_and_eval ca
+  train_and_eval concat
+  stage eval_sota_mask_force "$PY" 04_rollout.py --ckpt "$RUNS/peg_sota/ckpt.pt" --episodes "$EVAL_EPISODES" \
+        --seed "$EVAL_SEED" --workers "$WORKERS" --mask force --out "$RUNS/peg_sota/eval_mask_force"
+  stage eval_sota_mask_image "$PY" 04_rollout.py --ckpt "$RUNS/peg_sota/ckpt.pt" --episodes "$EVAL_EPISODES" \
+        --seed "$EVAL_SEED" --workers "$WORKERS" --mask image --out "$RUNS/peg_sota/eval_mask_image"
+  stage compare "$PY" 04_rollout.py --compare "$RUNS/peg_sota/eval" "$RUNS/peg_ca/eval" "$RUNS/peg_concat/eval" \
+        "$RUNS/peg_sota/eval_mask_force" "$RUNS/peg_sota/eval_mask_image" --out "$RUNS/compare"
+fi
+mv "$TIMES_FILE.new" "$TIMES_FILE"
+
+# ---- final report -------------------------------------------------------------------
+"$PY" - "$DATA" "$RUNS" "$TIMES_FILE" <<'EOF'
+import json, sys, os
+data, runs, times_file = sys.argv[1:4]
+expert = json.load(open(os.path.join(data, "summary.json")))
+print("\n================ SO-TA quick reproduction: report ================")
+print(f"expert: {expert['successes']}/{expert['attempts']} attempts succeeded "
+      f"({100 * expert['expert_success_rate']:.1f}%), {expert['episodes']} demonstrations")
+for name in ("peg_sota/eval", "peg_ca/eval", "peg_concat/eval",
+             "peg_sota/eval_mask_force", "peg_sota/eval_mask_image"):
+    p = os.path.join(runs, name, "summary.json")
+    if not os.path.exists(p):
+        continue
+    s = json.load(open(p))
+    mean_t = s.get("success_time_mean_s"); med_t = s.get("success_time_median_s")
+    print(f"{name:28s} success {s['successes']}/{s['n']} = {100 * s['success_rate']:.1f}% "
+          f"(95% Wilson {100 * s['ci_low']:.1f}-{100 * s['ci_high']:.1f}%), "
+          f"success-only time mean {mean_t if mean_t is None else round(mean_t, 1)} s, "
+          f"median {med_t if med_t is None else round(med_t, 1)} s, failures {s.get('reasons', {})}")
+rows = [l.rstrip("\n").split("\t") for l in open(times_file) if l.strip()]
+total = sum(int(r[1]) for r in rows) or 1
+print(f"\nwall time {total / 60:.1f} min; share by stage:")
+for name, sec in rows:
+    print(f"  {name:22s} {int(sec):6d} s  {100 * int(sec) / total:5.1f}%")
+print(f"\nfigures: {runs}/peg_sota/eval (success bar, time KDE), {runs}/peg_sota/explain "
+      f"(heatmaps, ratios), {data} (contact sheet)")
+EOF
