@@ -45,9 +45,11 @@ Design, and the measurements behind it (`--benchmark`, 200 seeds, 2 workers on a
   filtered (3.7 N raw). At 10 mm/s it peaks at 1.9 N filtered but 14.9 N raw, which a
   raw 5 N limit would wrongly trip. At 20 and 50 mm/s it reaches 6.5 and 10.2 N
   filtered (29 and 77 N raw), and the limit trips. A hard push trips it too (tests).
-- Speed on one core of a shared 2-core machine (load 5-7): 60-80 episodes/min at 96 px
-  and 24-27 at 224 px. Without rendering, physics runs 6-16x real time in wall time and
-  about 27x per CPU second (the controller costs ~0.1 ms and a Bullet step ~0.03 ms).
+- Touch is needed: with its F/T walk switched off, the same expert succeeds on 6 of 50
+  seeds (12%), those whose estimate fell inside the capture range.
+- Speed on one core of the shared 2-core machine (load 3-7): 60-120 episodes/min at
+  96 px and 24-42 at 224 px. Without rendering, physics runs 6-21x real time in wall
+  time and 23-27x per CPU second (the controller costs ~0.1 ms, a Bullet step ~0.03 ms).
 
 Run:
     python 01_collect.py --task peg --episodes 200 --out data/peg --seed 0 --workers 2 \
