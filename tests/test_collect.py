@@ -329,3 +329,33 @@ def test_parallel_workers_write_the_same_episodes(tmp_path):
     assert m["seed"] == 21
     for k in C.EPISODE_KEYS:
         assert np.array_equal(a[k], ref[k]), k
+
+
+def test_cli_killed_mid_run_leaves_only_whole_episodes_and_resumes(tmp_path):
+    import signal
+    import subprocess
+    import sys
+    import time
+    out = str(tmp_path / "kill")
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    proc = subprocess.Popen([sys.executable, os.path.join(root, "01_collect.py"), "--episodes", "40",
+                             "--workers", "1", "--image-size", "16", "--out", out, "--no-progress"],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.time() + 60
+        while time.time() < deadline and not (os.path.isdir(out) and
+                                               any(f.startswith("episode_") for f in os.listdir(out))):
+            time.sleep(0.05)
+        time.sleep(0.3)                                   # likely mid-episode or mid-write
+    finally:
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+    done = sorted(f for f in os.listdir(out) if f.startswith("episode_") and f.endswith(".npz"))
+    assert done, "no episode was written before the kill"
+    for f in done:
+        C.load_episode(os.path.join(out, f))              # every final-named file is whole
+    n = len(done) + 1
+    s = C.collect("peg", n, out, workers=1, image_size=16, progress=False)
+    assert s["episodes"] == n and s["successes"] == n
+    assert C.main(["--episodes", str(n), "--out", out, "--workers", "1", "--image-size", "16",
+                   "--no-progress"]) == 0                 # nothing left to do
