@@ -359,3 +359,17 @@ def test_cli_killed_mid_run_leaves_only_whole_episodes_and_resumes(tmp_path):
     assert s["episodes"] == n and s["successes"] == n
     assert C.main(["--episodes", str(n), "--out", out, "--workers", "1", "--image-size", "16",
                    "--no-progress"]) == 0                 # nothing left to do
+
+
+def test_renders_have_the_right_shape_and_show_the_scene():
+    env = C.make_env("peg", seed=0, image_size=24)
+    obs = env.reset()
+    assert obs["rgb"].shape == (24, 24, 3) and obs["rgb"].dtype == np.uint8
+    big = env.render_third_person(64, 48)
+    assert big.shape == (48, 64, 3) and big.dtype == np.uint8
+    # the wrist view holds the blue peg (bottom centre) and the orange block
+    img = env.render_wrist(64).astype(int)
+    blue = (img[..., 2] > img[..., 0] + 60).mean()
+    orange = ((img[..., 0] > 150) & (img[..., 1] > 80) & (img[..., 2] < 90)).mean()
+    assert blue > 0.03 and orange > 0.05, (blue, orange)
+    env.close()
