@@ -373,6 +373,7 @@ class Task:
 
 HOLE_COLOR = (0.85, 0.55, 0.20, 1.0)
 HOLE_FLOOR_COLOR = (0.08, 0.08, 0.08, 1.0)
+HOLE_RIM_COLOR = (0.25, 0.15, 0.08, 1.0)
 
 
 class PegTask(Task):
@@ -416,11 +417,8 @@ class PegTask(Task):
                    [w / 2 + a, 0, D / 2], [-w / 2 - a, 0, D / 2]]
         col = p.createCollisionShapeArray([p.GEOM_BOX] * 4, halfExtents=halves,
                                           collisionFramePositions=centres, physicsClientId=cid)
-        vis = p.createVisualShapeArray([p.GEOM_BOX] * 5,
-                                       halfExtents=halves + [[w / 2, w / 2, 0.0005]],
-                                       visualFramePositions=centres + [[0, 0, 0.001]],
-                                       rgbaColors=[HOLE_COLOR] * 4 + [HOLE_FLOOR_COLOR],
-                                       physicsClientId=cid)
+        self._hole_geometry = (halves, centres, w, D)
+        vis = self._hole_visual(*self._hole_geometry)
         self.hole_id = p.createMultiBody(0, col, vis, [*self.hole_xy, 0.0], self.hole_quat,
                                          physicsClientId=cid)
         p.changeDynamics(self.hole_id, -1, lateralFriction=0.5, restitution=0.0,
@@ -430,6 +428,20 @@ class PegTask(Task):
         start_yaw = rng.uniform(-self.start_yaw_range_rad, self.start_yaw_range_rad)
         self._phase = 0
         return np.r_[start_xy, start_z], down_quat(start_yaw), 2 * PEG_RADIUS_M
+
+    def _hole_visual(self, halves, centres, w, D):
+        """The block's look: 4 walls, a dark hole floor and a dark 5 mm rim band around
+        the opening on the top, so the hole still shows around the peg near contact."""
+        r_m, hz = 0.005, 0.0002
+        o = w / 2 + r_m / 2
+        rim_halves = [[w / 2 + r_m, r_m / 2, hz], [w / 2 + r_m, r_m / 2, hz],
+                      [r_m / 2, w / 2, hz], [r_m / 2, w / 2, hz]]
+        rim_centres = [[0, o, D + hz], [0, -o, D + hz], [o, 0, D + hz], [-o, 0, D + hz]]
+        return self.p.createVisualShapeArray(
+            [self.p.GEOM_BOX] * 9, halfExtents=halves + [[w / 2, w / 2, 0.0005]] + rim_halves,
+            visualFramePositions=centres + [[0, 0, 0.001]] + rim_centres,
+            rgbaColors=[HOLE_COLOR] * 4 + [HOLE_FLOOR_COLOR] + [HOLE_RIM_COLOR] * 4,
+            physicsClientId=self.cid)
 
     def tip_in_hole_frame(self):
         x, _, _, _ = self.env.robot.tcp_pose()
@@ -467,8 +479,9 @@ class PegTask(Task):
     def add_perturbations(self, kinds, rng):
         p, cid = self.p, self.cid
         if "distractor" in kinds:
-            # Look-alikes: two loose blue pegs (7-11 cm from the hole) and a decoy hole
-            # block (11-13 cm), all visual-only, in the wrist camera's view at the start.
+            # Look-alikes: two loose blue pegs (7-11 cm from the hole) and a decoy block
+            # identical to the real one (11-13 cm), all visual-only, in the wrist camera's
+            # view at the start.
             for i in range(3):
                 ang = rng.uniform(0, 2 * math.pi)
                 rad = rng.uniform(0.07, 0.11) if i < 2 else rng.uniform(0.11, 0.13)
@@ -479,12 +492,10 @@ class PegTask(Task):
                                              physicsClientId=cid)
                     q = p.getQuaternionFromEuler([math.pi / 2, 0, rng.uniform(0, math.pi)])
                     p.createMultiBody(0, -1, vs, [*xy, PEG_RADIUS_M], q, physicsClientId=cid)
-                else:
+                else:                                # the real block's look, no collision
                     q = quat_from_axis_angle([0, 0, 1], rng.uniform(-0.5, 0.5))
-                    self.visual_box([0.03, 0.03, self.hole_depth_m / 2], [*xy, self.hole_depth_m / 2],
-                                    q, HOLE_COLOR)
-                    self.visual_box([self.half_w, self.half_w, 0.0005],
-                                    [*xy, self.hole_depth_m + 0.0006], q, HOLE_FLOOR_COLOR)
+                    p.createMultiBody(0, -1, self._hole_visual(*self._hole_geometry), [*xy, 0.0], q,
+                                      physicsClientId=cid)
         if "occlusion" in kinds:
             # A grey visual-only plate 2.5 cm above the block, hiding part of the opening.
             ang = rng.uniform(0, 2 * math.pi)
@@ -766,7 +777,7 @@ class Env:
         """Wrist camera on the hand, 8 cm off the tool axis, 8.5 cm above the peg tip,
         tilted 30 deg toward the axis, 60 deg FOV, no shadows. The hole is in view at
         every start pose; once the peg is right above it, the peg hides the opening (as
-        on a real wrist camera) and the block's edges remain."""
+        on a real wrist camera), and the dark rim band around it stays in view."""
         size = size or self.image_size
         if not self.render_enabled:
             return np.zeros((size, size, 3), np.uint8)
