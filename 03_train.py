@@ -99,7 +99,7 @@ class TrainConfig:
     betas: tuple = (0.95, 0.999)
     weight_decay: float = 1e-6
     grad_clip: float = 1.0     # max global grad norm
-    n_draws: int = 4           # noise draws per encoded observation window
+    n_draws: int = 1           # noise draws per encoded observation window
     micro_batch: int = 0       # >0: accumulate gradients over chunks of this many windows
     aug_shift_px: int = 4      # random shift of +-px per distinct frame (train only)
     log_every: int = 100       # steps between metrics lines (and validation)
@@ -112,13 +112,18 @@ class TrainConfig:
 
 
 TRAIN_PRESETS = {
-    # Quick: a short CPU run. A higher peak lr and a short warm-up suit the short
-    # schedule; B = 64 as 8 runs of 8 windows (the speed probe's sweet spot).
-    "quick": TrainConfig(epochs=30, samples_per_epoch=4096, batch_size=64, run_len=8,
-                         lr=3e-4, warmup_steps=200, n_draws=4, log_every=100,
-                         ckpt_every=500),
+    # Quick: a short CPU run, tuned by equal-CPU-time runs on 80 px synthetic data
+    # (val loss of the EMA weights after the same CPU time, B = 64 unless said):
+    #   lr 3e-4: n_draws 4 (150 steps) 0.43 | 2 (190) 0.37 | 1 (230) 0.33
+    #   lr 1e-3: n_draws 4 (150) 0.17 | 1 (230) 0.13 | 1, B = 32 (460 steps) 0.074
+    #   lr 3e-3: n_draws 1 (230) 0.082
+    #   A short run is limited by optimiser steps: one noise draw per window, a small
+    #   batch (4 runs of 8 windows) and a high peak lr win.
+    "quick": TrainConfig(epochs=28, samples_per_epoch=4096, batch_size=32, run_len=8,
+                         lr=1e-3, warmup_steps=200, n_draws=1, log_every=100,
+                         ckpt_every=250),
     # Paper: 4,000 epochs x 8,192 samples, B = 256, lr 1e-4 with 500 warm-up steps
-    # (Diffusion Policy's defaults). micro_batch 32 keeps a 224 px CPU step in memory;
+    # (Diffusion Policy's defaults). micro_batch 32 keeps a 224 px CPU step near 4 GB;
     # on a GPU pass --micro-batch 0.
     "paper": TrainConfig(epochs=4000, samples_per_epoch=8192, batch_size=256, run_len=8,
                          lr=1e-4, warmup_steps=500, n_draws=1, micro_batch=32,
@@ -445,8 +450,8 @@ def load_policy(path, device="cpu", use_ema=True):
 # ---------------------------------------------------------------------------------------
 def mixed_precision(device):
     """(dtype, autocast context factory, GradScaler or None). CUDA: bf16 autocast where
-    the GPU has it (no scaler needed), else fp16 with a GradScaler. CPU: fp32 (bf16
-    autocast on this CPU: see the report). sota.sinkhorn stays fp32 under autocast."""
+    the GPU has it (no scaler needed), else fp16 with a GradScaler. CPU: plain fp32.
+    sota.sinkhorn stays fp32 under autocast (REFERENCE: Sinkhorn is unstable in fp16)."""
     if device.type != "cuda":
         return None, nullcontext, None
     dtype = torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float16
