@@ -19,18 +19,25 @@ What it does
     Later stages read the checkpoint with `load_policy(path)`, which rebuilds the policy
     from the stored config and checks the schema version and the feature layout.
 
-How it is fast on a 2-core CPU (quick preset; see `bench` and the report numbers)
+How it is fast on a 2-core CPU (measured with --bench; numbers in TRAIN_PRESETS and
+the README)
     * A batch is drawn as runs of `run_len` consecutive windows of one episode. Windows
-      of a run overlap in T_w - 1 frames, so 8 runs of 8 windows hold about 120 distinct
-      frames instead of 512. Each distinct frame is encoded once by the ResNet and the
-      patch tokens are gathered into (B, T_w, N_patch, d_model) before `fuse`.
-    * Several noise draws per encoded observation (`Policy.loss(..., n_draws)`): an
-      extra draw costs one UNet pass, not another ResNet pass.
-    * channels_last images and weights for the convolutional encoder.
-    * The per-step arrays are small at 80 px, so they are loaded into RAM (memory-mapped
-      otherwise) and normalised once; augmentation is one integer gather per distinct
-      frame in the main process. No DataLoader workers: they would compete with the
-      two compute threads.
+      of a run overlap in T_w - 1 frames, so 4 runs of 8 windows hold about 60 distinct
+      frames instead of 256. Each distinct frame is encoded once by the ResNet and the
+      patch tokens are gathered into (B, T_w, N_patch, d_model) before `fuse`: 2.8x
+      fewer CPU-seconds per sample at the quick preset (the UNet's share is not cut).
+    * One noise draw per window in the quick preset: `Policy.loss(..., n_draws)` makes
+      extra draws cheap (a UNet pass each, no ResNet pass), but at equal CPU time a
+      short run gained more from more optimiser steps (see TRAIN_PRESETS).
+    * channels_last convolutions (set inside sota.Policy): 1.1-1.3x on the encoder.
+    * The fused AdamW kernel: 13 ms a step against 45 ms for the default.
+    * The per-step arrays are loaded into RAM when small (memory-mapped otherwise) and
+      normalised once; augmentation is one integer gather per distinct frame in the main
+      process. Building a batch takes about 1% of a step, so there are no DataLoader
+      workers (they would compete with the two compute threads).
+    * OpenMP threads spin while they wait: when another job shares the two cores, two
+      spinning threads made a step up to 25x slower than one thread. On a shared
+      machine, pass --threads 1 or set OMP_WAIT_POLICY=PASSIVE.
 
 Randomness and resume
     Every random choice of step s (which windows, the image shifts, the diffusion noise
@@ -48,8 +55,11 @@ Run
         --preset quick --out runs/peg_sota [--steps N] [--resume]
     .venv/bin/python 03_train.py --data data/peg/dataset.npz --bench 20   # speed figures
 
-Expected (quick preset, 80 px, 2-core CPU): see QUICK_TIME_NOTE below for the measured
-wall time; the loss falls from about 1 to below 0.1 and the EMA policy inserts the peg.
+Expected (quick preset, 80 px, 2-core CPU): QUICK_TIME_NOTE below gives the measured
+wall time; the eps-prediction loss falls from about 1 to below 0.1.
+
+Tests: tests/test_train.py (loss falls, EMA formula, exact resume, fresh-process reload,
+DDP on 2 gloo processes, sampler, augmentation, schedule, bad input).
 """
 import argparse
 import copy

@@ -325,3 +325,14 @@ def test_bad_checkpoints(trained, tmp_path):
         (tmp_path / "cut.pt").write_bytes(f.read()[:5000])
     with pytest.raises(tr.CheckpointError, match="not a readable checkpoint"):
         tr.load_policy(str(tmp_path / "cut.pt"))
+
+
+def test_bench_reports_figures(data, capsys):
+    tr.main(["--data", data, "--bench", "2", "--batch-size", "16", "--threads", "1",
+             "--model-json", json.dumps(TINY)])
+    res = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert res["batch_size"] == 16 and res["steps"] == 2
+    # 2 runs of 8 windows: at most 2 * (8 + T_w - 1) distinct frames, at least T_w
+    assert 8 <= res["distinct_frames_mean"] <= 30
+    assert res["flops_per_step"] > 0 and res["samples_per_s"] > 0
+    assert res["samples_per_s"] == pytest.approx(16 / res["step_s_median"])
