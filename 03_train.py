@@ -226,50 +226,56 @@ def resolve_device(name):
 class RunSampler:
     """Draws batches as runs of `run_len` consecutive windows of one episode.
 
-    The pairs are ordered by (episode, newest observed step). A run starts at any
-    position whose next run_len - 1 pairs are of the same episode (an episode with
-    fewer pairs gives one shorter run). Starts are drawn uniformly with replacement,
-    so a window is drawn with probability proportional to the number of runs covering
-    it: uniform except within run_len - 1 windows of an episode's ends.
-    The batch of step s depends only on (seed, rank, s): resume needs no sampler state.
+    The pairs are ordered by (episode, newest observed step). A run starts at any of
+    the n + run_len - 1 offsets -(run_len - 1) .. n - 1 of an episode with n pairs and
+    is clipped to the episode, so every window is covered by exactly run_len of the
+    offsets: windows are drawn uniformly, the first and last ones of an episode (the
+    approach and the final push) as often as the middle ones. Runs at an episode's ends
+    are shorter. The batch of step s depends only on (seed, rank, s): resume needs no
+    sampler state.
     """
 
     def __init__(self, pairs, obs_idx, episode, run_len, seed=0, rank=0):
         pairs = np.asarray(pairs, dtype=np.int64)
         if pairs.size == 0:
             raise TrainError("the dataset has no training windows")
-        newest = obs_idx[pairs, -1].astype(np.int64)
+        newest = np.asarray(obs_idx)[pairs, -1].astype(np.int64)
         ep = np.asarray(episode)[newest]
         order = np.lexsort((newest, ep))
         self.pairs = pairs[order]
-        ep = ep[order]
-        _, first, count = np.unique(ep, return_index=True, return_counts=True)
-        starts, lengths = [], []
+        _, first, count = np.unique(ep[order], return_index=True, return_counts=True)
+        lo, hi = [], []
         for f, n in zip(first, count):
-            k = max(n - run_len + 1, 1)
-            starts.append(f + np.arange(k))
-            lengths.append(np.full(k, min(n, run_len)))
-        self.starts = np.concatenate(starts)
-        self.lengths = np.concatenate(lengths)
+            s = np.arange(f - run_len + 1, f + n)          # all offsets touching e
+            lo.append(np.maximum(s, f))
+            hi.append(np.minimum(s + run_len, f + n))
+        self.lo, self.hi = np.concatenate(lo), np.concatenate(hi)
         self.run_len, self.seed, self.rank = run_len, seed, rank
 
-    def batch(self, step, batch_size):
-        """(batch_size,) pair ids for `step`, as whole runs (the last one cut to fit)."""
+    def runs(self, step, batch_size):
+        """The runs of `step`: a list of pair-id arrays, batch_size ids in all."""
         rng = np.random.default_rng(step_seed(self.seed, self.rank, step, 0))
         out, have = [], 0
         while have < batch_size:
             n_runs = -(-(batch_size - have) // self.run_len)
-            pick = rng.integers(0, len(self.starts), size=n_runs)
-            for s, n in zip(self.starts[pick], self.lengths[pick]):
-                out.append(self.pairs[s:s + n])
-                have += n
-        return np.concatenate(out)[:batch_size]
+            for k in rng.integers(0, len(self.lo), size=n_runs):
+                take = min(self.hi[k] - self.lo[k], batch_size - have)
+                if take > 0:
+                    out.append(self.pairs[self.lo[k]:self.lo[k] + take])
+                    have += take
+        return out
+
+    def batch(self, step, batch_size):
+        """(batch_size,) pair ids for `step`."""
+        return np.concatenate(self.runs(step, batch_size))
 
     def fixed_runs(self, n_pairs):
-        """A deterministic spread of whole runs (for validation), about n_pairs windows."""
-        n_runs = max(1, min(len(self.starts), -(-n_pairs // self.run_len)))
-        pick = np.unique(np.linspace(0, len(self.starts) - 1, n_runs).round().astype(int))
-        runs = [self.pairs[s:s + n] for s, n in zip(self.starts[pick], self.lengths[pick])]
+        """A deterministic spread of runs (for validation), about n_pairs windows."""
+        full = np.flatnonzero(self.hi - self.lo == self.run_len)
+        cand = full if len(full) else np.arange(len(self.lo))
+        n_runs = max(1, min(len(cand), -(-n_pairs // self.run_len)))
+        pick = cand[np.unique(np.linspace(0, len(cand) - 1, n_runs).round().astype(int))]
+        runs = [self.pairs[self.lo[k]:self.hi[k]] for k in pick]
         return np.concatenate(runs)[:n_pairs]
 
 
@@ -322,7 +328,7 @@ class BatchMaker:
         frames = ds.frames
         nbytes = int(np.prod(frames.shape)) * frames.dtype.itemsize
         if in_ram == "yes" or (in_ram == "auto" and nbytes <= IN_RAM_MAX_BYTES):
-            frames = np.ascontiguousarray(frames)          # one sequential read
+            frames = np.array(frames, copy=True)           # one sequential read
         self.frames, self.frames_in_ram = frames, frames is not ds.frames
         f32 = lambda x: np.ascontiguousarray(x, dtype=np.float32)
         self.force = f32(normalizer.normalize("force", np.asarray(ds.force)))

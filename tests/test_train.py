@@ -214,15 +214,29 @@ def test_sampler_draws_runs_of_consecutive_windows(data):
     s = tr.RunSampler(ds.train_pairs, ds.obs_idx, ds.episode, run_len=8, seed=3)
     b1, b2 = s.batch(7, 16), s.batch(7, 16)
     assert np.array_equal(b1, b2) and not np.array_equal(b1, s.batch(8, 16))
-    assert set(b1) <= set(ds.train_pairs.tolist())
-    for run in b1.reshape(2, 8):
+    assert len(b1) == 16 and set(b1) <= set(ds.train_pairs.tolist())
+    runs = s.runs(7, 16)
+    assert np.array_equal(np.concatenate(runs), b1)
+    for run in runs:
         newest = ds.obs_idx[run, -1]
+        assert 1 <= len(run) <= 8
         assert np.all(np.diff(newest) == 1)                    # consecutive windows
         assert len(set(ds.episode[newest])) == 1               # of one episode
-    # two runs of 8 windows share frames: far fewer than 16 * T_w distinct frames
-    assert len(np.unique(ds.obs_idx[b1])) <= 2 * (8 + 8 - 1)
+    # runs share frames: far fewer than 16 * T_w distinct frames
+    assert len(np.unique(ds.obs_idx[b1])) <= len(runs) * (8 + 8 - 1) < 16 * 8
     other_rank = tr.RunSampler(ds.train_pairs, ds.obs_idx, ds.episode, 8, seed=3, rank=1)
     assert not np.array_equal(other_rank.batch(7, 16), b1)
+
+
+def test_sampler_is_uniform_over_windows(data):
+    """Every window, the first and last of an episode included, is drawn equally often
+    (runs starting at the first pair only would draw the edge windows 1/8 as often)."""
+    ds = pre.load_dataset(data)
+    s = tr.RunSampler(ds.train_pairs, ds.obs_idx, ds.episode, run_len=8, seed=0)
+    counts = np.bincount(np.concatenate([s.batch(k, 32) for k in range(2000)]),
+                         minlength=len(ds.obs_idx))[ds.train_pairs]
+    mean = counts.mean()                                       # ~930 per window
+    assert np.all(np.abs(counts - mean) < 0.15 * mean), (counts.min(), counts.max(), mean)
 
 
 def test_batch_gathers_distinct_frames(data):
