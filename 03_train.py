@@ -19,25 +19,28 @@ What it does
     Later stages read the checkpoint with `load_policy(path)`, which rebuilds the policy
     from the stored config and checks the schema version and the feature layout.
 
-How it is fast on a 2-core CPU (measured with --bench; numbers in TRAIN_PRESETS and
-the README)
+How it is fast on a 2-core CPU (python 03_train.py --data D --bench 20; quick preset,
+SO-TA, 80 px, 2 threads, samples = windows per second)
     * A batch is drawn as runs of `run_len` consecutive windows of one episode. Windows
       of a run overlap in T_w - 1 frames, so 4 runs of 8 windows hold about 60 distinct
       frames instead of 256. Each distinct frame is encoded once by the ResNet and the
-      patch tokens are gathered into (B, T_w, N_patch, d_model) before `fuse`: 2.8x
-      fewer CPU-seconds per sample at the quick preset (the UNet's share is not cut).
+      patch tokens are gathered into (B, T_w, N_patch, d_model) before `fuse`:
+      126 samples/s against 52 with i.i.d. windows (2.4x; the UNet's share is not cut).
     * One noise draw per window in the quick preset: `Policy.loss(..., n_draws)` makes
       extra draws cheap (a UNet pass each, no ResNet pass), but at equal CPU time a
       short run gained more from more optimiser steps (see TRAIN_PRESETS).
     * channels_last convolutions (set inside sota.Policy): 1.1-1.3x on the encoder.
-    * The fused AdamW kernel: 13 ms a step against 45 ms for the default.
-    * The per-step arrays are loaded into RAM when small (memory-mapped otherwise) and
-      normalised once; augmentation is one integer gather per distinct frame in the main
-      process. Building a batch takes about 1% of a step, so there are no DataLoader
-      workers (they would compete with the two compute threads).
-    * OpenMP threads spin while they wait: when another job shares the two cores, two
-      spinning threads made a step up to 25x slower than one thread. On a shared
-      machine, pass --threads 1 or set OMP_WAIT_POLICY=PASSIVE.
+    * The fused AdamW kernel: 13 ms a step against 45 ms for the default (foreach).
+    * Two intra-op threads in one process: 126 samples/s against 79 on one thread and
+      72 for two DDP processes of one thread each (gloo all-reduce of 36 MB a step).
+    * The frames stay memory-mapped (as fast as a copy in RAM here) and the per-step
+      features are normalised once; augmentation is one integer gather per distinct
+      frame in the main process. Building a batch takes 4 ms of a 250 ms step, so there
+      are no DataLoader workers (they would compete with the two compute threads).
+    * OpenMP threads spin while they wait. When another job shares the two cores, two
+      spinning threads took 10.7 s a step against 0.38 s for one thread; then pass
+      --threads 1 (or OMP_WAIT_POLICY=PASSIVE, which costs 30% on a quiet machine:
+      89 samples/s, so it is not the default).
 
 Randomness and resume
     Every random choice of step s (which windows, the image shifts, the diffusion noise
@@ -93,8 +96,10 @@ METRICS_NAME = "metrics.jsonl"
 CURVE_NAME = "loss.png"
 VAL_NOISE_SEED = 12345        # fixed noise for the validation loss, so lines compare
 MATMUL_FLOPS_REF = 49e9       # fp32 matmul FLOP/s of this 2-core machine (REFERENCE.md)
-IN_RAM_MAX_BYTES = 4 << 30    # --in-ram auto loads the frames when they are below this
-QUICK_TIME_NOTE = "to be measured"  # wall time of the default quick preset, 2 cores
+# Wall time of the default quick preset (2,816 steps of 32 windows at 0.25 s, 126
+# samples/s measured with --bench on the 2 cores at load ~1.5), plus validation and
+# checkpoints: about 12.5 minutes.
+QUICK_TIME_NOTE = "about 12.5 min on 2 quiet cores"
 
 
 @dataclass
@@ -129,7 +134,7 @@ TRAIN_PRESETS = {
     #   lr 3e-3: n_draws 1 (230) 0.082
     #   A short run is limited by optimiser steps: one noise draw per window, a small
     #   batch (4 runs of 8 windows) and a high peak lr win.
-    "quick": TrainConfig(epochs=28, samples_per_epoch=4096, batch_size=32, run_len=8,
+    "quick": TrainConfig(epochs=22, samples_per_epoch=4096, batch_size=32, run_len=8,
                          lr=1e-3, warmup_steps=200, n_draws=1, log_every=100,
                          ckpt_every=250),
     # Paper: 4,000 epochs x 8,192 samples, B = 256, lr 1e-4 with 500 warm-up steps
@@ -324,10 +329,11 @@ def random_shift(frames, max_px, rng):
 class BatchMaker:
     """Holds the per-step arrays (normalised once) and builds Batch objects."""
 
-    def __init__(self, ds, normalizer, in_ram="auto"):
+    def __init__(self, ds, normalizer, in_ram=False):
+        # Memory-mapped frames were as fast as a copy in RAM at 80 px (135 against 126
+        # samples/s, the page cache holds them) and keep 130 MB less resident.
         frames = ds.frames
-        nbytes = int(np.prod(frames.shape)) * frames.dtype.itemsize
-        if in_ram == "yes" or (in_ram == "auto" and nbytes <= IN_RAM_MAX_BYTES):
+        if in_ram:
             frames = np.array(frames, copy=True)           # one sequential read
         self.frames, self.frames_in_ram = frames, frames is not ds.frames
         f32 = lambda x: np.ascontiguousarray(x, dtype=np.float32)
@@ -610,7 +616,7 @@ def _num_params(module):
 
 def train(data, out, fusion="sota", mask=(), preset="quick", cfg=None, tcfg=None,
           device="auto", resume=False, steps=None, stop_after=None, threads=None,
-          in_ram="auto", progress=True, argv=None, callback=None):
+          in_ram=False, progress=True, argv=None, callback=None):
     """Train a policy; returns a dict(step, total_steps, loss, val_loss, policy, ema, info).
 
     cfg (sota.Config) and tcfg (TrainConfig) default to the preset's. `steps` overrides
@@ -855,8 +861,8 @@ def build_parser():
                    help="auto = cuda when available")
     p.add_argument("--threads", type=int,
                    help="torch CPU threads (default: cores / processes on this node)")
-    p.add_argument("--in-ram", default="auto", choices=("auto", "yes", "no"),
-                   help=f"load frames into RAM (auto: when below {IN_RAM_MAX_BYTES >> 30} GiB)")
+    p.add_argument("--in-ram", action="store_true",
+                   help="copy the frames into RAM (default: memory-mapped, as fast here)")
     p.add_argument("--resume", action="store_true",
                    help="continue the run in --out from its checkpoint")
     p.add_argument("--stop-after", type=int,
