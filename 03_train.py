@@ -95,7 +95,9 @@ META_NAME = "meta.json"
 METRICS_NAME = "metrics.jsonl"
 CURVE_NAME = "loss.png"
 VAL_NOISE_SEED = 12345        # fixed noise for the validation loss, so lines compare
-MATMUL_FLOPS_REF = 49e9       # fp32 matmul FLOP/s of this 2-core machine (REFERENCE.md)
+MATMUL_FLOPS_REF = 49e9       # fp32 matmul FLOP/s that REFERENCE.md gives for 2 cores;
+                              # --bench also measures the machine's own rate (this one
+                              # has AVX-512: 331 GFLOP/s on 2 threads, 2048^2 matmul)
 # Wall time of the default quick preset (2,816 steps of 32 windows at 0.25 s, 126
 # samples/s measured with --bench on the 2 cores at load ~1.5), plus validation and
 # checkpoints: about 12.5 minutes.
@@ -905,6 +907,20 @@ def _configs_from_args(args):
     return cfg, tcfg
 
 
+def matmul_rate(n=2048, reps=5):
+    """fp32 FLOP/s of an n x n matmul with the current thread count (best of reps)."""
+    a, b = torch.randn(n, n), torch.randn(n, n)
+    a @ b
+    best = min(_timed(lambda: a @ b) for _ in range(reps))
+    return 2.0 * n ** 3 / best
+
+
+def _timed(fn):
+    t0 = time.perf_counter()
+    fn()
+    return time.perf_counter() - t0
+
+
 def bench(args, cfg, tcfg):
     """Time training steps on the dataset; prints one JSON line of figures."""
     from torch.utils.flop_counter import FlopCounterMode
@@ -951,6 +967,7 @@ def bench(args, cfg, tcfg):
         times.append(t), datas.append(td), uniq.append(u), cpus.append(c)
     flops = fc.get_total_flops()
     step_s = float(np.median(times))
+    mm = matmul_rate() if device.type == "cpu" else float("nan")
     res = dict(fusion=args.fusion, preset=args.preset, batch_size=B, run_len=tcfg.run_len,
                n_draws=tcfg.n_draws, micro_batch=micro, threads=torch.get_num_threads(),
                steps=args.bench, step_s_median=step_s, step_s_min=float(np.min(times)),
@@ -958,7 +975,8 @@ def bench(args, cfg, tcfg):
                samples_per_cpu_s=B / float(np.median(cpus)),
                samples_per_s=B / step_s, distinct_frames_mean=float(np.mean(uniq)),
                flops_per_step=flops, flop_per_s=flops / step_s,
-               fraction_of_matmul_peak=flops / step_s / MATMUL_FLOPS_REF,
+               matmul_flop_per_s=mm, fraction_of_matmul=flops / step_s / mm,
+               fraction_of_reference_49gflops=flops / step_s / MATMUL_FLOPS_REF,
                n_params=_num_params(policy), peak_rss_mb=peak_rss_mb(),
                frames_in_ram=maker.frames_in_ram)
     print(json.dumps(res))
