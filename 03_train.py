@@ -901,8 +901,12 @@ def _configs_from_args(args):
                         ("seed", "seed")):
         v = getattr(args, flag)
         if v is not None:
-            if field != "lr" and field != "seed" and field != "micro_batch" and field != "warmup_steps" and v < 1:
-                raise TrainError(f"--{flag.replace('_', '-')} must be >= 1 (got {v})")
+            name = "--" + flag.replace("_", "-")
+            if field == "lr" and not v > 0:
+                raise TrainError(f"{name} must be > 0 (got {v})")
+            least = {"lr": 0, "seed": 0, "micro_batch": 0, "warmup_steps": 0}.get(field, 1)
+            if v < least:
+                raise TrainError(f"{name} must be >= {least} (got {v})")
             setattr(tcfg, field, v)
     return cfg, tcfg
 
