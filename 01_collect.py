@@ -392,9 +392,9 @@ class PegTask(Task):
     block_half_m = 0.045
     insert_depth_m = 0.015              # success: peg tip this far below the block top
     hole_nominal_xy = np.array([0.55, 0.0])
-    hole_range_m = 0.025                # hole centre +-25 mm on x and y
+    hole_range_m = 0.012                # hole centre +-12 mm on x and y
     hole_yaw_range_rad = math.radians(10)
-    start_range_m = 0.015               # TCP start +-15 mm around the nominal hole
+    start_range_m = 0.008               # TCP start +-8 mm around the nominal hole
     start_height_m = (0.04, 0.07)       # TCP start above the block top
     start_yaw_range_rad = math.radians(10)
     est_noise_m = 0.004                 # expert's hole estimate: +-4 mm per axis (> capture range)
@@ -540,6 +540,12 @@ class PegExpert:
         self.step = np.array([self.step0_m, self.step0_m])
         self.last_dir = np.zeros(2)
         self.walk_steps = 0               # steps with a lateral, F/T-guided move
+        # The first action holds the start pose, as the policy's must: the policy's first
+        # window has no motion yet (02_preprocess pads with step 1, whose increment is the
+        # step-0 action). If the expert moved at once, its first increment would reveal
+        # the direction to the hole in every training window, and a policy that copies it
+        # (causal confusion) would find nothing to copy in closed loop.
+        self.held_first = False
 
     def _hole_to_world(self, v):
         c, s = math.cos(self.est_yaw), math.sin(self.est_yaw)
@@ -555,6 +561,9 @@ class PegExpert:
         x = obs["tcp_pos"]
         f = obs["wrench"]
         fz = f[2]
+        if not self.held_first:
+            self.held_first = True
+            return self.pos.copy(), self.quat.copy(), self.grip, 0
         if self.stage == "approach":
             # Proportional approach, like visual servoing: each step closes a fixed
             # fraction of the remaining error (so the speed decays smoothly and the next
