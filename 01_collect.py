@@ -24,7 +24,12 @@ Frames and signs (every later stage relies on these):
 - `Env.workspace` = (lo, hi): every commanded TCP target is clamped into this world box.
 
 Design, and the measurements behind it (`--benchmark`, 200 seeds, 2 workers on a shared
-2-core machine; README has the table):
+2-core machine; README has the table). The speeds, forces and episode lengths below were
+measured before the last task change (hole +-25 mm, start +-15 mm around the nominal hole,
+a proportional descent, a 2.5 N press); the current task (hole +-12 mm, start +-6 mm
+around the hole, 5 mm/s descent, 1.5 N press, first step held) made 200/200 with 98.5%
+searching demonstrations, episodes of 108 steps on average and a largest filtered |f| of
+2.7 N (`01_collect.py --episodes 200`, summary.json):
 - Controller: F = K e + Lambda D (v_ref - v), tau = J^T F + N^T tau_0 + h (Robot.torques).
   K = 1500 N/m and 60 N m/rad: 2.5 N of press force is a 1.7 mm offset.
 - Peg: a fixed link of a generated Panda URDF (in the temp dir; the F/T then equals the
@@ -394,8 +399,8 @@ class PegTask(Task):
     hole_nominal_xy = np.array([0.55, 0.0])
     hole_range_m = 0.012                # hole centre +-12 mm on x and y
     hole_yaw_range_rad = math.radians(10)
-    start_range_m = 0.008               # TCP start +-8 mm around the nominal hole
-    start_height_m = (0.04, 0.07)       # TCP start above the block top
+    start_range_m = 0.006               # TCP start +-6 mm (x and y) around the hole
+    start_height_m = (0.03, 0.05)       # TCP start above the block top
     start_yaw_range_rad = math.radians(10)
     est_noise_m = 0.004                 # expert's hole estimate: +-4 mm per axis (> capture range)
     est_yaw_noise_rad = math.radians(1.0)
@@ -423,7 +428,7 @@ class PegTask(Task):
                                          physicsClientId=cid)
         p.changeDynamics(self.hole_id, -1, lateralFriction=0.5, restitution=0.0,
                          physicsClientId=cid)
-        start_xy = self.hole_nominal_xy + rng.uniform(-self.start_range_m, self.start_range_m, 2)
+        start_xy = self.hole_xy + rng.uniform(-self.start_range_m, self.start_range_m, 2)
         start_z = self.top_z + rng.uniform(*self.start_height_m)
         start_yaw = rng.uniform(-self.start_yaw_range_rad, self.start_yaw_range_rad)
         self._phase = 0
@@ -507,23 +512,29 @@ class PegTask(Task):
 class PegExpert:
     """Scripted leader for the peg. It knows the hole's xy to +-4 mm and its yaw to
     +-1 deg (like a coarse camera estimate), and the block's height exactly (it stands
-    on the table). Stages: approach the estimate proportionally, touching down at
-    3 mm/s; press with a regulated 2.5 N and walk toward the opening along the centre
-    of pressure read from the F/T torque (0.8 mm a step per hole axis, halved when it
-    overshoots); once the tip drops 0.8 mm, push in at 8 mm/s with a bounded force.
+    on the table). Stages: hold the start pose for the first step (as the policy must),
+    approach the estimate (xy proportionally, z at a constant 5 mm/s, which is also the
+    touch-down speed); press with a regulated 1.5 N and walk toward the opening along the
+    centre of pressure read from the F/T torque (0.8 mm a step per hole axis, halved when
+    it overshoots); once the tip drops 0.8 mm, push in at 8 mm/s with a bounded force.
+
+    Why these numbers (measured with the quick-preset SO-TA policy, see RESULTS.md): a
+    policy trained for minutes on a CPU copies the motion in its pose history and does
+    not yet read the height from 80 px, so a proportional (height-dependent) descent hit
+    the block at 30 mm/s; and a learned press overshoots its target by about 1 mm, which
+    at K = 1500 N/m is 1.5 N: a 2.5 N press left too little margin below 5 N.
 
     Centre of pressure: when the peg rests on one rim of the opening, the support acts
     at the peg's edge on that side. With the wrench convention of this file (tool on
     environment, TCP frame), a support force F at r = (rx, ry) from the tip centre reads
     fz = F, tx = F ry, ty = -F rx, so r = (-ty / fz, tx / fz): move away from it."""
 
-    press_force_n = 2.5
+    press_force_n = 1.5
     contact_force_n = 1.0
     drop_m = 0.0008                  # tip below contact height: it entered the opening
     xy_gain = 0.15                   # fraction of the xy error closed per 0.1 s step
-    z_gain = 0.10                    # fraction of the height above the rim closed per step
     max_step_m = 0.003               # at most 30 mm/s
-    touch_speed_mps = 0.003          # z speed floor: the speed at first touch (1.2-1.6 N filtered)
+    approach_speed_mps = 0.005       # constant descent speed = speed at first touch
     insert_speed_mps = 0.008
     step0_m = 0.0008                 # first bisection step per axis per 0.1 s
     step_min_m = 0.00005
@@ -565,16 +576,18 @@ class PegExpert:
             self.held_first = True
             return self.pos.copy(), self.quat.copy(), self.grip, 0
         if self.stage == "approach":
-            # Proportional approach, like visual servoing: each step closes a fixed
-            # fraction of the remaining error (so the speed decays smoothly and the next
-            # increment is predictable from the last ones), with a speed floor on z that
-            # sets the touch speed.
+            # xy: proportional, like visual servoing: each step closes a fixed fraction
+            # of the remaining error, so the speed decays smoothly.
             d_xy = self.est_xy - self.pos[:2]
             step_xy = self.xy_gain * d_xy
             n = np.linalg.norm(step_xy)
             if n > self.max_step_m:
                 step_xy *= self.max_step_m / n
-            dz = min(max(self.z_gain * (self.pos[2] - top), self.touch_speed_mps * dt), self.max_step_m)
+            # z: a constant, slow descent until the F/T reads contact. A proportional
+            # descent would need the height, which only vision gives; a CPU-budget policy
+            # (quick preset) does not learn that from 80 px in minutes, and a fast touch
+            # trips the 5 N limit (20 mm/s: 6.5 N filtered; 3 mm/s: 1.2 N).
+            dz = self.approach_speed_mps * dt
             if x[2] < top - self.drop_m:          # slid in with no rim contact (captured)
                 self.stage = "insert"
             elif fz > self.contact_force_n:
@@ -1204,7 +1217,7 @@ def benchmark(task="peg", n_seeds=100, workers=2, seed=0, clearance_m=None, spee
     res["capture_range"] = measure_capture_range(task, clearance_m)
     # (filtered, raw) peak |f| in N when touching the block top at each approach speed
     res["impact_peak_n"] = {f"{v * 1e3:.0f}mm_s": measure_impact(task, v)
-                            for v in (PegExpert.touch_speed_mps, 0.01, 0.02, 0.05)}
+                            for v in (PegExpert.approach_speed_mps, 0.01, 0.02, 0.05)}
     res["seconds"] = round(time.time() - t0, 1)
     return res
 
