@@ -68,6 +68,7 @@ runs below 1000 episodes.
     python 01_collect.py --benchmark --episodes 200 --workers 2 --out runs/collect_bench
 measures everything above (about 3 min).
 """
+import abc
 import argparse
 import hashlib
 import json
@@ -340,7 +341,7 @@ class Robot:
 # A task is one self-contained block: scene + randomisation (build), privileged phase
 # and success rules, the scripted expert, and the visual perturbations. To add a task,
 # subclass Task and register it in TASKS.
-class Task:
+class Task(abc.ABC):
     name = "base"
     clearance_m = 0.0
     workspace_lo = np.array([0.35, -0.20, 0.0])    # TCP target box, world frame (m)
@@ -349,18 +350,21 @@ class Task:
     def __init__(self, env):
         self.env, self.p, self.cid = env, env.p, env.cid
 
+    @abc.abstractmethod
     def build(self, rng):
         """Create the scene bodies; return the start (tcp_pos, tcp_quat, gripper_cmd)."""
-        raise NotImplementedError
 
+    @abc.abstractmethod
     def success(self):
-        raise NotImplementedError
+        """True once the task's success rule holds (privileged state)."""
 
+    @abc.abstractmethod
     def phase(self):
-        raise NotImplementedError
+        """The current PHASES index, from privileged state."""
 
+    @abc.abstractmethod
     def expert(self, rng):
-        raise NotImplementedError
+        """A scripted leader with .act(obs) -> (pos, quat, gripper, phase)."""
 
     def add_perturbations(self, kinds, rng):
         pass

@@ -306,10 +306,8 @@ def append_result(path, rec):
 
 
 def write_text(path, text):
-    tmp = path + ".tmp"
-    with open(tmp, "w") as f:
-        f.write(text)
-    os.replace(tmp, path)
+    """Atomic text write: the one home is 03_train.atomic_write_text (temp file, rename)."""
+    train().atomic_write_text(path, text)
 
 
 def write_json(path, obj):
