@@ -92,14 +92,20 @@ PERTURBATIONS = ("light", "distractor", "occlusion")
 FT_TAU_S = 0.030                # F/T low-pass time constant (first-order filter)
 
 # Cartesian impedance at the TCP, errors in world axes (Robot.torques)
-K_TRANS_N_PER_M = 1500.0        # contact force = K x offset: 3 N needs a 2 mm offset
+K_TRANS_N_PER_M = 1500.0        # x, y: contact force = K x offset (3 N needs 2 mm)
+# z (world, the insertion axis) is three times softer: 5 N needs a 10 mm offset, so a
+# learned press that overshoots its target by 1-2 mm (one chunk at the touch-down speed)
+# adds 0.5-1 N instead of 1.5-3 N (measured: at 1500 N/m such overshoots tripped 5 N in
+# 191 of 200 rollouts). Compliance along the insertion axis is what real insertion
+# controllers use (remote-centre compliance; learned-compliance policies use 200-5,000 N/m).
+K_Z_N_PER_M = 500.0
 K_ROT_NM_PER_RAD = 60.0
 ZETA = 1.0                      # critical damping on the task-space error
 K_NULL = 10.0                   # joint-space posture spring in the null space (N m/rad)
 ARM_TORQUE_LIMIT_NM = np.array([87, 87, 87, 87, 12, 12, 12], float)
 Q_REST = np.array([0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.785])   # elbow-up seed, inside limits
 FINGER_FORCE_N = 20.0           # URDF finger effort limit
-_K_TASK = np.array([K_TRANS_N_PER_M] * 3 + [K_ROT_NM_PER_RAD] * 3)
+_K_TASK = np.array([K_TRANS_N_PER_M] * 2 + [K_Z_N_PER_M] + [K_ROT_NM_PER_RAD] * 3)
 _ZERO3, _ZERO9 = [0.0] * 3, [0.0] * 9
 
 # Tool: a round peg held as a fixed link of the hand (REFERENCE.md: exact F/T, no slip)
@@ -406,7 +412,15 @@ class PegTask(Task):
     start_range_m = 0.006               # TCP start +-6 mm (x and y) around the hole
     start_height_m = (0.03, 0.05)       # TCP start above the block top
     start_yaw_range_rad = math.radians(10)
-    est_noise_m = 0.004                 # expert's hole estimate: +-4 mm per axis (> capture range)
+    # The expert's eye: each control step it measures the hole's xy afresh, with an
+    # independent error of meas_noise_m (std per axis, clipped at 2.5 std), as a camera
+    # measurement would be; nothing private persists, so the image is the best
+    # predictor of its next move and no motion history predicts the error. Once the tip
+    # is within occlusion_height_m of the block top the peg hides the opening and it
+    # stops correcting xy: the error left then (about 1.5 mm std per axis) is larger
+    # than the 1.2 mm passive capture range in most episodes, and touch removes it.
+    meas_noise_m = 0.005
+    occlusion_height_m = 0.010
     est_yaw_noise_rad = math.radians(1.0)
     workspace_lo = np.array([0.45, -0.10, 0.0])
     workspace_hi = np.array([0.65, 0.10, 0.20])
@@ -546,7 +560,9 @@ class PegExpert:
 
     def __init__(self, task, rng):
         self.task, self.env = task, task.env
-        self.est_xy = task.hole_xy + rng.uniform(-task.est_noise_m, task.est_noise_m, 2)
+        self.rng = rng
+        self.aim_xy = task.hole_xy.copy()       # what the eye measures (the true hole)
+        self.meas_noise_m = task.meas_noise_m
         self.est_yaw = task.hole_yaw + rng.uniform(-task.est_yaw_noise_rad, task.est_yaw_noise_rad)
         pos, quat, grip = self.env.commanded()
         self.pos, self.quat, self.grip = pos.copy(), quat.copy(), grip
@@ -580,13 +596,17 @@ class PegExpert:
             self.held_first = True
             return self.pos.copy(), self.quat.copy(), self.grip, 0
         if self.stage == "approach":
-            # xy: proportional, like visual servoing: each step closes a fixed fraction
-            # of the remaining error, so the speed decays smoothly.
-            d_xy = self.est_xy - self.pos[:2]
-            step_xy = self.xy_gain * d_xy
-            n = np.linalg.norm(step_xy)
-            if n > self.max_step_m:
-                step_xy *= self.max_step_m / n
+            # xy: visual servoing on this step's measurement of the hole: each step
+            # closes a fixed fraction of the measured error; blind below the occlusion
+            # height (see PegTask.meas_noise_m).
+            step_xy = np.zeros(2)
+            if x[2] - top > self.task.occlusion_height_m:
+                s = self.meas_noise_m
+                meas = self.aim_xy + np.clip(self.rng.normal(0.0, s, 2), -2.5 * s, 2.5 * s)
+                step_xy = self.xy_gain * (meas - self.pos[:2])
+                n = np.linalg.norm(step_xy)
+                if n > self.max_step_m:
+                    step_xy *= self.max_step_m / n
             # z: a constant, slow descent until the F/T reads contact. A proportional
             # descent would need the height, which only vision gives; a CPU-budget policy
             # (quick preset) does not learn that from 80 px in minutes, and a fast touch
@@ -606,7 +626,7 @@ class PegExpert:
                 self.stage = "insert"
             else:
                 # force regulation: close 30% of the force error per step via the offset
-                self.pos[2] -= 0.3 * (self.press_force_n - fz) / K_TRANS_N_PER_M
+                self.pos[2] -= 0.3 * (self.press_force_n - fz) / K_Z_N_PER_M
                 if fz > 0.5:
                     R = quat_to_mat(obs["tcp_quat"])
                     r_tcp = np.array([-f[4] / fz, f[3] / fz, 0.0])
@@ -623,7 +643,7 @@ class PegExpert:
             # bounded lead so the force stays near press_force_n
             self.pos[:2] = x[:2]
             self.pos[2] = max(self.pos[2] - self.insert_speed_mps * dt,
-                              x[2] - self.press_force_n / K_TRANS_N_PER_M,
+                              x[2] - self.press_force_n / K_Z_N_PER_M,
                               top - self.task.insert_depth_m - 0.005)
             return self.pos.copy(), self.quat.copy(), self.grip, 2
         return self.pos.copy(), self.quat.copy(), self.grip, 3
@@ -1126,7 +1146,8 @@ def measure_capture_range(task="peg", clearance_m=None, offsets_mm=(0.5, 1.0, 1.
                 obs = env.reset()
                 ex = env.expert()
                 th = env.task.hole_yaw + ang
-                ex.est_xy = env.task.hole_xy + d_mm * 1e-3 * np.array([math.cos(th), math.sin(th)])
+                ex.aim_xy = env.task.hole_xy + d_mm * 1e-3 * np.array([math.cos(th), math.sin(th)])
+                ex.meas_noise_m = 0.0
                 ex.step[:] = 0.0
                 ex.step_min_m = 0.0
                 n_press = 0

@@ -95,9 +95,6 @@ META_NAME = "meta.json"
 METRICS_NAME = "metrics.jsonl"
 CURVE_NAME = "loss.png"
 VAL_NOISE_SEED = 12345        # fixed noise for the validation loss, so lines compare
-MATMUL_FLOPS_REF = 49e9       # fp32 matmul FLOP/s that REFERENCE.md gives for 2 cores;
-                              # --bench also measures the machine's own rate (this one
-                              # has AVX-512: 331 GFLOP/s on 2 threads, 2048^2 matmul)
 # Wall time of the default quick preset (2,816 steps of 32 windows at 0.25 s, 126
 # samples/s measured with --bench on the 2 cores at load ~1.5), plus validation and
 # checkpoints: about 12.5 minutes.
@@ -123,6 +120,7 @@ class TrainConfig:
     ckpt_every: int = 500      # steps between checkpoints
     val_pairs_max: int = 256   # validation windows (fixed subset, fixed noise)
     seed: int = 0
+    mixed_precision: bool = True  # autocast where the hardware has fast bf16 (or fp16)
 
     def total_steps(self):
         return max(1, (self.epochs * self.samples_per_epoch) // self.batch_size)
@@ -472,10 +470,28 @@ def load_policy(path, device="cpu", use_ema=True):
 # ---------------------------------------------------------------------------------------
 # Training
 # ---------------------------------------------------------------------------------------
-def mixed_precision(device):
-    """(dtype, autocast context factory, GradScaler or None). CUDA: bf16 autocast where
-    the GPU has it (no scaler needed), else fp16 with a GradScaler. CPU: plain fp32.
-    sota.sinkhorn stays fp32 under autocast (REFERENCE: Sinkhorn is unstable in fp16)."""
+def cpu_has_fast_bf16():
+    """True where the CPU multiplies bf16 in hardware (AMX tiles or AVX-512 BF16): there
+    bf16 autocast speeds the step up; elsewhere it emulates bf16 and is slower."""
+    cpu = getattr(torch, "cpu", None)
+    probes = ("_is_amx_tile_supported", "_is_avx512_bf16_supported")
+    return any(bool(getattr(cpu, n, lambda: False)()) for n in probes)
+
+
+def mixed_precision(device, enabled=True):
+    """(dtype, autocast context factory, GradScaler or None), chosen at run time.
+    CUDA: bf16 autocast where the GPU has it (no scaler needed), else fp16 with a
+    GradScaler. CPU: bf16 autocast where the CPU has bf16 hardware (AMX / AVX-512 BF16;
+    the validation loss matches fp32 at equal steps, README "Benchmarks"), else fp32.
+    enabled=False (--fp32) forces fp32. sota.sinkhorn and the OT cost stay fp32 under
+    autocast: Sinkhorn is unstable in low precision, its information sits in the
+    kernel's tail."""
+    if not enabled:
+        return None, nullcontext, None
+    if device.type == "cpu":
+        if not cpu_has_fast_bf16():
+            return None, nullcontext, None
+        return torch.bfloat16, (lambda: torch.autocast("cpu", dtype=torch.bfloat16)), None
     if device.type != "cuda":
         return None, nullcontext, None
     dtype = torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float16
@@ -685,7 +701,7 @@ def _train(data, out, fusion, mask, preset, cfg, tcfg, device, resume, steps, st
     opt = make_optimizer(policy, tcfg)
     ema = sota.EMA(policy, power=cfg.ema_power, max_decay=cfg.ema_max)
     cuda = device.type == "cuda"
-    amp_dtype, amp, scaler = mixed_precision(device)
+    amp_dtype, amp, scaler = mixed_precision(device, tcfg.mixed_precision)
 
     ckpt_path = os.path.join(out, CKPT_NAME)
     metrics_path = os.path.join(out, METRICS_NAME)
@@ -870,8 +886,11 @@ def build_parser():
     p.add_argument("--stop-after", type=int,
                    help="stop (with a checkpoint) after this many steps of this call")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--fp32", action="store_true",
+                   help="no autocast: plain fp32 even where the CPU or GPU has fast bf16")
     p.add_argument("--bench", type=int, metavar="N",
-                   help="time N training steps (no run directory) and print JSON figures")
+                   help="time N training steps (no run directory) and print one JSON line "
+                        "of figures per precision: fp32, then bf16 autocast where available")
     return p
 
 
@@ -908,12 +927,14 @@ def _configs_from_args(args):
             if v < least:
                 raise TrainError(f"{name} must be >= {least} (got {v})")
             setattr(tcfg, field, v)
+    if args.fp32:
+        tcfg.mixed_precision = False
     return cfg, tcfg
 
 
-def matmul_rate(n=2048, reps=5):
-    """fp32 FLOP/s of an n x n matmul with the current thread count (best of reps)."""
-    a, b = torch.randn(n, n), torch.randn(n, n)
+def matmul_rate(n=2048, reps=5, dtype=torch.float32):
+    """FLOP/s of an n x n matmul in `dtype` with the current thread count (best of reps)."""
+    a, b = torch.randn(n, n, dtype=dtype), torch.randn(n, n, dtype=dtype)
     a @ b
     best = min(_timed(lambda: a @ b) for _ in range(reps))
     return 2.0 * n ** 3 / best
@@ -926,14 +947,25 @@ def _timed(fn):
 
 
 def bench(args, cfg, tcfg):
-    """Time training steps on the dataset; prints one JSON line of figures."""
-    from torch.utils.flop_counter import FlopCounterMode
+    """Time training steps on the dataset, in fp32 and (where the hardware has it) under
+    bf16/fp16 autocast, side by side; prints one JSON line of figures per precision."""
     device = resolve_device(args.device)
     torch.set_num_threads(args.threads or _n_cores())
     if not os.path.exists(args.data):
         raise TrainError(f"--data {args.data}: no such dataset")
     ds = pre.load_dataset(args.data)
     check_dataset(ds, cfg, args.data)
+    precisions = [False]
+    if tcfg.mixed_precision and mixed_precision(device)[0] is not None:
+        precisions.append(True)
+    rates = {}
+    if device.type == "cpu":
+        rates = {False: matmul_rate(), True: matmul_rate(dtype=torch.bfloat16)}
+    return [_bench_one(args, cfg, tcfg, ds, device, amp_on, rates) for amp_on in precisions]
+
+
+def _bench_one(args, cfg, tcfg, ds, device, amp_on, rates):
+    from torch.utils.flop_counter import FlopCounterMode
     maker = BatchMaker(ds, ds.normalizer, in_ram=args.in_ram)
     sampler = RunSampler(ds.train_pairs, ds.obs_idx, ds.episode, tcfg.run_len, tcfg.seed)
     torch.manual_seed(tcfg.seed)
@@ -942,7 +974,7 @@ def bench(args, cfg, tcfg):
     ema = sota.EMA(policy, power=cfg.ema_power, max_decay=cfg.ema_max)
     loss_fn = PolicyLoss(policy)
     cuda = device.type == "cuda"
-    _, amp, scaler = mixed_precision(device)
+    amp_dtype, amp, scaler = mixed_precision(device, amp_on)
     B = tcfg.batch_size
     micro = tcfg.micro_batch if 0 < tcfg.micro_batch < B else B
     rng = np.random.default_rng(0)
@@ -971,8 +1003,9 @@ def bench(args, cfg, tcfg):
         times.append(t), datas.append(td), uniq.append(u), cpus.append(c)
     flops = fc.get_total_flops()
     step_s = float(np.median(times))
-    mm = matmul_rate() if device.type == "cpu" else float("nan")
-    res = dict(fusion=args.fusion, preset=args.preset, batch_size=B, run_len=tcfg.run_len,
+    mm = rates.get(bool(amp_on), float("nan"))
+    res = dict(fusion=args.fusion, preset=args.preset, precision=str(amp_dtype or torch.float32),
+               batch_size=B, run_len=tcfg.run_len,
                n_draws=tcfg.n_draws, micro_batch=micro, threads=torch.get_num_threads(),
                steps=args.bench, step_s_median=step_s, step_s_min=float(np.min(times)),
                data_s_median=float(np.median(datas)), cpu_s_median=float(np.median(cpus)),
@@ -980,7 +1013,9 @@ def bench(args, cfg, tcfg):
                samples_per_s=B / step_s, distinct_frames_mean=float(np.mean(uniq)),
                flops_per_step=flops, flop_per_s=flops / step_s,
                matmul_flop_per_s=mm, fraction_of_matmul=flops / step_s / mm,
-               fraction_of_reference_49gflops=flops / step_s / MATMUL_FLOPS_REF,
+               matmul_fp32_flop_per_s=rates.get(False, float("nan")),
+               matmul_bf16_flop_per_s=rates.get(True, float("nan")),
+               fraction_of_bf16_matmul=flops / step_s / rates.get(True, float("nan")),
                n_params=_num_params(policy), peak_rss_mb=peak_rss_mb(),
                frames_in_ram=maker.frames_in_ram)
     print(json.dumps(res))
