@@ -378,6 +378,13 @@ class Task(abc.ABC):
     def privileged(self):
         return {}
 
+    def target_offset_m(self):
+        """Analysis only (never observed): the tool's lateral offset from where it must
+        go, in the target's frame (m, 2-vector), or None where a task has no such point.
+        04_rollout reports its median at the start and end of each rollout: the quickest
+        sign of whether a policy looks at the image."""
+        return None
+
     # helpers shared by tasks
     def visual_box(self, half_extents, pos, quat, rgba):
         p, cid = self.p, self.cid
@@ -471,6 +478,9 @@ class PegTask(Task):
         d = x[:2] - self.hole_xy
         c, s = math.cos(self.hole_yaw), math.sin(self.hole_yaw)
         return np.array([c * d[0] + s * d[1], -s * d[0] + c * d[1], x[2] - self.top_z])
+
+    def target_offset_m(self):
+        return self.tip_in_hole_frame()[:2]
 
     def success(self):
         h = self.tip_in_hole_frame()

@@ -118,6 +118,7 @@ class TrainConfig:
     aug_shift_px: int = 4      # random shift of +-px per distinct frame (train only)
     log_every: int = 100       # steps between metrics lines (and validation)
     ckpt_every: int = 500      # steps between checkpoints
+    keep_every: int = 0        # >0: also keep ckpt_STEP.pt every this many steps (curves)
     val_pairs_max: int = 256   # validation windows (fixed subset, fixed noise)
     seed: int = 0
     mixed_precision: bool = True  # autocast where the hardware has fast bf16 (or fp16)
@@ -761,6 +762,8 @@ def _train(data, out, fusion, mask, preset, cfg, tcfg, device, resume, steps, st
             optimizer=opt.state_dict(), scaler=scaler.state_dict() if scaler else None,
             loss=last_loss, val_loss=last_val, info=_plain(info))
         atomic_torch_save(ckpt, ckpt_path)
+        if tcfg.keep_every and step % tcfg.keep_every == 0:
+            atomic_torch_save(ckpt, os.path.join(out, f"ckpt_{step:06d}.pt"))
         meta = dict(schema_version=SCHEMA_VERSION, step=step, task=ds.meta.get("task"),
                     image_size=int(cfg.image_size), loss=last_loss, val_loss=last_val,
                     config=ckpt["config"], train_config=ckpt["train_config"],
@@ -824,7 +827,8 @@ def _train(data, out, fusion, mask, preset, cfg, tcfg, device, resume, steps, st
                 with open(metrics_path, "a") as f:
                     f.write(json.dumps(row) + "\n")
             interval_loss, interval_n, interval_t, interval_samples = 0.0, 0, 0.0, 0
-        if step % tcfg.ckpt_every == 0 or step == end_step:
+        if (step % tcfg.ckpt_every == 0 or step == end_step
+                or (tcfg.keep_every and step % tcfg.keep_every == 0)):
             save(step, last_loss, last_val)
 
     if bar is not None:
@@ -871,6 +875,8 @@ def build_parser():
     p.add_argument("--warmup-steps", type=int, help="linear warm-up steps")
     p.add_argument("--log-every", type=int, help="steps between metrics lines")
     p.add_argument("--ckpt-every", type=int, help="steps between checkpoints")
+    p.add_argument("--keep-every", type=int,
+                   help="also keep a copy ckpt_STEP.pt every this many steps (learning curves)")
     p.add_argument("--seed", type=int, help="seed of weights, batches, noise")
     p.add_argument("--model-json",
                    help="JSON object (or a path to one) of sota.Config fields overriding "
@@ -917,13 +923,14 @@ def _configs_from_args(args):
                         ("micro_batch", "micro_batch"), ("n_draws", "n_draws"),
                         ("lr", "lr"), ("warmup_steps", "warmup_steps"),
                         ("log_every", "log_every"), ("ckpt_every", "ckpt_every"),
+                        ("keep_every", "keep_every"),
                         ("seed", "seed")):
         v = getattr(args, flag)
         if v is not None:
             name = "--" + flag.replace("_", "-")
             if field == "lr" and not v > 0:
                 raise TrainError(f"{name} must be > 0 (got {v})")
-            least = {"lr": 0, "seed": 0, "micro_batch": 0, "warmup_steps": 0}.get(field, 1)
+            least = {"lr": 0, "seed": 0, "micro_batch": 0, "warmup_steps": 0, "keep_every": 0}.get(field, 1)
             if v < least:
                 raise TrainError(f"{name} must be >= {least} (got {v})")
             setattr(tcfg, field, v)

@@ -150,7 +150,10 @@ def wilson_interval(k, n, z=WILSON_Z):
     denom = 1.0 + z * z / n
     centre = (p_hat + z * z / (2 * n)) / denom
     half = z / denom * math.sqrt(p_hat * (1 - p_hat) / n + z * z / (4 * n * n))
-    return max(0.0, centre - half), min(1.0, centre + half)
+    # At k = 0 (k = n) the bound is exactly 0 (1); floating point leaves ~1e-18 there.
+    lo = 0.0 if k <= 0 else max(0.0, centre - half)
+    hi = 1.0 if k >= n else min(1.0, centre + half)
+    return lo, hi
 
 
 def kde_bandwidth(x):
@@ -171,6 +174,11 @@ def gaussian_kde(x, grid, bandwidth=None):
     return np.exp(-0.5 * u * u).sum(1) / (x.size * h * math.sqrt(2 * math.pi))
 
 
+def _median_of(records, key):
+    vals = [r[key] for r in records if r.get(key) is not None]
+    return float(np.median(vals)) if vals else None
+
+
 def summarize(records, extra=None):
     """summary.json content from per-episode records (single attempts or wrapped)."""
     n = len(records)
@@ -188,7 +196,10 @@ def summarize(records, extra=None):
         "success_time_median_s": float(np.median(times)) if times else None,
         "success_time_p99_s": float(np.percentile(times, 99)) if times else None,
         "reasons": reasons,
+        "failures": {name: c for name, c in reasons.items() if name != "success"},
         "max_force_n_median": float(np.median(forces)) if forces else None,
+        "start_offset_mm_median": _median_of(records, "start_offset_mm"),
+        "final_offset_mm_median": _median_of(records, "final_offset_mm"),
         "seeds": sorted(r["seed"] for r in records),
     }
     if extra:
@@ -347,7 +358,7 @@ def plot_eval(runs, path, title=""):
         s = summarize(rec)
         c = colors[i % len(colors)]
         rate = 100 * s["success_rate"]
-        err = [[rate - 100 * s["ci_low"]], [100 * s["ci_high"] - rate]]
+        err = [[max(0.0, rate - 100 * s["ci_low"])], [max(0.0, 100 * s["ci_high"] - rate)]]
         ax0.bar(i, rate, color=c, yerr=err, capsize=4)
         ax0.text(i, 2, f"{s['successes']}/{s['n']}", ha="center", va="bottom", fontsize=8,
                  color="white" if rate > 12 else "black")
@@ -739,6 +750,7 @@ def rollout_episode(policy, normalizer, ckpt, seed, n_infer, n_action, timeout_s
     frames = []
     try:
         obs = env.reset()
+        start_offset = env.task.target_offset_m()
         runner.push(obs)
         if record:
             frames.append((obs["rgb"].copy(), env.render_third_person(*video_size)))
@@ -780,6 +792,10 @@ def rollout_episode(policy, normalizer, ckpt, seed, n_infer, n_action, timeout_s
             "clamped": clamp.n_clamped, "attempt": int(attempt),
             "final_tcp_pos": [round(float(v), 6) for v in obs["tcp_pos"]],
         }
+        final_offset = env.task.target_offset_m()
+        if final_offset is not None:          # analysis only: the policy never sees it
+            out["start_offset_mm"] = round(1000 * float(np.linalg.norm(start_offset)), 3)
+            out["final_offset_mm"] = round(1000 * float(np.linalg.norm(final_offset)), 3)
     finally:
         if own_env:
             env.close()
@@ -1336,7 +1352,10 @@ def _print_summary(s, out):
     print(f"{out}: success {s['successes']}/{s['n']} = {100 * s['success_rate']:.1f}% "
           f"(Wilson 95% {100 * s['ci_low']:.1f}-{100 * s['ci_high']:.1f}%), success-only time "
           f"mean {fmt(s['success_time_mean_s'])} s, median {fmt(s['success_time_median_s'])} s, "
-          f"failures {s['reasons']}")
+          f"failures {s.get('failures', s['reasons'])}")
+    if s.get("final_offset_mm_median") is not None:
+        print(f"lateral offset from the target (analysis only), median: start "
+              f"{s['start_offset_mm_median']:.2f} mm -> end {s['final_offset_mm_median']:.2f} mm")
     if "cutoff" in s:
         cs = s["cutoff"]
         print(f"cutoff-and-reset: t = {cs['cutoff_s']:g} s -> p99 {_fmt(cs['p_s'])} s at "

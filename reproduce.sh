@@ -88,7 +88,10 @@ for name in ("peg_sota/eval", "peg_ca/eval", "peg_concat/eval",
     print(f"{name:28s} success {s['successes']}/{s['n']} = {100 * s['success_rate']:.1f}% "
           f"(95% Wilson {100 * s['ci_low']:.1f}-{100 * s['ci_high']:.1f}%), "
           f"success-only time mean {mean_t if mean_t is None else round(mean_t, 1)} s, "
-          f"median {med_t if med_t is None else round(med_t, 1)} s, failures {s.get('reasons', {})}")
+          f"median {med_t if med_t is None else round(med_t, 1)} s, failures {s.get('failures', {})}")
+    if s.get("final_offset_mm_median") is not None:
+        print(f"{'':28s} lateral offset from the hole (analysis only), median: start "
+              f"{s['start_offset_mm_median']:.2f} mm -> end {s['final_offset_mm_median']:.2f} mm")
 rows = [l.rstrip("\n").split("\t") for l in open(times_file) if l.strip()]
 total = sum(int(r[1]) for r in rows) or 1
 print(f"\nwall time {total / 60:.1f} min; share by stage:")
