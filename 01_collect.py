@@ -5,9 +5,10 @@ A PyBullet Franka Panda holds a round peg above a square hole of 0.1 mm total cl
 Cartesian impedance law at PHYSICS_HZ = 240 Hz; targets arrive at CONTROL_HZ = 10 Hz
 (f_infer, Table I) and are interpolated in between. A wrist F/T sensor (the hand joint),
 the gripper, the TCP pose and a wrist RGB camera are logged at 10 Hz. A scripted leader
-knows the hole only to +-4 mm, three times the passive capture range, so it has to find
-the hole by touch: it presses on the rim and walks toward the opening along the centre
-of pressure that the F/T torque reveals. The safety rule is the paper's 5 N, and the
+servos on a noisy per-step measurement of the hole and goes blind in xy once the peg
+hides the opening, which leaves it more than the passive capture range off in most
+episodes, so it has to find the hole by touch: it presses on the rim and walks toward
+the opening along the centre of pressure that the F/T torque reveals. The safety rule is the paper's 5 N, and the
 timeout its 100 s.
 
 Frames and signs (every later stage relies on these):
@@ -38,8 +39,8 @@ searching demonstrations, episodes of 108 steps on average and a largest filtere
 - Passive capture range at 0.1 mm: the peg slides in by itself from offsets up to
   1.2 mm, not from 1.5 mm. Bullet's contact model rounds the cylinder's rim, which then
   acts like a ~1 mm edge fillet that guides the peg over the wall's edge. The expert's
-  estimate noise is +-4 mm per axis, so 98% of the demonstrations (of 200) contain an
-  F/T-guided walk.
+  approach leaves about 1.5 mm std per axis, so 78% of the demonstrations (of 200)
+  contain an F/T-guided walk.
 - Clearance: 0.1 mm (total). The expert succeeded 200/200 here. At 0.05 mm it made
   98/100 and at 0.02 mm 99/100; every failure was a jam 1.9 mm deep with the peg 0.03 mm
   inside a wall. That overlap is the size of the contact's own penetration, so below
@@ -538,19 +539,29 @@ class PegTask(Task):
 
 
 class PegExpert:
-    """Scripted leader for the peg. It knows the hole's xy to +-4 mm and its yaw to
-    +-1 deg (like a coarse camera estimate), and the block's height exactly (it stands
-    on the table). Stages: hold the start pose for the first step (as the policy must),
-    approach the estimate (xy proportionally, z at a constant 5 mm/s, which is also the
-    touch-down speed); press with a regulated 1.5 N and walk toward the opening along the
-    centre of pressure read from the F/T torque (0.8 mm a step per hole axis, halved when
-    it overshoots); once the tip drops 0.8 mm, push in at 8 mm/s with a bounded force.
+    """Scripted leader for the peg. Its eye measures the hole's xy afresh every control
+    step with an independent error (PegTask.meas_noise_m, 5 mm std per axis) and knows
+    the yaw to +-1 deg and the block's height exactly (it stands on the table). Stages:
+    hold the start pose for the first step (as the policy must); approach: servo xy on
+    this step's measurement (15% of the measured error per step) while descending at a
+    constant 5 mm/s (also the touch-down speed), blind in xy once the tip is within
+    10 mm of the block top (the peg hides the opening); press with a regulated 1.5 N and
+    walk toward the opening along the centre of pressure read from the F/T torque
+    (0.8 mm a step per hole axis, halved when it overshoots); once the tip drops 0.8 mm,
+    push in at 8 mm/s with a bounded force.
 
-    Why these numbers (measured with the quick-preset SO-TA policy, see RESULTS.md): a
-    policy trained for minutes on a CPU copies the motion in its pose history and does
-    not yet read the height from 80 px, so a proportional (height-dependent) descent hit
-    the block at 30 mm/s; and a learned press overshoots its target by about 1 mm, which
-    at K = 1500 N/m is 1.5 N: a 2.5 N press left too little margin below 5 N.
+    Why this expert (measured with the quick-preset SO-TA policy, RESULTS.md): a policy
+    imitates what predicts the expert's action best. An earlier expert steered toward a
+    private estimate (hole + U(+-4 mm), fixed per episode) with a proportional step, so
+    each increment was 0.85 times the last: the pose history predicted the action
+    exactly (and revealed the private error, which no image shows), while late in the
+    approach the image contradicted it. The policy copied its history and ignored the
+    image (final offset larger than the start offset). A fresh measurement each step
+    leaves nothing for the history to reveal: the image predicts the mean action, and
+    the error left at the occlusion height (about 1.5 mm std per axis, more than the
+    1.2 mm capture range in most episodes) is what touch must remove. The descent is
+    constant because a height-proportional descent needs the height from 80 px, which a
+    CPU-budget policy did not learn (it hit the block at 30 mm/s).
 
     Centre of pressure: when the peg rests on one rim of the opening, the support acts
     at the peg's edge on that side. With the wrench convention of this file (tool on
@@ -1124,8 +1135,8 @@ def _bench_one(job):
 
 
 def _bench_no_touch(job):
-    """The expert with its F/T walk switched off (it presses where its +-4 mm estimate
-    says and waits): succeeds only when the estimate falls inside the capture range."""
+    """The expert with its F/T walk switched off (it presses where its approach left it
+    and waits): succeeds only when that falls inside the passive capture range."""
     task, seed, clearance_m = job
     env = make_env(task, seed, 8, clearance_m=clearance_m, timeout_s=10.0)
     env.render_enabled = False

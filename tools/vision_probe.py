@@ -1,0 +1,149 @@
+"""Does the policy look? A linear probe of the hole's position in the encoder's tokens.
+
+The diffusion loss never asks the image encoder where the hole is; it asks for the
+expert's next actions. Whether the encoder has learned to see the hole anyway is the
+question this probe answers, per checkpoint: encode approach-phase frames with the
+checkpoint's (EMA) ResNet + patch projection, Z_img (N_patch x d_model per frame),
+flatten, and fit a ridge regression to the hole's xy offset from the TCP (world frame,
+mm; ground truth from 01_collect's privileged scene state, rebuilt from each episode's
+seed; the policy never sees it). R^2 is measured on the dataset's validation episodes,
+never fitted on. A freshly initialised encoder is the reference: random conv features
+are linearly informative too, so only the gain over it says that training taught the
+encoder to look.
+
+Run:
+    .venv/bin/python tools/vision_probe.py --data data/peg/dataset.npz \
+        --ckpt runs/peg_sota/ckpt_*.pt [--init]
+prints one line per checkpoint (step, R^2 of x and y, RMSE in mm) and, with --out,
+appends them to a JSON lines file. About 20 s per checkpoint on 2 cores.
+"""
+import argparse
+import importlib
+import json
+import os
+import sys
+
+import numpy as np
+import torch
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+import sota  # noqa: E402
+
+RIDGE_LAMBDAS = (1e-1, 1e0, 1e1, 1e2, 1e3)   # chosen on a split of the training episodes
+FRAME_STRIDE = 2                             # every 2nd approach frame (neighbours are near copies)
+
+
+def _stage(name):
+    return importlib.import_module(name)
+
+
+def hole_positions(ds, episodes):
+    """{dataset episode index: hole xy (world, m)} from each episode file's seed."""
+    c = _stage("01_collect")
+    files = ds.meta["episode_files"]
+    raw = ds.meta["source"]
+    out = {}
+    for e in episodes:
+        meta = c.load_episode(os.path.join(raw, files[e]))[1]
+        env = c.make_env(meta["task"], int(meta["seed"]), 8)
+        env.render_enabled = False
+        env.reset()
+        out[e] = np.asarray(env.privileged()["hole_xy"], float)
+        env.close()
+    return out
+
+
+def probe_frames(ds, episodes, holes):
+    """Approach-phase steps of `episodes` -> (step indices, target offsets (n, 2) in mm)."""
+    idx, y = [], []
+    for e in episodes:
+        steps = np.flatnonzero((ds.episode == e) & (ds.phase == 0))[::FRAME_STRIDE]
+        idx.append(steps)
+        y.append(1000.0 * (holes[e][None, :] - ds.tcp_pos[steps, :2]))
+    return np.concatenate(idx), np.concatenate(y)
+
+
+@torch.no_grad()
+def encode(policy, frames, batch=64):
+    feats = []
+    for i in range(0, len(frames), batch):
+        img = torch.from_numpy(np.ascontiguousarray(frames[i:i + batch])).permute(0, 3, 1, 2)
+        Z = policy.encode_frames(img.float() / 255.0)             # (n, N_patch, d_model)
+        feats.append(Z.flatten(1).float().numpy())
+    return np.concatenate(feats)
+
+
+def ridge_fit(X, Y, lam):
+    """Closed-form ridge on standardised X (dual form: n < d here). -> predict(Xnew)."""
+    mu, sd = X.mean(0), X.std(0) + 1e-6
+    Xs = (X - mu) / sd
+    y_mu = Y.mean(0)
+    K = Xs @ Xs.T
+    alpha = np.linalg.solve(K + lam * len(X) * np.eye(len(X)), Y - y_mu)
+    W = Xs.T @ alpha
+    return lambda Xn: ((Xn - mu) / sd) @ W + y_mu
+
+
+def r2(y, yhat):
+    return 1.0 - ((y - yhat) ** 2).sum(0) / ((y - y.mean(0)) ** 2).sum(0)
+
+
+def probe(policy, ds, train_eps, val_eps, holes):
+    i_tr, y_tr = probe_frames(ds, train_eps, holes)
+    i_va, y_va = probe_frames(ds, val_eps, holes)
+    X_tr, X_va = encode(policy, ds.frames[i_tr]), encode(policy, ds.frames[i_va])
+    # lambda by an inner split of the training episodes (the validation ones stay unseen)
+    ep_tr = ds.episode[i_tr]
+    inner = np.isin(ep_tr, train_eps[: len(train_eps) * 3 // 4])
+    best = max(RIDGE_LAMBDAS, key=lambda lam: r2(y_tr[~inner], ridge_fit(
+        X_tr[inner], y_tr[inner], lam)(X_tr[~inner])).mean())
+    pred = ridge_fit(X_tr, y_tr, best)(X_va)
+    r = r2(y_va, pred)
+    rmse = np.sqrt(((y_va - pred) ** 2).mean(0))
+    return dict(r2_x=float(r[0]), r2_y=float(r[1]), rmse_x_mm=float(rmse[0]),
+                rmse_y_mm=float(rmse[1]), lam=best, n_train=len(i_tr), n_val=len(i_va),
+                target_std_mm=float(y_va.std(0).mean()))
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--data", required=True, help="dataset.npz of 02_preprocess")
+    p.add_argument("--ckpt", nargs="*", default=[], help="checkpoints of 03_train")
+    p.add_argument("--init", action="store_true", help="also probe a freshly initialised encoder")
+    p.add_argument("--train-episodes", type=int, default=80, help="episodes to fit the probe on")
+    p.add_argument("--out", help="append one JSON line per checkpoint to this file")
+    p.add_argument("--threads", type=int, default=2)
+    args = p.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    pre, tr = _stage("02_preprocess"), _stage("03_train")
+    try:
+        ds = pre.load_dataset(args.data)
+    except pre.PreprocessError as e:
+        raise SystemExit(f"error: --data: {e}")
+    names = ds.meta["episode_files"]
+    val_files = {os.path.basename(f) for f in ds.meta["val_episodes"]}
+    val_eps = np.array([i for i, f in enumerate(names) if f in val_files])
+    train_eps = np.array([i for i, f in enumerate(names) if f not in val_files])[: args.train_episodes]
+    holes = hole_positions(ds, np.r_[train_eps, val_eps])
+    jobs = []
+    if args.init:
+        ckpt0 = tr._read_checkpoint(args.ckpt[0])[0] if args.ckpt else None
+        cfg = sota.Config.from_dict(ckpt0["config"]) if ckpt0 else sota.PRESETS["quick"]
+        torch.manual_seed(0)
+        jobs.append(("init", 0, sota.Policy(cfg, fusion=ckpt0["fusion"] if ckpt0 else "sota").eval()))
+    for path in args.ckpt:
+        policy, _, ckpt = tr.load_policy(path, device="cpu", use_ema=True)
+        jobs.append((path, int(ckpt["step"]), policy.eval()))
+    for name, step, policy in jobs:
+        res = dict(ckpt=name, step=step, **probe(policy, ds, train_eps, val_eps, holes))
+        print(f"{name}: step {step}  R2 x {res['r2_x']:.3f} y {res['r2_y']:.3f}  RMSE "
+              f"{res['rmse_x_mm']:.2f} / {res['rmse_y_mm']:.2f} mm (target std "
+              f"{res['target_std_mm']:.2f} mm, {res['n_val']} val frames)", flush=True)
+        if args.out:
+            with open(args.out, "a") as f:
+                f.write(json.dumps(res) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
