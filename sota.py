@@ -713,8 +713,11 @@ class EMA:
     @torch.no_grad()
     def update(self, model: nn.Module):
         d = self.decay()
-        for pe, p in zip(self.model.parameters(), model.parameters()):
-            pe.mul_(d).add_(p.detach(), alpha=1 - d)
+        # One multi-tensor kernel per op instead of two small ops per parameter (~100
+        # tensors); the same element-wise arithmetic as pe.mul_(d).add_(p, alpha=1-d).
+        ema_p = list(self.model.parameters())
+        torch._foreach_mul_(ema_p, d)
+        torch._foreach_add_(ema_p, [p.detach() for p in model.parameters()], alpha=1 - d)
         for be, b in zip(self.model.buffers(), model.buffers()):
             be.copy_(b)
         self.step += 1

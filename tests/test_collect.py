@@ -76,7 +76,8 @@ def test_ft_at_rest_after_tare():
 
 
 def test_ft_matches_summed_contact_force_with_sign():
-    """Press the peg on the flat block top through a 4 mm impedance offset (about 6 N)."""
+    """Press the peg on the flat block top through a 10 mm impedance offset along z
+    (K_Z_N_PER_M x 10 mm = 5 N)."""
     env = C.make_env("peg", seed=5, image_size=16, force_limit_n=1e3)
     env.reset()
     task = env.task
@@ -84,7 +85,7 @@ def test_ft_matches_summed_contact_force_with_sign():
     c, s = math.cos(task.hole_yaw), math.sin(task.hole_yaw)
     spot = task.hole_xy + 0.030 * np.array([c, s])          # on the block top, off the hole
     go(env, np.r_[spot, task.top_z + 0.005])
-    go(env, np.r_[spot, task.top_z - 0.004], speed_mps=0.002)
+    go(env, np.r_[spot, task.top_z - 0.010], speed_mps=0.002)
     obs = hold(env, 1.0)[-1]
     assert env.status == "running"
     # summed contact force ON the tool (world), from PyBullet's contact solver
@@ -92,13 +93,14 @@ def test_ft_matches_summed_contact_force_with_sign():
     for cp in env.p.getContactPoints(bodyA=env.robot.id, physicsClientId=env.cid):
         n_on_a = np.array(cp[7])      # contactNormalOnB points from B to A: pushes A along it
         f_on_tool += cp[9] * n_on_a + cp[10] * np.array(cp[11]) + cp[12] * np.array(cp[13])
-    assert f_on_tool[2] > 4.0                     # the surface pushes the tool up, ~6 N
+    assert f_on_tool[2] > 3.5                     # the surface pushes the tool up, ~5 N
     R = C.quat_to_mat(obs["tcp_quat"])
     f_world = R @ obs["wrench"][:3]               # tool on environment, so minus f_on_tool
     assert obs["wrench"][2] > 0                   # documented sign: pushing reads fz > 0
     np.testing.assert_allclose(f_world, -f_on_tool, atol=0.05 * np.linalg.norm(f_on_tool))
-    # ~K x offset: 1500 N/m x 4 mm = 6 N (the contact's softness takes a little)
-    assert 4.5 < obs["wrench"][2] < 6.5
+    # ~K_z x offset: 500 N/m x 10 mm = 5 N (the contact's softness takes a little)
+    expected = C.K_Z_N_PER_M * 0.010
+    assert 0.75 * expected < obs["wrench"][2] < 1.1 * expected
     env.close()
 
 
@@ -160,6 +162,47 @@ def test_expert_succeeds_with_phases_and_small_force(seed):
     assert arrays["rgb"].shape == (T, 16, 16, 3) and arrays["rgb"].dtype == np.uint8
     # the first action of an episode starts from the commanded start pose
     assert np.linalg.norm(arrays["action_pos"][0] - arrays["tcp_pos"][0]) < 0.005
+
+
+def test_expert_servos_on_the_true_hole_and_goes_blind_near_the_top():
+    """With its eye's noise off, the expert's approach converges on the hole itself (no
+    private estimate), and below the occlusion height its xy target no longer moves."""
+    env = C.make_env("peg", seed=3, image_size=8)
+    env.render_enabled = False
+    obs = env.reset()
+    ex = env.expert()
+    ex.meas_noise_m = 0.0
+    top, blind_xy = env.task.top_z, []
+    while env.status == "running" and ex.stage == "approach":
+        pos, quat, grip, _ = ex.act(obs)
+        if obs["tcp_pos"][2] - top < env.task.occlusion_height_m and ex.stage == "approach":
+            blind_xy.append(pos[:2].copy())
+        obs = env.step(pos, quat, grip)
+    assert len(blind_xy) >= 5
+    np.testing.assert_array_equal(blind_xy[0], blind_xy[-1])     # blind: xy frozen
+    assert np.linalg.norm(blind_xy[0] - env.task.hole_xy) < 3e-4   # converged on the hole
+    env.close()
+
+
+def test_expert_measurement_noise_is_fresh_each_step():
+    """The approach steps' deviations from the noise-free servo are uncorrelated from one
+    step to the next: no persistent private error for a motion history to reveal."""
+    env = C.make_env("peg", seed=4, image_size=8)
+    env.render_enabled = False
+    env.reset()
+    ex = env.expert()
+    ex.act(env._obs())                                              # the held first step
+    dev = []
+    for _ in range(40):
+        before = ex.pos[:2].copy()
+        pos, *_ = ex.act(dict(env._obs(), tcp_pos=np.r_[before, env.task.top_z + 0.04]))
+        clean = ex.xy_gain * (ex.aim_xy - before)
+        dev.append((pos[:2] - before) - clean)
+    dev = np.array(dev)
+    assert np.all(np.abs(dev).max(0) > 1e-4)                        # there is noise
+    r = [np.corrcoef(dev[:-1, k], dev[1:, k])[0, 1] for k in range(2)]
+    assert max(abs(v) for v in r) < 0.4, r
+    env.close()
 
 
 def test_insertion_depth_is_geometric_truth():

@@ -88,7 +88,25 @@ def test_summary_counts_and_success_only_times():
     assert s["success_time_mean_s"] == pytest.approx(30.0)
     assert s["success_time_median_s"] == pytest.approx(20.0)
     assert s["reasons"] == {"success": 3, "force": 1, "timeout": 1}
+    assert s["failures"] == {"force": 1, "timeout": 1}        # successes are not failures
     assert (s["ci_low"], s["ci_high"]) == pytest.approx(R.wilson_interval(3, 5))
+
+
+@pytest.mark.parametrize("n", [1, 7, 200])
+def test_wilson_bounds_are_exact_at_none_and_all(n):
+    assert R.wilson_interval(0, n)[0] == 0.0 and R.wilson_interval(n, n)[1] == 1.0
+    assert 0.0 < R.wilson_interval(0, n)[1] < 1.0 and 0.0 < R.wilson_interval(n, n)[0] < 1.0
+
+
+def test_plot_eval_with_no_and_all_successes(tmp_path):
+    """An evaluation with 0 successes (and one with n of n) must still draw its figure."""
+    none = [dict(seed=i, success=False, reason="force", time_s=2.0, max_force_n=5.1, steps=20)
+            for i in range(200)]
+    every = [dict(seed=i, success=True, reason="success", time_s=9.0 + i % 3, max_force_n=1.0,
+                  steps=90) for i in range(40)]
+    path = str(tmp_path / "eval.png")
+    R.plot_eval([("none", none), ("all", every)], path)
+    assert os.path.getsize(path) > 1000
 
 
 # ---------------------------------------------------------------------------------------

@@ -350,3 +350,24 @@ def test_bench_reports_figures(data, capsys):
     assert 8 <= res["distinct_frames_mean"] <= 30
     assert res["flops_per_step"] > 0 and res["samples_per_s"] > 0
     assert res["samples_per_s"] == pytest.approx(16 / res["step_s_median"])
+
+
+def test_cpu_mixed_precision_is_bf16_where_the_cpu_has_it_and_sinkhorn_stays_fp32():
+    cpu = torch.device("cpu")
+    dtype, amp, scaler = tr.mixed_precision(cpu)
+    assert scaler is None
+    assert tr.mixed_precision(cpu, enabled=False)[0] is None          # --fp32
+    if not tr.cpu_has_fast_bf16():
+        assert dtype is None
+        pytest.skip("this CPU has no bf16 hardware: fp32 is the right choice")
+    assert dtype == torch.bfloat16
+    g = torch.Generator().manual_seed(0)
+    cost = -torch.rand(6, 2, 25, generator=g)
+    gamma = torch.softmax(torch.randn(6, 2, generator=g), -1)
+    beta = torch.full((25,), 1 / 25)
+    ref = sota.sinkhorn(cost.double(), gamma.double(), beta.double(), 0.2, 5)
+    with amp():
+        a = torch.randn(8, 8) @ torch.randn(8, 8)                      # autocast is on
+        Pi = sota.sinkhorn(cost, gamma, beta, 0.2, 5)
+    assert a.dtype == torch.bfloat16 and Pi.dtype == torch.float32
+    torch.testing.assert_close(Pi.double(), ref, atol=1e-6, rtol=1e-5)
