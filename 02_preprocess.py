@@ -372,7 +372,8 @@ def episode_windows(L, T_w=T_W, T_h=T_H):
         repeating step 1 (never zeros), as Diffusion Policy's sampler does;
       * predicted = actions i .. i+T_h-1, which must stop at L-2 (the last executed one),
         so i <= L-1-T_h.
-    Count: L - 1 - T_h pairs (= L-17). Consistency check with REFERENCE.md's reading:
+    Count: L - 1 - T_h pairs (= L-17, which fits both of the paper's totals: 198 episodes
+    of 32,974 steps give 29,608 pairs, 199 of 35,374 give 31,991). The same count as
     (L-1) + (T_w-1) - (T_w+T_h) + 1 = L - T_h - 1.
     """
     P = max(0, L - T_h - 1)
@@ -576,7 +577,7 @@ class ObsWindow:
 # Episodes: reading and checking
 # ---------------------------------------------------------------------------------------
 def _read_episode_local(path):
-    """Reader for 01_collect's episode npz (CONTRACT.md format), used when 01_collect's
+    """Reader for 01_collect's episode npz (arrays + a JSON `meta` string), used when 01_collect's
     `load_episode` is not available. Returns (arrays, meta)."""
     try:
         with np.load(path, allow_pickle=False) as z:

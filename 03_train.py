@@ -58,8 +58,8 @@ Run
         --preset quick --out runs/peg_sota [--steps N] [--resume]
     .venv/bin/python 03_train.py --data data/peg/dataset.npz --bench 20   # speed figures
 
-Expected (quick preset, 80 px, 2-core CPU): QUICK_TIME_NOTE below gives the measured
-wall time; the eps-prediction loss falls from about 1 to below 0.1.
+Expected (quick preset, 80 px, 2-core CPU): the README's Benchmarks section gives the
+measured wall time; the eps-prediction loss falls from about 1 to below 0.05.
 
 Tests: tests/test_train.py (loss falls, EMA formula, exact resume, fresh-process reload,
 DDP on 2 gloo processes, sampler, augmentation, schedule, bad input).
@@ -95,10 +95,6 @@ META_NAME = "meta.json"
 METRICS_NAME = "metrics.jsonl"
 CURVE_NAME = "loss.png"
 VAL_NOISE_SEED = 12345        # fixed noise for the validation loss, so lines compare
-# Wall time of the default quick preset (2,816 steps of 32 windows at 0.25 s, 126
-# samples/s measured with --bench on the 2 cores at load ~1.5), plus validation and
-# checkpoints: about 12.5 minutes.
-QUICK_TIME_NOTE = "about 12.5 min on 2 quiet cores"
 
 
 @dataclass

@@ -18,8 +18,8 @@ Receding horizon (the Diffusion Policy picture, T_w = 8 observed, T_h = 16 predi
     predicted:               a a a a a a a a a a a a a a a a
     executed:                a a a a              (n_action = 4, then replan)
 
-Default n_action = 4: in the learnability probe of REFERENCE.md, executing 4 of 16 gave
-80/80 where 8 of 16 gave 70/80 (replanning often mattered most). Measure it with
+Default n_action = 4: in a probe with a small diffusion policy on an easier peg task,
+executing 4 of 16 gave 80/80 where 8 of 16 gave 70/80 (replanning often mattered most). Measure it with
 `--n-action 8` on the same seeds.
 
 The simulation is synchronous: physics waits while the policy thinks, so the success

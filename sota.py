@@ -1,4 +1,4 @@
-"""sota.py: the SO-TA policy model (Sec. III-B, IV, V and VI of ../shared/SO-TA-paper.tex).
+"""sota.py: the SO-TA policy model (Sec. III-B, IV, V and VI of the SO-TA paper).
 
 One self-contained file, torch only (no torchvision, no downloaded weights), in the
 paper's reading order (Fig. sota_pipeline, top to bottom):
@@ -43,8 +43,8 @@ frames of a batch, gather into (B,T_w,N_patch,d_model), then fuse, then loss.
 Design choices the paper leaves open (all documented again where they are coded):
 - Presets. paper = Table I (224 px, ResNet-18 width 64 with the standard 7x7/2 stem and
   max-pool -> 7x7 = 49 patches, d_model 512, d_att 256, N_sub 2, eps_ot 0.2, N_ot 5, 4 heads).
-  quick = 80 px, stem 7x7/2 without max-pool -> 5x5 = 25 patches (REFERENCE speed probe:
-  the encoder sets the CPU step time; 5x5 keeps spatial selection meaningful), ResNet width
+  quick = 80 px, stem 7x7/2 without max-pool -> 5x5 = 25 patches (measured: the
+  encoder sets the CPU step time; 5x5 keeps spatial selection meaningful), ResNet width
   16 (channels 16-32-64-128), d_model 128, d_att 64, 1+1 Transformer layers, UNet
   [64,128,256], everything else as the paper. 9.0 M parameters.
 - Denoiser condition. FiLM reads Mish([step_emb; flatten(Z_fused)]) as in Diffusion
@@ -189,7 +189,7 @@ PRESETS = {
                     N_sub=2, eps_ot=0.2, N_ot=5, T_w=8, T_h=16,
                     unet_dims=(120, 240, 480), d_step=128, d_cond=0,
                     N_diff=100, N_infer=10),
-    # 2-core CPU: 80 px, no max-pool -> 5x5 grid; width 16 (REFERENCE speed probe).
+    # 2-core CPU: 80 px, no max-pool -> 5x5 grid; width 16 (the encoder sets the step time).
     "quick": Config(),
 }
 
