@@ -42,7 +42,7 @@ Commands (expected times on the shared 2-core CPU, quick preset, 80 px):
     # visual perturbations, modality zero-masking at evaluation time
     python 04_rollout.py --ckpt ... --perturb light,distractor,occlusion --out ...
     python 04_rollout.py --ckpt ... --mask force --out runs/peg_sota/eval_mask_force
-    # an mp4 of the first episode (wrist view beside a third-person view)
+    # a video of the first episode (wrist view beside a third-person view; VP9 WebM)
     python 04_rollout.py --ckpt ... --episodes 1 --video --out runs/peg_sota/video
     # Table III: latency vs N_infer with and without the frame cache (about 1 min at
     # the quick preset; the paper preset, untrained, timings only: about 6 min)
@@ -58,11 +58,12 @@ Commands (expected times on the shared 2-core CPU, quick preset, 80 px):
 
 Outputs in --out: results.jsonl (one line per finished episode; a rerun skips the seeds
 already there), eval_config.json (the settings; a rerun with other settings is refused),
-summary.json, eval.png, cutoff.json, cutoff.png, videos/seed_XXXXX.mp4, latency.json,
-latency.md, compare.png.
+summary.json, eval.png, cutoff.json, cutoff.png, videos/seed_XXXXX.webm (VP9; .mp4 where
+opencv lacks VP9), latency.json, latency.md, compare.png.
 """
 import argparse
 import collections
+import contextlib
 import hashlib
 import importlib
 import json
@@ -833,8 +834,80 @@ def rollout_with_cutoff(policy, normalizer, ckpt, seed, n_infer, n_action, cutof
             "steps": steps, "attempts": attempts, "attempt_reasons": reasons}
 
 
+# Video formats, in order of preference. VP9 in WebM plays in every current browser (and
+# so in a README or a notebook); mp4v (MPEG-4 Part 2) in MP4 plays in desktop players
+# only. The pinned opencv-python-headless wheel bundles an FFmpeg that writes VP9.
+VIDEO_FORMATS = (("VP90", ".webm"), ("mp4v", ".mp4"))   # (fourcc, file extension)
+_VIDEO_FORMAT = []              # the probed choice, once per process
+
+
+@contextlib.contextmanager
+def _quiet_stderr():
+    """Silence file descriptor 2 while a cv2.VideoWriter opens. FFmpeg prints "tag
+    'VP90' is not supported with codec id ... format 'webm'" for every WebM file (Matroska
+    names its codecs, it has no fourcc table) and then writes VP9 all the same; whether
+    the writer opened is checked with isOpened() instead."""
+    sys.stderr.flush()
+    saved, null = os.dup(2), os.open(os.devnull, os.O_WRONLY)
+    os.dup2(null, 2)
+    try:
+        yield
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+        os.close(null)
+
+
+def video_format():
+    """(fourcc, extension) of the first VIDEO_FORMATS entry this opencv can write, found
+    by writing two 32x32 frames into a temporary folder. Falls back to mp4v with a note
+    on stderr (once per process) when VP9 WebM cannot be written."""
+    if not _VIDEO_FORMAT:
+        import tempfile
+        import cv2
+        for fourcc, ext in VIDEO_FORMATS:
+            with tempfile.TemporaryDirectory() as d:
+                probe = os.path.join(d, "probe" + ext)
+                with _quiet_stderr():
+                    vw = cv2.VideoWriter(probe, cv2.VideoWriter_fourcc(*fourcc), 10.0, (32, 32))
+                ok = vw.isOpened()
+                for _ in range(2 if ok else 0):
+                    vw.write(np.zeros((32, 32, 3), np.uint8))
+                vw.release()
+                ok = ok and os.path.exists(probe) and os.path.getsize(probe) > 0
+            if ok:
+                _VIDEO_FORMAT.append((fourcc, ext))
+                break
+        else:
+            raise RolloutError(f"cv2.VideoWriter can write none of {VIDEO_FORMATS}")
+        if _VIDEO_FORMAT[0] != VIDEO_FORMATS[0]:
+            print(f"note: this opencv ({cv2.__version__}) cannot write {VIDEO_FORMATS[0][0]} "
+                  f"{VIDEO_FORMATS[0][1]} (browser-playable); writing {fourcc} {ext}, which "
+                  f"browsers do not play", file=sys.stderr)
+    return _VIDEO_FORMAT[0]
+
+
+def open_video(path, fps, width, height):
+    """A cv2.VideoWriter for `path` with its extension set to video_format()'s, opened on
+    a temporary name in the same folder (the container follows the extension, hence
+    NAME.tmp.EXT). -> (writer, tmp_path, final_path): write BGR frames, release(), then
+    os.replace(tmp_path, final_path)."""
+    import cv2
+    fourcc, ext = video_format()
+    final = os.path.splitext(path)[0] + ext
+    tmp = os.path.splitext(path)[0] + ".tmp" + ext
+    with _quiet_stderr():
+        vw = cv2.VideoWriter(tmp, cv2.VideoWriter_fourcc(*fourcc), float(fps),
+                             (int(width), int(height)))
+    if not vw.isOpened():
+        raise RolloutError(f"{final}: cv2.VideoWriter ({fourcc}) could not open")
+    return vw, tmp, final
+
+
 def write_video(frames, path, fps=None):
-    """mp4 (mp4v): the wrist view, scaled to the third-person height, beside it."""
+    """The wrist view, scaled to the third-person height, beside it: VP9 WebM, or mp4v
+    MP4 where opencv lacks VP9 (video_format). The extension of `path` is replaced by the
+    format's; returns the path written."""
     import cv2
     fps = fps or collect().CONTROL_HZ
     rows = []
@@ -845,14 +918,12 @@ def write_video(frames, path, fps=None):
     if not rows:
         raise RolloutError(f"{path}: no frames to write")
     H, W = rows[0].shape[:2]
-    tmp = path + ".tmp.mp4"
-    vw = cv2.VideoWriter(tmp, cv2.VideoWriter_fourcc(*"mp4v"), float(fps), (W, H))
-    if not vw.isOpened():
-        raise RolloutError(f"{path}: cv2.VideoWriter (mp4v) could not open")
+    vw, tmp, final = open_video(path, fps, W, H)
     for im in rows:
         vw.write(cv2.cvtColor(im, cv2.COLOR_RGB2BGR))
     vw.release()
-    os.replace(tmp, path)
+    os.replace(tmp, final)
+    return final
 
 
 # ---------------------------------------------------------------------------------------
@@ -882,7 +953,7 @@ def _worker_run(seed):
                             s["n_action"], s["timeout_s"], s["perturb"], record=record, **kw)
         if record:
             os.makedirs(os.path.join(s["out"], "videos"), exist_ok=True)
-            write_video(r.pop("frames"), os.path.join(s["out"], "videos", f"seed_{seed:05d}.mp4"))
+            write_video(r.pop("frames"), os.path.join(s["out"], "videos", f"seed_{seed:05d}.webm"))
     return r
 
 
@@ -1190,7 +1261,7 @@ def build_parser():
     ap.add_argument("--no-cache", action="store_true",
                     help="re-encode all T_w frames at every decision (for checks; same actions)")
     ap.add_argument("--video", type=int, nargs="?", const=1, default=0,
-                    help="write an mp4 (wrist view beside third person) of the first N episodes (bare flag: 1)")
+                    help="write a VP9 WebM video (wrist view beside third person) of the first N episodes (bare flag: 1)")
     ap.add_argument("--latency", action="store_true",
                     help="Table III: time one decision for N_infer=1..10 with and without the frame cache; needs --data")
     ap.add_argument("--data", help="dataset written by 02_preprocess (for --latency: validation windows)")

@@ -51,7 +51,8 @@ Outputs in --out:
   explain.png       like Fig. peg_explain: one column per phase present (the middle frame
                     of the phase's longest segment); rows RGB, heatmap overlay, ratio bars
   ratios_time.png   the three ratios over the episode, phases shaded
-  overlay.mp4       RGB | heatmap overlay | ratio bars, frame by frame (mp4v)
+  overlay.webm      RGB | heatmap overlay | ratio bars, frame by frame (VP9; overlay.mp4
+                    with mp4v where opencv lacks VP9)
 
 Run (after 03_train):
   .venv/bin/python 05_explain.py --ckpt runs/peg_sota/ckpt.pt \
@@ -95,7 +96,7 @@ PAPER_PEG_PCT = {
 
 HEATMAP_CMAP = "jet"                  # matplotlib colour map of the overlay
 OVERLAY_ALPHA = 0.45                  # weight of the colour map over the RGB
-VIDEO_PANEL_PX = 240                  # each panel of the mp4 is upscaled to this size
+VIDEO_PANEL_PX = 240                  # each panel of the video is upscaled to this size
 MODALITY_COLOURS = {"force": "#d62728", "pose": "#1f77b4", "vision": "#2ca02c"}
 PHASE_COLOURS = ("#dddddd", "#ffe08a", "#a6d8f0", "#c8e6a0")
 
@@ -475,23 +476,25 @@ def video_frames(expl: Explanation, size_px=VIDEO_PANEL_PX, mode="nearest"):
 
 
 def write_video(path, expl: Explanation, fps, size_px=VIDEO_PANEL_PX, mode="nearest"):
-    """mp4 (mp4v codec) of video_frames, written to a temporary name then renamed
-    (the container is chosen by the extension, hence NAME.tmp.mp4)."""
-    import cv2
-    tmp = path[:-4] + ".tmp.mp4" if path.endswith(".mp4") else path + ".tmp.mp4"
-    writer = None
+    """The frames of video_frames as a VP9 WebM (mp4v MP4 where opencv lacks VP9), through
+    04_rollout.open_video (the one home of the video format; written to a temporary name,
+    then renamed). The extension of `path` follows the format; returns the path written."""
+    ro = _stage("04_rollout")
+    writer, tmp, final = None, None, path
     try:
         for frame in video_frames(expl, size_px, mode):
             if writer is None:
-                writer = cv2.VideoWriter(tmp, cv2.VideoWriter_fourcc(*"mp4v"), float(fps),
-                                         (frame.shape[1], frame.shape[0]))
-                if not writer.isOpened():
-                    raise ExplainError(f"cv2.VideoWriter cannot open {tmp} (mp4v)")
+                try:
+                    writer, tmp, final = ro.open_video(path, fps, frame.shape[1], frame.shape[0])
+                except ro.RolloutError as e:
+                    raise ExplainError(str(e))
             writer.write(frame)
     finally:
         if writer is not None:
             writer.release()
-    os.replace(tmp, path)
+    if tmp is not None:
+        os.replace(tmp, final)
+    return final
 
 
 # ---- all outputs -------------------------------------------------------------------
@@ -519,8 +522,8 @@ def write_outputs(expl: Explanation, out_dir, info=None, video=True, fps=CONTROL
     _savefig(fig, paths["ratios_time.png"])
     plt.close(fig)
     if video:
-        paths["overlay.mp4"] = os.path.join(out_dir, "overlay.mp4")
-        write_video(paths["overlay.mp4"], expl, fps, mode=mode)
+        path = write_video(os.path.join(out_dir, "overlay.webm"), expl, fps, mode=mode)
+        paths[os.path.basename(path)] = path
     return paths
 
 
@@ -728,7 +731,7 @@ def build_parser():
                     help="heatmap upsampling for the overlays: nearest shows the patch cells")
     ap.add_argument("--batch-size", type=int, default=64, help="windows per fusion pass")
     ap.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: all)")
-    ap.add_argument("--no-video", action="store_true", help="skip overlay.mp4")
+    ap.add_argument("--no-video", action="store_true", help="skip the overlay video")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar")
     return ap
 

@@ -248,8 +248,9 @@ def test_cli_writes_all_outputs(tmp_path, episode, normalizer, capsys):
     out = str(tmp_path / "explain")
     assert ex.main(["--ckpt", ckpt, "--episode", ep_path, "--out", out, "--no-progress"]) == 0
     assert "approach" in capsys.readouterr().out
+    video = "overlay" + importlib.import_module("04_rollout").video_format()[1]
     for name in ("ratios.csv", "phases.json", "phases.md", "explain.png", "ratios_time.png",
-                 "overlay.mp4"):
+                 video):
         assert os.path.getsize(os.path.join(out, name)) > 0, name
     assert not [n for n in os.listdir(out) if "tmp" in n]
     rows = _read_csv(os.path.join(out, "ratios.csv"))
@@ -270,7 +271,7 @@ def test_cli_writes_all_outputs(tmp_path, episode, normalizer, capsys):
     import cv2
     img = cv2.imread(os.path.join(out, "explain.png"))
     assert img is not None and img.shape[0] > 200 and img.shape[1] > 300
-    cap = cv2.VideoCapture(os.path.join(out, "overlay.mp4"))
+    cap = cv2.VideoCapture(os.path.join(out, video))
     n = 0
     while cap.read()[0]:
         n += 1
@@ -303,7 +304,7 @@ def test_concat_checkpoint_gives_norm_shares_and_no_heatmap(tmp_path, episode, n
     md = open(os.path.join(out, "phases.md")).read()
     assert "norm share" in md
     assert os.path.getsize(os.path.join(out, "explain.png")) > 0
-    assert not os.path.exists(os.path.join(out, "overlay.mp4"))
+    assert not [n for n in os.listdir(out) if n.startswith("overlay")]
 
 
 def test_live_rollout_is_explained(tmp_path, normalizer):

@@ -592,7 +592,7 @@ def test_video_is_written(ckpt_path, tmp_path):
     out = tmp_path / "vid"
     R.main(["--ckpt", ckpt_path, "--out", str(out), "--seed", "1005", "--episodes", "1",
             "--timeout", "0.5", "--video", "--workers", "1", "--quiet", "--n-sim", "200"])
-    cap = cv2.VideoCapture(str(out / "videos" / "seed_01005.mp4"))
+    cap = cv2.VideoCapture(str(out / "videos" / ("seed_01005" + R.video_format()[1])))
     n = 0
     while True:
         ok, frame = cap.read()
@@ -602,6 +602,28 @@ def test_video_is_written(ckpt_path, tmp_path):
         assert frame.shape == (240, 240 + 320, 3)
     steps = R.read_results(str(out / "results.jsonl"))[0]["steps"]
     assert n == steps + 1  # the reset observation, then one frame per step
+
+
+def test_pinned_opencv_writes_browser_playable_vp9_webm(tmp_path):
+    """The pinned opencv-python-headless opens the VP9 writer: the file is a WebM
+    (Matroska's EBML magic, codec id V_VP9) that reads back frame for frame."""
+    import cv2
+    assert R.video_format() == ("VP90", ".webm")
+    H, W = 24, 32                                 # third-person size; the wrist is H x H
+    frames = [(np.full((16, 16, 3), 40 * i, np.uint8), np.full((H, W, 3), 30 * i, np.uint8))
+              for i in range(4)]
+    path = R.write_video(frames, str(tmp_path / "clip.mp4"), fps=10)
+    assert path == str(tmp_path / "clip.webm") and os.listdir(tmp_path) == ["clip.webm"]
+    data = open(path, "rb").read()
+    assert data[:4] == b"\x1a\x45\xdf\xa3" and b"V_VP9" in data
+    cap = cv2.VideoCapture(path)
+    shapes = []
+    while True:
+        ok, frame = cap.read()
+        if not ok:
+            break
+        shapes.append(frame.shape)
+    assert shapes == [(H, H + W, 3)] * 4
 
 
 def test_cutoff_wrapper_live_restarts_until_the_budget(tiny):
