@@ -361,14 +361,16 @@ def plot_eval(runs, path, title=""):
         rate = 100 * s["success_rate"]
         err = [[max(0.0, rate - 100 * s["ci_low"])], [max(0.0, 100 * s["ci_high"] - rate)]]
         ax0.bar(i, rate, color=c, yerr=err, capsize=4)
-        ax0.text(i, 2, f"{s['successes']}/{s['n']}", ha="center", va="bottom", fontsize=8,
-                 color="white" if rate > 12 else "black")
+        ax0.text(i, 2, f"{s['successes']}/{s['n']}", ha="center", va="bottom",
+                 fontsize=8 if len(runs) <= 6 else 6, color="white" if rate > 12 else "black")
         times = [r["time_s"] for r in rec if r["success"]]
         if times:
             ax1.plot(grid, gaussian_kde(times, grid), color=c, label=f"{label} (n={len(times)})")
             ax1.plot(times, np.zeros(len(times)), "|", color=c, alpha=0.5)
     ax0.set_xticks(range(len(runs)))
-    ax0.set_xticklabels([lab for lab, _ in runs], rotation=20, ha="right", fontsize=8)
+    # steeper labels when there are many bars, so that neighbours do not overlap
+    ax0.set_xticklabels([lab for lab, _ in runs], rotation=20 if len(runs) <= 4 else 45,
+                        ha="right", fontsize=8)
     ax0.set_ylim(0, 105)
     ax0.set_ylabel("success rate (%), Wilson 95%")
     ax1.set_xlabel("completion time, successes only (s)")
