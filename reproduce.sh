@@ -8,11 +8,15 @@
 #   bash reproduce.sh baselines    # then CA and concatenation on the same data and
 #                                  # seeds, and the SO-TA checkpoint with force / image
 #                                  # zero-masked at evaluation (longer)
+#   bash reproduce.sh experiments  # then tools/experiments.py: fusion comparison,
+#                                  # modality ablation, visual perturbation, interpretability
+#                                  # and their report in $RUNS/experiments (much longer)
 #
 # Every stage is resumable: rerunning the script skips what is already on disk.
 # Knobs (environment variables): EPISODES (demonstrations), EVAL_EPISODES (rollouts),
 # EVAL_SEED (first held-out seed), IMAGE_SIZE, DATA, RUNS, STEPS (training steps; empty
-# keeps the preset's), PY (python interpreter).
+# keeps the preset's), PY (python interpreter); for experiments also EXPLAIN_EPISODES,
+# VIDEOS=0, TIMEOUT, N_INFER, TRAIN_THREADS (tools/experiments.py --help).
 set -euo pipefail
 cd "$(dirname "$0")"
 
@@ -26,7 +30,7 @@ RUNS=${RUNS:-runs}
 STEPS=${STEPS:-}
 WORKERS=${WORKERS:-2}
 MODE=${1:-quick}
-case "$MODE" in quick|baselines) ;; *) echo "error: unknown mode '$MODE' (use: quick, baselines)" >&2; exit 2;; esac
+case "$MODE" in quick|baselines|experiments) ;; *) echo "error: unknown mode '$MODE' (use: quick, baselines, experiments)" >&2; exit 2;; esac
 
 TIMES_FILE="$RUNS/reproduce_times.tsv"
 mkdir -p "$RUNS"
@@ -68,6 +72,10 @@ if [ "$MODE" = baselines ]; then
   stage compare "$PY" 04_rollout.py --compare "$RUNS/peg_sota/eval" "$RUNS/peg_ca/eval" "$RUNS/peg_concat/eval" \
         "$RUNS/peg_sota/eval_mask_force" "$RUNS/peg_sota/eval_mask_image" --out "$RUNS/compare"
 fi
+if [ "$MODE" = experiments ]; then
+  stage experiments "$PY" tools/experiments.py --data "$DATA/dataset.npz" --runs "$RUNS" \
+        --episodes "$EVAL_EPISODES" --seed "$EVAL_SEED" --workers "$WORKERS" "${steps_flag[@]}"
+fi
 mv "$TIMES_FILE.new" "$TIMES_FILE"
 
 # ---- final report -------------------------------------------------------------------
@@ -99,4 +107,6 @@ for name, sec in rows:
     print(f"  {name:22s} {int(sec):6d} s  {100 * int(sec) / total:5.1f}%")
 print(f"\nfigures: {runs}/peg_sota/eval (success bar, time KDE), {runs}/peg_sota/explain "
       f"(heatmaps, ratios), {data} (contact sheet)")
+if os.path.exists(os.path.join(runs, "experiments", "experiments.md")):
+    print(f"experiments: {runs}/experiments/experiments.md (tables, McNemar, figures, videos)")
 EOF

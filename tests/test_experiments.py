@@ -209,6 +209,13 @@ def test_experiments_command_end_to_end_and_resume(tmp_path):
     assert "McNemar, 45 pairs" in md and "38.8" in md
     assert out.count(": todo") == 6 and out.count(" todo (0/2 seeds)") == 17
 
+    # what counts as complete: the seeds, the checkpoint step and the settings
+    d, seeds = str(runs / "peg_sota" / "eval_mask_pose_timeout1s_ninfer1"), [1000, 1001]
+    assert ex.eval_status(d, seeds, 2, {"mask": ["pose"], "timeout_s": 1.0}) == ("complete", 2)
+    assert ex.eval_status(d, seeds, 2, {"mask": []})[0] == "other settings"
+    assert ex.eval_status(d, seeds, 3, {})[0] == "stale"
+    assert ex.eval_status(d, seeds + [1002], 2, {}) == ("partial", 2)
+
     # a rerun finds everything on disk: nothing trained, evaluated or replayed
     mtimes = {p: p.stat().st_mtime for p in runs.glob("*/ckpt.pt")}
     results = {p: p.read_text() for p in runs.glob("*/*/results.jsonl")}

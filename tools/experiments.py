@@ -183,16 +183,21 @@ def training_status(run_dir, steps=None):
     return "partial", step
 
 
-def eval_status(out_dir, seeds, ckpt_step):
-    """('complete' | 'partial' | 'stale' | 'todo', seeds done). Stale: the folder holds
-    results of another checkpoint step (04_rollout then refuses to mix them)."""
+def eval_status(out_dir, seeds, ckpt_step, expect):
+    """('complete' | 'partial' | 'stale' | 'other settings' | 'todo', seeds done). Stale:
+    the folder holds results of another checkpoint step; other settings: its
+    eval_config.json differs from `expect` (a dict of eval_config fields). 04_rollout
+    refuses to add to either, with a message naming the difference."""
     res = os.path.join(out_dir, "results.jsonl")
     cfg_path = os.path.join(out_dir, "eval_config.json")
     if not (os.path.exists(res) and os.path.exists(cfg_path)):
         return "todo", 0
     done = {r["seed"] for r in _stage("04_rollout").read_results(res)} & set(seeds)
-    if _read_json(cfg_path).get("ckpt_step") != ckpt_step:
+    cfg = _read_json(cfg_path)
+    if cfg.get("ckpt_step") != ckpt_step:
         return "stale", len(done)
+    if any(cfg.get(k) != v for k, v in expect.items()):
+        return "other settings", len(done)
     summary = os.path.join(out_dir, "summary.json")
     if (len(done) == len(seeds) and os.path.exists(summary)
             and os.path.getmtime(summary) >= os.path.getmtime(res)):
@@ -288,6 +293,18 @@ class Runner:
                 argv += [flag, str(v)]
         return argv + (["--quiet"] if a.quiet else [])
 
+    def expected(self, c):
+        """The eval_config.json fields this condition's folder must hold (the mask is the
+        checkpoint's plus the evaluation's, as 04_rollout records it)."""
+        a, ro = self.args, _stage("04_rollout")
+        exp = {"perturb": list(c.perturb), "cutoff_s": None, "n_action": ro.DEFAULT_N_ACTION,
+               "mask": sorted(set(c.training.mask) | set(c.eval_mask)),
+               "timeout_s": float(a.timeout if a.timeout is not None
+                                  else _stage("01_collect").TIMEOUT_S)}
+        if a.n_infer is not None:
+            exp["n_infer"] = a.n_infer
+        return exp
+
     def evaluate(self, exp, c, seen):
         d = self.eval_dir(c)
         rel = os.path.relpath(d, self.runs)
@@ -295,7 +312,7 @@ class Runner:
             print(f"[eval] {exp}/{c.key}: {rel} (evaluated above as {seen[d]})")
             return
         seen[d] = f"{exp}/{c.key}"
-        state, n = eval_status(d, self.seeds, self.ckpt_step(c.training))
+        state, n = eval_status(d, self.seeds, self.ckpt_step(c.training), self.expected(c))
         if state == "complete":
             print(f"[eval] {exp}/{c.key}: {rel} complete ({n}/{len(self.seeds)} seeds), skipped")
             return
