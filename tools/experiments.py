@@ -25,7 +25,9 @@ seed by seed and compared with the exact McNemar test (tools/stats.py).
                    perturbation.png (04_rollout.plot_eval: bars + success-time KDE),
                    interpretability.png, perturbation_sheet.png (tools/perturb_sheet.py),
                    videos/ (one success and one failure per experiment where one exists,
-                   replayed with 04_rollout's recording path, the one behind --video)
+                   replayed with 04_rollout's recording path, the one behind --video);
+                   explain/EPISODE.json, interpretability.json, videos.json and
+                   perturbation_sheet.json keep what is done for the next run
 
 Resumable: a training whose meta.json says it reached its total steps is skipped (else
 03_train --resume continues it); an evaluation whose results.jsonl holds every seed for
@@ -481,9 +483,10 @@ def record_videos(runner, exp, conds, videos, cache):
             continue
         c, rec = pick
         stem = os.path.join(runner.out, "videos", f"{exp}_{outcome}_{c.key}_seed{rec['seed']:05d}")
+        step = runner.ckpt_step(c.training)
         old = [v for v in videos if v["experiment"] == exp and v["outcome"] == outcome]
-        if old and old[0]["stem"] == os.path.basename(stem) and os.path.exists(
-                os.path.join(runner.out, old[0]["file"])):
+        if old and old[0]["stem"] == os.path.basename(stem) and old[0].get("ckpt_step") == step \
+                and os.path.exists(os.path.join(runner.out, old[0]["file"])):
             print(f"[video] {exp} {outcome}: {old[0]['file']} exists, skipped")
             continue
         if runner.args.dry_run:
@@ -492,7 +495,7 @@ def record_videos(runner, exp, conds, videos, cache):
         path, r = replay_video(runner.eval_dir(c), rec["seed"], stem + ".webm", cache)
         same = (r["reason"], r["steps"]) == (rec["reason"], rec["steps"])
         entry = {"experiment": exp, "outcome": outcome, "condition": c.key, "label": c.label,
-                 "seed": rec["seed"], "stem": os.path.basename(stem),
+                 "seed": rec["seed"], "stem": os.path.basename(stem), "ckpt_step": step,
                  "file": os.path.relpath(path, runner.out), "recorded_reason": rec["reason"],
                  "replay_reason": r["reason"], "replay_time_s": r["time_s"],
                  "reproduced": bool(same)}
@@ -689,13 +692,10 @@ def run(args):
             raise ExperimentError(f"{flag} {v}: must be >= {lo}")
     runner = Runner(args)
     plan = build_plan()
-    os.makedirs(runner.out, exist_ok=True)
-    videos_path = os.path.join(runner.out, "videos.json")
-    videos = _read_json(videos_path) if os.path.exists(videos_path) else []
-    interp_path = os.path.join(runner.out, "interpretability.json")
-    interp = _read_json(interp_path) if os.path.exists(interp_path) else None
-    sheet_path = os.path.join(runner.out, "perturbation_sheet.json")
-    sheet = _read_json(sheet_path) if os.path.exists(sheet_path) else None
+    saved = {name: os.path.join(runner.out, name + ".json")
+             for name in ("videos", "interpretability", "perturbation_sheet")}
+    videos, interp, sheet = (_read_json(p) if os.path.exists(p) else None for p in saved.values())
+    videos = videos or []
     print(f"=== experiments on {runner.task}: {runner.data}, seeds {runner.seeds[0]}-"
           f"{runner.seeds[-1]}, runs in {runner.runs}, report in {runner.out}"
           f"{' (dry run: nothing is run)' if args.dry_run else ''}", flush=True)
@@ -709,24 +709,19 @@ def run(args):
         for exp in (e for e in only if e in plan):
             for c in plan[exp]:
                 runner.evaluate(exp, c, seen)
-            if args.videos and not args.dry_run:
+            if args.dry_run:
+                continue
+            os.makedirs(runner.out, exist_ok=True)
+            if args.videos:
                 record_videos(runner, exp, plan[exp], videos, policy_cache)
-                _write_json(videos_path, videos)
-            if exp == "perturbation" and not args.dry_run and (
-                    sheet is None or not os.path.exists(os.path.join(runner.out, sheet["file"]))):
-                seeds = runner.seeds[:SHEET_SEEDS]
-                chk = perturb_sheet.perturbation_sheet(
-                    os.path.join(runner.out, "perturbation_sheet.png"), seeds, runner.task)
-                sheet = {"file": "perturbation_sheet.png", "seeds": seeds, "check": chk}
-                _write_json(sheet_path, sheet)
-                print(f"[sheet] {os.path.join(runner.out, sheet['file'])}; "
-                      f"{perturb_sheet.physics_line(chk)}")
-            if not args.dry_run:
-                write_report(runner, plan, interp, videos, sheet)
+                _write_json(saved["videos"], videos)
+            if exp == "perturbation":
+                sheet = make_sheet(runner, sheet, saved["perturbation_sheet"])
+            write_report(runner, plan, interp, videos, sheet)   # a partial report, early
         if "explain" in only:
             interp = run_explain(runner, args) or interp
             if interp is not None:
-                _write_json(interp_path, interp)
+                _write_json(saved["interpretability"], interp)
     if args.dry_run:
         return None
     doc = write_report(runner, plan, interp, videos, sheet)
@@ -735,6 +730,20 @@ def run(args):
           f"({', '.join(f for f in sorted(os.listdir(runner.out)) if f.endswith('.png'))})"
           f"{', videos/' if videos else ''}")
     return doc
+
+
+def make_sheet(runner, sheet, path):
+    """The perturbation contact sheet and physics check (tools/perturb_sheet.py) on the
+    first held-out seeds, unless already on disk. -> its record for the report."""
+    if sheet is not None and os.path.exists(os.path.join(runner.out, sheet["file"])):
+        return sheet
+    seeds = runner.seeds[:SHEET_SEEDS]
+    chk = perturb_sheet.perturbation_sheet(os.path.join(runner.out, "perturbation_sheet.png"),
+                                           seeds, runner.task)
+    sheet = {"file": "perturbation_sheet.png", "seeds": seeds, "check": chk}
+    _write_json(path, sheet)
+    print(f"[sheet] {os.path.join(runner.out, sheet['file'])}; {perturb_sheet.physics_line(chk)}")
+    return sheet
 
 
 def run_explain(runner, args):
