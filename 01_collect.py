@@ -8,8 +8,8 @@ the gripper, the TCP pose and a wrist RGB camera are logged at 10 Hz. A scripted
 servos on a noisy per-step measurement of the hole and goes blind in xy once the peg
 hides the opening, which leaves it more than the passive capture range off in most
 episodes, so it has to find the hole by touch: it presses on the rim and walks toward
-the opening along the centre of pressure that the F/T torque reveals. The safety rule is the paper's 5 N, and the
-timeout its 100 s.
+the opening along the centre of pressure that the F/T torque reveals. The safety rule is
+the paper's 5 N, and the timeout its 100 s.
 
 Frames and signs (every later stage relies on these):
 - World = PyBullet world, z up, robot base at the origin. Quaternions (x, y, z, w).
@@ -24,50 +24,31 @@ Frames and signs (every later stage relies on these):
   step stops. Inertia counts too: a 5 cm jump in one 0.1 s step trips it.
 - `Env.workspace` = (lo, hi): every commanded TCP target is clamped into this world box.
 
-Design, and the measurements behind it (`--benchmark`, 200 seeds, 2 workers on a shared
-2-core machine; README has the table). The speeds, forces and episode lengths below were
-measured before the last task change (hole +-25 mm, start +-15 mm around the nominal hole,
-a proportional descent, a 2.5 N press); the current task (hole +-12 mm, start +-6 mm
-around the hole, 5 mm/s descent, 1.5 N press, first step held) made 200/200 with 98.5%
-searching demonstrations, episodes of 108 steps on average and a largest filtered |f| of
-2.7 N (`01_collect.py --episodes 200`, summary.json):
-- Controller: F = K e + Lambda D (v_ref - v), tau = J^T F + N^T tau_0 + h (Robot.torques).
-  K = 1500 N/m and 60 N m/rad: 2.5 N of press force is a 1.7 mm offset.
+Design (README "Choices the paper leaves open" gives the reasons and the measurements
+behind them; README "Benchmarks" the measured figures, from `tools/bench.py collect`):
+- Controller: F = K e + Lambda D (v_ref - v), tau = J^T F + N^T tau_0 + h (Robot.torques),
+  K = 1500 N/m in x and y, 500 N/m along world z (the insertion axis), 60 N m/rad.
 - Peg: a fixed link of a generated Panda URDF (in the temp dir; the F/T then equals the
   contact force, with no slip). Round (r = 10 mm, URDF_USE_IMPLICIT_CYLINDER, no 1 mm
   hull margin), because yaw is not observable from pose increments and an 80 px image.
-- Passive capture range at 0.1 mm: the peg slides in by itself from offsets up to
-  1.2 mm, not from 1.5 mm. Bullet's contact model rounds the cylinder's rim, which then
-  acts like a ~1 mm edge fillet that guides the peg over the wall's edge. The expert's
-  approach leaves about 1.5 mm std per axis, so 78% of the demonstrations (of 200)
-  contain an F/T-guided walk.
-- Clearance: 0.1 mm (total). The expert succeeded 200/200 here. At 0.05 mm it made
-  98/100 and at 0.02 mm 99/100; every failure was a jam 1.9 mm deep with the peg 0.03 mm
-  inside a wall. That overlap is the size of the contact's own penetration, so below
-  0.1 mm the contact model, not the task, decides the outcome.
-- Episodes last about 6.5 s (65 steps, at most 72); on average 4.2 of those steps
-  walk by touch. Filtered |f|: median episode maximum 1.8 N, largest 3.7 N (pressing
-  while walking). Touching the block top at the expert's 3 mm/s peaks at 1.2 N
-  filtered (3.7 N raw). At 10 mm/s it peaks at 1.9 N filtered but 14.9 N raw, which a
-  raw 5 N limit would wrongly trip. At 20 and 50 mm/s it reaches 6.5 and 10.2 N
-  filtered (29 and 77 N raw), and the limit trips. A hard push trips it too (tests).
-- Touch is needed: with its F/T walk switched off, the same expert succeeds on 6 of 50
-  seeds (12%), those whose estimate fell inside the capture range.
-- Speed on one core of the shared 2-core machine (load 3-7): 60-120 episodes/min at
-  96 px and 24-42 at 224 px. Without rendering, physics runs 6-21x real time in wall
-  time and 23-27x per CPU second (the controller costs ~0.1 ms, a Bullet step ~0.03 ms).
+- Clearance 0.1 mm (total): the tightest at which the task, not the contact model's own
+  penetration, decides whether the expert gets in.
+- Passive capture: the peg slides in by itself from offsets up to about 1.2 mm (Bullet
+  rounds the cylinder's rim, which then guides it over the wall's edge). The expert's
+  approach leaves it further off than that in most episodes, so most demonstrations
+  contain an F/T-guided walk, and with the walk switched off the expert mostly fails.
 
 Run:
     python 01_collect.py --task peg --episodes 200 --out data/peg --seed 0 --workers 2 \
         --image-size 80
 writes data/peg/episode_00000.npz ... (one per successful episode, atomic), summary.json
 and contact_sheet.png: 3 min on the shared 2-core machine (about 1 min when idle),
-5.5 MB at 80 px. Rerunning skips episodes already on
-disk. Episode i uses seed (seed + i), and its retry j uses seed + i + 100000 j.
+5.5 MB at 80 px. Rerunning skips episodes already on disk. Episode i uses seed
+(seed + i), and its retry j uses seed + i + 100000 j.
 Evaluation seeds (04_rollout) start at 1000, so they never repeat a training scene of
 runs below 1000 episodes.
-    python 01_collect.py --benchmark --episodes 200 --workers 2 --out runs/collect_bench
-measures everything above (about 3 min).
+The expert's success rate, forces, speeds and capture range over many seeds are a
+benchmark beside this file: `python tools/bench.py collect --episodes 200 --workers 2`.
 """
 import abc
 import argparse
@@ -81,6 +62,10 @@ import time
 
 import numpy as np
 
+from lib.files import atomic_savez, atomic_write, atomic_write_json
+from lib.rotations import (quat_from_axis_angle, quat_multiply, quat_to_matrix,
+                           rotvec_from_matrix, slerp)
+
 # ----------------------------------------------------------------------------- config
 SCHEMA_VERSION = 1
 PHASES = ("approach", "search", "insertion", "done")
@@ -91,6 +76,9 @@ FORCE_LIMIT_N = 5.0             # paper's safety threshold, on the filtered |f|
 TIMEOUT_S = 100.0               # paper's timeout
 PERTURBATIONS = ("light", "distractor", "occlusion")
 FT_TAU_S = 0.030                # F/T low-pass time constant (first-order filter)
+# Default wrist-camera size: the quick preset's input (the paper's is 224 px). Later
+# stages read the size from the episodes, the dataset and the checkpoint.
+IMAGE_SIZE_PX = 80
 
 # Cartesian impedance at the TCP, errors in world axes (Robot.torques)
 K_TRANS_N_PER_M = 1500.0        # x, y: contact force = K x offset (3 N needs 2 mm)
@@ -121,58 +109,16 @@ CAMERA_FOV_DEG = 60.0
 
 # ----------------------------------------------------------------------------- rotations
 def quat_to_mat(q):
-    x, y, z, w = q
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
-
-
-def quat_mul(a, b):
-    ax, ay, az, aw = a
-    bx, by, bz, bw = b
-    return np.array([aw * bx + ax * bw + ay * bz - az * by,
-                     aw * by - ax * bz + ay * bw + az * bx,
-                     aw * bz + ax * by - ay * bx + az * bw,
-                     aw * bw - ax * bx - ay * by - az * bz])
-
-
-def quat_from_axis_angle(axis, angle):
-    axis = np.asarray(axis, float) / np.linalg.norm(axis)
-    return np.r_[axis * math.sin(angle / 2), math.cos(angle / 2)]
-
-
-def rotvec_from_mat(R):
-    """Log map SO(3) -> rotation vector (rad), robust near 0 and pi."""
-    c = np.clip((np.trace(R) - 1) / 2, -1.0, 1.0)
-    angle = math.acos(c)
-    v = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
-    if angle < 1e-6:
-        return 0.5 * v
-    if angle > math.pi - 1e-4:           # near pi: axis from the symmetric part
-        axis = np.sqrt(np.maximum((np.diag(R) + 1) / 2, 0))
-        axis *= np.sign(v + (v == 0))
-        return axis / (np.linalg.norm(axis) + 1e-12) * angle
-    return v * angle / (2 * math.sin(angle))
-
-
-def slerp(q0, q1, s):
-    q0 = np.asarray(q0, float)
-    q1 = np.asarray(q1, float)
-    d = float(np.dot(q0, q1))
-    if d < 0:
-        q1, d = -q1, -d
-    if d > 0.9995:
-        q = q0 + s * (q1 - q0)
-        return q / np.linalg.norm(q)
-    th = math.acos(d)
-    return (math.sin((1 - s) * th) * q0 + math.sin(s * th) * q1) / math.sin(th)
+    """lib.rotations.quat_to_matrix without renormalising: the simulator's quaternions
+    (PyBullet's, slerp's) are unit already, and rounding them again would change the
+    physics in the last bits."""
+    return quat_to_matrix(q, normalize=False)
 
 
 def down_quat(yaw_rad):
     """Tool pointing straight down (hand z = -world z), rotated by yaw about world z."""
     q_down = np.array([1.0, 0.0, 0.0, 0.0])            # 180 deg about x
-    return quat_mul(quat_from_axis_angle([0, 0, 1], yaw_rad), q_down)
+    return quat_multiply(quat_from_axis_angle([0, 0, 1], yaw_rad), q_down)
 
 
 # ----------------------------------------------------------------------------- robot
@@ -212,10 +158,7 @@ def panda_urdf_path():
     digest = hashlib.sha1(text.encode()).hexdigest()[:12]
     path = os.path.join(tempfile.gettempdir(), f"sota_panda_{digest}.urdf")
     if not os.path.exists(path):
-        tmp = f"{path}.{os.getpid()}.tmp"
-        with open(tmp, "w") as f:
-            f.write(text)
-        os.replace(tmp, path)
+        atomic_write(path, text)            # workers may race to write it: each renames
     return path
 
 
@@ -268,7 +211,7 @@ class Robot:
         for _ in range(iters):
             self.set_joints(q, 0.0)
             x, qu, _, _ = self.tcp_pose()
-            e = np.r_[pos - x, rotvec_from_mat(R_d @ quat_to_mat(qu).T)]
+            e = np.r_[pos - x, rotvec_from_matrix(R_d @ quat_to_mat(qu).T)]
             if np.linalg.norm(e) < 1e-7:        # the link-state precision floor is ~1e-8
                 break
             lin, ang = p.calculateJacobian(self.id, self.tcp_link, [0, 0, 0],
@@ -302,7 +245,7 @@ class Robot:
         Lam = np.linalg.inv(J @ Minv @ J.T)
         e = np.empty(6)
         e[:3] = x_d - np.array(ls[4])
-        e[3:] = rotvec_from_mat(R_d @ quat_to_mat(ls[5]).T)
+        e[3:] = rotvec_from_matrix(R_d @ quat_to_mat(ls[5]).T)
         vel_err = v_ref - np.array(ls[6] + ls[7])
         d_gain = 2 * ZETA * np.sqrt(_K_TASK / np.diag(Lam))
         F = _K_TASK * e + Lam @ (d_gain * vel_err)
@@ -688,7 +631,7 @@ class Env:
     filtered |f| so far; `workspace` = (lo, hi), the world box (m) into which `step`
     clamps every commanded TCP target (the rollout may clamp with it too)."""
 
-    def __init__(self, task="peg", seed=0, image_size=80, perturb=(), gui=False,
+    def __init__(self, task="peg", seed=0, image_size=IMAGE_SIZE_PX, perturb=(), gui=False,
                  timeout_s=TIMEOUT_S, force_limit_n=FORCE_LIMIT_N, clearance_m=None):
         import pybullet as p
         if task not in TASKS:
@@ -778,7 +721,7 @@ class Env:
         if np.dot(q0, q1) < 0:
             q1 = -q1
         R0, R1 = quat_to_mat(q0), quat_to_mat(q1)
-        v_ref = np.r_[(pos1 - pos0) * CONTROL_HZ, rotvec_from_mat(R1 @ R0.T) * CONTROL_HZ]
+        v_ref = np.r_[(pos1 - pos0) * CONTROL_HZ, rotvec_from_matrix(R1 @ R0.T) * CONTROL_HZ]
         step_max, step_raw = 0.0, 0.0
         for i in range(1, SUBSTEPS + 1):
             s = i / SUBSTEPS
@@ -872,15 +815,23 @@ class Env:
         self.close()
 
 
-def make_env(task="peg", seed=0, image_size=80, perturb=(), gui=False,
+def make_env(task="peg", seed=0, image_size=IMAGE_SIZE_PX, perturb=(), gui=False,
              timeout_s=TIMEOUT_S, force_limit_n=FORCE_LIMIT_N, clearance_m=None):
     """The world for `task`; seed s gives the same initial scene for every caller."""
     return Env(task, seed, image_size, perturb, gui, timeout_s, force_limit_n, clearance_m)
 
 
 # ----------------------------------------------------------------------------- episodes
-EPISODE_KEYS = ("rgb", "wrench", "gripper_force", "tcp_pos", "tcp_quat", "gripper_pos",
-                "action_pos", "action_quat", "action_gripper", "phase", "t")
+# The arrays of an episode file: name -> (dtype, shape after the T steps); rgb is
+# (T, H, W, 3). Step k holds observation k and action k (the target for [t_k, t_k+1)).
+EPISODE_FORMAT = {
+    "rgb": (np.uint8, None), "wrench": (np.float32, (6,)), "gripper_force": (np.float32, ()),
+    "tcp_pos": (np.float64, (3,)), "tcp_quat": (np.float64, (4,)),
+    "gripper_pos": (np.float32, ()), "action_pos": (np.float64, (3,)),
+    "action_quat": (np.float64, (4,)), "action_gripper": (np.float32, ()),
+    "phase": (np.int8, ()), "t": (np.float64, ()),
+}
+EPISODE_KEYS = tuple(EPISODE_FORMAT)
 META_KEYS = ("task", "seed", "success", "clearance_m", "image_size", "schema_version", "control_hz")
 
 
@@ -894,11 +845,8 @@ def save_episode(path, arrays, meta):
     missing = [k for k in EPISODE_KEYS if k not in arrays]
     if missing:
         raise EpisodeError(f"{path}: missing arrays {missing}")
-    tmp = path + ".tmp"
-    with open(tmp, "wb") as f:
-        np.savez_compressed(f, meta=np.array(json.dumps(meta)),
-                            **{k: np.asarray(arrays[k]) for k in EPISODE_KEYS})
-    os.replace(tmp, path)
+    atomic_savez(path, meta=np.array(json.dumps(meta)),
+                 **{k: np.asarray(arrays[k]) for k in EPISODE_KEYS})
 
 
 def load_episode(path):
@@ -929,7 +877,7 @@ def load_episode(path):
     return arrays, meta
 
 
-def run_episode(task="peg", seed=0, image_size=80, perturb=(), timeout_s=TIMEOUT_S,
+def run_episode(task="peg", seed=0, image_size=IMAGE_SIZE_PX, perturb=(), timeout_s=TIMEOUT_S,
                 force_limit_n=FORCE_LIMIT_N, env=None, clearance_m=None):
     """Roll the expert out once. -> (arrays, meta). Step k holds obs_k and action_k;
     the last step is the terminal observation, its action recorded, never executed."""
@@ -954,17 +902,7 @@ def run_episode(task="peg", seed=0, image_size=80, perturb=(), timeout_s=TIMEOUT
         if env.status != "running":
             break
         obs = env.step(pos, quat, grip)
-    arrays = dict(rgb=np.stack(rec["rgb"]).astype(np.uint8),
-                  wrench=np.array(rec["wrench"], np.float32),
-                  gripper_force=np.array(rec["gripper_force"], np.float32),
-                  tcp_pos=np.array(rec["tcp_pos"], np.float64),
-                  tcp_quat=np.array(rec["tcp_quat"], np.float64),
-                  gripper_pos=np.array(rec["gripper_pos"], np.float32),
-                  action_pos=np.array(rec["action_pos"], np.float64),
-                  action_quat=np.array(rec["action_quat"], np.float64),
-                  action_gripper=np.array(rec["action_gripper"], np.float32),
-                  phase=np.array(rec["phase"], np.int8),
-                  t=np.array(rec["t"], np.float64))
+    arrays = {k: np.array(rec[k], dtype) for k, (dtype, _) in EPISODE_FORMAT.items()}
     # first-contact spike: the largest force in the 0.5 s around the first contact step
     k0 = first_contact if first_contact is not None else len(env.force_log)
     window = env.force_log[max(k0 - 2, 0):k0 + 5]
@@ -1025,33 +963,7 @@ def existing_episode_ok(path):
         return False
 
 
-def contact_sheet(arrays, meta, path, n=12):
-    """A grid of wrist frames over one episode, with time, phase and |f| under each."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    T = len(arrays["t"])
-    idx = np.unique(np.linspace(0, T - 1, min(n, T)).round().astype(int))
-    cols = 6
-    rows = int(math.ceil(len(idx) / cols))
-    fig, axes = plt.subplots(rows, cols, figsize=(2 * cols, 2.6 * rows), squeeze=False)
-    for ax in axes.flat:
-        ax.axis("off")
-    for ax, k in zip(axes.flat, idx):
-        ax.imshow(arrays["rgb"][k], interpolation="nearest")
-        fmag = float(np.linalg.norm(arrays["wrench"][k][:3]))
-        ax.set_title(f"t={arrays['t'][k]:.1f}s {PHASES[int(arrays['phase'][k])]}\n|f|={fmag:.1f} N",
-                     fontsize=8)
-    fig.suptitle(f"{meta['task']} seed {meta['seed']}: wrist camera {meta['image_size']} px "
-                 f"(clearance {meta['clearance_m'] * 1e3:.2f} mm)", fontsize=9)
-    fig.tight_layout()
-    tmp = path + ".tmp.png"
-    fig.savefig(tmp, dpi=100)
-    plt.close(fig)
-    os.replace(tmp, path)
-
-
-def collect(task, episodes, out, seed=0, workers=2, image_size=80, perturb=(),
+def collect(task, episodes, out, seed=0, workers=2, image_size=IMAGE_SIZE_PX, perturb=(),
             keep_failures=False, max_attempts=5, timeout_s=TIMEOUT_S, progress=True, clearance_m=None):
     """Collect `episodes` successful expert episodes into `out` (resumable). -> summary."""
     from tqdm import tqdm
@@ -1114,160 +1026,13 @@ def collect(task, episodes, out, seed=0, workers=2, image_size=80, perturb=(),
                    max_force_n=max([m["max_force_n"] for m in metas], default=0.0),
                    contact_spike_max_n=max([m.get("contact_spike_n", 0.0) for m in metas], default=0.0),
                    schema_version=SCHEMA_VERSION)
-    tmp = sp + ".tmp"
-    with open(tmp, "w") as f:
-        json.dump(summary, f, indent=2)
-    os.replace(tmp, sp)
+    atomic_write_json(sp, summary)
     if metas:
+        from tools.report import contact_sheet
         first = min(i for i in range(episodes) if os.path.exists(episode_path(out, i)))
         a, m = load_episode(episode_path(out, first))
         contact_sheet(a, m, os.path.join(out, "contact_sheet.png"))
     return summary
-
-
-# ----------------------------------------------------------------------------- benchmarks
-def _bench_one(job):
-    """One expert episode, no saving: its outcome and force/search statistics."""
-    task, seed, clearance_m = job
-    env = make_env(task, seed, 8, clearance_m=clearance_m)
-    env.render_enabled = False
-    _, meta = run_episode(seed=seed, env=env)
-    env.close()
-    return meta
-
-
-def _bench_no_touch(job):
-    """The expert with its F/T walk switched off (it presses where its approach left it
-    and waits): succeeds only when that falls inside the passive capture range."""
-    task, seed, clearance_m = job
-    env = make_env(task, seed, 8, clearance_m=clearance_m, timeout_s=10.0)
-    env.render_enabled = False
-    obs = env.reset()
-    ex = env.expert()
-    ex.step[:] = 0.0
-    ex.step_min_m = 0.0
-    while env.status == "running":
-        pos, quat, grip, _ = ex.act(obs)
-        obs = env.step(pos, quat, grip)
-    ok = env.status == "success"
-    env.close()
-    return ok
-
-
-def measure_capture_range(task="peg", clearance_m=None, offsets_mm=(0.5, 1.0, 1.2, 1.5, 2.0, 3.0),
-                          seeds=(0, 1, 2)):
-    """Passive capture: the expert is told the hole pose offset by d (along a hole axis
-    and along the diagonal) and only presses, with no walking. Returns {d_mm: fraction
-    that slid in within 3 s of touching}."""
-    out = {}
-    for d_mm in offsets_mm:
-        caught = []
-        for seed in seeds:
-            for ang in (0.0, math.pi / 4):
-                env = make_env(task, seed, 8, clearance_m=clearance_m)
-                env.render_enabled = False
-                obs = env.reset()
-                ex = env.expert()
-                th = env.task.hole_yaw + ang
-                ex.aim_xy = env.task.hole_xy + d_mm * 1e-3 * np.array([math.cos(th), math.sin(th)])
-                ex.meas_noise_m = 0.0
-                ex.step[:] = 0.0
-                ex.step_min_m = 0.0
-                n_press = 0
-                while env.status == "running" and n_press < 30 and ex.stage != "insert":
-                    pos, quat, grip, _ = ex.act(obs)
-                    n_press += ex.stage == "press"
-                    obs = env.step(pos, quat, grip)
-                caught.append(ex.stage == "insert" or env.status == "success")
-                env.close()
-        out[float(d_mm)] = float(np.mean(caught))
-    return out
-
-
-def measure_impact(task="peg", speed_mps=0.02, seed=0):
-    """Descend onto the flat block top (off the hole) at speed_mps, stop the target at
-    the first step whose filtered fz exceeds 1 N (as the expert does), hold 1 s.
-    -> (max filtered |f|, max raw |f|) in N, the safety stop lifted to see the peak.
-    Shows that the 5 N limit catches a careless approach while the expert's 2 mm/s
-    touch stays far below it."""
-    env = make_env(task, seed, 8, force_limit_n=1e6)
-    env.render_enabled = False
-    env.reset()
-    t = env.task
-    p0, q, g = env.commanded()
-    spot = np.r_[t.hole_xy + 0.03 * np.array([math.cos(t.hole_yaw), math.sin(t.hole_yaw)]),
-                 t.top_z + 0.004]
-    for k in range(1, 31):                                 # 3 s to get above the spot
-        env.step(p0 + (spot - p0) * k / 30, q, g)
-    env.force_log = []
-    z = spot[2]
-    obs = env.step(spot, q, g)
-    while obs["wrench"][2] < 1.0 and z > t.top_z - 0.02:
-        z -= speed_mps / CONTROL_HZ
-        obs = env.step(np.r_[spot[:2], z], q, g)
-    for _ in range(10):
-        env.step(np.r_[spot[:2], z], q, g)
-    log = np.array(env.force_log)
-    env.close()
-    return float(log[:, 0].max()), float(log[:, 1].max())
-
-
-def benchmark(task="peg", n_seeds=100, workers=2, seed=0, clearance_m=None, speed_episodes=3):
-    """Everything the README's benchmark table reports; prints progress, returns a dict."""
-    from tqdm import tqdm
-    t0 = time.time()
-    jobs = [(task, seed + i, clearance_m) for i in range(n_seeds)]
-    import multiprocessing as mp
-    if workers > 1:
-        with mp.get_context("spawn").Pool(workers) as pool:
-            metas = list(tqdm(pool.imap(_bench_one, jobs), total=n_seeds, desc="expert"))
-    else:
-        metas = [_bench_one(j) for j in tqdm(jobs, desc="expert")]
-    t_expert = time.time() - t0
-    blind_jobs = jobs[:min(n_seeds, 50)]
-    if workers > 1:
-        with mp.get_context("spawn").Pool(workers) as pool:
-            blind = list(pool.imap(_bench_no_touch, blind_jobs))
-    else:
-        blind = [_bench_no_touch(j) for j in blind_jobs]
-    ok = [m for m in metas if m["success"]]
-    res = dict(task=task, clearance_m=clearance_m if clearance_m is not None else TASKS[task].clearance_m,
-               n_seeds=n_seeds, seeds=[seed, seed + n_seeds - 1], workers=workers,
-               expert_success_rate=len(ok) / n_seeds,
-               failures={m["seed"]: m["status"] for m in metas if not m["success"]},
-               searching_fraction=float(np.mean([m["walk_steps"] >= 1 for m in ok])),
-               walk_steps_mean=float(np.mean([m["walk_steps"] for m in ok])),
-               steps_mean=float(np.mean([m["steps"] for m in ok])),
-               steps_median=float(np.median([m["steps"] for m in ok])),
-               steps_max=int(max(m["steps"] for m in ok)),
-               max_force_n=float(max(m["max_force_n"] for m in ok)),
-               max_force_p50_n=float(np.median([m["max_force_n"] for m in ok])),
-               contact_spike_max_n=float(max(m["contact_spike_n"] for m in ok)),
-               contact_spike_mean_n=float(np.mean([m["contact_spike_n"] for m in ok])),
-               contact_spike_raw_max_n=float(max(m["contact_spike_raw_n"] for m in ok)),
-               expert_wall_s=round(t_expert, 1),
-               # same seeds, F/T walk off: how often the estimate alone is good enough
-               no_touch_success_rate=float(np.mean(blind)), no_touch_seeds=len(blind))
-    # physics real-time factor without rendering, one process
-    t1, c1 = time.time(), time.process_time()
-    sim = sum(_bench_one((task, seed + 10_000 + i, clearance_m))["duration_s"] for i in range(speed_episodes))
-    res["physics_realtime_factor"] = sim / (time.time() - t1)
-    # the same per CPU second of this process: what an idle core would give
-    res["physics_realtime_factor_cpu"] = sim / (time.process_time() - c1)
-    # full episodes (physics + rendering + compressed save) per minute on one core
-    with tempfile.TemporaryDirectory() as d:
-        for size in (96, 224):
-            t1 = time.time()
-            for i in range(speed_episodes):
-                a, m = run_episode(task, seed + 20_000 + i, size, clearance_m=clearance_m)
-                save_episode(os.path.join(d, f"e{i}.npz"), a, m)
-            res[f"episodes_per_min_per_core_{size}px"] = 60 * speed_episodes / (time.time() - t1)
-    res["capture_range"] = measure_capture_range(task, clearance_m)
-    # (filtered, raw) peak |f| in N when touching the block top at each approach speed
-    res["impact_peak_n"] = {f"{v * 1e3:.0f}mm_s": measure_impact(task, v)
-                            for v in (PegExpert.approach_speed_mps, 0.01, 0.02, 0.05)}
-    res["seconds"] = round(time.time() - t0, 1)
-    return res
 
 
 def parse_args(argv=None):
@@ -1279,15 +1044,14 @@ def parse_args(argv=None):
     ap.add_argument("--seed", type=int, default=0, help="base seed: episode i uses seed+i "
                     f"(retry j: +j*{RETRY_SEED_STRIDE})")
     ap.add_argument("--workers", type=int, default=2, help="worker processes (one PyBullet client each)")
-    ap.add_argument("--image-size", type=int, default=80, help="wrist camera size in px (80 quick, 224 paper)")
+    ap.add_argument("--image-size", type=int, default=IMAGE_SIZE_PX,
+                    help=f"wrist camera size in px ({IMAGE_SIZE_PX} quick, 224 paper)")
     ap.add_argument("--perturb", default="", help=f"comma list of visual perturbations: {','.join(PERTURBATIONS)}")
     ap.add_argument("--keep-failures", action="store_true", help="also save failed attempts as failed_*.npz")
     ap.add_argument("--max-attempts", type=int, default=5, help="attempts (new seeds) per episode before giving up")
     ap.add_argument("--timeout", type=float, default=TIMEOUT_S, help="episode timeout in s")
     ap.add_argument("--clearance-mm", type=float, default=None,
                     help="override the task's total clearance in mm (experiments; default: the task's)")
-    ap.add_argument("--benchmark", action="store_true", help="measure expert success over --episodes "
-                    "seeds, speed, capture range and forces; writes OUT/benchmark.json, saves no episodes")
     ap.add_argument("--gui", action="store_true", help="watch one episode in the PyBullet GUI (no saving)")
     ap.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     return ap.parse_args(argv)
@@ -1306,14 +1070,6 @@ def main(argv=None):
     clearance_m = None if args.clearance_mm is None else args.clearance_mm * 1e-3
     if clearance_m is not None and not 0.0 <= clearance_m < 0.01:
         raise SystemExit(f"error: --clearance-mm must be in [0, 10), got {args.clearance_mm}")
-    if args.benchmark:
-        res = benchmark(args.task, args.episodes, args.workers, args.seed, clearance_m)
-        print(json.dumps(res, indent=2))
-        os.makedirs(args.out, exist_ok=True)
-        with open(os.path.join(args.out, "benchmark.json.tmp"), "w") as f:
-            json.dump(res, f, indent=2)
-        os.replace(os.path.join(args.out, "benchmark.json.tmp"), os.path.join(args.out, "benchmark.json"))
-        return 0
     if args.gui:
         env = make_env(args.task, args.seed, args.image_size, perturb, gui=True,
                        timeout_s=args.timeout, clearance_m=clearance_m)

@@ -21,16 +21,13 @@ Run (from the repository root):
 
 It prints episodes, steps, pairs and the size on disk, e.g. for 3 real 01_collect
 episodes: "episodes 3 (skipped 0), steps 196, pairs 145 (train 97, val 48), image 64 px".
-Reading the compressed episode files dominates: about 30 episodes/s at 80 px on a 2-core
-CPU, so 200 episodes take ~10 s (20 synthetic 150-step episodes: 0.5 s at 80 px, 0.9 s
-at 96 px, 3.9 s at 224 px). Rerunning with the same episodes and settings skips the work.
+Reading the compressed episode files dominates: 200 episodes at 80 px take about 10 s
+on a 2-core CPU. Rerunning with the same episodes and settings skips the work.
 
-Size on disk (frames are N x S x S x 3 bytes; features ~380 B a step, indices ~110 B a
-pair). Measured on 20 synthetic 150-step episodes and scaled x10 to 200 episodes
-(30,000 steps, 26,600 pairs); the layout prediction (`--size-report`) agrees to 0.1%:
-     80 px: 0.59 GB     96 px: 0.84 GB     224 px: 4.53 GB
-(the paper's 32,974 steps at 224 px: 4.96 GB of frames). Copying T_w = 8 frames into
-every pair instead would take 5.9 GB at 96 px and 32 GB at 224 px.
+Size on disk: frames are N x S x S x 3 bytes, features about 380 B a step and indices
+about 110 B a pair; `--size-report` predicts the total from the layout tables below
+(README "Benchmarks" lists it at 80, 96 and 224 px). Frames are stored once per step,
+not once per window: copying T_w = 8 frames into every pair would take about 7x more.
 
 Output (all loadable with plain numpy, no need for this script):
 
@@ -62,13 +59,18 @@ Choices the paper leaves open (each documented where it is made):
 """
 import argparse
 import glob
-import importlib
 import json
 import os
 import sys
-import warnings
 
 import numpy as np
+
+from lib import import_stage
+from lib.files import atomic_savez, atomic_write_json
+from lib.rotations import (ID6, matmul3, matrix_from_rot6d, matrix_to_quat, quat_normalize,
+                           quat_to_matrix, rot6d_from_matrix, transpose3, vector_norm)
+
+C = import_stage("01_collect")        # the episode format and its reader
 
 # ---------------------------------------------------------------------------------------
 # Config
@@ -85,8 +87,6 @@ RANGE_EPS = 1e-4           # min-max: dims whose range is below this are not sca
 # free-air |tau| ~1e-4 N m, contact 5-17 mN m.
 FORCE_FLOOR_N = 0.05
 TORQUE_FLOOR_NM = 0.002
-CONTROL_HZ = 10            # f_infer; 01_collect's value (kept here for synthetic data)
-PHASES = ("approach", "search", "insertion", "done")  # same labels as 01_collect
 
 FORCE_NAMES = ("f_norm_n", "f_dir_x", "f_dir_y", "f_dir_z",
                "tau_norm_nm", "tau_dir_x", "tau_dir_y", "tau_dir_z", "gripper_force_n")
@@ -111,23 +111,16 @@ FEATURE_LAYOUT = {
     "quat_order": "xyzw",
 }
 
-# Arrays of an episode file (01_collect), with their trailing shapes.
-EPISODE_ARRAYS = {
-    "rgb": None,  # (T, H, W, 3) uint8, checked on its own
-    "wrench": (6,), "gripper_force": (), "tcp_pos": (3,), "tcp_quat": (4,),
-    "gripper_pos": (), "action_pos": (3,), "action_quat": (4,), "action_gripper": (),
-    "phase": (), "t": (),
-}
-
-# The dtypes 01_collect stores the live streams with. ObsWindow rounds live observations
-# the same way, so live features equal dataset features bit for bit.
-STORED_DTYPES = {"wrench": np.float32, "gripper_force": np.float32, "gripper_pos": np.float32,
-                 "tcp_pos": np.float64, "tcp_quat": np.float64}
+# The dtypes 01_collect stores the live streams with (01_collect.EPISODE_FORMAT). ObsWindow
+# rounds live observations the same way, so live features equal dataset features bit for bit.
+STORED_DTYPES = {k: C.EPISODE_FORMAT[k][0]
+                 for k in ("wrench", "gripper_force", "gripper_pos", "tcp_pos", "tcp_quat")}
 
 # Per-step and per-pair arrays stored in dataset.npz: name -> (width, dtype). Used both to
 # write the dataset and to predict its size on disk (`dataset_size_bytes`).
 STEP_ARRAYS = {
-    "force": (9, np.float32), "pose": (10, np.float32), "action": (10, np.float32),
+    "force": (len(FORCE_NAMES), np.float32), "pose": (len(POSE_NAMES), np.float32),
+    "action": (len(ACTION_NAMES), np.float32),
     "phase": (1, np.int8), "episode": (1, np.int32), "step": (1, np.int32),
     "t": (1, np.float64),
     # raw streams, for 05_explain and checks (world-frame poses, TCP-frame wrench)
@@ -141,119 +134,6 @@ PAIR_ARRAYS = {"obs_idx": (T_W, np.int32), "act_idx": (T_H, np.int32),
 
 class PreprocessError(Exception):
     """Bad input: the message names the file, array, step or flag."""
-
-
-# ---------------------------------------------------------------------------------------
-# Rotations: quaternions (x, y, z, w), matrices, 6D (Zhou et al.)
-# Written element by element (no BLAS, no reductions) so that a row gives bit-identical
-# results whether it is computed alone (live, ObsWindow) or inside a whole episode.
-# ---------------------------------------------------------------------------------------
-def _matmul3(A, B):
-    """(..., 3, 3) @ (..., 3, 3), elementwise sums in a fixed order."""
-    return (A[..., :, 0, None] * B[..., None, 0, :] + A[..., :, 1, None] * B[..., None, 1, :]
-            + A[..., :, 2, None] * B[..., None, 2, :])
-
-
-def _transpose3(A):
-    return np.swapaxes(A, -1, -2)
-
-
-def _norm(v):
-    """Euclidean norm over the last axis (length 3 or 4), fixed summation order."""
-    s = v[..., 0] * v[..., 0]
-    for i in range(1, v.shape[-1]):
-        s = s + v[..., i] * v[..., i]
-    return np.sqrt(s)
-
-
-def quat_normalize(q):
-    """(..., 4) -> unit quaternions (x, y, z, w)."""
-    q = np.asarray(q, dtype=np.float64)
-    return q / _norm(q)[..., None]
-
-
-def quat_to_matrix(q):
-    """(..., 4) quaternion (x, y, z, w) -> (..., 3, 3) rotation matrix (normalised first)."""
-    x, y, z, w = np.moveaxis(quat_normalize(q), -1, 0)
-    R = np.empty(x.shape + (3, 3))
-    R[..., 0, 0] = 1 - 2 * (y * y + z * z)
-    R[..., 0, 1] = 2 * (x * y - z * w)
-    R[..., 0, 2] = 2 * (x * z + y * w)
-    R[..., 1, 0] = 2 * (x * y + z * w)
-    R[..., 1, 1] = 1 - 2 * (x * x + z * z)
-    R[..., 1, 2] = 2 * (y * z - x * w)
-    R[..., 2, 0] = 2 * (x * z - y * w)
-    R[..., 2, 1] = 2 * (y * z + x * w)
-    R[..., 2, 2] = 1 - 2 * (x * x + y * y)
-    return R
-
-
-def matrix_to_quat(R):
-    """(..., 3, 3) rotation -> (..., 4) unit quaternion (x, y, z, w), w >= 0 (Shepperd's
-    method: take the largest of w, x, y, z first, so no division by a small number)."""
-    R = np.asarray(R, dtype=np.float64)
-    m00, m11, m22 = R[..., 0, 0], R[..., 1, 1], R[..., 2, 2]
-    tr = m00 + m11 + m22
-    cand = np.stack([tr, m00, m11, m22], axis=-1)
-    k = np.argmax(cand, axis=-1)
-    q = np.empty(R.shape[:-2] + (4,))
-    # case w largest
-    s = np.sqrt(np.maximum(1.0 + tr, 1e-300)) * 2
-    qw = np.stack([(R[..., 2, 1] - R[..., 1, 2]) / s, (R[..., 0, 2] - R[..., 2, 0]) / s,
-                   (R[..., 1, 0] - R[..., 0, 1]) / s, 0.25 * s], -1)
-    s = np.sqrt(np.maximum(1.0 + m00 - m11 - m22, 1e-300)) * 2
-    qx = np.stack([0.25 * s, (R[..., 0, 1] + R[..., 1, 0]) / s, (R[..., 0, 2] + R[..., 2, 0]) / s,
-                   (R[..., 2, 1] - R[..., 1, 2]) / s], -1)
-    s = np.sqrt(np.maximum(1.0 - m00 + m11 - m22, 1e-300)) * 2
-    qy = np.stack([(R[..., 0, 1] + R[..., 1, 0]) / s, 0.25 * s, (R[..., 1, 2] + R[..., 2, 1]) / s,
-                   (R[..., 0, 2] - R[..., 2, 0]) / s], -1)
-    s = np.sqrt(np.maximum(1.0 - m00 - m11 + m22, 1e-300)) * 2
-    qz = np.stack([(R[..., 0, 2] + R[..., 2, 0]) / s, (R[..., 1, 2] + R[..., 2, 1]) / s,
-                   0.25 * s, (R[..., 1, 0] - R[..., 0, 1]) / s], -1)
-    k = k[..., None]
-    q = np.where(k == 0, qw, np.where(k == 1, qx, np.where(k == 2, qy, qz)))
-    q = q * np.where(q[..., 3:4] < 0, -1.0, 1.0)
-    return quat_normalize(q)
-
-
-def quat_multiply(a, b):
-    """Hamilton product a * b of (x, y, z, w) quaternions (rotation b first, then a)."""
-    ax, ay, az, aw = np.moveaxis(np.asarray(a, np.float64), -1, 0)
-    bx, by, bz, bw = np.moveaxis(np.asarray(b, np.float64), -1, 0)
-    return np.stack([aw * bx + ax * bw + ay * bz - az * by,
-                     aw * by - ax * bz + ay * bw + az * bx,
-                     aw * bz + ax * by - ay * bx + az * bw,
-                     aw * bw - ax * bx - ay * by - az * bz], -1)
-
-
-def rot6d_from_matrix(R):
-    """(..., 3, 3) -> (..., 6): the first two columns [R[:,0], R[:,1]] (Zhou et al.)."""
-    R = np.asarray(R, dtype=np.float64)
-    return np.concatenate([R[..., :, 0], R[..., :, 1]], axis=-1)
-
-
-def matrix_from_rot6d(d6):
-    """(..., 6) -> (..., 3, 3) in SO(3) by Gram-Schmidt: b1 = a1/|a1|,
-    b2 = (a2 - (b1.a2) b1)/|.|, b3 = b1 x b2. Any (noisy) input gives det = +1; a
-    degenerate input (a1 = 0, or a2 parallel to a1) falls back to the nearest defined axis
-    instead of NaN."""
-    d6 = np.asarray(d6, dtype=np.float64)
-    a1, a2 = d6[..., 0:3], d6[..., 3:6]
-    n1 = _norm(a1)[..., None]
-    ex = np.broadcast_to(np.array([1.0, 0.0, 0.0]), a1.shape)
-    b1 = np.where(n1 > 1e-12, a1 / np.maximum(n1, 1e-300), ex)
-    dot = (b1[..., 0] * a2[..., 0] + b1[..., 1] * a2[..., 1] + b1[..., 2] * a2[..., 2])[..., None]
-    u2 = a2 - dot * b1
-    n2 = _norm(u2)[..., None]
-    # fallback: any unit vector orthogonal to b1
-    alt = np.cross(b1, np.where(np.abs(b1[..., 0:1]) < 0.9, ex, np.array([0.0, 1.0, 0.0])))
-    alt = alt / _norm(alt)[..., None]
-    b2 = np.where(n2 > 1e-12, u2 / np.maximum(n2, 1e-300), alt)
-    b3 = np.cross(b1, b2)
-    return np.stack([b1, b2, b3], axis=-1)
-
-
-_ID6 = rot6d_from_matrix(np.eye(3))  # 6D of the identity: (1, 0, 0, 0, 1, 0)
 
 
 # ---------------------------------------------------------------------------------------
@@ -272,7 +152,7 @@ def force_features(wrench, gripper_force):
         raise ValueError(f"force_features: wrench {w.shape} and gripper_force {g.shape} do not match")
     out = []
     for v, floor in ((w[..., 0:3], FORCE_FLOOR_N), (w[..., 3:6], TORQUE_FLOOR_NM)):
-        n = _norm(v)
+        n = vector_norm(v)
         out += [n[..., None], v / np.maximum(n, floor)[..., None]]
     out.append(g[..., None])
     return np.concatenate(out, axis=-1)
@@ -285,13 +165,13 @@ def _increments(pos, quat, grip):
     R = quat_to_matrix(quat)
     grip = np.asarray(grip, dtype=np.float64)
     T = pos.shape[0]
-    out = np.empty((T, 10))
+    out = np.empty((T, len(POSE_NAMES)))        # the layout of POSE_NAMES / ACTION_NAMES
     out[:, 9] = grip
     out[0, 0:3] = 0.0
-    out[0, 3:9] = _ID6
+    out[0, 3:9] = ID6
     if T > 1:
         out[1:, 0:3] = pos[1:] - pos[:-1]
-        out[1:, 3:9] = rot6d_from_matrix(_matmul3(R[1:], _transpose3(R[:-1])))
+        out[1:, 3:9] = rot6d_from_matrix(matmul3(R[1:], transpose3(R[:-1])))
     return out
 
 
@@ -337,7 +217,7 @@ def integrate_actions(act, start_pos, start_quat):
     q_prev = q0
     for k in range(act.shape[-2]):
         p = p + act[..., k, 0:3]
-        R = _matmul3(dR[..., k, :, :], R)
+        R = matmul3(dR[..., k, :, :], R)
         q = matrix_to_quat(R)
         flip = np.sum(q * q_prev, axis=-1, keepdims=True) < 0
         q = np.where(flip, -q, q)
@@ -576,60 +456,15 @@ class ObsWindow:
 # ---------------------------------------------------------------------------------------
 # Episodes: reading and checking
 # ---------------------------------------------------------------------------------------
-def _read_episode_local(path):
-    """Reader for 01_collect's episode npz (arrays + a JSON `meta` string), used when 01_collect's
-    `load_episode` is not available. Returns (arrays, meta)."""
+def read_episode(path):
+    """Read one episode file with 01_collect.load_episode (the one reader of the format)
+    and check its contents -> (arrays, meta); PreprocessError naming the file, array or
+    step on any problem."""
     try:
-        with np.load(path, allow_pickle=False) as z:
-            arrays = {k: z[k] for k in z.files}
-    except FileNotFoundError:
-        raise PreprocessError(f"{path}: no such episode file")
-    except Exception as e:  # BadZipFile, EOFError, ValueError, zlib.error, OSError ...
-        raise PreprocessError(f"{path}: cannot read episode (corrupt or truncated npz: "
-                              f"{type(e).__name__}: {e})")
-    if "meta" not in arrays:
-        raise PreprocessError(f"{path}: missing array 'meta'")
-    try:
-        meta = json.loads(str(arrays.pop("meta")[()]))
-    except Exception as e:
-        raise PreprocessError(f"{path}: 'meta' is not a JSON string ({e})")
-    return arrays, meta
-
-
-_WARNED_READER = False
-
-
-def _collect_module():
-    """01_collect, or None when it cannot be imported (not there, or mid-edit)."""
-    global _WARNED_READER
-    try:
-        return importlib.import_module("01_collect")
-    except Exception as e:
-        if not isinstance(e, ModuleNotFoundError) and not _WARNED_READER:
-            _WARNED_READER = True
-            warnings.warn(f"02_preprocess: 01_collect does not import ({e}); local reader used")
-        return None
-
-
-def _episode_reader():
-    """01_collect.load_episode when that stage is importable, else the local reader
-    (same format, same kinds of errors)."""
-    return getattr(_collect_module(), "load_episode", None) or _read_episode_local
-
-
-def read_episode(path, reader=None):
-    """Read and check one episode file -> (arrays, meta); PreprocessError naming the file,
-    array or step on any problem."""
-    reader = reader or _episode_reader()
-    try:
-        arrays, meta = reader(path)
-    except PreprocessError:
-        raise
-    except Exception as e:
+        arrays, meta = C.load_episode(path)
+    except C.EpisodeError as e:
         msg = str(e)
         raise PreprocessError(msg if os.path.basename(path) in msg else f"{path}: {msg}")
-    if isinstance(meta, (str, bytes, np.ndarray)):
-        meta = json.loads(str(np.asarray(meta)[()]))
     check_episode(arrays, meta, path)
     return arrays, meta
 
@@ -637,7 +472,7 @@ def read_episode(path, reader=None):
 def check_episode(arrays, meta, path="episode"):
     """Shapes, dtypes, lengths, finiteness. NaN names the episode, array and step."""
     name = os.path.basename(str(path))
-    for k in EPISODE_ARRAYS:
+    for k in C.EPISODE_KEYS:
         if k not in arrays:
             raise PreprocessError(f"{name}: missing array '{k}'")
     if not isinstance(meta, dict) or "task" not in meta:
@@ -648,7 +483,7 @@ def check_episode(arrays, meta, path="episode"):
     T = rgb.shape[0]
     if T < 1:
         raise PreprocessError(f"{name}: empty episode (0 steps)")
-    for k, tail in EPISODE_ARRAYS.items():
+    for k, (_, tail) in C.EPISODE_FORMAT.items():
         if tail is None:
             continue
         a = np.asarray(arrays[k])
@@ -676,92 +511,6 @@ def episode_files(raw_dir):
     if not files:
         raise PreprocessError(f"--raw {raw_dir}: no episode_*.npz files in the folder")
     return files
-
-
-# ---------------------------------------------------------------------------------------
-# Synthetic episodes (for tests of every stage before real episodes exist)
-# ---------------------------------------------------------------------------------------
-def synthetic_episode(seed=0, T=150, image_size=32, task="peg"):
-    """A plausible episode in 01_collect's exact format (arrays, meta), fast and seeded.
-    Approach (40%): a smooth descent from ~10 cm above a hole at a random xy, with a yaw
-    correction; search (30%): contact, Fz rising to ~3-4 N (TCP frame, hand z down), a
-    small spiral; insertion (25%): descent by 2 cm; done: the last steps. Quaternions are
-    normalised; the targets lead the TCP by one step; images show a dark hole drifting
-    towards the centre as the TCP approaches it."""
-    rng = np.random.default_rng(seed)
-    T = int(T)
-    if T < 4:
-        raise ValueError("synthetic_episode: T >= 4")
-    t = np.arange(T) / CONTROL_HZ
-    n_app, n_search = int(0.4 * T), int(0.3 * T)
-    n_ins = int(0.25 * T)
-    phase = np.full(T, 3, np.int8)
-    phase[:n_app] = 0
-    phase[n_app:n_app + n_search] = 1
-    phase[n_app + n_search:n_app + n_search + n_ins] = 2
-    hole = np.array([0.5, 0.0, 0.05]) + np.r_[rng.uniform(-0.025, 0.025, 2), 0.0]
-    start = hole + np.r_[rng.uniform(-0.03, 0.03, 2), 0.10]
-    s = np.clip(np.arange(T) / max(n_app - 1, 1), 0, 1)
-    smooth = 3 * s ** 2 - 2 * s ** 3
-    # target trajectory (world), one step ahead of the TCP
-    tgt = start[None] + smooth[:, None] * (hole + np.r_[rng.normal(0, 0.002, 2), 0.0] - start)[None]
-    k_s = np.clip(np.arange(T) - n_app, 0, n_search)
-    ang = 0.6 * k_s
-    r = 0.0005 * k_s / max(n_search, 1) * 4
-    tgt[:, 0] += r * np.cos(ang)
-    tgt[:, 1] += r * np.sin(ang)
-    k_i = np.clip(np.arange(T) - n_app - n_search, 0, n_ins)
-    tgt[:, 2] -= 0.02 * k_i / max(n_ins, 1)
-    yaw0 = rng.uniform(-0.17, 0.17)
-    yaw = yaw0 * (1 - smooth) + 0.002 * np.sin(0.3 * np.arange(T))
-    down = np.array([1.0, 0.0, 0.0, 0.0])  # hand z pointing down: 180 deg about x
-    qyaw = np.stack([np.zeros(T), np.zeros(T), np.sin(yaw / 2), np.cos(yaw / 2)], -1)
-    tgt_q = quat_normalize(quat_multiply(qyaw, down))
-    tcp_pos = np.concatenate([start[None], tgt[:-1]]) + rng.normal(0, 5e-5, (T, 3))
-    tcp_quat = quat_normalize(np.concatenate([tgt_q[:1], tgt_q[:-1]]) + rng.normal(0, 1e-4, (T, 4)))
-    contact = (phase >= 1).astype(float)
-    fz = contact * (3.0 + 0.5 * np.sin(0.5 * np.arange(T))) * np.clip((np.arange(T) - n_app + 1) / 5, 0, 1)
-    wrench = np.zeros((T, 6))
-    wrench[:, 2] = -fz  # hand z points down: a push on the table reads -z in the TCP frame
-    wrench[:, 0:2] = contact[:, None] * rng.normal(0, 0.3, (T, 2))
-    wrench[:, 3:5] = contact[:, None] * rng.normal(0, 0.02, (T, 2))
-    wrench += rng.normal(0, 0.01, (T, 6))
-    # images: grey table, dark hole at the projected offset, per-seed tint
-    S = int(image_size)
-    yy, xx = np.mgrid[0:S, 0:S]
-    tint = rng.uniform(0.8, 1.2, 3)
-    rgb = np.empty((T, S, S, 3), np.uint8)
-    for k in range(T):
-        h = max(tcp_pos[k, 2] - hole[2], 0.02)
-        cx = S / 2 + (hole[0] - tcp_pos[k, 0]) / h * S * 0.5
-        cy = S / 2 + (hole[1] - tcp_pos[k, 1]) / h * S * 0.5
-        rad = max(0.01 / h * S * 0.5, 1.0)
-        img = 150 + 40 * (xx / S)[..., None] * tint
-        img = np.where((((xx - cx) ** 2 + (yy - cy) ** 2) < rad ** 2)[..., None], 30.0, img)
-        rgb[k] = np.clip(img + rng.normal(0, 2, (S, S, 3)), 0, 255).astype(np.uint8)
-    arrays = {
-        "rgb": rgb, "wrench": wrench.astype(np.float32),
-        "gripper_force": (20.0 + rng.normal(0, 0.05, T)).astype(np.float32),
-        "tcp_pos": tcp_pos, "tcp_quat": tcp_quat,
-        "gripper_pos": (0.01 + rng.normal(0, 1e-5, T)).astype(np.float32),
-        "action_pos": tgt, "action_quat": tgt_q,
-        "action_gripper": np.zeros(T, np.float32),  # 0 = closed on the peg
-        "phase": phase, "t": t,
-    }
-    collect = _collect_module()
-    meta = {"task": task, "seed": int(seed), "success": True, "status": "success",
-            "clearance_m": 0.001, "image_size": S,
-            "schema_version": int(getattr(collect, "SCHEMA_VERSION", 1)),
-            "control_hz": CONTROL_HZ, "steps": T, "synthetic": True}
-    return arrays, meta
-
-
-def save_synthetic_episode(path, arrays, meta):
-    """Write an episode in the 01_collect file format (for tests; atomic)."""
-    tmp = path + ".tmp"
-    with open(tmp, "wb") as f:
-        np.savez_compressed(f, meta=np.array(json.dumps(meta)), **arrays)
-    os.replace(tmp, path)
 
 
 # ---------------------------------------------------------------------------------------
@@ -813,14 +562,7 @@ def _write_npy_header(f, shape, dtype):
             "shape": tuple(int(s) for s in shape)})
 
 
-def _atomic_json(path, obj):
-    tmp = path + ".tmp"
-    with open(tmp, "w") as f:
-        json.dump(obj, f, indent=1)
-    os.replace(tmp, path)
-
-
-def _read_all(files, reader, tmp_frames, image_size, T_w, T_h, keep_failed, progress):
+def _read_all(files, tmp_frames, image_size, T_w, T_h, keep_failed, progress):
     """One pass over the episodes: check them, compute per-step features and window
     indices, and stream the frames into a .npy file (never all frames in memory)."""
     try:
@@ -835,7 +577,7 @@ def _read_all(files, reader, tmp_frames, image_size, T_w, T_h, keep_failed, prog
     n = 0
     with open(tmp_frames, "wb") as ff:
         for path in it:
-            arrays, meta = read_episode(path, reader)
+            arrays, meta = read_episode(path)
             name = os.path.basename(path)
             L, H, W = arrays["rgb"].shape[:3]
             if task is None:
@@ -924,13 +666,12 @@ def build_dataset(raw_dir, out_path, image_size=None, val_frac=0.1, seed=0, T_w=
         raise PreprocessError(f"--image-size {image_size}: must be positive")
     files = episode_files(raw_dir)
     params = _build_params(files, image_size, val_frac, seed, T_w, T_h, keep_failed)
-    reader = _episode_reader()
     fr_path = frames_path_for(out_path)
     os.makedirs(os.path.dirname(os.path.abspath(out_path)), exist_ok=True)
     tmp_frames = fr_path + ".tmp"
     try:
         cols, pairs, kept, skipped, task, src_size, S_out, n = _read_all(
-            files, reader, tmp_frames, image_size, T_w, T_h, keep_failed, progress)
+            files, tmp_frames, image_size, T_w, T_h, keep_failed, progress)
     except BaseException:
         if os.path.exists(tmp_frames):
             os.remove(tmp_frames)
@@ -971,13 +712,12 @@ def build_dataset(raw_dir, out_path, image_size=None, val_frac=0.1, seed=0, T_w=
         "build_params": params,
     }
     stats = norm.to_dict()
-    tmp = out_path + ".tmp"
-    with open(tmp, "wb") as f:
-        np.savez(f, meta=np.array(json.dumps(meta)), stats=np.array(json.dumps(stats)),
-                 train_pairs=train_pairs, val_pairs=val_pairs, **step, **pairs)
     os.replace(tmp_frames, fr_path)
-    os.replace(tmp, out_path)
-    _atomic_json(os.path.join(os.path.dirname(os.path.abspath(out_path)), "stats.json"), stats)
+    atomic_savez(out_path, compressed=False, meta=np.array(json.dumps(meta)),
+                 stats=np.array(json.dumps(stats)), train_pairs=train_pairs,
+                 val_pairs=val_pairs, **step, **pairs)
+    atomic_write_json(os.path.join(os.path.dirname(os.path.abspath(out_path)), "stats.json"),
+                      stats, indent=1)
     disk = os.path.getsize(out_path) + os.path.getsize(fr_path)
     return {"episodes": E, "skipped": len(skipped), "steps": int(n), "pairs": meta["n_pairs"],
             "train_pairs": int(len(train_pairs)), "val_pairs": int(len(val_pairs)),
@@ -1008,6 +748,16 @@ class Dataset:
         o, a = self.obs_idx[pair], self.act_idx[pair]
         return {"frames": self.frames[o], "force": self.force[o], "pose": self.pose[o],
                 "action": self.action[a]}
+
+
+def dataset_meta(path):
+    """The `meta` dict of a dataset file, without loading its arrays (PreprocessError if
+    the file is missing or not a dataset)."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            return json.loads(str(z["meta"][()]))
+    except Exception as e:
+        raise PreprocessError(f"{path}: cannot read the dataset meta ({type(e).__name__}: {e})")
 
 
 def load_dataset(path, mmap=True):

@@ -6,7 +6,9 @@ What it does
     (eq. diff_eps) over normalised pose-action chunks y_0 = a_{t:t+T_h-1}, conditioned on
     Z_fused of the observation window (eq. windowchunk), with the squared-cosine schedule
     (N_diff = 100, in sota.DiffusionSchedule), AdamW with a cosine schedule after a linear
-    warm-up, gradient clipping, mixed precision on CUDA and EMA weights for evaluation.
+    warm-up, gradient clipping, mixed precision where the hardware has fast bf16 (or
+    fp16 on CUDA) and EMA weights for evaluation. The model's image size is the
+    dataset's (02_preprocess --image-size) unless --model-json sets it.
 
     Output, in RUN (= --out):
         ckpt.pt        model + EMA weights, optimiser, step, full config, normalisation
@@ -14,33 +16,30 @@ What it does
                        intervals and at the end; `--resume` continues from it)
         meta.json      the human-readable summary of the same (no weights)
         metrics.jsonl  one line per log interval: step, loss, lr, val_loss, samples_per_s
-        loss.png       the loss curves, drawn at the end
+        loss.png       the loss curves, drawn at the end (tools/report.py)
 
-    Later stages read the checkpoint with `load_policy(path)`, which rebuilds the policy
-    from the stored config and checks the schema version and the feature layout.
+    Later stages read the checkpoint with `lib.checkpoint.load_policy(path)`, which
+    rebuilds the policy from the stored config and checks the schema version and the
+    feature layout, without importing this file.
 
-How it is fast on a 2-core CPU (python 03_train.py --data D --bench 20; quick preset,
-SO-TA, 80 px, 2 threads, samples = windows per second)
+How it is fast on a 2-core CPU (each lever's measured gain is in README "Benchmarks";
+`tools/bench.py train` times the steps)
     * A batch is drawn as runs of `run_len` consecutive windows of one episode. Windows
       of a run overlap in T_w - 1 frames, so 4 runs of 8 windows hold about 60 distinct
       frames instead of 256. Each distinct frame is encoded once by the ResNet and the
-      patch tokens are gathered into (B, T_w, N_patch, d_model) before `fuse`:
-      126 samples/s against 52 with i.i.d. windows (2.4x; the UNet's share is not cut).
+      patch tokens are gathered into (B, T_w, N_patch, d_model) before `fuse`.
     * One noise draw per window in the quick preset: `Policy.loss(..., n_draws)` makes
       extra draws cheap (a UNet pass each, no ResNet pass), but at equal CPU time a
       short run gained more from more optimiser steps (see TRAIN_PRESETS).
-    * channels_last convolutions (set inside sota.Policy): 1.1-1.3x on the encoder.
-    * The fused AdamW kernel: 13 ms a step against 45 ms for the default (foreach).
-    * Two intra-op threads in one process: 126 samples/s against 79 on one thread and
-      72 for two DDP processes of one thread each (gloo all-reduce of 36 MB a step).
-    * The frames stay memory-mapped (as fast as a copy in RAM here) and the per-step
-      features are normalised once; augmentation is one integer gather per distinct
-      frame in the main process. Building a batch takes 4 ms of a 250 ms step, so there
-      are no DataLoader workers (they would compete with the two compute threads).
-    * OpenMP threads spin while they wait. When another job shares the two cores, two
-      spinning threads took 10.7 s a step against 0.38 s for one thread; then pass
-      --threads 1 (or OMP_WAIT_POLICY=PASSIVE, which costs 30% on a quiet machine:
-      89 samples/s, so it is not the default).
+    * channels_last convolutions (set inside sota.Policy) and the fused AdamW kernel.
+    * Two intra-op threads in one process, rather than two DDP processes of one thread
+      (which pay a gloo all-reduce of every gradient each step).
+    * The frames stay memory-mapped and the per-step features are normalised once;
+      augmentation is one integer gather per distinct frame in the main process.
+      Building a batch is a small part of a step, so there are no DataLoader workers
+      (they would compete with the two compute threads).
+    * OpenMP threads spin while they wait: when another job shares the two cores, pass
+      --threads 1 (two spinning threads then stall each other by more than 20x).
 
 Randomness and resume
     Every random choice of step s (which windows, the image shifts, the diffusion noise
@@ -56,10 +55,10 @@ Multi-GPU
 Run
     .venv/bin/python 03_train.py --data data/peg/dataset.npz --fusion sota \
         --preset quick --out runs/peg_sota [--steps N] [--resume]
-    .venv/bin/python 03_train.py --data data/peg/dataset.npz --bench 20   # speed figures
-
-Expected (quick preset, 80 px, 2-core CPU): the README's Benchmarks section gives the
-measured wall time; the eps-prediction loss falls from about 1 to below 0.05.
+prints one line per log interval (with a progress bar) and at the end
+"step 2816/2816  loss ...  val_loss ...  -> runs/peg_sota/ckpt.pt". Expected (quick
+preset, 80 px): about 12 minutes on an idle 2-core CPU; the eps-prediction loss falls
+from about 1 to below 0.05.
 
 Tests: tests/test_train.py (loss falls, EMA formula, exact resume, fresh-process reload,
 DDP on 2 gloo processes, sampler, augmentation, schedule, bad input).
@@ -67,7 +66,6 @@ DDP on 2 gloo processes, sampler, augmentation, schedule, bad input).
 import argparse
 import copy
 import dataclasses
-import importlib
 import json
 import math
 import os
@@ -83,15 +81,16 @@ import torch.distributed as dist
 import torch.nn as nn
 
 import sota                                   # the model (Policy, Config, PRESETS, EMA)
+from lib import import_stage
+from lib.checkpoint import (CKPT_NAME, META_NAME, SCHEMA_VERSION, CheckpointError,
+                            layout_mismatch, plain, read_checkpoint)
+from lib.files import atomic_torch_save, atomic_write
 
-pre = importlib.import_module("02_preprocess")  # dataset, Normalizer, FEATURE_LAYOUT
+pre = import_stage("02_preprocess")           # dataset, Normalizer, FEATURE_LAYOUT
 
 # ---------------------------------------------------------------------------------------
 # Config
 # ---------------------------------------------------------------------------------------
-SCHEMA_VERSION = 1            # of ckpt.pt / meta.json; load_policy refuses any other
-CKPT_NAME = "ckpt.pt"
-META_NAME = "meta.json"
 METRICS_NAME = "metrics.jsonl"
 CURVE_NAME = "loss.png"
 VAL_NOISE_SEED = 12345        # fixed noise for the validation loss, so lines compare
@@ -150,10 +149,6 @@ class TrainError(Exception):
     """A bad input (file, field or flag); main() prints it as one line and exits 1."""
 
 
-class CheckpointError(TrainError):
-    """A checkpoint that is missing, unreadable, of another schema or layout."""
-
-
 # ---------------------------------------------------------------------------------------
 # Small utilities
 # ---------------------------------------------------------------------------------------
@@ -167,32 +162,6 @@ def parse_mask(text):
         raise TrainError(f"--mask: unknown modality {bad[0]!r} (choose from "
                          f"none or a comma list of {', '.join(MASKABLE)})")
     return tuple(sorted(set(names)))
-
-
-def _plain(x):
-    """numpy -> python lists/numbers, so checkpoints load with torch weights_only."""
-    if isinstance(x, np.ndarray):
-        return x.tolist()
-    if isinstance(x, np.generic):
-        return x.item()
-    if isinstance(x, dict):
-        return {str(k): _plain(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_plain(v) for v in x]
-    return x
-
-
-def atomic_write_text(path, text):
-    tmp = path + ".tmp"
-    with open(tmp, "w") as f:
-        f.write(text)
-    os.replace(tmp, path)
-
-
-def atomic_torch_save(obj, path):
-    tmp = path + ".tmp"
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
 
 
 def peak_rss_mb():
@@ -394,77 +363,6 @@ def validation_loss(policy, maker, pairs, batch_size, n_draws, device, amp):
 
 
 # ---------------------------------------------------------------------------------------
-# Checkpoints
-# ---------------------------------------------------------------------------------------
-REQUIRED_KEYS = ("schema_version", "config", "fusion", "mask", "stats", "feature_layout",
-                 "task", "image_size", "step", "model")
-
-
-def _read_checkpoint(path):
-    """torch.load with one-line errors; returns the checkpoint dict (schema checked)."""
-    if os.path.isdir(path):
-        path = os.path.join(path, CKPT_NAME)
-    if not os.path.exists(path):
-        raise CheckpointError(f"{path}: no such checkpoint")
-    try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as e:  # truncated, not a zip, pickled foreign objects, ...
-        raise CheckpointError(f"{path}: not a readable checkpoint "
-                              f"({type(e).__name__}: {str(e).splitlines()[0][:120]})")
-    if not isinstance(ckpt, dict) or "schema_version" not in ckpt:
-        raise CheckpointError(f"{path}: not an 03_train checkpoint (no schema_version)")
-    if ckpt["schema_version"] != SCHEMA_VERSION:
-        raise CheckpointError(f"{path}: checkpoint schema_version {ckpt['schema_version']}"
-                              f" is not the supported {SCHEMA_VERSION}; retrain or use "
-                              f"the code version that wrote it")
-    missing = [k for k in REQUIRED_KEYS if k not in ckpt]
-    if missing:
-        raise CheckpointError(f"{path}: checkpoint lacks field {missing[0]!r}")
-    return ckpt, path
-
-
-def _layout_mismatch(a, b, ignore=("T_w", "T_h")):
-    """First field where two feature layouts differ, or None. T_w and T_h are a
-    dataset's choice (checked against the model config instead)."""
-    for k in sorted((set(a) | set(b)) - set(ignore)):
-        if _plain(a.get(k)) != _plain(b.get(k)):
-            return k, a.get(k), b.get(k)
-    return None
-
-
-def load_policy(path, device="cpu", use_ema=True):
-    """Rebuild the trained policy from RUN/ckpt.pt (or RUN).
-
-    Returns (policy in eval mode on `device`, 02_preprocess.Normalizer, ckpt dict).
-    Raises CheckpointError with a one-line message for a missing or corrupt file, another
-    schema version, or a feature layout that differs from 02_preprocess.FEATURE_LAYOUT.
-    """
-    ckpt, path = _read_checkpoint(path)
-    diff = _layout_mismatch(ckpt["feature_layout"], pre.FEATURE_LAYOUT)
-    if diff:
-        raise CheckpointError(f"{path}: checkpoint feature_layout field {diff[0]!r} is "
-                              f"{diff[1]!r} but 02_preprocess.FEATURE_LAYOUT has {diff[2]!r}")
-    for key in ("T_w", "T_h", "d_force", "d_pose", "d_action"):
-        if ckpt["feature_layout"].get(key) != ckpt["config"].get(key):
-            raise CheckpointError(f"{path}: checkpoint feature_layout {key}="
-                                  f"{ckpt['feature_layout'].get(key)} differs from its model "
-                                  f"config {key}={ckpt['config'].get(key)}")
-    try:
-        cfg = sota.Config.from_dict(ckpt["config"])
-        policy = sota.Policy(cfg, fusion=ckpt["fusion"], mask=tuple(ckpt["mask"]))
-        key = "ema" if use_ema and ckpt.get("ema") is not None else "model"
-        policy.load_state_dict(ckpt[key])
-    except (TypeError, ValueError, KeyError, RuntimeError) as e:
-        raise CheckpointError(f"{path}: checkpoint does not match sota.Policy "
-                              f"({type(e).__name__}: {str(e).splitlines()[0][:160]})")
-    normalizer = pre.Normalizer.from_dict(ckpt["stats"])
-    policy.to(device).eval()
-    for key in ("optimizer", "scaler"):      # training state: not needed to act
-        ckpt.pop(key, None)
-    return policy, normalizer, ckpt
-
-
-# ---------------------------------------------------------------------------------------
 # Training
 # ---------------------------------------------------------------------------------------
 def cpu_has_fast_bf16():
@@ -555,7 +453,7 @@ def check_dataset(ds, cfg, data_path):
     layout = meta.get("feature_layout")
     if not isinstance(layout, dict):
         raise TrainError(f"{data_path}: dataset meta has no feature_layout")
-    diff = _layout_mismatch(layout, pre.FEATURE_LAYOUT)
+    diff = layout_mismatch(layout, pre.FEATURE_LAYOUT)
     if diff:
         raise TrainError(f"{data_path}: dataset feature_layout field {diff[0]!r} is "
                          f"{diff[1]!r} but 02_preprocess.FEATURE_LAYOUT has {diff[2]!r}; "
@@ -584,38 +482,7 @@ def _truncate_metrics(path, step):
                     keep.append(line if line.endswith("\n") else line + "\n")
             except (ValueError, KeyError):
                 pass        # a line cut by a kill
-    atomic_write_text(path, "".join(keep))
-
-
-def plot_curves(metrics_path, png_path, title=""):
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    rows = []
-    with open(metrics_path) as f:
-        for line in f:
-            try:
-                rows.append(json.loads(line))
-            except ValueError:
-                pass
-    if not rows:
-        return
-    fig, ax = plt.subplots(figsize=(6, 4))
-    ax.plot([r["step"] for r in rows], [r["loss"] for r in rows], label="train loss")
-    val = [(r["step"], r["val_loss"]) for r in rows if r.get("val_loss") is not None]
-    if val:
-        ax.plot(*zip(*val), "o-", ms=3, label="val loss (EMA, fixed noise)")
-    ax.set_yscale("log")
-    ax.set_xlabel("step")
-    ax.set_ylabel("eps-prediction MSE, eq. (diff_eps)")
-    ax.set_title(title)
-    ax.grid(True, which="both", alpha=0.3)
-    ax.legend()
-    fig.tight_layout()
-    tmp = png_path + ".tmp"
-    fig.savefig(tmp, format="png", dpi=110)
-    plt.close(fig)
-    os.replace(tmp, png_path)
+    atomic_write(path, "".join(keep))
 
 
 def _n_cores():
@@ -628,33 +495,218 @@ def _n_cores():
 def _num_params(module):
     return int(sum(p.numel() for p in module.parameters()))
 
-
+# ---------------------------------------------------------------------------------------
+# Training: setup, the loop, saving
+# ---------------------------------------------------------------------------------------
 def train(data, out, fusion="sota", mask=(), preset="quick", cfg=None, tcfg=None,
           device="auto", resume=False, steps=None, stop_after=None, threads=None,
           in_ram=False, progress=True, argv=None, callback=None):
     """Train a policy; returns a dict(step, total_steps, loss, val_loss, policy, ema, info).
 
-    cfg (sota.Config) and tcfg (TrainConfig) default to the preset's. `steps` overrides
-    the preset's length; `stop_after` ends this call after that many steps (with a
-    checkpoint) as if the run had been killed, for time-boxed jobs and resume tests.
-    callback(step, policy, ema), if given, runs after every optimiser step (tests, probes).
-    The torch thread count is set for the run and restored afterwards.
+    cfg (sota.Config) and tcfg (TrainConfig) default to the preset's; the preset's model
+    then takes the dataset's image size, while a given cfg must match the dataset.
+    `steps` overrides the preset's length; `stop_after` ends this call after that many
+    steps (with a checkpoint) as if the run had been killed, for time-boxed jobs and
+    resume tests. callback(step, policy, ema), if given, runs after every optimiser step
+    (tests, probes). The torch thread count is set for the run and restored afterwards.
     """
     threads_before = torch.get_num_threads()
     try:
-        return _train(data, out, fusion, mask, preset, cfg, tcfg, device, resume, steps,
-                      stop_after, threads, in_ram, progress, argv, callback)
+        run = _setup(data, out, fusion, mask, preset, cfg, tcfg, device, resume, steps,
+                     threads, in_ram, argv)
+        return _train_loop(run, stop_after, progress, callback)
     finally:
         torch.set_num_threads(threads_before)
 
 
-def _train(data, out, fusion, mask, preset, cfg, tcfg, device, resume, steps, stop_after,
-           threads, in_ram, progress, argv, callback):
+@dataclass
+class Run:
+    """Everything the training loop needs, built by `_setup`."""
+    data: str
+    out: str
+    fusion: str
+    mask: tuple
+    cfg: sota.Config
+    tcfg: TrainConfig
+    total_steps: int
+    rank: int
+    world: int
+    device: torch.device
+    local_B: int                 # windows per rank and step
+    ds: object                   # 02_preprocess.Dataset
+    maker: BatchMaker
+    sampler: RunSampler
+    val_pairs: np.ndarray        # fixed validation windows, or None
+    policy: sota.Policy
+    opt: torch.optim.Optimizer
+    ema: sota.EMA
+    amp: object                  # autocast context factory
+    scaler: object               # GradScaler for fp16 on CUDA, else None
+    info: dict                   # run facts stored in the checkpoint and meta.json
+    loss_fn: nn.Module = None    # PolicyLoss, DDP-wrapped with several ranks
+    start_step: int = 0
+    last_loss: float = None
+    last_val: float = None
+
+    @property
+    def is_main(self):
+        return self.rank == 0
+
+    @property
+    def cuda(self):
+        return self.device.type == "cuda"
+
+    @property
+    def metrics_path(self):
+        return os.path.join(self.out, METRICS_NAME)
+
+
+def _train_loop(run, stop_after, progress, callback):
+    """The loop: set the lr, draw the step's batch, one optimiser step (train_step), log
+    and validate every log_every steps, save every ckpt_every steps and at the end."""
+    tcfg, policy, opt, ema = run.tcfg, run.policy, run.opt, run.ema
+    end_step = run.total_steps if stop_after is None else min(run.total_steps,
+                                                              run.start_step + int(stop_after))
+    bar = _progress_bar(run, progress)
+    micro = tcfg.micro_batch if 0 < tcfg.micro_batch < run.local_B else run.local_B
+    interval = _Interval()
+    last_loss, last_val = run.last_loss, run.last_val
+    policy.train()
+    step = run.start_step
+    while step < end_step:
+        t0 = time.perf_counter()
+        lr = lr_at(step, tcfg, run.total_steps)
+        for g in opt.param_groups:
+            g["lr"] = lr
+        # Every random draw of this step comes from (seed, rank, step): exact resume.
+        aug_rng = np.random.default_rng(step_seed(tcfg.seed, run.rank, step, 1))
+        torch.manual_seed(step_seed(tcfg.seed, run.rank, step, 2))
+        batch = run.maker.make(run.sampler.batch(step, run.local_B), tcfg.aug_shift_px, aug_rng)
+        batch = batch.to(run.device, non_blocking=run.cuda)
+        step_loss = train_step(run.loss_fn, policy, opt, ema, batch, tcfg, micro, run.amp,
+                               run.scaler, ddp=run.world > 1)
+        step += 1
+        if callback is not None:
+            callback(step, policy, ema)
+        if not math.isfinite(step_loss):
+            raise TrainError(f"loss is {step_loss} at step {step} (lower --lr?)")
+        if run.cuda:
+            torch.cuda.synchronize()
+        interval.add(step_loss, len(batch) * run.world, time.perf_counter() - t0)
+        if bar is not None:
+            bar.update(1)
+            bar.set_postfix(loss=f"{step_loss:.4f}", lr=f"{lr:.2e}", refresh=False)
+        if step % tcfg.log_every == 0 or step == end_step:
+            last_loss, last_val = log_interval(run, step, lr, interval, last_val)
+        if (step % tcfg.ckpt_every == 0 or step == end_step
+                or (tcfg.keep_every and step % tcfg.keep_every == 0)):
+            save_checkpoint(run, step, last_loss, last_val)
+    if bar is not None:
+        bar.close()
+    _finish(run, step, last_loss, last_val)
+    return dict(step=step, total_steps=run.total_steps, loss=last_loss, val_loss=last_val,
+                policy=policy, ema=ema, info=run.info)
+
+
+class _Interval:
+    """Sums over the steps since the last metrics line."""
+
+    def __init__(self):
+        self.loss, self.n, self.seconds, self.samples = 0.0, 0, 0.0, 0
+
+    def add(self, loss, samples, seconds):
+        self.loss += loss
+        self.n += 1
+        self.samples += samples
+        self.seconds += seconds
+
+
+def log_interval(run, step, lr, interval, last_val):
+    """One metrics.jsonl line (rank 0): the interval's mean training loss over all ranks,
+    the validation loss of the EMA weights (fixed windows, fixed noise), the speed.
+    Resets `interval`; returns (loss, val_loss)."""
+    last_loss = interval.loss / interval.n
+    if run.world > 1:                # the mean over ranks (each saw its own batch)
+        t = torch.tensor([last_loss], dtype=torch.float64, device=run.device)
+        dist.all_reduce(t)
+        last_loss = float(t) / run.world
+    sps = interval.samples / max(interval.seconds, 1e-9)
+    if run.is_main:
+        last_val = validation_loss(run.ema.model, run.maker, run.val_pairs, run.local_B,
+                                   run.tcfg.n_draws, run.device, run.amp)
+        row = dict(step=step, epoch=step * run.tcfg.batch_size / run.tcfg.samples_per_epoch,
+                   loss=last_loss, lr=lr, val_loss=last_val, samples_per_s=sps,
+                   peak_rss_mb=peak_rss_mb())
+        with open(run.metrics_path, "a") as f:
+            f.write(json.dumps(row) + "\n")
+    interval.__init__()
+    return last_loss, last_val
+
+
+def _progress_bar(run, progress):
+    if not (progress and run.is_main):
+        return None
+    from tqdm import tqdm
+    return tqdm(total=run.total_steps, initial=run.start_step, desc=f"train {run.fusion}",
+                dynamic_ncols=True, mininterval=1.0)
+
+
+def _finish(run, step, last_loss, last_val):
+    """After the loop: with DDP, check that all ranks hold the same weights (and save
+    that fact); at the end of the whole run, draw the loss curves."""
+    if run.world > 1:
+        # All ranks must hold the same weights (DDP averages the gradients).
+        flat = torch.cat([p.detach().double().flatten() for p in run.policy.parameters()])
+        sums = [torch.zeros(2, dtype=torch.float64, device=run.device) for _ in range(run.world)]
+        dist.all_gather(sums, torch.stack([flat.sum(), (flat * flat).sum()]))
+        run.info["ddp_weights_in_sync"] = bool(all(torch.equal(s, sums[0]) for s in sums))
+        save_checkpoint(run, step, last_loss, last_val)
+        dist.barrier()
+    if run.is_main and step >= run.total_steps and os.path.exists(run.metrics_path):
+        from tools.report import loss_curves
+        loss_curves(run.metrics_path, os.path.join(run.out, CURVE_NAME),
+                    title=f"{run.ds.meta.get('task', '')} {run.fusion} "
+                          f"mask={'+'.join(run.mask) or 'none'}")
+
+
+def save_checkpoint(run, step, last_loss, last_val):
+    """RUN/ckpt.pt (lib.checkpoint's schema) and RUN/meta.json, atomically (rank 0 only);
+    with keep_every, also a copy RUN/ckpt_STEP.pt."""
+    if not run.is_main:
+        return
+    cfg, tcfg = run.cfg, run.tcfg
+    ckpt = dict(
+        schema_version=SCHEMA_VERSION, step=step, config=plain(dataclasses.asdict(cfg)),
+        train_config=plain(dataclasses.asdict(tcfg)), fusion=run.fusion, mask=list(run.mask),
+        stats=plain(run.ds.normalizer.to_dict()),
+        feature_layout=plain(run.ds.meta["feature_layout"]),
+        task=run.ds.meta.get("task"), image_size=int(cfg.image_size),
+        model=run.policy.state_dict(), ema=run.ema.model.state_dict(), ema_step=run.ema.step,
+        optimizer=run.opt.state_dict(), scaler=run.scaler.state_dict() if run.scaler else None,
+        loss=last_loss, val_loss=last_val, info=plain(run.info))
+    atomic_torch_save(ckpt, os.path.join(run.out, CKPT_NAME))
+    if tcfg.keep_every and step % tcfg.keep_every == 0:
+        atomic_torch_save(ckpt, os.path.join(run.out, f"ckpt_{step:06d}.pt"))
+    meta = dict(schema_version=SCHEMA_VERSION, step=step, task=run.ds.meta.get("task"),
+                image_size=int(cfg.image_size), loss=last_loss, val_loss=last_val,
+                config=ckpt["config"], train_config=ckpt["train_config"],
+                feature_layout=ckpt["feature_layout"], info=ckpt["info"],
+                dataset_meta={k: v for k, v in plain(run.ds.meta).items()
+                              if k not in ("episodes", "episode_files")},
+                written_utc=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()))
+    atomic_write(os.path.join(run.out, META_NAME), json.dumps(meta, indent=1) + "\n")
+
+
+def _setup(data, out, fusion, mask, preset, cfg, tcfg, device, resume, steps, threads,
+           in_ram, argv):
+    """Check the arguments, start the ranks, load the data, build the model, optimiser
+    and EMA (seeded), and resume from RUN/ckpt.pt when asked -> Run."""
     if fusion not in FUSIONS:
         raise TrainError(f"--fusion: unknown fusion {fusion!r} (choose from {', '.join(FUSIONS)})")
     mask = parse_mask(",".join(mask)) if not isinstance(mask, str) else parse_mask(mask)
     if preset not in TRAIN_PRESETS:
         raise TrainError(f"--preset: unknown preset {preset!r}")
+    size_from_data = cfg is None
     cfg = copy.deepcopy(cfg if cfg is not None else sota.PRESETS[preset])
     tcfg = copy.deepcopy(tcfg if tcfg is not None else TRAIN_PRESETS[preset])
     total_steps = int(steps) if steps is not None else tcfg.total_steps()
@@ -663,28 +715,19 @@ def _train(data, out, fusion, mask, preset, cfg, tcfg, device, resume, steps, st
 
     device = resolve_device(device) if isinstance(device, str) else device
     rank, world, local_rank, device = _dist_init(device)
-    is_main = rank == 0
     if tcfg.batch_size % world:
         raise TrainError(f"--batch-size {tcfg.batch_size} is not divisible by the "
                          f"{world} ranks")
-    local_B = tcfg.batch_size // world
     if threads is None:
         threads = max(1, _n_cores() // int(os.environ.get("LOCAL_WORLD_SIZE", world)))
     if device.type == "cpu":
         torch.set_num_threads(int(threads))
 
-    # ---- data ---------------------------------------------------------------------------
-    if not os.path.exists(data):
-        raise TrainError(f"--data {data}: no such dataset (build it with 02_preprocess.py)")
-    try:
-        ds = pre.load_dataset(data)
-    except pre.PreprocessError as e:
-        raise TrainError(f"--data: {e}")
-    except (OSError, ValueError, KeyError) as e:
-        raise TrainError(f"--data {data}: cannot load the dataset ({type(e).__name__}: {e})")
+    ds = _load_dataset(data)
+    if size_from_data:
+        cfg = dataclasses.replace(cfg, image_size=int(ds.meta["image_size"]))
     check_dataset(ds, cfg, data)
-    normalizer = ds.normalizer
-    maker = BatchMaker(ds, normalizer, in_ram=in_ram)
+    maker = BatchMaker(ds, ds.normalizer, in_ram=in_ram)
     sampler = RunSampler(ds.train_pairs, ds.obs_idx, ds.episode, tcfg.run_len,
                          seed=tcfg.seed, rank=rank)
     val_pairs = None
@@ -692,162 +735,93 @@ def _train(data, out, fusion, mask, preset, cfg, tcfg, device, resume, steps, st
         val_pairs = RunSampler(ds.val_pairs, ds.obs_idx, ds.episode,
                                tcfg.run_len).fixed_runs(tcfg.val_pairs_max)
 
-    # ---- model, optimiser, EMA ------------------------------------------------------------
     torch.manual_seed(tcfg.seed)                 # the initial weights
     policy = sota.Policy(cfg, fusion=fusion, mask=mask).to(device)  # channels_last inside
     opt = make_optimizer(policy, tcfg)
     ema = sota.EMA(policy, power=cfg.ema_power, max_decay=cfg.ema_max)
-    cuda = device.type == "cuda"
     amp_dtype, amp, scaler = mixed_precision(device, tcfg.mixed_precision)
-
-    ckpt_path = os.path.join(out, CKPT_NAME)
-    metrics_path = os.path.join(out, METRICS_NAME)
-    start_step, last_loss, last_val = 0, None, None
-    if is_main:
-        os.makedirs(out, exist_ok=True)
-    if os.path.exists(ckpt_path):
-        if not resume:
-            raise TrainError(f"{ckpt_path} exists: pass --resume to continue that run, "
-                             f"or choose another --out")
-        ckpt, _ = _read_checkpoint(ckpt_path)
-        for key, want in (("fusion", fusion), ("mask", list(mask)),
-                          ("config", _plain(dataclasses.asdict(cfg)))):
-            if _plain(ckpt[key]) != _plain(want):
-                raise TrainError(f"--resume: {ckpt_path} was trained with another {key} "
-                                 f"({ckpt[key]!r}, asked {want!r})")
-        policy.load_state_dict(ckpt["model"])
-        ema.model.load_state_dict(ckpt["ema"])
-        ema.step = int(ckpt["ema_step"])
-        opt.load_state_dict(ckpt["optimizer"])
-        if scaler is not None and ckpt.get("scaler"):
-            scaler.load_state_dict(ckpt["scaler"])
-        start_step = int(ckpt["step"])
-        last_loss, last_val = ckpt.get("loss"), ckpt.get("val_loss")
-        if is_main:
-            _truncate_metrics(metrics_path, start_step)
-        del ckpt
-    else:
-        if resume and is_main:
-            print(f"note: --resume but {ckpt_path} does not exist yet; starting afresh",
-                  file=sys.stderr)
-        if is_main:
-            _truncate_metrics(metrics_path, 0)      # lines of a run killed before a ckpt
-
-    loss_fn = PolicyLoss(policy)
-    if world > 1:
-        # With the image masked the policy skips its ResNet: those weights get no grad.
-        loss_fn = nn.parallel.DistributedDataParallel(
-            loss_fn, device_ids=[local_rank] if cuda else None,
-            find_unused_parameters="image" in mask)
-
     info = dict(fusion=fusion, mask=list(mask), preset=preset, data=os.path.abspath(data),
                 world_size=world, device=str(device), threads=int(threads),
                 amp=str(amp_dtype) if amp_dtype else None, total_steps=total_steps,
                 n_params=_num_params(policy), frames_in_ram=maker.frames_in_ram,
                 argv=argv)
-
-    def save(step, last_loss, last_val):
-        if not is_main:
-            return
-        ckpt = dict(
-            schema_version=SCHEMA_VERSION, step=step, config=_plain(dataclasses.asdict(cfg)),
-            train_config=_plain(dataclasses.asdict(tcfg)), fusion=fusion, mask=list(mask),
-            stats=_plain(normalizer.to_dict()), feature_layout=_plain(ds.meta["feature_layout"]),
-            task=ds.meta.get("task"), image_size=int(cfg.image_size),
-            model=policy.state_dict(), ema=ema.model.state_dict(), ema_step=ema.step,
-            optimizer=opt.state_dict(), scaler=scaler.state_dict() if scaler else None,
-            loss=last_loss, val_loss=last_val, info=_plain(info))
-        atomic_torch_save(ckpt, ckpt_path)
-        if tcfg.keep_every and step % tcfg.keep_every == 0:
-            atomic_torch_save(ckpt, os.path.join(out, f"ckpt_{step:06d}.pt"))
-        meta = dict(schema_version=SCHEMA_VERSION, step=step, task=ds.meta.get("task"),
-                    image_size=int(cfg.image_size), loss=last_loss, val_loss=last_val,
-                    config=ckpt["config"], train_config=ckpt["train_config"],
-                    feature_layout=ckpt["feature_layout"], info=ckpt["info"],
-                    dataset_meta={k: v for k, v in _plain(ds.meta).items()
-                                  if k not in ("episodes", "episode_files")},
-                    written_utc=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()))
-        atomic_write_text(os.path.join(out, META_NAME), json.dumps(meta, indent=1) + "\n")
-
-    # ---- loop ----------------------------------------------------------------------------
-    end_step = total_steps if stop_after is None else min(total_steps, start_step + int(stop_after))
-    bar = None
-    if progress and is_main:
-        from tqdm import tqdm
-        bar = tqdm(total=total_steps, initial=start_step, desc=f"train {fusion}",
-                   dynamic_ncols=True, mininterval=1.0)
-    micro = tcfg.micro_batch if 0 < tcfg.micro_batch < local_B else local_B
-    interval_loss, interval_n, interval_t, interval_samples = 0.0, 0, 0.0, 0
-    policy.train()
-    step = start_step
-    while step < end_step:
-        t0 = time.perf_counter()
-        lr = lr_at(step, tcfg, total_steps)
-        for g in opt.param_groups:
-            g["lr"] = lr
-        # Every random draw of this step comes from (seed, rank, step): exact resume.
-        aug_rng = np.random.default_rng(step_seed(tcfg.seed, rank, step, 1))
-        torch.manual_seed(step_seed(tcfg.seed, rank, step, 2))
-        batch = maker.make(sampler.batch(step, local_B), tcfg.aug_shift_px, aug_rng)
-        batch = batch.to(device, non_blocking=cuda)
-        step_loss = train_step(loss_fn, policy, opt, ema, batch, tcfg, micro, amp, scaler,
-                               ddp=world > 1)
-        step += 1
-        if callback is not None:
-            callback(step, policy, ema)
-        if not math.isfinite(step_loss):
-            raise TrainError(f"loss is {step_loss} at step {step} (lower --lr?)")
-        if cuda:
-            torch.cuda.synchronize()
-        interval_t += time.perf_counter() - t0
-        interval_loss += step_loss
-        interval_n += 1
-        interval_samples += len(batch) * world
-        if bar is not None:
-            bar.update(1)
-            bar.set_postfix(loss=f"{step_loss:.4f}", lr=f"{lr:.2e}", refresh=False)
-
-        if step % tcfg.log_every == 0 or step == end_step:
-            last_loss = interval_loss / interval_n
-            if world > 1:                # the mean over ranks (each saw its own batch)
-                t = torch.tensor([last_loss], dtype=torch.float64, device=device)
-                dist.all_reduce(t)
-                last_loss = float(t) / world
-            sps = interval_samples / max(interval_t, 1e-9)
-            if is_main:
-                last_val = validation_loss(ema.model, maker, val_pairs, local_B,
-                                           tcfg.n_draws, device, amp)
-                row = dict(step=step, epoch=step * tcfg.batch_size / tcfg.samples_per_epoch,
-                           loss=last_loss, lr=lr, val_loss=last_val, samples_per_s=sps,
-                           peak_rss_mb=peak_rss_mb())
-                with open(metrics_path, "a") as f:
-                    f.write(json.dumps(row) + "\n")
-            interval_loss, interval_n, interval_t, interval_samples = 0.0, 0, 0.0, 0
-        if (step % tcfg.ckpt_every == 0 or step == end_step
-                or (tcfg.keep_every and step % tcfg.keep_every == 0)):
-            save(step, last_loss, last_val)
-
-    if bar is not None:
-        bar.close()
+    run = Run(data, out, fusion, mask, cfg, tcfg, total_steps, rank, world, device,
+              tcfg.batch_size // world, ds, maker, sampler, val_pairs, policy, opt, ema,
+              amp, scaler, info)
+    _resume_or_start(run, resume)
+    run.loss_fn = PolicyLoss(policy)
     if world > 1:
-        # All ranks must hold the same weights (DDP averages the gradients).
-        flat = torch.cat([p.detach().double().flatten() for p in policy.parameters()])
-        sums = [torch.zeros(2, dtype=torch.float64, device=device) for _ in range(world)]
-        dist.all_gather(sums, torch.stack([flat.sum(), (flat * flat).sum()]))
-        info["ddp_weights_in_sync"] = bool(all(torch.equal(s, sums[0]) for s in sums))
-        if is_main:
-            save(step, last_loss, last_val)
-        dist.barrier()
-    if is_main and step >= total_steps and os.path.exists(metrics_path):
-        plot_curves(metrics_path, os.path.join(out, CURVE_NAME),
-                    title=f"{ds.meta.get('task', '')} {fusion} mask={'+'.join(mask) or 'none'}")
-    return dict(step=step, total_steps=total_steps, loss=last_loss, val_loss=last_val,
-                policy=policy, ema=ema, info=info)
+        # With the image masked the policy skips its ResNet: those weights get no grad.
+        run.loss_fn = nn.parallel.DistributedDataParallel(
+            run.loss_fn, device_ids=[local_rank] if device.type == "cuda" else None,
+            find_unused_parameters="image" in mask)
+    return run
 
 
+def _load_dataset(data):
+    if not os.path.exists(data):
+        raise TrainError(f"--data {data}: no such dataset (build it with 02_preprocess.py)")
+    try:
+        return pre.load_dataset(data)
+    except pre.PreprocessError as e:
+        raise TrainError(f"--data: {e}")
+    except (OSError, ValueError, KeyError) as e:
+        raise TrainError(f"--data {data}: cannot load the dataset ({type(e).__name__}: {e})")
+
+
+def _resume_or_start(run, resume):
+    """Continue from RUN/ckpt.pt (weights, EMA, optimiser, scaler, step; same fusion, mask
+    and model config required) when resume is set; a fresh run refuses to overwrite one.
+    Metrics lines of steps not covered by the checkpoint are dropped."""
+    ckpt_path = os.path.join(run.out, CKPT_NAME)
+    if run.is_main:
+        os.makedirs(run.out, exist_ok=True)
+    if not os.path.exists(ckpt_path):
+        if resume and run.is_main:
+            print(f"note: --resume but {ckpt_path} does not exist yet; starting afresh",
+                  file=sys.stderr)
+        if run.is_main:
+            _truncate_metrics(run.metrics_path, 0)      # lines of a run killed before a ckpt
+        return
+    if not resume:
+        raise TrainError(f"{ckpt_path} exists: pass --resume to continue that run, "
+                         f"or choose another --out")
+    ckpt, _ = read_checkpoint(ckpt_path)
+    for key, want in (("fusion", run.fusion), ("mask", list(run.mask)),
+                      ("config", plain(dataclasses.asdict(run.cfg)))):
+        if plain(ckpt[key]) != plain(want):
+            raise TrainError(f"--resume: {ckpt_path} was trained with another {key} "
+                             f"({ckpt[key]!r}, asked {want!r})")
+    run.policy.load_state_dict(ckpt["model"])
+    run.ema.model.load_state_dict(ckpt["ema"])
+    run.ema.step = int(ckpt["ema_step"])
+    run.opt.load_state_dict(ckpt["optimizer"])
+    if run.scaler is not None and ckpt.get("scaler"):
+        run.scaler.load_state_dict(ckpt["scaler"])
+    run.start_step = int(ckpt["step"])
+    run.last_loss, run.last_val = ckpt.get("loss"), ckpt.get("val_loss")
+    if run.is_main:
+        _truncate_metrics(run.metrics_path, run.start_step)
 # ---------------------------------------------------------------------------------------
 # CLI
 # ---------------------------------------------------------------------------------------
+# Flags that override one TrainConfig field of the preset: (field, type, least, help).
+TRAIN_FLAGS = (
+    ("epochs", int, 1, "override the preset's epochs"),
+    ("samples_per_epoch", int, 1, "override samples per epoch"),
+    ("batch_size", int, 1, "global batch size B (windows)"),
+    ("run_len", int, 1, "consecutive windows per run (1 = i.i.d.)"),
+    ("micro_batch", int, 0, "accumulate gradients over chunks of this many windows (0 = off)"),
+    ("n_draws", int, 1, "noise draws per encoded window"),
+    ("lr", float, 0, "peak learning rate"),
+    ("warmup_steps", int, 0, "linear warm-up steps"),
+    ("log_every", int, 1, "steps between metrics lines"),
+    ("ckpt_every", int, 1, "steps between checkpoints"),
+    ("keep_every", int, 0, "also keep a copy ckpt_STEP.pt every this many steps (learning curves)"),
+    ("seed", int, 0, "seed of weights, batches, noise"),
+)
+
+
 def build_parser():
     p = argparse.ArgumentParser(
         description="Train the SO-TA diffusion policy (paper Sec. III-B, VII-A).",
@@ -860,23 +834,12 @@ def build_parser():
     p.add_argument("--preset", default="quick", choices=sorted(TRAIN_PRESETS),
                    help="model sizes (sota.PRESETS) and training settings (TRAIN_PRESETS)")
     p.add_argument("--steps", type=int, help="optimiser steps (overrides epochs x samples)")
-    p.add_argument("--epochs", type=int, help="override the preset's epochs")
-    p.add_argument("--samples-per-epoch", type=int, help="override samples per epoch")
-    p.add_argument("--batch-size", type=int, help="global batch size B (windows)")
-    p.add_argument("--run-len", type=int, help="consecutive windows per run (1 = i.i.d.)")
-    p.add_argument("--micro-batch", type=int,
-                   help="accumulate gradients over chunks of this many windows (0 = off)")
-    p.add_argument("--n-draws", type=int, help="noise draws per encoded window")
-    p.add_argument("--lr", type=float, help="peak learning rate")
-    p.add_argument("--warmup-steps", type=int, help="linear warm-up steps")
-    p.add_argument("--log-every", type=int, help="steps between metrics lines")
-    p.add_argument("--ckpt-every", type=int, help="steps between checkpoints")
-    p.add_argument("--keep-every", type=int,
-                   help="also keep a copy ckpt_STEP.pt every this many steps (learning curves)")
-    p.add_argument("--seed", type=int, help="seed of weights, batches, noise")
+    for field, typ, _, text in TRAIN_FLAGS:
+        p.add_argument("--" + field.replace("_", "-"), type=typ, help=text)
     p.add_argument("--model-json",
                    help="JSON object (or a path to one) of sota.Config fields overriding "
-                        "the preset's model, e.g. '{\"d_model\": 64}'")
+                        "the preset's model, e.g. '{\"d_model\": 64}'; image_size defaults "
+                        "to the dataset's")
     p.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"),
                    help="auto = cuda when available")
     p.add_argument("--threads", type=int,
@@ -890,14 +853,13 @@ def build_parser():
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--fp32", action="store_true",
                    help="no autocast: plain fp32 even where the CPU or GPU has fast bf16")
-    p.add_argument("--bench", type=int, metavar="N",
-                   help="time N training steps (no run directory) and print one JSON line "
-                        "of figures per precision: fp32, then bf16 autocast where available")
     return p
 
 
-def _configs_from_args(args):
-    cfg = copy.deepcopy(sota.PRESETS[args.preset])
+def _model_overrides(args):
+    """--model-json as a dict of sota.Config fields; image_size from the dataset when
+    the JSON does not set it (and the dataset can be read; train() reports it otherwise)."""
+    over = {}
     if args.model_json:
         text = args.model_json
         if os.path.exists(text):
@@ -908,131 +870,42 @@ def _configs_from_args(args):
             assert isinstance(over, dict)
         except (ValueError, AssertionError):
             raise TrainError("--model-json: not a JSON object")
-        fields = {f.name for f in dataclasses.fields(cfg)}
+        fields = {f.name for f in dataclasses.fields(sota.Config)}
         bad = [k for k in over if k not in fields]
         if bad:
             raise TrainError(f"--model-json: sota.Config has no field {bad[0]!r}")
-        cfg = dataclasses.replace(cfg, **over)
+    if "image_size" not in over:
+        try:
+            over["image_size"] = int(pre.dataset_meta(args.data)["image_size"])
+        except (pre.PreprocessError, KeyError):
+            pass
+    return over
+
+
+def configs_from_args(args):
+    """(sota.Config, TrainConfig): the preset's, with the flags' overrides."""
+    cfg = dataclasses.replace(copy.deepcopy(sota.PRESETS[args.preset]), **_model_overrides(args))
     tcfg = copy.deepcopy(TRAIN_PRESETS[args.preset])
-    for flag, field in (("epochs", "epochs"), ("samples_per_epoch", "samples_per_epoch"),
-                        ("batch_size", "batch_size"), ("run_len", "run_len"),
-                        ("micro_batch", "micro_batch"), ("n_draws", "n_draws"),
-                        ("lr", "lr"), ("warmup_steps", "warmup_steps"),
-                        ("log_every", "log_every"), ("ckpt_every", "ckpt_every"),
-                        ("keep_every", "keep_every"),
-                        ("seed", "seed")):
-        v = getattr(args, flag)
-        if v is not None:
-            name = "--" + flag.replace("_", "-")
-            if field == "lr" and not v > 0:
-                raise TrainError(f"{name} must be > 0 (got {v})")
-            least = {"lr": 0, "seed": 0, "micro_batch": 0, "warmup_steps": 0, "keep_every": 0}.get(field, 1)
-            if v < least:
-                raise TrainError(f"{name} must be >= {least} (got {v})")
-            setattr(tcfg, field, v)
+    for field, _, least, _ in TRAIN_FLAGS:
+        v = getattr(args, field)
+        if v is None:
+            continue
+        name = "--" + field.replace("_", "-")
+        if field == "lr" and not v > 0:
+            raise TrainError(f"{name} must be > 0 (got {v})")
+        if v < least:
+            raise TrainError(f"{name} must be >= {least} (got {v})")
+        setattr(tcfg, field, v)
     if args.fp32:
         tcfg.mixed_precision = False
     return cfg, tcfg
-
-
-def matmul_rate(n=2048, reps=5, dtype=torch.float32):
-    """FLOP/s of an n x n matmul in `dtype` with the current thread count (best of reps)."""
-    a, b = torch.randn(n, n, dtype=dtype), torch.randn(n, n, dtype=dtype)
-    a @ b
-    best = min(_timed(lambda: a @ b) for _ in range(reps))
-    return 2.0 * n ** 3 / best
-
-
-def _timed(fn):
-    t0 = time.perf_counter()
-    fn()
-    return time.perf_counter() - t0
-
-
-def bench(args, cfg, tcfg):
-    """Time training steps on the dataset, in fp32 and (where the hardware has it) under
-    bf16/fp16 autocast, side by side; prints one JSON line of figures per precision."""
-    device = resolve_device(args.device)
-    torch.set_num_threads(args.threads or _n_cores())
-    if not os.path.exists(args.data):
-        raise TrainError(f"--data {args.data}: no such dataset")
-    ds = pre.load_dataset(args.data)
-    check_dataset(ds, cfg, args.data)
-    precisions = [False]
-    if tcfg.mixed_precision and mixed_precision(device)[0] is not None:
-        precisions.append(True)
-    rates = {}
-    if device.type == "cpu":
-        rates = {False: matmul_rate(), True: matmul_rate(dtype=torch.bfloat16)}
-    return [_bench_one(args, cfg, tcfg, ds, device, amp_on, rates) for amp_on in precisions]
-
-
-def _bench_one(args, cfg, tcfg, ds, device, amp_on, rates):
-    from torch.utils.flop_counter import FlopCounterMode
-    maker = BatchMaker(ds, ds.normalizer, in_ram=args.in_ram)
-    sampler = RunSampler(ds.train_pairs, ds.obs_idx, ds.episode, tcfg.run_len, tcfg.seed)
-    torch.manual_seed(tcfg.seed)
-    policy = sota.Policy(cfg, fusion=args.fusion, mask=parse_mask(args.mask)).to(device)
-    opt = make_optimizer(policy, tcfg)
-    ema = sota.EMA(policy, power=cfg.ema_power, max_decay=cfg.ema_max)
-    loss_fn = PolicyLoss(policy)
-    cuda = device.type == "cuda"
-    amp_dtype, amp, scaler = mixed_precision(device, amp_on)
-    B = tcfg.batch_size
-    micro = tcfg.micro_batch if 0 < tcfg.micro_batch < B else B
-    rng = np.random.default_rng(0)
-
-    def one_step(step):
-        t0, c0 = time.perf_counter(), time.process_time()
-        batch = maker.make(sampler.batch(step, B), tcfg.aug_shift_px, rng).to(device)
-        t_data = time.perf_counter() - t0
-        train_step(loss_fn, policy, opt, ema, batch, tcfg, micro, amp, scaler)
-        if cuda:
-            torch.cuda.synchronize()
-        return time.perf_counter() - t0, t_data, batch.img.shape[0], time.process_time() - c0
-
-    # FLOPs are counted (matmuls and convolutions, forward + backward) on an untimed
-    # warm-up step; with --bench 1 (a long paper-preset step) on the timed step itself,
-    # where the counter's per-op overhead is negligible.
-    times, datas, uniq, cpus = [], [], [], []
-    fc = FlopCounterMode(display=False)
-    if args.bench > 1:
-        with fc:
-            one_step(0)
-        one_step(1)
-    for s in range(args.bench):
-        with (fc if args.bench == 1 else nullcontext()):
-            t, td, u, c = one_step(100 + s)
-        times.append(t), datas.append(td), uniq.append(u), cpus.append(c)
-    flops = fc.get_total_flops()
-    step_s = float(np.median(times))
-    mm = rates.get(bool(amp_on), float("nan"))
-    res = dict(fusion=args.fusion, preset=args.preset, precision=str(amp_dtype or torch.float32),
-               batch_size=B, run_len=tcfg.run_len,
-               n_draws=tcfg.n_draws, micro_batch=micro, threads=torch.get_num_threads(),
-               steps=args.bench, step_s_median=step_s, step_s_min=float(np.min(times)),
-               data_s_median=float(np.median(datas)), cpu_s_median=float(np.median(cpus)),
-               samples_per_cpu_s=B / float(np.median(cpus)),
-               samples_per_s=B / step_s, distinct_frames_mean=float(np.mean(uniq)),
-               flops_per_step=flops, flop_per_s=flops / step_s,
-               matmul_flop_per_s=mm, fraction_of_matmul=flops / step_s / mm,
-               matmul_fp32_flop_per_s=rates.get(False, float("nan")),
-               matmul_bf16_flop_per_s=rates.get(True, float("nan")),
-               fraction_of_bf16_matmul=flops / step_s / rates.get(True, float("nan")),
-               n_params=_num_params(policy), peak_rss_mb=peak_rss_mb(),
-               frames_in_ram=maker.frames_in_ram)
-    print(json.dumps(res))
-    return res
 
 
 def main(argv=None):
     args = build_parser().parse_args(argv)
     try:
         parse_mask(args.mask)
-        cfg, tcfg = _configs_from_args(args)
-        if args.bench:
-            bench(args, cfg, tcfg)
-            return 0
+        cfg, tcfg = configs_from_args(args)
         if not args.out:
             raise TrainError("--out is required (the run directory)")
         res = train(args.data, args.out, fusion=args.fusion, mask=args.mask,
@@ -1040,7 +913,7 @@ def main(argv=None):
                     resume=args.resume, steps=args.steps, stop_after=args.stop_after,
                     threads=args.threads, in_ram=args.in_ram,
                     progress=not args.no_progress, argv=list(sys.argv if argv is None else argv))
-    except TrainError as e:
+    except (TrainError, CheckpointError) as e:
         raise SystemExit(f"error: {e}")
     finally:
         if dist.is_initialized():

@@ -18,25 +18,18 @@ Receding horizon (the Diffusion Policy picture, T_w = 8 observed, T_h = 16 predi
     predicted:               a a a a a a a a a a a a a a a a
     executed:                a a a a              (n_action = 4, then replan)
 
-Default n_action = 4: in a probe with a small diffusion policy on an easier peg task,
-executing 4 of 16 gave 80/80 where 8 of 16 gave 70/80 (replanning often mattered most). Measure it with
-`--n-action 8` on the same seeds.
+Default n_action = 4 (DEFAULT_N_ACTION says why); measure another with `--n-action 8` on
+the same seeds.
 
 The simulation is synchronous: physics waits while the policy thinks, so the success
 rates do not depend on this CPU's speed. `--latency` measures whether the decision would
-fit the 100 ms deadline of a real 10 Hz loop. Measured on this shared 2-core Xeon, one
-torch thread, frame cache on (min-of-runs parts / measured average):
-  quick preset (80 px, 9 M parameters): 8 ms at N_infer = 1 to 56-67 ms at 10, so every
-      N_infer fits; the cache saves 1.3-2.3x (12 ms of re-encoding 7 frames);
-  paper preset (224 px, 64 M): 63-82 ms at N_infer = 1, 140-170 ms at 10; the largest
-      N_infer within 100 ms is 3 (measured) to 5 (parts model); the cache saves 2.3-3.5x
-      (the 224 px ResNet costs 35 ms a frame, 229 ms for the window).
+fit the 100 ms deadline of a real 10 Hz loop (Table III); README "Benchmarks" has the
+measured table at both presets.
 
 Commands (expected times on the shared 2-core CPU, quick preset, 80 px):
     # evaluation: results.jsonl, summary.json, eval.png (success bar + time KDE),
-    # cutoff.json + cutoff.png. Measured: 0.5 s of wall time per simulated second and
-    # worker (N_infer = 10, n_action = 4, one thread each, machine shared): a 10 s success
-    # costs 5 s, a 100 s timeout 50 s; 200 episodes on 2 workers take 10-30 min.
+    # cutoff.json + cutoff.png. About 0.5 s of wall time per simulated second and worker
+    # (N_infer = 10, n_action = 4): 200 episodes on 2 workers take 10-30 min.
     python 04_rollout.py --ckpt runs/peg_sota/ckpt.pt --episodes 200 --seed 1000 \\
         --workers 2 --out runs/peg_sota/eval
     # visual perturbations, modality zero-masking at evaluation time
@@ -59,28 +52,37 @@ Commands (expected times on the shared 2-core CPU, quick preset, 80 px):
 Outputs in --out: results.jsonl (one line per finished episode; a rerun skips the seeds
 already there), eval_config.json (the settings; a rerun with other settings is refused),
 summary.json, eval.png, cutoff.json, cutoff.png, videos/seed_XXXXX.webm (VP9; .mp4 where
-opencv lacks VP9), latency.json, latency.md, compare.png.
+opencv lacks VP9), latency.json, latency.md, compare.png. The figures, tables and videos
+are drawn by tools/report.py and tools/video.py.
 """
 import argparse
 import collections
-import contextlib
 import hashlib
-import importlib
 import json
 import math
 import multiprocessing as mp
 import os
-import platform
 import sys
 import time
 
 import numpy as np
 import torch
 
+import sota
+from lib import import_stage
+from lib.checkpoint import CheckpointError, load_policy
+from lib.files import atomic_write, atomic_write_json, json_default
+from lib.rotations import quat_conjugate, quat_multiply
+
+C = import_stage("01_collect")        # the world: make_env, TASKS, limits, CONTROL_HZ
+pre = import_stage("02_preprocess")   # ObsWindow, features, integrate_actions, Normalizer
+
 # ---------------------------------------------------------------------------------------
 # Config
 # ---------------------------------------------------------------------------------------
-DEFAULT_N_ACTION = 4            # actions executed per chunk before replanning (see above)
+# Actions executed per chunk before replanning: in a probe with a small diffusion policy
+# on an easier peg task, executing 4 of 16 gave 80/80 where 8 of 16 gave 70/80.
+DEFAULT_N_ACTION = 4
 DEFAULT_EPISODES = 200          # paper protocol: about 200 rollouts per condition
 DEFAULT_SEED = 1000             # first held-out seed (01_collect demonstrations use 0..)
 # Clamp on each commanded target, relative to the previous commanded target. The expert
@@ -109,38 +111,12 @@ LATENCY_REPEATS = 2             # timings per window and N_infer
 REASONS = ("success", "force", "timeout")
 
 
-# ---------------------------------------------------------------------------------------
-# The other stages (imported, never copied). Lazy, so that --compare / --analyze and the
-# statistics work without the simulator or the model being importable.
-# ---------------------------------------------------------------------------------------
-_STAGES = {}
-
-
-def stage(name):
-    """importlib.import_module for a stage file whose name starts with a digit."""
-    if name not in _STAGES:
-        _STAGES[name] = importlib.import_module(name)
-    return _STAGES[name]
-
-
-def collect():
-    return stage("01_collect")
-
-
-def prep():
-    return stage("02_preprocess")
-
-
-def train():
-    return stage("03_train")
-
-
 class RolloutError(Exception):
     """Bad input (checkpoint, flags, folders): main() prints it as one line and exits 2."""
 
 
 # ---------------------------------------------------------------------------------------
-# Statistics: Wilson interval, KDE, summary
+# Statistics: Wilson interval, summary
 # ---------------------------------------------------------------------------------------
 def wilson_interval(k, n, z=WILSON_Z):
     """Wilson score interval for k successes in n trials: the p with
@@ -155,24 +131,6 @@ def wilson_interval(k, n, z=WILSON_Z):
     lo = 0.0 if k <= 0 else max(0.0, centre - half)
     hi = 1.0 if k >= n else min(1.0, centre + half)
     return lo, hi
-
-
-def kde_bandwidth(x):
-    """Scott's rule h = sigma n^(-1/5) (s); a floor keeps one point or ties plottable."""
-    x = np.asarray(x, float)
-    sigma = float(np.std(x, ddof=1)) if x.size > 1 else 0.0
-    return max(sigma * x.size ** (-0.2), 0.25)
-
-
-def gaussian_kde(x, grid, bandwidth=None):
-    """Gaussian kernel density of samples x (s) evaluated on grid (s), in 1/s."""
-    x = np.asarray(x, float).ravel()
-    grid = np.asarray(grid, float)
-    if x.size == 0:
-        return np.zeros_like(grid)
-    h = kde_bandwidth(x) if bandwidth is None else float(bandwidth)
-    u = (grid[:, None] - x[None, :]) / h
-    return np.exp(-0.5 * u * u).sum(1) / (x.size * h * math.sqrt(2 * math.pi))
 
 
 def _median_of(records, key):
@@ -305,7 +263,7 @@ def read_results(path):
         good.append(line)
     clean = "".join(g + "\n" for g in good)
     if clean != text:
-        write_text(path, clean)
+        atomic_write(path, clean)
     return records
 
 
@@ -317,124 +275,11 @@ def append_result(path, rec):
         os.fsync(f.fileno())
 
 
-def write_text(path, text):
-    """Atomic text write: the one home is 03_train.atomic_write_text (temp file, rename)."""
-    train().atomic_write_text(path, text)
-
-
-def write_json(path, obj):
-    write_text(path, json.dumps(obj, indent=2, sort_keys=True, default=_json_default) + "\n")
-
-
-def _json_default(o):
-    if isinstance(o, (np.integer,)):
-        return int(o)
-    if isinstance(o, (np.floating,)):
-        return float(o)
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    raise TypeError(f"not JSON serialisable: {type(o)}")
-
-
 # ---------------------------------------------------------------------------------------
-# Figures (matplotlib, Agg)
+# An evaluation folder: summary, cutoff selection, comparison (figures: tools/report.py)
 # ---------------------------------------------------------------------------------------
-def _plt():
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    return plt
-
-
-def plot_eval(runs, path, title=""):
-    """Success rate with its Wilson 95% interval (left) and success-only completion-time
-    KDE (right), in the style of the paper's Figs. peg_ablation / peg_compare.
-    runs: list of (label, records)."""
-    plt = _plt()
-    fig, (ax0, ax1) = plt.subplots(1, 2, figsize=(10, 3.8), gridspec_kw={"width_ratios": [1, 1.6]})
-    colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
-    t_max = max([r["time_s"] for _, rec in runs for r in rec] + [10.0])
-    grid = np.linspace(0.0, t_max * 1.05, 400)
-    for i, (label, rec) in enumerate(runs):
-        s = summarize(rec)
-        c = colors[i % len(colors)]
-        rate = 100 * s["success_rate"]
-        err = [[max(0.0, rate - 100 * s["ci_low"])], [max(0.0, 100 * s["ci_high"] - rate)]]
-        ax0.bar(i, rate, color=c, yerr=err, capsize=4)
-        ax0.text(i, 2, f"{s['successes']}/{s['n']}", ha="center", va="bottom",
-                 fontsize=8 if len(runs) <= 6 else 6, color="white" if rate > 12 else "black")
-        times = [r["time_s"] for r in rec if r["success"]]
-        if times:
-            ax1.plot(grid, gaussian_kde(times, grid), color=c, label=f"{label} (n={len(times)})")
-            ax1.plot(times, np.zeros(len(times)), "|", color=c, alpha=0.5)
-    ax0.set_xticks(range(len(runs)))
-    # steeper labels when there are many bars, so that neighbours do not overlap
-    ax0.set_xticklabels([lab for lab, _ in runs], rotation=20 if len(runs) <= 4 else 45,
-                        ha="right", fontsize=8)
-    ax0.set_ylim(0, 105)
-    ax0.set_ylabel("success rate (%), Wilson 95%")
-    ax1.set_xlabel("completion time, successes only (s)")
-    ax1.set_ylabel("density (1/s)")
-    if ax1.get_legend_handles_labels()[0]:
-        ax1.legend(fontsize=8)
-    if title:
-        fig.suptitle(title, fontsize=10)
-    fig.tight_layout()
-    _savefig(fig, path)
-    plt.close(fig)
-
-
-def plot_cutoff(sel, success, time_s, path):
-    """Fig. bcm_cutoff_sel (q-th percentile and success rate against the cutoff) beside
-    Fig. bcm_cutoff (total time-to-success density with and without the wrapper)."""
-    plt = _plt()
-    fig, (ax0, ax1) = plt.subplots(1, 2, figsize=(11, 3.8))
-    tab = sel["table"]
-    t = np.array([r["cutoff_s"] for r in tab])
-    p = np.array([np.nan if r["p_s"] is None else r["p_s"] for r in tab])
-    rate = np.array([r["success_rate"] for r in tab])
-    feas = rate >= sel["min_success"]
-    q = f"p{sel['percentile']:g}"
-    ax0.plot(t, p, color="0.7", lw=1, label=f"{q}, success < {100 * sel['min_success']:g}%")
-    ax0.plot(t, np.where(feas, p, np.nan), color="C0", lw=1.5,
-             label=f"{q}, success >= {100 * sel['min_success']:g}%")
-    ax0.axvline(sel["cutoff_s"], color="k", ls="--", lw=1,
-                label=f"selected t = {sel['cutoff_s']:.1f} s ({q} {_fmt(sel['p_s'])} s)")
-    ax0.set_xlabel("cutoff t (s)")
-    ax0.set_ylabel("success-only total time (s)")
-    ax0b = ax0.twinx()
-    ax0b.plot(t, 100 * rate, color="C1", lw=1)
-    ax0b.axhline(100 * sel["min_success"], color="C1", ls=":", lw=1)
-    ax0b.set_ylabel("success rate (%)", color="C1")
-    ax0.legend(fontsize=7, loc="lower right")
-    tot = simulate_cutoff(success, time_s, sel["cutoff_s"], sel["n_sim"], sel["budget_s"],
-                          sel["reset_overhead_s"], sel["seed"])
-    tot = tot[~np.isnan(tot)]
-    base = np.asarray(time_s, float)[np.asarray(success, bool)]
-    grid = np.linspace(0, sel["budget_s"], 500)
-    if base.size:
-        ax1.plot(grid, gaussian_kde(base, grid), color="C3",
-                 label=f"single attempt ({100 * sel['no_cutoff']['success_rate']:.1f}%)")
-    if tot.size:
-        ax1.plot(grid, gaussian_kde(tot, grid), color="C0",
-                 label=f"cutoff {sel['cutoff_s']:.1f} s ({100 * sel['success_rate']:.1f}%)")
-    ax1.set_xlabel("total time to success (s)")
-    ax1.set_ylabel("density (1/s)")
-    if ax1.get_legend_handles_labels()[0]:
-        ax1.legend(fontsize=8)
-    fig.tight_layout()
-    _savefig(fig, path)
-    plt.close(fig)
-
-
 def _fmt(v, spec=".1f"):
     return "-" if v is None else format(v, spec)
-
-
-def _savefig(fig, path):
-    tmp = path + ".tmp.png"
-    fig.savefig(tmp, dpi=120)
-    os.replace(tmp, path)
 
 
 def analyze(out_dir, records=None, title="", n_sim=CUTOFF_N_SIM):
@@ -451,7 +296,8 @@ def analyze(out_dir, records=None, title="", n_sim=CUTOFF_N_SIM):
     top = {k: cfg[k] for k in ("task", "fusion", "mask", "perturb", "n_infer", "n_action",
                                "timeout_s", "force_limit_n", "cutoff_s") if k in cfg}
     summary = summarize(records, {"config": cfg, **top})
-    write_json(os.path.join(out_dir, "summary.json"), summary)
+    atomic_write_json(os.path.join(out_dir, "summary.json"), summary, sort_keys=True)
+    from tools.report import plot_cutoff, plot_eval
     plot_eval([(title or os.path.basename(os.path.normpath(out_dir)), records)],
               os.path.join(out_dir, "eval.png"), title)
     if cfg.get("cutoff_s") is None and any(r["success"] for r in records):
@@ -462,11 +308,11 @@ def analyze(out_dir, records=None, title="", n_sim=CUTOFF_N_SIM):
         # the single attempts' timeout is the budget of the wrapped episode
         sel = select_cutoff(success, times, n_sim=n_sim,
                             budget_s=float(cfg.get("timeout_s") or CUTOFF_BUDGET_S))
-        write_json(os.path.join(out_dir, "cutoff.json"), sel)
+        atomic_write_json(os.path.join(out_dir, "cutoff.json"), sel, sort_keys=True)
         plot_cutoff(sel, success, times, os.path.join(out_dir, "cutoff.png"))
         summary["cutoff"] = {k: sel[k] for k in ("cutoff_s", "p_s", "success_rate", "feasible",
                                                  "no_cutoff")}
-        write_json(os.path.join(out_dir, "summary.json"), summary)
+        atomic_write_json(os.path.join(out_dir, "summary.json"), summary, sort_keys=True)
     return summary
 
 
@@ -481,9 +327,10 @@ def compare(dirs, out_dir):
             raise RolloutError(f"--compare: {path} has no episodes")
         runs.append((_label(d), rec))
     os.makedirs(out_dir, exist_ok=True)
+    from tools.report import plot_eval
     plot_eval(runs, os.path.join(out_dir, "compare.png"))
     table = {label: summarize(rec) for label, rec in runs}
-    write_json(os.path.join(out_dir, "compare.json"), table)
+    atomic_write_json(os.path.join(out_dir, "compare.json"), table, sort_keys=True)
     return table
 
 
@@ -496,17 +343,6 @@ def _label(d):
 # ---------------------------------------------------------------------------------------
 # Clamp: workspace box, max translation and rotation per step
 # ---------------------------------------------------------------------------------------
-def _quat_conj(q):
-    """Inverse of a unit quaternion, (x, y, z, w) order."""
-    return np.array([-q[0], -q[1], -q[2], q[3]])
-
-
-def quat_angle(q_a, q_b):
-    """Rotation angle (rad) between two unit quaternions."""
-    d = abs(float(np.dot(q_a, q_b)) / (np.linalg.norm(q_a) * np.linalg.norm(q_b)))
-    return 2.0 * math.acos(min(1.0, d))
-
-
 class Clamp:
     """Limits on each commanded target, relative to the previous commanded target:
     |dp| <= max_step_m, rotation angle <= max_step_rad, p inside the workspace box,
@@ -547,8 +383,7 @@ class Clamp:
         if not np.all(np.isfinite(quat)) or np.linalg.norm(quat) < 1e-9:
             quat = prev_quat.copy()
         quat = quat / np.linalg.norm(quat)
-        quat_mul = prep().quat_multiply  # Hamilton product, (x, y, z, w)
-        q_rel = quat_mul(quat, _quat_conj(prev_quat))  # world-frame (left) increment
+        q_rel = quat_multiply(quat, quat_conjugate(prev_quat))  # world-frame (left) increment
         if q_rel[3] < 0:
             q_rel = -q_rel
         angle = 2.0 * math.atan2(float(np.linalg.norm(q_rel[:3])), float(q_rel[3]))
@@ -556,7 +391,7 @@ class Clamp:
             axis = q_rel[:3] / np.linalg.norm(q_rel[:3])
             h = 0.5 * self.max_step_rad
             q_rel = np.concatenate([axis * math.sin(h), [math.cos(h)]])
-            quat = quat_mul(q_rel, prev_quat)  # same axis, angle cut to the limit
+            quat = quat_multiply(q_rel, prev_quat)  # same axis, angle cut to the limit
         new_quat = quat / np.linalg.norm(quat)
 
         g = float(gripper)
@@ -588,10 +423,9 @@ def load_checkpoint(path, task=None, extra_mask=()):
     extra_mask extends the checkpoint's zero-mask."""
     if not os.path.exists(path):
         raise RolloutError(f"--ckpt {path}: file not found")
-    tr = train()
     try:
-        policy, normalizer, ckpt = tr.load_policy(path, device="cpu", use_ema=True)
-    except tr.CheckpointError as e:  # missing, corrupt, schema, layout: already one line
+        policy, normalizer, ckpt = load_policy(path, device="cpu", use_ema=True)
+    except CheckpointError as e:  # missing, corrupt, schema, layout: already one line
         raise RolloutError(str(e))
     except Exception as e:
         raise RolloutError(f"--ckpt {path}: cannot load checkpoint ({type(e).__name__}: "
@@ -604,17 +438,16 @@ def load_checkpoint(path, task=None, extra_mask=()):
 
 
 def check_compatible(ckpt, path, task=None):
-    c = collect()
     ck_task = ckpt.get("task")
-    if ck_task not in c.TASKS:
+    if ck_task not in C.TASKS:
         raise RolloutError(f"{path}: checkpoint task '{ck_task}' is not a task of the world "
-                           f"(01_collect.TASKS: {sorted(c.TASKS)})")
+                           f"(01_collect.TASKS: {sorted(C.TASKS)})")
     if task is not None and task != ck_task:
         raise RolloutError(f"{path}: checkpoint was trained on task '{ck_task}', not '{task}'")
 
 
 def _jsonable(x):
-    return json.loads(json.dumps(x, default=_json_default)) if x is not None else None
+    return json.loads(json.dumps(x, default=json_default)) if x is not None else None
 
 
 def set_mask(policy, mask):
@@ -629,12 +462,6 @@ def set_mask(policy, mask):
 # ---------------------------------------------------------------------------------------
 # The policy side of the loop: observation window, frame cache, one decision
 # ---------------------------------------------------------------------------------------
-def frames_to_tensor(frames):
-    """(N,H,W,3) uint8 -> (N,3,H,W) float in [0,1] (the model normalises pixels itself)."""
-    x = torch.from_numpy(np.ascontiguousarray(frames)).permute(0, 3, 1, 2)
-    return x.float().div_(255.0)
-
-
 class FrameCache:
     """Patch tokens of each distinct frame, encoded once. Keyed by the frame's bytes, so
     it needs no knowledge of how ObsWindow pads the window: the T_w-1 older frames of a
@@ -659,7 +486,7 @@ class FrameCache:
             first = {k: i for i, k in reversed(list(enumerate(keys)))}
             batch = np.stack([frames[first[k]] for k in uniq])
             with torch.no_grad():
-                z = self.policy.encode_frames(frames_to_tensor(batch))
+                z = self.policy.encode_frames(sota.frames_to_tensor(batch))
             self.n_encoded += len(uniq)
             for k, zk in zip(uniq, z):
                 self.tokens[k] = zk
@@ -681,7 +508,7 @@ class PolicyRunner:
         self.T_w = int(self.cfg.T_w)
         self.image_size = int(self.cfg.image_size)
         # ObsWindow centre-crops / resizes to the model's input size (02_preprocess)
-        self.window = prep().ObsWindow(self.T_w, image_size=self.image_size)
+        self.window = pre.ObsWindow(self.T_w, image_size=self.image_size)
         self.use_cache = use_cache
         self.cache = FrameCache(policy, capacity=2 * self.T_w + 2)
 
@@ -696,7 +523,7 @@ class PolicyRunner:
         if self.use_cache:
             return self.cache.get(frames)[None]
         with torch.no_grad():
-            return self.policy.encode_frames(frames_to_tensor(frames))[None]
+            return self.policy.encode_frames(sota.frames_to_tensor(frames))[None]
 
     def decide(self, noise):
         """One control decision: (T_h, 10) unnormalised actions, plus the fuse aux."""
@@ -735,7 +562,6 @@ def rollout_episode(policy, normalizer, ckpt, seed, n_infer, n_action, timeout_s
     frames is a list of (wrist rgb, third-person rgb) per control step.
     env: an already made 01_collect Env (e.g. 05_explain's recording wrapper); its own
     timeout and force limit then apply, and the caller closes it."""
-    c = collect()
     task = task or ckpt["task"]
     n_action = int(n_action)
     T_h = int(policy.cfg.T_h)
@@ -746,7 +572,7 @@ def rollout_episode(policy, normalizer, ckpt, seed, n_infer, n_action, timeout_s
         kw["force_limit_n"] = float(force_limit_n)
     own_env = env is None
     if own_env:
-        env = c.make_env(task=task, seed=int(seed), image_size=int(ckpt.get("image_size") or
+        env = C.make_env(task=task, seed=int(seed), image_size=int(ckpt.get("image_size") or
                          policy.cfg.image_size), perturb=tuple(perturb), **kw)
     clamp = clamp or Clamp.from_env(env)
     runner = PolicyRunner(policy, normalizer, n_infer, use_cache)
@@ -776,7 +602,7 @@ def rollout_episode(policy, normalizer, ckpt, seed, n_infer, n_action, timeout_s
                 # Chain from the target actually in force, so a clamped step is not
                 # compounded by the next increment.
                 prev_pos, prev_quat, prev_grip = env.commanded()
-                pos, quat, grip = prep().integrate_actions(act[j:j + 1], np.asarray(prev_pos),
+                pos, quat, grip = pre.integrate_actions(act[j:j + 1], np.asarray(prev_pos),
                                                            np.asarray(prev_quat))
                 pos, quat, grip = clamp(pos[0], quat[0], float(np.ravel(grip)[0]),
                                         prev_pos, prev_quat, prev_grip)
@@ -836,98 +662,6 @@ def rollout_with_cutoff(policy, normalizer, ckpt, seed, n_infer, n_action, cutof
             "steps": steps, "attempts": attempts, "attempt_reasons": reasons}
 
 
-# Video formats, in order of preference. VP9 in WebM plays in every current browser (and
-# so in a README or a notebook); mp4v (MPEG-4 Part 2) in MP4 plays in desktop players
-# only. The pinned opencv-python-headless wheel bundles an FFmpeg that writes VP9.
-VIDEO_FORMATS = (("VP90", ".webm"), ("mp4v", ".mp4"))   # (fourcc, file extension)
-_VIDEO_FORMAT = []              # the probed choice, once per process
-
-
-@contextlib.contextmanager
-def _quiet_stderr():
-    """Silence file descriptor 2 while a cv2.VideoWriter opens. FFmpeg prints "tag
-    'VP90' is not supported with codec id ... format 'webm'" for every WebM file (Matroska
-    names its codecs, it has no fourcc table) and then writes VP9 all the same; whether
-    the writer opened is checked with isOpened() instead."""
-    sys.stderr.flush()
-    saved, null = os.dup(2), os.open(os.devnull, os.O_WRONLY)
-    os.dup2(null, 2)
-    try:
-        yield
-    finally:
-        os.dup2(saved, 2)
-        os.close(saved)
-        os.close(null)
-
-
-def video_format():
-    """(fourcc, extension) of the first VIDEO_FORMATS entry this opencv can write, found
-    by writing two 32x32 frames into a temporary folder. Falls back to mp4v with a note
-    on stderr (once per process) when VP9 WebM cannot be written."""
-    if not _VIDEO_FORMAT:
-        import tempfile
-        import cv2
-        for fourcc, ext in VIDEO_FORMATS:
-            with tempfile.TemporaryDirectory() as d:
-                probe = os.path.join(d, "probe" + ext)
-                with _quiet_stderr():
-                    vw = cv2.VideoWriter(probe, cv2.VideoWriter_fourcc(*fourcc), 10.0, (32, 32))
-                ok = vw.isOpened()
-                for _ in range(2 if ok else 0):
-                    vw.write(np.zeros((32, 32, 3), np.uint8))
-                vw.release()
-                ok = ok and os.path.exists(probe) and os.path.getsize(probe) > 0
-            if ok:
-                _VIDEO_FORMAT.append((fourcc, ext))
-                break
-        else:
-            raise RolloutError(f"cv2.VideoWriter can write none of {VIDEO_FORMATS}")
-        if _VIDEO_FORMAT[0] != VIDEO_FORMATS[0]:
-            print(f"note: this opencv ({cv2.__version__}) cannot write {VIDEO_FORMATS[0][0]} "
-                  f"{VIDEO_FORMATS[0][1]} (browser-playable); writing {fourcc} {ext}, which "
-                  f"browsers do not play", file=sys.stderr)
-    return _VIDEO_FORMAT[0]
-
-
-def open_video(path, fps, width, height):
-    """A cv2.VideoWriter for `path` with its extension set to video_format()'s, opened on
-    a temporary name in the same folder (the container follows the extension, hence
-    NAME.tmp.EXT). -> (writer, tmp_path, final_path): write BGR frames, release(), then
-    os.replace(tmp_path, final_path)."""
-    import cv2
-    fourcc, ext = video_format()
-    final = os.path.splitext(path)[0] + ext
-    tmp = os.path.splitext(path)[0] + ".tmp" + ext
-    with _quiet_stderr():
-        vw = cv2.VideoWriter(tmp, cv2.VideoWriter_fourcc(*fourcc), float(fps),
-                             (int(width), int(height)))
-    if not vw.isOpened():
-        raise RolloutError(f"{final}: cv2.VideoWriter ({fourcc}) could not open")
-    return vw, tmp, final
-
-
-def write_video(frames, path, fps=None):
-    """The wrist view, scaled to the third-person height, beside it: VP9 WebM, or mp4v
-    MP4 where opencv lacks VP9 (video_format). The extension of `path` is replaced by the
-    format's; returns the path written."""
-    import cv2
-    fps = fps or collect().CONTROL_HZ
-    rows = []
-    for wrist, third in frames:
-        h = third.shape[0]
-        w = cv2.resize(wrist, (h, h), interpolation=cv2.INTER_NEAREST)
-        rows.append(np.concatenate([w, third], axis=1))
-    if not rows:
-        raise RolloutError(f"{path}: no frames to write")
-    H, W = rows[0].shape[:2]
-    vw, tmp, final = open_video(path, fps, W, H)
-    for im in rows:
-        vw.write(cv2.cvtColor(im, cv2.COLOR_RGB2BGR))
-    vw.release()
-    os.replace(tmp, final)
-    return final
-
-
 # ---------------------------------------------------------------------------------------
 # Evaluation over seeds, with workers and resume
 # ---------------------------------------------------------------------------------------
@@ -955,7 +689,12 @@ def _worker_run(seed):
                             s["n_action"], s["timeout_s"], s["perturb"], record=record, **kw)
         if record:
             os.makedirs(os.path.join(s["out"], "videos"), exist_ok=True)
-            write_video(r.pop("frames"), os.path.join(s["out"], "videos", f"seed_{seed:05d}.webm"))
+            from tools.video import VideoError, write_rollout_video
+            try:
+                write_rollout_video(r.pop("frames"),
+                                    os.path.join(s["out"], "videos", f"seed_{seed:05d}.webm"))
+            except VideoError as e:
+                raise RolloutError(str(e))
     return r
 
 
@@ -975,7 +714,7 @@ def evaluate(settings, seeds, workers=1, progress=True):
         if diff:
             raise RolloutError(f"{out}: holds results for other settings (differs in {diff}); "
                                f"use another --out or delete it")
-    write_json(cfg_path, fixed)
+    atomic_write_json(cfg_path, fixed, sort_keys=True)
     done = {r["seed"] for r in read_results(res_path)}
     todo = [s for s in seeds if s not in done]
     bar = _tqdm(len(todo), progress)
@@ -1011,17 +750,12 @@ def _tqdm(total, enabled):
 # ---------------------------------------------------------------------------------------
 # Latency (Table III)
 # ---------------------------------------------------------------------------------------
-def machine_description(threads):
-    cpu = platform.processor() or platform.machine()
-    try:
-        for line in open("/proc/cpuinfo"):
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return {"cpu": cpu, "logical_cpus": os.cpu_count(), "torch_threads": threads,
-            "torch": torch.__version__, "device": "cpu", "python": platform.python_version()}
+def window_frames(ds, pair, image_size):
+    """The T_w frames of a dataset pair at the model's input size, (T_w, S, S, 3) uint8."""
+    frames = np.asarray(ds.frames[np.asarray(ds.obs_idx[pair])])
+    if frames.shape[1] != image_size:
+        frames = np.stack([pre.preprocess_image(f, image_size) for f in frames])
+    return frames
 
 
 def measure_latency(policy, normalizer, ds, n_infer_list=LATENCY_N_INFER,
@@ -1042,25 +776,23 @@ def measure_latency(policy, normalizer, ds, n_infer_list=LATENCY_N_INFER,
     for p in pick:
         oi = np.asarray(ds.obs_idx[p])
         ai = np.asarray(ds.act_idx[p])
-        frames = np.asarray(ds.frames[oi])
-        if frames.shape[1] != int(cfg.image_size):
-            frames = np.stack([prep().preprocess_image(f, int(cfg.image_size)) for f in frames])
+        frames = window_frames(ds, p, int(cfg.image_size))
         o_force = torch.as_tensor(normalizer.normalize("force", np.asarray(ds.force[oi], np.float64)),
                                   dtype=torch.float32)[None]
         o_pose = torch.as_tensor(normalizer.normalize("pose", np.asarray(ds.pose[oi], np.float64)),
                                  dtype=torch.float32)[None]
         with torch.no_grad():
-            old_tokens = policy.encode_frames(frames_to_tensor(frames[:-1]))
+            old_tokens = policy.encode_frames(sota.frames_to_tensor(frames[:-1]))
         windows.append({"frames": frames, "force": o_force, "pose": o_pose, "old": old_tokens,
                         "z_true": float(ds.action[ai[0], z_idx]),
                         "noise": decision_noise(cfg, seed, int(p))})
 
     def decide(w, n, cached):
         if cached:  # the newest frame only; the other T_w-1 come from the cache
-            z_new = policy.encode_frames(frames_to_tensor(w["frames"][-1:]))
+            z_new = policy.encode_frames(sota.frames_to_tensor(w["frames"][-1:]))
             Z_img = torch.cat([w["old"], z_new])[None]
         else:
-            Z_img = policy.encode_frames(frames_to_tensor(w["frames"]))[None]
+            Z_img = policy.encode_frames(sota.frames_to_tensor(w["frames"]))[None]
         Z_fused, _ = policy.fuse(Z_img, w["force"], w["pose"])
         return policy.sample(Z_fused, n, noise=w["noise"])
 
@@ -1096,52 +828,9 @@ def measure_latency(policy, normalizer, ds, n_infer_list=LATENCY_N_INFER,
     return rows, [int(p) for p in pick]
 
 
-def time_components(policy, ds, n_reps=10, seed=0):
-    """The parts of one decision, each the minimum over n_reps runs (robust to other
-    jobs on a shared machine): encoding the newest frame, encoding all T_w frames, the
-    fusion, and the sampler at N_infer = 1 and 10. A decision with the frame cache then
-    costs about encode_frame + fuse + sample_1 + (N_infer - 1) * ddim_step."""
-    cfg = policy.cfg
-    p = int(np.asarray(ds.val_pairs)[0])
-    oi = np.asarray(ds.obs_idx[p])
-    frames = np.asarray(ds.frames[oi])
-    if frames.shape[1] != int(cfg.image_size):
-        frames = np.stack([prep().preprocess_image(f, int(cfg.image_size)) for f in frames])
-    x_all, x_new = frames_to_tensor(frames), frames_to_tensor(frames[-1:])
-    o_force = torch.zeros(1, int(cfg.T_w), int(cfg.d_force))
-    o_pose = torch.zeros(1, int(cfg.T_w), int(cfg.d_pose))
-    noise = decision_noise(cfg, seed, p)
-
-    def best(fn):
-        ts = []
-        for _ in range(n_reps):
-            t0 = time.perf_counter()
-            fn()
-            ts.append(1000.0 * (time.perf_counter() - t0))
-        return float(min(ts))
-
-    with torch.no_grad():
-        Z_img = policy.encode_frames(x_all)[None]
-        Z_fused, _ = policy.fuse(Z_img, o_force, o_pose)
-        out = {"encode_frame_ms": best(lambda: policy.encode_frames(x_new)),
-               "encode_window_ms": best(lambda: policy.encode_frames(x_all)),
-               "fuse_ms": best(lambda: policy.fuse(Z_img, o_force, o_pose)),
-               "sample_1_ms": best(lambda: policy.sample(Z_fused, 1, noise=noise)),
-               "sample_10_ms": best(lambda: policy.sample(Z_fused, 10, noise=noise))}
-    out["ddim_step_ms"] = (out["sample_10_ms"] - out["sample_1_ms"]) / 9.0
-    out["n_reps"] = n_reps
-    return out
-
-
-def component_model_ms(comp, n_infer, cached=True):
-    """Decision time predicted from time_components (ms)."""
-    enc = comp["encode_frame_ms"] if cached else comp["encode_window_ms"]
-    return enc + comp["fuse_ms"] + comp["sample_1_ms"] + (n_infer - 1) * comp["ddim_step_ms"]
-
-
 def action_z_index():
     """Index of the z translation increment in the 10-D action (02_preprocess names)."""
-    names = list(prep().ACTION_NAMES)
+    names = list(pre.ACTION_NAMES)
     for cand in ("dz", "d_z", "dpos_z", "z"):
         if cand in names:
             return names.index(cand)
@@ -1152,81 +841,6 @@ def action_z_index():
 def _progress(it, enabled):
     from tqdm import tqdm
     return tqdm(list(it), disable=not enabled, desc="N_infer", unit="N")
-
-
-def _component_lines(info):
-    comp = info.get("components")
-    if not comp:
-        return []
-    dl = 1000.0 / info["control_hz"]
-    model = {n: component_model_ms(comp, n) for n in range(1, 11)}
-    fits = [n for n, v in model.items() if v <= dl]
-    return [
-        "",
-        f"Parts of a decision, each the min of {comp['n_reps']} runs (ms): newest frame "
-        f"{comp['encode_frame_ms']:.1f}, all T_w frames {comp['encode_window_ms']:.1f}, fusion "
-        f"{comp['fuse_ms']:.1f}, sampler at N_infer=1 {comp['sample_1_ms']:.1f}, each further "
-        f"DDIM step {comp['ddim_step_ms']:.1f}.",
-        "Predicted with the frame cache (ms): " + ", ".join(
-            f"N={n} {v:.0f}" for n, v in model.items()) +
-        f"; largest N_infer within {dl:.0f} ms by this model: {max(fits) if fits else 'none'}.",
-    ]
-
-
-def _fmt_hz(v):
-    return f"{v:.0f}" if v >= 10 else f"{v:.1f}"
-
-
-def _policy_desc(info):
-    n = info.get("n_params")
-    size = f"{n / 1e6:.1f} M parameters, " if n else ""
-    if info.get("trained", True):
-        return f"{size}checkpoint {info.get('ckpt')}"
-    return f"{size}untrained '{info.get('preset')}' preset: timings only, no z MAE"
-
-
-def write_latency(rows, info, out_dir):
-    """latency.json and latency.md (Table III layout: one column per N_infer)."""
-    os.makedirs(out_dir, exist_ok=True)
-    write_json(os.path.join(out_dir, "latency.json"), {"rows": rows, **info})
-    m = info["machine"]
-    head = "| N_infer | " + " | ".join(str(r["n_infer"]) for r in rows) + " |"
-    sep = "|---|" + "---:|" * len(rows)
-
-    def line(label, key, fmt):
-        return f"| {label} | " + " | ".join(fmt(r[key]) for r in rows) + " |"
-
-    by_n = {r["n_infer"]: {k: (r[f"{k}_ms_median"], r.get(f"{k}_ms_min", math.nan))
-                           for k in ("cached", "uncached")} for r in rows}
-    deadline = [r["n_infer"] for r in rows if r["cached_ms"] <= 1000.0 / info["control_hz"]]
-    text = "\n".join([
-        f"Latency of one control decision (batch 1) and first-step z MAE, "
-        f"{info['fusion']} policy ({_policy_desc(info)}), {info['image_size']} px, "
-        f"{info['n_windows']} validation windows of {info['data']}.",
-        f"Machine: {m['cpu']}, {m['logical_cpus']} logical CPUs, torch {m['torch']} "
-        f"with {m['torch_threads']} threads, CPU only.",
-        "",
-        head, sep,
-        line("Avg inference time, frame cache (ms)", "cached_ms", lambda v: f"{v:.1f}"),
-        line("Equiv. max f_infer, frame cache (Hz)", "cached_hz", _fmt_hz),
-        line("Median / min, frame cache (ms)", "n_infer",
-             lambda n: "{:.1f} / {:.1f}".format(*by_n[n]["cached"])),
-        line("Avg inference time, no cache (ms)", "uncached_ms", lambda v: f"{v:.1f}"),
-        line("Median / min, no cache (ms)", "n_infer",
-             lambda n: "{:.1f} / {:.1f}".format(*by_n[n]["uncached"])),
-        line("Frame-cache speed-up, medians (x)", "cache_speedup", lambda v: f"{v:.2f}"),
-        line("z MAE x1e-3 (m)", "z_mae_m",
-             (lambda v: f"{1e3 * v:.2f}") if info.get("trained", True) else (lambda v: "-")),
-        "",
-        f"Largest N_infer whose average decision (frame cache) fits the "
-        f"{1000.0 / info['control_hz']:.0f} ms deadline: {max(deadline) if deadline else 'none'}.",
-        f"Timing: {info.get('repeats', 1)} runs per window, cached and uncached alternating; "
-        f"on a machine shared with other jobs, the min is the closest to an idle machine.",
-        *_component_lines(info),
-        "",
-    ])
-    write_text(os.path.join(out_dir, "latency.md"), text)
-    return text
 
 
 # ---------------------------------------------------------------------------------------
@@ -1336,8 +950,7 @@ def run(args):
         s = analyze(args.out, n_sim=args.n_sim)
         _print_summary(s, args.out)
         return
-    c = collect()
-    perturb = parse_list(args.perturb, set(c.PERTURBATIONS), "--perturb")
+    perturb = parse_list(args.perturb, set(C.PERTURBATIONS), "--perturb")
     extra_mask = parse_list(args.mask, {"image", "force", "pose"}, "--mask")
     if args.latency:
         run_latency(args, extra_mask)
@@ -1364,9 +977,9 @@ def run(args):
     settings = {
         "ckpt": os.path.abspath(args.ckpt), "ckpt_step": ckpt.get("step"),
         "task": args.task or ckpt["task"], "n_infer": n_infer, "n_action": args.n_action,
-        "timeout_s": float(args.timeout if args.timeout is not None else c.TIMEOUT_S),
+        "timeout_s": float(args.timeout if args.timeout is not None else C.TIMEOUT_S),
         "force_limit_n": float(args.force_limit if args.force_limit is not None
-                               else c.FORCE_LIMIT_N),
+                               else C.FORCE_LIMIT_N),
         "perturb": list(perturb), "mask": list(mask), "extra_mask": list(extra_mask),
         "use_cache": not args.no_cache, "cutoff_s": cutoff_s, "out": args.out,
         "video_seeds": seeds[:args.video] if cutoff_s is None else [],
@@ -1391,14 +1004,13 @@ def run_latency(args, extra_mask):
         raise RolloutError("--latency needs exactly one of --ckpt or --latency-preset")
     torch.set_num_threads(args.threads)
     try:
-        ds = prep().load_dataset(args.data)
-    except prep().PreprocessError as e:
+        ds = pre.load_dataset(args.data)
+    except pre.PreprocessError as e:
         raise RolloutError(str(e))
     if args.ckpt:
         policy, normalizer, ckpt, mask = load_checkpoint(args.ckpt, args.task, extra_mask)
         fusion, trained = ckpt.get("fusion"), True
     else:
-        sota = stage("sota")
         if args.latency_preset not in sota.PRESETS:
             raise RolloutError(f"--latency-preset {args.latency_preset!r}: one of "
                                f"{sorted(sota.PRESETS)}")
@@ -1408,20 +1020,21 @@ def run_latency(args, extra_mask):
         normalizer = ds.normalizer
     rows, pairs = measure_latency(policy, normalizer, ds, n_windows=args.latency_windows,
                                   repeats=args.latency_repeats, progress=not args.quiet)
+    from tools.bench import time_components
+    from tools.report import machine_description, write_latency
     components = time_components(policy, ds)
     n_params = sum(p.numel() for p in policy.parameters())
     info = {"machine": machine_description(torch.get_num_threads()), "fusion": fusion,
             "image_size": int(policy.cfg.image_size), "ckpt": args.ckpt,
             "preset": args.latency_preset, "trained": trained, "n_params": n_params,
-            "data": args.data, "n_windows": len(pairs), "control_hz": collect().CONTROL_HZ,
+            "data": args.data, "n_windows": len(pairs), "control_hz": C.CONTROL_HZ,
             "mask": list(mask), "pairs": pairs, "repeats": args.latency_repeats,
             "components": components}
     print(write_latency(rows, info, args.out))
 
 
 def _print_summary(s, out):
-    def fmt(v):
-        return "-" if v is None else f"{v:.1f}"
+    fmt = _fmt
     print(f"{out}: success {s['successes']}/{s['n']} = {100 * s['success_rate']:.1f}% "
           f"(Wilson 95% {100 * s['ci_low']:.1f}-{100 * s['ci_high']:.1f}%), success-only time "
           f"mean {fmt(s['success_time_mean_s'])} s, median {fmt(s['success_time_median_s'])} s, "

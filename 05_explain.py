@@ -68,21 +68,27 @@ from __future__ import annotations
 import argparse
 import csv
 import dataclasses
-import importlib
 import io
 import json
 import os
 import sys
 
 import numpy as np
+import torch
+
+import sota
+from lib import import_stage
+from lib.checkpoint import CheckpointError, load_policy
+from lib.files import atomic_savez, atomic_write, save_figure
+
+C = import_stage("01_collect")        # PHASES, CONTROL_HZ, the world for --live
+pre = import_stage("02_preprocess")   # the features, windows and images of training
 
 # ---- config ------------------------------------------------------------------------
 # Order of the three tokens of the frame-wise fusion, as in eq. (modal_ratio). The third
 # token is z_sota (or z_ca for the cross-attention baseline): we call its share "vision".
 MODALITIES = ("force", "pose", "vision")
-PHASE_NAMES_FALLBACK = ("approach", "search", "insertion", "done")
 EXPLAINED_PHASES = (0, 1, 2)          # the three columns of Fig. peg_explain
-CONTROL_HZ_FALLBACK = 10
 
 # The paper's peg numbers (Sec. VII-B, Fig. peg_explain), in percent. The text gives
 # vision for all three phases; the pose and force of "after contact" (45.2 / 36.1) sum to
@@ -94,35 +100,14 @@ PAPER_PEG_PCT = {
     "insertion": {"force": 36.1, "pose": 45.2, "vision": 18.7},
 }
 
-HEATMAP_CMAP = "jet"                  # matplotlib colour map of the overlay
-OVERLAY_ALPHA = 0.45                  # weight of the colour map over the RGB
-VIDEO_PANEL_PX = 240                  # each panel of the video is upscaled to this size
-MODALITY_COLOURS = {"force": "#d62728", "pose": "#1f77b4", "vision": "#2ca02c"}
-PHASE_COLOURS = ("#dddddd", "#ffe08a", "#a6d8f0", "#c8e6a0")
-
 
 class ExplainError(Exception):
     """Bad input for this stage; main() prints it as one line and exits non-zero."""
 
 
-def _stage(name):
-    """Import a sibling stage (file names start with a digit)."""
-    try:
-        return importlib.import_module(name)
-    except ImportError as e:  # pragma: no cover - only when a stage is missing
-        raise ExplainError(f"cannot import {name}.py ({e})") from e
-
-
-def phase_names():
-    try:
-        return tuple(_stage("01_collect").PHASES)
-    except ExplainError:
-        return PHASE_NAMES_FALLBACK
-
-
 def phase_name(p):
-    names = phase_names()
-    return names[int(p)] if 0 <= int(p) < len(names) else f"phase{int(p)}"
+    """01_collect.PHASES name of phase index p."""
+    return C.PHASES[int(p)] if 0 <= int(p) < len(C.PHASES) else f"phase{int(p)}"
 
 
 # ---- the explanation of one episode ------------------------------------------------
@@ -163,35 +148,6 @@ def heatmap_grid(zeta, w_vision, grid_hw):
     zeta_n = zeta / np.maximum(total, 1e-12)
     heat = np.asarray(w_vision, dtype=np.float64)[..., None] * zeta_n
     return heat.reshape(zeta.shape[:-1] + (h, w))
-
-
-def upsample_heatmap(heat, size_px, mode="nearest"):
-    """(h, w) -> (size_px, size_px). 'nearest' keeps the patch cells as squares: cell
-    (i, j) covers rows [i*S/h, (i+1)*S/h) and columns [j*S/w, (j+1)*S/w) of the image,
-    the cell's share of the encoder's input. 'bilinear' is smoother, for display."""
-    import cv2
-    interp = {"nearest": cv2.INTER_NEAREST, "bilinear": cv2.INTER_LINEAR}[mode]
-    return cv2.resize(np.asarray(heat, np.float32), (size_px, size_px), interpolation=interp)
-
-
-def overlay_heatmap(rgb, heat, vmax, alpha=OVERLAY_ALPHA, cmap=HEATMAP_CMAP, mode="nearest",
-                    vmin=0.0):
-    """RGB (S, S, 3) uint8 blended with the colour-mapped heatmap (h, w). The colour scale
-    [vmin, vmax] is shared across an episode (heat_range), so the w_vision scaling stays
-    visible from frame to frame."""
-    import matplotlib
-    up = (upsample_heatmap(heat, rgb.shape[0], mode) - vmin) / max(float(vmax) - vmin, 1e-12)
-    colour = matplotlib.colormaps[cmap](np.clip(up, 0.0, 1.0))[..., :3] * 255.0
-    out = (1.0 - alpha) * rgb.astype(np.float64) + alpha * colour
-    return np.clip(np.rint(out), 0, 255).astype(np.uint8)
-
-
-def heat_range(heat):
-    """(vmin, vmax) of the colour scale: the episode's range of eq. (heatmap) values. A
-    near-uniform zeta (an untrained or image-blind policy) otherwise paints every cell the
-    same colour; the colour bar gives the absolute values."""
-    lo, hi = float(np.min(heat)), float(np.max(heat))
-    return (lo, hi) if hi > lo else (0.0, max(hi, 1e-12))
 
 
 # ---- phases ------------------------------------------------------------------------
@@ -247,18 +203,7 @@ def phase_stats(ratios, phase, zeta=None):
     return out
 
 
-# ---- atomic writers ----------------------------------------------------------------
-def _atomic_bytes(path, data: bytes):
-    tmp = path + ".tmp"
-    with open(tmp, "wb") as f:
-        f.write(data)
-    os.replace(tmp, path)
-
-
-def _atomic_text(path, text: str):
-    _atomic_bytes(path, text.encode("utf-8"))
-
-
+# ---- outputs: ratios.csv, phases.json (figures, tables, video: tools/) ----------------
 def write_ratios_csv(path, expl: Explanation):
     """One row per frame. w_* are the eq. (modal_ratio) fractions (sum 1); heat_* describe
     the heatmap's peak cell; gate_* the frame-wise softmax gate, which the paper notes does
@@ -279,229 +224,24 @@ def write_ratios_csv(path, expl: Explanation):
             row += ["", "", ""]
         row += ([f"{v:.6f}" for v in expl.gate[k]] if expl.gate is not None else ["", "", ""])
         wr.writerow(row)
-    _atomic_text(path, buf.getvalue())
-
-
-def _fmt_pct(x):
-    return "-" if x is None else f"{x:.1f}"
-
-
-def phases_markdown(stats, info):
-    """phases.md: our per-phase mean (std) in percent next to the paper's peg numbers."""
-    lines = [f"# Modal influence ratios by phase ({info.get('fusion', '?')})", ""]
-    for key in ("ckpt", "episode", "episode_split", "task", "frames", "mask", "weights"):
-        if key in info:
-            lines.append(f"- {key}: {info[key]}")
-    if info.get("note"):
-        lines += ["", f"Note: {info['note']}"]
-    lines += ["", "Shares in percent of eq. (modal_ratio): ours = mean (std) over the phase's "
-              "frames; paper = the SO-TA policy of Sec. VII-B, Fig. peg_explain (peg-in-hole, "
-              "real robot, its own demonstrations).", "",
-              "| phase | frames | force ours | force paper | pose ours | pose paper "
-              "| vision ours | vision paper |",
-              "|---|---|---|---|---|---|---|---|"]
-    for name, s in stats.items():
-        paper = PAPER_PEG_PCT.get(name, {})
-        cells = [name, str(s["frames"])]
-        for m in MODALITIES:
-            cells.append(f"{100 * s[m]['mean']:.1f} ({100 * s[m]['std']:.1f})")
-            cells.append(_fmt_pct(paper.get(m)) if name in PAPER_PEG_PCT else "n/a")
-        lines.append("| " + " | ".join(cells) + " |")
-    contrast = {n: s["zeta_contrast"] for n, s in stats.items() if "zeta_contrast" in s}
-    if contrast:
-        lines += ["", "Heatmap contrast, (max - min) / mean of zeta over the patches (0 = "
-                  "uniform; bounded by the spread of the supply gamma, see 05_explain.py): "
-                  + ", ".join(f"{n} {100 * c:.1f}%" for n, c in contrast.items()) + "."]
-    missing = [p for p in PAPER_PEG_PCT if p not in stats]
-    if missing:
-        lines += ["", f"Phases absent from this episode: {', '.join(missing)}."]
-    lines += ["", "The paper reports vision for search but not its pose / force split; its "
-              "'after contact' pose 45.2% and force 36.1% are read as the insertion phase "
-              "(they sum to 100 with the insertion vision share 18.7%).", ""]
-    return "\n".join(lines)
+    atomic_write(path, buf.getvalue())
 
 
 def write_phases(out_dir, stats, info):
+    """phases.json (the per-phase statistics with the paper's numbers) and phases.md."""
+    from tools.report import phases_markdown
     doc = {"info": info, "modalities": list(MODALITIES), "phases": stats,
            "paper_peg_pct": PAPER_PEG_PCT}
-    _atomic_text(os.path.join(out_dir, "phases.json"), json.dumps(doc, indent=2) + "\n")
-    _atomic_text(os.path.join(out_dir, "phases.md"), phases_markdown(stats, info))
+    atomic_write(os.path.join(out_dir, "phases.json"), json.dumps(doc, indent=2) + "\n")
+    atomic_write(os.path.join(out_dir, "phases.md"), phases_markdown(stats, info))
 
 
-# ---- figures -----------------------------------------------------------------------
-def _plt():
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    return plt
-
-
-def _savefig(fig, path):
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=120, bbox_inches="tight")
-    _atomic_bytes(path, buf.getvalue())
-
-
-def panel_axes(fig):
-    """The figure's panels (colour bars excluded)."""
-    return [ax for ax in fig.axes if ax.get_label() != "<colorbar>"]
-
-
-def _draw_bars(ax, ratios_k, stats_p=None, paper_pct=None, legend=False):
-    """The frame's ratios as bars, the phase's mean (std) as black ticks, the paper's
-    numbers for the phase (where it gives them) as grey diamonds."""
-    x = np.arange(len(MODALITIES))
-    ax.bar(x, 100 * np.asarray(ratios_k), color=[MODALITY_COLOURS[m] for m in MODALITIES])
-    top = 100 * np.asarray(ratios_k, float)
-    if stats_p is not None:
-        top = np.maximum(top, [100 * (stats_p[m]["mean"] + stats_p[m]["std"]) for m in MODALITIES])
-    for xi, v, y in zip(x, ratios_k, top):
-        ax.text(xi, y + 2, f"{100 * v:.1f}", ha="center", fontsize=7)
-    if stats_p is not None:  # the phase's mean and std as a black tick with error bar
-        ax.errorbar(x, [100 * stats_p[m]["mean"] for m in MODALITIES],
-                    yerr=[100 * stats_p[m]["std"] for m in MODALITIES],
-                    fmt="_", color="k", ms=14, capsize=3, label="phase mean (std)")
-    if paper_pct:
-        known = [(xi, paper_pct[m]) for xi, m in zip(x, MODALITIES) if paper_pct.get(m) is not None]
-        if known:
-            ax.plot(*zip(*known), "D", color="0.5", ms=4, mfc="none", label="paper (SO-TA)")
-    if legend:
-        ax.legend(fontsize=6, loc="upper left", frameon=False)
-    ax.set_xticks(x, MODALITIES, fontsize=7)
-    ax.set_ylim(0, 100)
-    ax.tick_params(labelsize=7)
-
-
-def make_explain_figure(expl: Explanation, reps=None, stats=None, mode="nearest"):
-    """Like Fig. peg_explain: one column per representative frame; rows RGB, heatmap
-    overlay (not for concat) and the frame's ratios as bars (with the phase's mean and
-    std). Returns the matplotlib figure: 3 (concat: 2) panels per column."""
-    plt = _plt()
-    reps = representative_frames(expl.phase) if reps is None else reps
-    stats = phase_stats(expl.ratios, expl.phase, expl.zeta) if stats is None else stats
-    cols = list(reps.items())
-    rows = 3 if expl.heat is not None else 2
-    fig, axes = plt.subplots(rows, len(cols), figsize=(2.4 * len(cols) + 0.6, 2.3 * rows),
-                             squeeze=False)
-    vmin, vmax = heat_range(expl.heat) if expl.heat is not None else (0.0, 1.0)
-    for c, (p, k) in enumerate(cols):
-        ax = axes[0, c]
-        ax.imshow(expl.frames[k])
-        ax.set_title(f"{phase_name(p)}\nstep {k}, t={expl.t_s[k]:.1f} s", fontsize=8)
-        ax.axis("off")
-        if expl.heat is not None:
-            ax = axes[1, c]
-            ax.imshow(overlay_heatmap(expl.frames[k], expl.heat[k], vmax, mode=mode, vmin=vmin))
-            ax.set_title(f"eq. (heatmap), peak {expl.heat[k].max():.3f}", fontsize=7)
-            ax.axis("off")
-        _draw_bars(axes[rows - 1, c], expl.ratios[k], stats.get(phase_name(p)),
-                   PAPER_PEG_PCT.get(phase_name(p)), legend=(c == 0))
-        if c == 0:
-            axes[rows - 1, c].set_ylabel("share (%)", fontsize=7)
-    if expl.heat is not None:
-        import matplotlib
-        sm = matplotlib.cm.ScalarMappable(cmap=HEATMAP_CMAP,
-                                          norm=matplotlib.colors.Normalize(vmin, vmax))
-        fig.colorbar(sm, ax=list(axes[1]), fraction=0.04, pad=0.02)
-    title = (f"{expl.fusion}: OT heatmap (eq. heatmap) and modal influence ratios by phase"
-             if expl.heat is not None else
-             f"{expl.fusion}: no patch weights, so no heatmap; block norm shares by phase")
-    fig.suptitle(title, fontsize=9, y=1.0)
-    return fig
-
-
-def make_timeseries_figure(expl: Explanation, reps=None):
-    """The three ratios over the episode (percent), phases shaded, the representative
-    frames marked."""
-    plt = _plt()
-    reps = representative_frames(expl.phase) if reps is None else reps
-    fig, ax = plt.subplots(figsize=(8, 3))
-    t = expl.t_s
-    dt = float(np.median(np.diff(t))) if len(t) > 1 else 1.0 / CONTROL_HZ_FALLBACK
-    shaded = set()
-    for p, s, e in phase_segments(expl.phase):
-        lab = phase_name(p) if p not in shaded else None
-        shaded.add(p)
-        ax.axvspan(t[s] - dt / 2, t[e - 1] + dt / 2,
-                   color=PHASE_COLOURS[p % len(PHASE_COLOURS)], alpha=0.6, lw=0, label=lab)
-    for i, m in enumerate(MODALITIES):
-        ax.plot(t, 100 * expl.ratios[:, i], color=MODALITY_COLOURS[m], lw=1.2, label=m)
-    for k in reps.values():
-        ax.axvline(t[k], color="k", lw=0.6, ls=":")
-    ax.set_xlabel("t (s)")
-    ax.set_ylabel("eq. (modal_ratio) share (%)")
-    ax.set_ylim(0, 100)
-    ax.set_xlim(t[0] - dt / 2, t[-1] + dt / 2)
-    ax.legend(fontsize=7, ncol=7, loc="upper center", bbox_to_anchor=(0.5, 1.18), frameon=False)
-    ax.set_title(f"{expl.fusion}" + (" (norm shares, see phases.md)" if expl.fusion == "concat" else ""),
-                 fontsize=8, loc="left")
-    return fig
-
-
-# ---- video -------------------------------------------------------------------------
-def _bar_panel(ratios_k, size_px):
-    """A size_px x size_px BGR panel with the three ratios as horizontal bars."""
-    import cv2
-    panel = np.full((size_px, size_px, 3), 255, np.uint8)
-    h = size_px // (len(MODALITIES) + 1)
-    for i, (m, v) in enumerate(zip(MODALITIES, ratios_k)):
-        y = h // 2 + i * h + h // 3
-        rgb = tuple(int(MODALITY_COLOURS[m][j:j + 2], 16) for j in (1, 3, 5))
-        x1 = 70 + int((size_px - 80) * float(v))
-        cv2.rectangle(panel, (70, y), (x1, y + h // 2), rgb[::-1], -1)
-        cv2.putText(panel, m, (4, y + h // 2 - 2), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1)
-        cv2.putText(panel, f"{100 * v:.1f}%", (74, y - 3), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1)
-    return panel
-
-
-def video_frames(expl: Explanation, size_px=VIDEO_PANEL_PX, mode="nearest"):
-    """Yields BGR frames: RGB | heatmap overlay (not for concat) | ratio bars, with the
-    time and phase written on the first panel."""
-    import cv2
-    vmin, vmax = heat_range(expl.heat) if expl.heat is not None else (0.0, 1.0)
-    for k in range(len(expl.frames)):
-        rgb = expl.frames[k]
-        panels = [rgb]
-        if expl.heat is not None:
-            panels.append(overlay_heatmap(rgb, expl.heat[k], vmax, mode=mode, vmin=vmin))
-        panels = [cv2.resize(pn, (size_px, size_px), interpolation=cv2.INTER_NEAREST)[..., ::-1]
-                  for pn in panels]
-        panels.append(_bar_panel(expl.ratios[k], size_px))
-        frame = np.ascontiguousarray(np.concatenate(panels, axis=1))
-        label = f"t={expl.t_s[k]:.1f}s {phase_name(expl.phase[k])}"
-        (tw, th), _ = cv2.getTextSize(label, cv2.FONT_HERSHEY_SIMPLEX, 0.45, 1)
-        cv2.rectangle(frame, (0, 0), (tw + 8, th + 10), (0, 0, 0), -1)   # dark box: readable on any image
-        cv2.putText(frame, label, (4, th + 5), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1)
-        yield frame
-
-
-def write_video(path, expl: Explanation, fps, size_px=VIDEO_PANEL_PX, mode="nearest"):
-    """The frames of video_frames as a VP9 WebM (mp4v MP4 where opencv lacks VP9), through
-    04_rollout.open_video (the one home of the video format; written to a temporary name,
-    then renamed). The extension of `path` follows the format; returns the path written."""
-    ro = _stage("04_rollout")
-    writer, tmp, final = None, None, path
-    try:
-        for frame in video_frames(expl, size_px, mode):
-            if writer is None:
-                try:
-                    writer, tmp, final = ro.open_video(path, fps, frame.shape[1], frame.shape[0])
-                except ro.RolloutError as e:
-                    raise ExplainError(str(e))
-            writer.write(frame)
-    finally:
-        if writer is not None:
-            writer.release()
-    if tmp is not None:
-        os.replace(tmp, final)
-    return final
-
-
-# ---- all outputs -------------------------------------------------------------------
-def write_outputs(expl: Explanation, out_dir, info=None, video=True, fps=CONTROL_HZ_FALLBACK,
+def write_outputs(expl: Explanation, out_dir, info=None, video=True, fps=None,
                   mode="nearest"):
-    """Writes every output of this stage into out_dir; returns {name: path}."""
-    plt = _plt()
+    """Writes every output of this stage into out_dir; returns {name: path}. fps of the
+    video: default CONTROL_HZ (one frame per control step)."""
+    from tools import report
+    from tools.video import VideoError, write_overlay_video
     os.makedirs(out_dir, exist_ok=True)
     info = dict(info or {})
     info.setdefault("fusion", expl.fusion)
@@ -515,14 +255,16 @@ def write_outputs(expl: Explanation, out_dir, info=None, video=True, fps=CONTROL
              ("ratios.csv", "phases.json", "phases.md", "explain.png", "ratios_time.png")}
     write_ratios_csv(paths["ratios.csv"], expl)
     write_phases(out_dir, stats, info)
-    fig = make_explain_figure(expl, reps, stats, mode)
-    _savefig(fig, paths["explain.png"])
-    plt.close(fig)
-    fig = make_timeseries_figure(expl, reps)
-    _savefig(fig, paths["ratios_time.png"])
-    plt.close(fig)
+    save_figure(report.make_explain_figure(expl, reps, stats, mode), paths["explain.png"],
+                bbox_inches="tight")
+    save_figure(report.make_timeseries_figure(expl, reps), paths["ratios_time.png"],
+                bbox_inches="tight")
     if video:
-        path = write_video(os.path.join(out_dir, "overlay.webm"), expl, fps, mode=mode)
+        try:
+            path = write_overlay_video(os.path.join(out_dir, "overlay.webm"), expl, fps,
+                                       mode=mode)
+        except VideoError as e:
+            raise ExplainError(str(e))
         paths[os.path.basename(path)] = path
     return paths
 
@@ -535,7 +277,6 @@ def episode_inputs(arrays, image_size, T_w):
     by the window ending at each step (02_preprocess.window_steps: steps before 1 repeat
     step 1; at step 0 no increment exists yet and the window repeats step 0, a window no
     training pair contains; its row is explained all the same)."""
-    pre = _stage("02_preprocess")
     for k in ("rgb", "wrench", "gripper_force", "tcp_pos", "tcp_quat", "gripper_pos"):
         if k not in arrays:
             raise ExplainError(f"episode lacks array '{k}'")
@@ -548,13 +289,6 @@ def episode_inputs(arrays, image_size, T_w):
                              arrays["gripper_pos"]).astype(np.float32)
     obs_idx = np.stack([pre.window_steps(k, int(T_w)) for k in range(T)]).astype(np.int64)
     return frames, force, pose, obs_idx
-
-
-def _frames_to_tensor(frames):
-    """(N, S, S, 3) uint8 -> (N, 3, S, S) float in [0, 1], as 03_train's BatchMaker does
-    (the model applies its own pixel normalisation)."""
-    import torch
-    return torch.from_numpy(np.ascontiguousarray(frames)).permute(0, 3, 1, 2).float().div_(255.0)
 
 
 def _concat_block_dims(policy):
@@ -581,7 +315,6 @@ def explain_steps(policy, normalizer, frames, force, pose, obs_idx, batch_size=6
     (B, T_w, N_patch, d_model) windows, as in training. The checkpoint's mask is applied
     inside the policy. Returns dict(ratios (T, 3) in MODALITIES order, zeta (T, N_patch),
     heat (T, h, w), gate (T, 3)); zeta / heat / gate are None for concat."""
-    import torch
     obs_idx = np.asarray(obs_idx, np.int64)
     T = len(obs_idx)
     f32 = lambda x: torch.from_numpy(np.ascontiguousarray(x, dtype=np.float32))
@@ -598,7 +331,7 @@ def explain_steps(policy, normalizer, frames, force, pose, obs_idx, batch_size=6
     with torch.no_grad():
         Z_all = []
         for a in range(0, len(frames), batch_size):
-            Z_all.append(policy.encode_frames(_frames_to_tensor(frames[a:a + batch_size])))
+            Z_all.append(policy.encode_frames(sota.frames_to_tensor(frames[a:a + batch_size])))
             if bar is not None:
                 bar.update(min(batch_size, len(frames) - a))
         Z_all = torch.cat(Z_all)                                        # (N, N_patch, d)
@@ -645,7 +378,7 @@ def explain_episode(policy, normalizer, arrays, image_size=None, batch_size=64, 
     if "t" in arrays:
         t_s = np.asarray(arrays["t"], np.float64)
     else:
-        t_s = np.arange(T) / CONTROL_HZ_FALLBACK
+        t_s = np.arange(T) / C.CONTROL_HZ
     expl = Explanation(frames=frames, t_s=t_s, phase=phase, ratios=sig["ratios"],
                        zeta=sig["zeta"], heat=sig["heat"], fusion=policy.fusion,
                        note=CONCAT_NOTE if policy.fusion == "concat" else "",
@@ -688,9 +421,9 @@ class RecordingEnv:
 
 def run_live(policy, normalizer, ckpt, seed, n_infer, n_action, timeout_s, perturb=()):
     """One rollout with 04_rollout.rollout_episode; returns (arrays, result dict)."""
-    c, ro = _stage("01_collect"), _stage("04_rollout")
+    ro = import_stage("04_rollout")
     task = ckpt.get("task") or "peg"
-    env = c.make_env(task=task, seed=int(seed),
+    env = C.make_env(task=task, seed=int(seed),
                      image_size=int(ckpt.get("image_size") or policy.cfg.image_size),
                      perturb=tuple(perturb), timeout_s=float(timeout_s))
     rec = RecordingEnv(env)
@@ -736,24 +469,6 @@ def build_parser():
     return ap
 
 
-def _load(ckpt_path, use_ema):
-    tr = _stage("03_train")
-    try:
-        return tr.load_policy(ckpt_path, device="cpu", use_ema=use_ema)
-    except tr.CheckpointError as e:
-        raise ExplainError(f"--ckpt: {e}")
-
-
-def _read_episode(path):
-    pre = _stage("02_preprocess")
-    if not os.path.exists(path):
-        raise ExplainError(f"--episode {path}: no such file")
-    try:
-        return pre.read_episode(path)
-    except pre.PreprocessError as e:
-        raise ExplainError(f"--episode: {e}")
-
-
 def episode_split(episode_path, ckpt):
     """'train' or 'val' when the checkpoint's dataset (ckpt info 'data') lists the episode,
     else 'unknown'. The paper replays a held-out demonstration: a training episode shows
@@ -762,9 +477,8 @@ def episode_split(episode_path, ckpt):
     if not data or not os.path.isfile(data):
         return "unknown"
     try:
-        with np.load(data, allow_pickle=False) as z:
-            meta = json.loads(str(z["meta"][()]))
-    except Exception:
+        meta = pre.dataset_meta(data)
+    except pre.PreprocessError:
         return "unknown"
     name = os.path.basename(os.path.abspath(episode_path))
     for split in ("train", "val"):
@@ -778,22 +492,24 @@ def run(args):
         raise ExplainError("give exactly one of --episode PATH or --live")
     if args.batch_size < 1:
         raise ExplainError(f"--batch-size {args.batch_size}: must be >= 1")
-    import torch
     if args.threads:
         torch.set_num_threads(int(args.threads))
-    policy, normalizer, ckpt = _load(args.ckpt, use_ema=not args.raw_weights)
+    try:
+        policy, normalizer, ckpt = load_policy(args.ckpt, device="cpu", use_ema=not args.raw_weights)
+    except CheckpointError as e:
+        raise ExplainError(f"--ckpt: {e}")
     info = {"ckpt": args.ckpt, "fusion": policy.fusion, "mask": list(policy.mask),
             "task": ckpt.get("task"), "train_step": int(ckpt.get("step", -1)),
             "weights": "raw" if args.raw_weights else "ema"}
     if args.live:
-        c, ro = _stage("01_collect"), _stage("04_rollout")
+        ro = import_stage("04_rollout")
         perturb = tuple(x for x in args.perturb.split(",") if x)
-        bad = [x for x in perturb if x not in c.PERTURBATIONS]
+        bad = [x for x in perturb if x not in C.PERTURBATIONS]
         if bad:
-            raise ExplainError(f"--perturb {bad[0]!r}: not one of {', '.join(c.PERTURBATIONS)}")
+            raise ExplainError(f"--perturb {bad[0]!r}: not one of {', '.join(C.PERTURBATIONS)}")
         n_infer = args.n_infer or policy.cfg.N_infer
         n_action = args.n_action or ro.DEFAULT_N_ACTION
-        timeout_s = args.timeout_s if args.timeout_s is not None else c.TIMEOUT_S
+        timeout_s = args.timeout_s if args.timeout_s is not None else C.TIMEOUT_S
         try:
             arrays, result = run_live(policy, normalizer, ckpt, args.seed, n_infer, n_action,
                                       timeout_s, perturb)
@@ -804,7 +520,12 @@ def run(args):
         print(f"rollout: {result['reason']} after {result['time_s']:.1f} s, "
               f"{result['steps']} steps, max force {result['max_force_n']:.2f} N")
     else:
-        arrays, meta = _read_episode(args.episode)
+        if not os.path.exists(args.episode):
+            raise ExplainError(f"--episode {args.episode}: no such file")
+        try:
+            arrays, meta = pre.read_episode(args.episode)
+        except pre.PreprocessError as e:
+            raise ExplainError(f"--episode: {e}")
         info.update(episode=args.episode, episode_meta={k: meta.get(k) for k in
                     ("task", "seed", "success", "clearance_m", "image_size") if k in meta})
         info["episode_split"] = episode_split(args.episode, ckpt)
@@ -820,11 +541,8 @@ def run(args):
         print(f"note: {CONCAT_NOTE}", file=sys.stderr)
     os.makedirs(args.out, exist_ok=True)
     if args.live:
-        buf = io.BytesIO()
-        np.savez_compressed(buf, **arrays)
-        _atomic_bytes(os.path.join(args.out, "live_observations.npz"), buf.getvalue())
-    paths = write_outputs(expl, args.out, info, video=not args.no_video,
-                          fps=CONTROL_HZ_FALLBACK, mode=args.upsample)
+        atomic_savez(os.path.join(args.out, "live_observations.npz"), **arrays)
+    paths = write_outputs(expl, args.out, info, video=not args.no_video, mode=args.upsample)
     stats = phase_stats(expl.ratios, expl.phase)
     print(f"{len(expl.frames)} frames explained ({policy.fusion}); mean share by phase (%):")
     print(f"  {'phase':10s} {'frames':>6s} " + " ".join(f"{m:>7s}" for m in MODALITIES))

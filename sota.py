@@ -25,9 +25,10 @@ paper's reading order (Fig. sota_pipeline, top to bottom):
      eq. modal_ratio) and the OT heatmap on the patch grid (Policy.heatmap, eq. heatmap)
   8. Presets: PRESETS["paper"] (Table I) and PRESETS["quick"] (a 2-core CPU).
 
-Run:  .venv/bin/python sota.py        (about 1 minute on an idle 2-core CPU; --help)
-prints Table II's parameter counts at the paper preset next to the paper's numbers, and
-the time of one policy forward pass and one full N_infer sampling at each preset.
+Run:  .venv/bin/python sota.py        (a few seconds: the counts use meta tensors)
+prints Table II's parameter counts at the paper preset next to the paper's numbers. The
+time of one decision at each preset is a benchmark beside this file:
+`.venv/bin/python tools/bench.py model` (about 1 minute on an idle 2-core CPU).
 
 Symbols (the paper's): B batch, T_w observation window, T_h action horizon, N_patch = h*w
 patches, N_sub sub-queries, d_model backbone width, d_att OT/attention width, gamma the
@@ -72,13 +73,19 @@ import argparse
 import copy
 import dataclasses
 import math
-import os
-import time
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
+
+from lib import import_stage
+
+# The input widths and the windows are 02_preprocess's feature layout (its one home), so
+# the model and the features cannot disagree; a checkpoint stores both and load_policy
+# checks them.
+_LAYOUT = import_stage("02_preprocess").FEATURE_LAYOUT
 
 FUSIONS = ("sota", "ca", "concat")
 MASKABLE = ("force", "pose", "image")
@@ -110,12 +117,12 @@ class Config:
     eps_ot: float = 0.2
     N_ot: int = 5
     d_forcefeat: int = 0           # concat baseline: force MLP width (0: = d_model)
-    # windows and features (02_preprocess.FEATURE_LAYOUT)
-    T_w: int = 8
-    T_h: int = 16
-    d_force: int = 9
-    d_pose: int = 10
-    d_action: int = 10
+    # windows and features (02_preprocess.FEATURE_LAYOUT: 8, 16, 9, 10, 10)
+    T_w: int = _LAYOUT["T_w"]
+    T_h: int = _LAYOUT["T_h"]
+    d_force: int = _LAYOUT["d_force"]
+    d_pose: int = _LAYOUT["d_pose"]
+    d_action: int = _LAYOUT["d_action"]
     # diffusion
     unet_dims: tuple = (64, 128, 256)
     unet_kernel: int = 5
@@ -186,7 +193,7 @@ PRESETS = {
     # flattened Z_fused (see Diffusion section and README).
     "paper": Config(image_size=224, resnet_width=64, stem_stride=2, max_pool=True,
                     d_model=512, d_att=256, n_heads=4, n_layers_frame=1, n_layers_temporal=2,
-                    N_sub=2, eps_ot=0.2, N_ot=5, T_w=8, T_h=16,
+                    N_sub=2, eps_ot=0.2, N_ot=5,
                     unet_dims=(120, 240, 480), d_step=128, d_cond=0,
                     N_diff=100, N_infer=10),
     # 2-core CPU: 80 px, no max-pool -> 5x5 grid; width 16 (the encoder sets the step time).
@@ -507,6 +514,15 @@ def sincos_1d_at(s, d):
 
 
 # ----------------------------------------------------------------------------- policy
+def frames_to_tensor(frames):
+    """(N, H, W, 3) uint8 frames (numpy or torch) -> (N, 3, H, W) float in [0, 1], the input
+    of Policy.encode_frames (the model applies its own pixel normalisation). The permuted
+    view keeps channels_last strides, which the convolutions want."""
+    if not isinstance(frames, torch.Tensor):
+        frames = torch.from_numpy(np.ascontiguousarray(frames))
+    return frames.permute(0, 3, 1, 2).float().div_(255.0)
+
+
 class Policy(nn.Module):
     """Tri-modal diffusion policy with SO-TA ("sota"), cross-attention ("ca") or
     concatenation ("concat") fusion (Fig. sota_pipeline, Sec. VI).
@@ -748,75 +764,11 @@ def param_counts(policy: Policy) -> dict:
 TABLE_II_M = {"sota": (40, 21, 61), "ca": (40, 21, 61), "concat": (69, 0, 81)}
 
 
-def _time_ms(fn, reps):
-    """(min, median) wall time of fn() in ms after one warm-up call. The minimum is the
-    better estimate on a machine shared with other jobs; the median shows the spread."""
-    fn()
-    ts = []
-    for _ in range(reps):
-        t0 = time.perf_counter()
-        fn()
-        ts.append(1e3 * (time.perf_counter() - t0))
-    ts.sort()
-    return ts[0], ts[len(ts) // 2]
-
-
-def time_policy(cfg: Config, fusion="sota", reps=5):
-    """Times one decision's pieces at batch 1 (ms, (min, median)). Returns a dict."""
-    pol = Policy(cfg, fusion).eval()
-    S = cfg.image_size
-    g = torch.Generator().manual_seed(0)
-    frames = torch.rand(1, cfg.T_w, 3, S, S, generator=g)
-    of = torch.randn(1, cfg.T_w, cfg.d_force, generator=g)
-    op = torch.randn(1, cfg.T_w, cfg.d_pose, generator=g)
-    noise = torch.randn(1, cfg.T_h, cfg.d_action, generator=g)
-    s = torch.tensor([cfg.N_diff - 1])
-    with torch.no_grad():
-        Z_img = pol.encode_frames(frames[0]).unsqueeze(0)            # (1, T_w, N_patch, d)
-        films = pol.unet.film_cond(pol.fuse(Z_img, of, op)[0])
-
-        def forward():          # encode all T_w frames + fuse + one denoiser step
-            Z_fused, _ = pol.encode_obs(frames, of, op)
-            return pol.unet(noise, s, pol.unet.film_cond(Z_fused))
-
-        def sample_cached():    # rollout with a frame cache: only the newest frame is new
-            z_new = pol.encode_frames(frames[0, -1:]).unsqueeze(0)
-            Z_fused, _ = pol.fuse(torch.cat([Z_img[:, 1:], z_new], 1), of, op)
-            return pol.sample(Z_fused, cfg.N_infer, noise=noise)
-
-        out = {
-            "encode_Tw": _time_ms(lambda: pol.encode_frames(frames[0]), reps),
-            "encode_1": _time_ms(lambda: pol.encode_frames(frames[0, -1:]), reps),
-            "fuse": _time_ms(lambda: pol.fuse(Z_img, of, op), reps),
-            "unet_step": _time_ms(lambda: pol.unet(noise, s, films), reps),
-            "forward": _time_ms(forward, reps),
-            "sample_all": _time_ms(lambda: pol.sample(pol.encode_obs(frames, of, op)[0],
-                                                      cfg.N_infer, noise=noise), reps),
-            "sample_cached": _time_ms(sample_cached, reps),
-        }
-    out["params_m"] = sum(p.numel() for p in pol.parameters()) / 1e6
-    return out
-
-
 def main():
-    ap = argparse.ArgumentParser(description="Print Table II parameter counts (paper preset) "
-                                             "and CPU timings of one decision at each preset.")
-    ap.add_argument("--threads", type=int, default=1,
-                    help="torch CPU threads (default 1: on a shared 2-core machine, 2 threads "
-                         "stall on each other's barriers and time the other jobs)")
-    ap.add_argument("--reps", type=int, default=15, help="timed repetitions at the quick preset")
-    ap.add_argument("--reps-paper", type=int, default=3, help="timed repetitions at the paper preset")
-    ap.add_argument("--presets", nargs="+", default=["quick", "paper"], choices=sorted(PRESETS),
-                    help="presets to time")
-    args = ap.parse_args()
-    if args.threads < 1 or args.reps < 1 or args.reps_paper < 1:
-        raise SystemExit("error: --threads, --reps and --reps-paper must be >= 1")
-    torch.set_num_threads(args.threads)
-    torch.manual_seed(0)
-    load = os.getloadavg()[0]
-    print(f"torch {torch.__version__}, {os.cpu_count()} CPUs, load average {load:.1f} "
-          f"(timings on a shared machine: trust the minima)\n")
-
+    ap = argparse.ArgumentParser(description="Print Table II's parameter counts at the paper "
+                                             "preset, next to the paper's (CPU timings of one "
+                                             "decision: tools/bench.py model).")
+    ap.parse_args()
     print("Table II, paper preset, M parameters (paper's value in brackets)")
     print(f"{'fusion':8s} {'DP':>12s} {'fusion':>12s} {'encoders':>9s} {'total':>12s}")
     for fu in FUSIONS:
@@ -827,21 +779,6 @@ def main():
               f"{c['encoders']/1e6:9.1f} {c['total']/1e6:6.1f} [{pt:3d}]")
     print("(sota/ca: fusion includes the ResNet-18-GN, 11.2 M; concat: ResNet + force MLP are "
           "'encoders', counted in the total only, as Table II does)")
-
-    print(f"\nTimings of one decision, SO-TA, batch 1, {args.threads} thread(s), ms as min / median")
-    for name in args.presets:
-        cfg = PRESETS[name]
-        t = time_policy(cfg, "sota", args.reps if name == "quick" else args.reps_paper)
-        f = lambda k: f"{t[k][0]:7.1f} / {t[k][1]:7.1f}"
-        print(f"{name}: {cfg.image_size} px, grid {cfg.grid[0]}x{cfg.grid[1]}, "
-              f"{t['params_m']:.1f} M params, N_infer = {cfg.N_infer}")
-        print(f"  encode T_w = {cfg.T_w} frames        {f('encode_Tw')}")
-        print(f"  encode the newest frame        {f('encode_1')}")
-        print(f"  fuse (tokens -> Z_fused)       {f('fuse')}")
-        print(f"  one UNet denoising step        {f('unet_step')}")
-        print(f"  forward pass (all frames + fuse + 1 step)   {f('forward')}")
-        print(f"  full sampling, all T_w frames encoded       {f('sample_all')}")
-        print(f"  full sampling, frame cache (newest frame)   {f('sample_cached')}")
 
 
 if __name__ == "__main__":

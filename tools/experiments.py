@@ -22,7 +22,7 @@ seed by seed and compared with the exact McNemar test (tools/stats.py).
   5 report         RUNS/experiments/: experiments.md and experiments.json (every rate
                    with its Wilson 95% interval, the paper's number beside it, McNemar of
                    every pair within each experiment), fusion.png, ablation.png,
-                   perturbation.png (04_rollout.plot_eval: bars + success-time KDE),
+                   perturbation.png (tools/report.plot_eval: bars + success-time KDE),
                    interpretability.png, perturbation_sheet.png (tools/perturb_sheet.py),
                    videos/ (one success and one failure per experiment where one exists,
                    replayed with 04_rollout's recording path, the one behind --video);
@@ -48,7 +48,6 @@ of the full set (6 trainings, 17 evaluations of 200 seeds) on 2 cores: not yet m
 import argparse
 import dataclasses
 import datetime
-import importlib
 import json
 import os
 import shlex
@@ -58,7 +57,11 @@ import numpy as np
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
-from tools import perturb_sheet, stats  # noqa: E402
+from lib import import_stage as _stage  # noqa: E402
+from lib.checkpoint import CheckpointError, load_policy  # noqa: E402
+from lib.files import atomic_write, atomic_write_json, pyplot, save_figure  # noqa: E402
+from tools import perturb_sheet, report, stats  # noqa: E402
+from tools.video import write_rollout_video  # noqa: E402
 
 EXPERIMENTS = ("fusion", "ablation", "perturbation", "explain")
 EXPLAIN_EPISODES = 20           # validation demonstrations explained (200 demos x 10% val)
@@ -69,10 +72,6 @@ ALPHA = 0.05                    # significance level the report marks (no correc
 
 class ExperimentError(Exception):
     """Bad input or a failed stage: main() prints it as one line and exits 2."""
-
-
-def _stage(name):
-    return importlib.import_module(name)
 
 
 # ---------------------------------------------------------------------------------------
@@ -351,7 +350,7 @@ def explain_episodes(ckpt_path, episodes, out_dir, progress=False):
     """05_explain.explain_episode on each episode, its per-phase statistics
     (05_explain.phase_stats) cached in out_dir/EPISODE.json for this checkpoint step.
     -> [per-episode dict(episode, frames, phases)]."""
-    ex, tr, pre = _stage("05_explain"), _stage("03_train"), _stage("02_preprocess")
+    ex, pre = _stage("05_explain"), _stage("02_preprocess")
     os.makedirs(out_dir, exist_ok=True)
     policy = normalizer = ckpt = None
     step = int(_read_json(os.path.join(os.path.dirname(ckpt_path), "meta.json"))["step"])
@@ -363,8 +362,8 @@ def explain_episodes(ckpt_path, episodes, out_dir, progress=False):
             continue
         if policy is None:
             try:
-                policy, normalizer, ckpt = tr.load_policy(ckpt_path, device="cpu", use_ema=True)
-            except tr.CheckpointError as e:
+                policy, normalizer, ckpt = load_policy(ckpt_path, device="cpu", use_ema=True)
+            except CheckpointError as e:
                 raise ExperimentError(str(e))
         try:
             arrays, meta = pre.read_episode(ep)
@@ -375,7 +374,7 @@ def explain_episodes(ckpt_path, episodes, out_dir, progress=False):
         doc = {"episode": ep, "ckpt": ckpt_path, "ckpt_step": step, "fusion": policy.fusion,
                "frames": int(len(expl.frames)), "success": bool(meta.get("success", True)),
                "phases": ex.phase_stats(expl.ratios, expl.phase, expl.zeta)}
-        _stage("04_rollout").write_json(cache, doc)
+        _write_json(cache, doc)
         out.append(doc)
     return out
 
@@ -414,8 +413,8 @@ def _phase_index(per_episode, name):
 def plot_phase_shares(agg, per_episode, path, title=""):
     """Grouped bars: per phase, each modality's mean share over episodes with its sd,
     each episode's mean as a dot, and the paper's peg value as a black bar."""
-    ro, ex = _stage("04_rollout"), _stage("05_explain")
-    plt = ro._plt()
+    ex = _stage("05_explain")
+    plt = pyplot()
     names = list(agg)
     fig, ax = plt.subplots(figsize=(1.9 * max(len(names), 2) + 2, 3.8))
     width = 0.26
@@ -423,7 +422,7 @@ def plot_phase_shares(agg, per_episode, path, title=""):
         x = np.arange(len(names)) + (j - 1) * width
         mean = [100 * agg[n][m]["mean"] for n in names]
         sd = [100 * (agg[n][m]["sd"] or 0.0) for n in names]
-        ax.bar(x, mean, width, yerr=sd, capsize=3, color=ex.MODALITY_COLOURS[m], alpha=0.85,
+        ax.bar(x, mean, width, yerr=sd, capsize=3, color=report.MODALITY_COLOURS[m], alpha=0.85,
                label=f"{m} (ours, mean +- sd over episodes)")
         for i, n in enumerate(names):
             pts = [100 * d["phases"][n][m]["mean"] for d in per_episode if n in d["phases"]]
@@ -441,8 +440,7 @@ def plot_phase_shares(agg, per_episode, path, title=""):
     if title:
         ax.set_title(title, fontsize=9)
     fig.tight_layout()
-    ro._savefig(fig, path)
-    plt.close(fig)
+    save_figure(fig, path)
 
 
 # ---------------------------------------------------------------------------------------
@@ -450,7 +448,7 @@ def plot_phase_shares(agg, per_episode, path, title=""):
 # ---------------------------------------------------------------------------------------
 def replay_video(eval_dir, seed, stem, cache):
     """Rerun one seed of an evaluation with its own settings (eval_config.json) and
-    record it (04_rollout.rollout_episode(record=True) + write_video, what --video does).
+    record it (04_rollout.rollout_episode(record=True) + tools/video.write_rollout_video, what --video does).
     Rollouts are seeded per decision, so the replay should repeat the recorded episode;
     -> (path written, the replay's record)."""
     ro = _stage("04_rollout")
@@ -463,7 +461,7 @@ def replay_video(eval_dir, seed, stem, cache):
     r = ro.rollout_episode(policy, normalizer, ckpt, int(seed), cfg["n_infer"], cfg["n_action"],
                            cfg["timeout_s"], tuple(cfg["perturb"]), record=True, task=cfg["task"],
                            use_cache=cfg["use_cache"], force_limit_n=cfg["force_limit_n"])
-    return ro.write_video(r.pop("frames"), stem), r
+    return write_rollout_video(r.pop("frames"), stem), r
 
 
 def record_videos(runner, exp, conds, videos, cache):
@@ -567,7 +565,6 @@ def interpretability_markdown(interp):
 def write_report(runner, plan, interp, videos, sheet):
     """experiments.md, experiments.json and one figure per experiment, from what is on
     disk now. Returns the JSON document."""
-    ro = _stage("04_rollout")
     os.makedirs(runner.out, exist_ok=True)
     a = runner.args
     doc = {"generated_utc": datetime.datetime.now(datetime.timezone.utc).strftime(
@@ -595,7 +592,7 @@ def write_report(runner, plan, interp, videos, sheet):
         table, named = experiment_table(runner, exp, conds)
         fig = f"{exp}.png"
         if named:
-            ro.plot_eval(named, os.path.join(runner.out, fig), title=titles[exp])
+            report.plot_eval(named, os.path.join(runner.out, fig), title=titles[exp])
         table["figure"] = fig if named else None
         doc["experiments"][exp] = table
         md += [f"## {titles[exp]}", "",
@@ -645,8 +642,8 @@ def write_report(runner, plan, interp, videos, sheet):
     else:
         md.append("not run")
     md.append("")
-    ro.write_json(os.path.join(runner.out, "experiments.json"), doc)
-    ro.write_text(os.path.join(runner.out, "experiments.md"), "\n".join(md))
+    _write_json(os.path.join(runner.out, "experiments.json"), doc)
+    atomic_write(os.path.join(runner.out, "experiments.md"), "\n".join(md))
     return doc
 
 
@@ -766,7 +763,7 @@ def run_explain(runner, args):
 
 
 def _write_json(path, obj):
-    _stage("04_rollout").write_json(path, obj)
+    atomic_write_json(path, obj, sort_keys=True)
 
 
 def _env(name, default, cast=str):

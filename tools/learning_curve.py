@@ -26,6 +26,8 @@ ROOT = os.path.dirname(HERE)
 sys.path.insert(0, ROOT)
 sys.path.insert(0, HERE)
 
+from lib.files import atomic_write_json, pyplot, save_figure  # noqa: E402
+
 
 def checkpoints(run):
     """[(step, path)] of the kept checkpoints, in step order."""
@@ -54,9 +56,7 @@ def evaluate(path, out, episodes, seed, workers, extra=()):
 
 
 def plot(rows, path, title):
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
     x = [r["samples"] / 1000 for r in rows]
     fig, ax = plt.subplots(figsize=(6.4, 3.8))
     rate = [100 * r["success_rate"] for r in rows]
@@ -81,9 +81,7 @@ def plot(rows, path, title):
         ax.legend(h1 + h2, l1 + l2, fontsize=8, loc="lower right")
     ax.set_title(title, fontsize=10)
     fig.tight_layout()
-    fig.savefig(path + ".tmp.png", dpi=120)
-    os.replace(path + ".tmp.png", path)
-    plt.close(fig)
+    save_figure(fig, path)
 
 
 def main(argv=None):
@@ -129,9 +127,7 @@ def main(argv=None):
               f"{s['successes']}/{s['n']} (Wilson {100 * s['ci_low']:.0f}-{100 * s['ci_high']:.0f}%), "
               f"final offset {s.get('final_offset_mm_median')} mm, probe R2 {probes.get(path)}",
               flush=True)
-    with open(os.path.join(out_dir, "curve.json.tmp"), "w") as f:
-        json.dump(rows, f, indent=1)
-    os.replace(os.path.join(out_dir, "curve.json.tmp"), os.path.join(out_dir, "curve.json"))
+    atomic_write_json(os.path.join(out_dir, "curve.json"), rows, indent=1)
     plot(rows, os.path.join(out_dir, "curve.png"), f"learning curve: {args.run}")
     return 0
 

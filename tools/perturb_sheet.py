@@ -19,13 +19,15 @@ and exits 1 if the check fails. About 3 s on one shared core (two expert episode
 16 px, 15 renders).
 """
 import argparse
-import importlib
 import os
 import sys
 
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+from lib import import_stage                                   # noqa: E402
+from lib.files import pyplot, save_figure                      # noqa: E402
 
 SHEET_PX = 128                 # rendered wrist image size in the sheet (policy: 80 px)
 CHECK_IMAGE_PX = 16            # the physics check does not look at the pixels much
@@ -34,7 +36,7 @@ PHYSICS_KEYS = ("tcp_pos", "tcp_quat", "wrench", "gripper_force", "gripper_pos",
 
 
 def _collect():
-    return importlib.import_module("01_collect")
+    return import_stage("01_collect")
 
 
 def conditions():
@@ -90,9 +92,7 @@ def physics_line(chk):
 def perturbation_sheet(path, seeds, task="peg", size=SHEET_PX, check_seed=None):
     """Write the contact sheet PNG and return the physics check of check_seed (default:
     the first seed), whose verdict is printed under the sheet."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
     seeds = [int(s) for s in seeds]
     frames = first_frames(seeds, task, size)
     chk = physics_unchanged(seeds[0] if check_seed is None else check_seed, task)
@@ -114,10 +114,7 @@ def perturbation_sheet(path, seeds, task="peg", size=SHEET_PX, check_seed=None):
     fig.text(0.5, 0.01, physics_line(chk), ha="center", fontsize=6.5, wrap=True)
     fig.tight_layout(rect=(0, 0.05, 1, 0.95))
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    tmp = path + ".tmp.png"
-    fig.savefig(tmp, dpi=110)
-    plt.close(fig)
-    os.replace(tmp, path)
+    save_figure(fig, path, dpi=110)
     return chk
 
 

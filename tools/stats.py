@@ -21,18 +21,19 @@ prints one line per folder (successes / episodes, rate, Wilson 95%) and one line
 pair (seeds paired, b, c, exact McNemar p); --json PATH also writes both tables. Instant.
 """
 import argparse
-import importlib
 import itertools
-import json
 import math
 import os
 import sys
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
+from lib import import_stage                                   # noqa: E402
+from lib.files import atomic_write_json                        # noqa: E402
+
 
 def _rollout():
-    return importlib.import_module("04_rollout")
+    return import_stage("04_rollout")
 
 
 def _by_seed(records, name):
@@ -147,7 +148,7 @@ def main(argv=None):
     if args.json:
         doc = {"rates": {lab: rate(rec) for lab, rec in named},
                "pairs": [{"label_a": a, "label_b": b, **m} for a, b, m in rows]}
-        _rollout().write_json(args.json, doc)
+        atomic_write_json(args.json, doc, sort_keys=True)
         print(f"wrote {args.json}")
     return 0
 

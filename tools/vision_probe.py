@@ -18,7 +18,6 @@ prints one line per checkpoint (step, R^2 of x and y, RMSE in mm) and, with --ou
 appends them to a JSON lines file. About 20 s per checkpoint on 2 cores.
 """
 import argparse
-import importlib
 import json
 import os
 import sys
@@ -28,13 +27,11 @@ import torch
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import sota  # noqa: E402
+from lib import import_stage as _stage  # noqa: E402
+from lib.checkpoint import load_policy, read_checkpoint  # noqa: E402
 
 RIDGE_LAMBDAS = (1e-1, 1e0, 1e1, 1e2, 1e3)   # chosen on a split of the training episodes
 FRAME_STRIDE = 2                             # every 2nd approach frame (neighbours are near copies)
-
-
-def _stage(name):
-    return importlib.import_module(name)
 
 
 def hole_positions(ds, episodes):
@@ -115,7 +112,7 @@ def main(argv=None):
     p.add_argument("--threads", type=int, default=2)
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
-    pre, tr = _stage("02_preprocess"), _stage("03_train")
+    pre = _stage("02_preprocess")
     try:
         ds = pre.load_dataset(args.data)
     except pre.PreprocessError as e:
@@ -127,12 +124,12 @@ def main(argv=None):
     holes = hole_positions(ds, np.r_[train_eps, val_eps])
     jobs = []
     if args.init:
-        ckpt0 = tr._read_checkpoint(args.ckpt[0])[0] if args.ckpt else None
+        ckpt0 = read_checkpoint(args.ckpt[0])[0] if args.ckpt else None
         cfg = sota.Config.from_dict(ckpt0["config"]) if ckpt0 else sota.PRESETS["quick"]
         torch.manual_seed(0)
         jobs.append(("init", 0, sota.Policy(cfg, fusion=ckpt0["fusion"] if ckpt0 else "sota").eval()))
     for path in args.ckpt:
-        policy, _, ckpt = tr.load_policy(path, device="cpu", use_ema=True)
+        policy, _, ckpt = load_policy(path, device="cpu", use_ema=True)
         jobs.append((path, int(ckpt["step"]), policy.eval()))
     for name, step, policy in jobs:
         res = dict(ckpt=name, step=step, **probe(policy, ds, train_eps, val_eps, holes))

@@ -1,0 +1,106 @@
+"""The checkpoint: what 03_train writes in RUN/ and what evaluation reads back.
+
+RUN/ckpt.pt is a plain dict (torch.load(weights_only=True) opens it): model and EMA
+weights, optimiser state, step, the model config (sota.Config as a dict) and the
+training config, fusion, mask, the normalisation statistics (02_preprocess.Normalizer),
+the dataset's feature layout, the task, the image size and SCHEMA_VERSION. RUN/meta.json
+beside it is the human-readable summary (no weights). `load_policy` rebuilds the policy
+from the stored config alone, so 04_rollout and 05_explain never import the trainer.
+"""
+import os
+
+import numpy as np
+import torch
+
+import sota
+from lib import import_stage
+
+SCHEMA_VERSION = 1            # of ckpt.pt / meta.json; load_policy refuses any other
+CKPT_NAME = "ckpt.pt"
+META_NAME = "meta.json"
+REQUIRED_KEYS = ("schema_version", "config", "fusion", "mask", "stats", "feature_layout",
+                 "task", "image_size", "step", "model")
+
+
+class CheckpointError(Exception):
+    """A checkpoint that is missing, unreadable, of another schema or layout."""
+
+
+def plain(x):
+    """numpy -> python lists/numbers, so checkpoints load with torch weights_only."""
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    if isinstance(x, np.generic):
+        return x.item()
+    if isinstance(x, dict):
+        return {str(k): plain(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [plain(v) for v in x]
+    return x
+
+
+def read_checkpoint(path):
+    """torch.load with one-line errors -> (checkpoint dict, path); the schema is checked.
+    `path` may be the run folder."""
+    if os.path.isdir(path):
+        path = os.path.join(path, CKPT_NAME)
+    if not os.path.exists(path):
+        raise CheckpointError(f"{path}: no such checkpoint")
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # truncated, not a zip, pickled foreign objects, ...
+        raise CheckpointError(f"{path}: not a readable checkpoint "
+                              f"({type(e).__name__}: {str(e).splitlines()[0][:120]})")
+    if not isinstance(ckpt, dict) or "schema_version" not in ckpt:
+        raise CheckpointError(f"{path}: not an 03_train checkpoint (no schema_version)")
+    if ckpt["schema_version"] != SCHEMA_VERSION:
+        raise CheckpointError(f"{path}: checkpoint schema_version {ckpt['schema_version']}"
+                              f" is not the supported {SCHEMA_VERSION}; retrain or use "
+                              f"the code version that wrote it")
+    missing = [k for k in REQUIRED_KEYS if k not in ckpt]
+    if missing:
+        raise CheckpointError(f"{path}: checkpoint lacks field {missing[0]!r}")
+    return ckpt, path
+
+
+def layout_mismatch(a, b, ignore=("T_w", "T_h")):
+    """First field (name, a's value, b's value) where two feature layouts differ, or None.
+    T_w and T_h are a dataset's choice (checked against the model config instead)."""
+    for k in sorted((set(a) | set(b)) - set(ignore)):
+        if plain(a.get(k)) != plain(b.get(k)):
+            return k, a.get(k), b.get(k)
+    return None
+
+
+def load_policy(path, device="cpu", use_ema=True):
+    """Rebuild the trained policy from RUN/ckpt.pt (or RUN).
+
+    Returns (policy in eval mode on `device`, 02_preprocess.Normalizer, ckpt dict without
+    the optimiser state). Raises CheckpointError with a one-line message for a missing or
+    corrupt file, another schema version, or a feature layout that differs from
+    02_preprocess.FEATURE_LAYOUT (the features this code computes).
+    """
+    pre = import_stage("02_preprocess")
+    ckpt, path = read_checkpoint(path)
+    diff = layout_mismatch(ckpt["feature_layout"], pre.FEATURE_LAYOUT)
+    if diff:
+        raise CheckpointError(f"{path}: checkpoint feature_layout field {diff[0]!r} is "
+                              f"{diff[1]!r} but 02_preprocess.FEATURE_LAYOUT has {diff[2]!r}")
+    for key in ("T_w", "T_h", "d_force", "d_pose", "d_action"):
+        if ckpt["feature_layout"].get(key) != ckpt["config"].get(key):
+            raise CheckpointError(f"{path}: checkpoint feature_layout {key}="
+                                  f"{ckpt['feature_layout'].get(key)} differs from its model "
+                                  f"config {key}={ckpt['config'].get(key)}")
+    try:
+        cfg = sota.Config.from_dict(ckpt["config"])
+        policy = sota.Policy(cfg, fusion=ckpt["fusion"], mask=tuple(ckpt["mask"]))
+        key = "ema" if use_ema and ckpt.get("ema") is not None else "model"
+        policy.load_state_dict(ckpt[key])
+    except (TypeError, ValueError, KeyError, RuntimeError) as e:
+        raise CheckpointError(f"{path}: checkpoint does not match sota.Policy "
+                              f"({type(e).__name__}: {str(e).splitlines()[0][:160]})")
+    normalizer = pre.Normalizer.from_dict(ckpt["stats"])
+    policy.to(device).eval()
+    for key in ("optimizer", "scaler"):      # training state: not needed to act
+        ckpt.pop(key, None)
+    return policy, normalizer, ckpt

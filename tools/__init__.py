@@ -1,0 +1,1 @@
+"""Beside the chapters: benchmarks, figures and tables, videos, test fixtures and the experiments (README, "Files")."""
