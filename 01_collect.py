@@ -5,9 +5,8 @@ A PyBullet Franka Panda holds a round peg above a square hole of 0.1 mm total cl
 Cartesian impedance law at PHYSICS_HZ = 240 Hz; targets arrive at CONTROL_HZ = 10 Hz
 (f_infer, Table I) and are interpolated in between. A wrist F/T sensor (the hand joint),
 the gripper, the TCP pose and a wrist RGB camera are logged at 10 Hz. A scripted leader
-servos on a noisy per-step measurement of the hole and goes blind in xy once the peg
-hides the opening, which leaves it more than the passive capture range off in most
-episodes, so it has to find the hole by touch: it presses on the rim and walks toward
+servos on the hole it sees until it is within 3 mm, more than the passive capture
+range, so it has to find the rest by touch: it presses on the rim and walks toward
 the opening along the centre of pressure that the F/T torque reveals. The safety rule is the paper's 5 N, and the
 timeout its 100 s.
 
@@ -39,8 +38,8 @@ searching demonstrations, episodes of 108 steps on average and a largest filtere
 - Passive capture range at 0.1 mm: the peg slides in by itself from offsets up to
   1.2 mm, not from 1.5 mm. Bullet's contact model rounds the cylinder's rim, which then
   acts like a ~1 mm edge fillet that guides the peg over the wall's edge. The expert's
-  approach leaves about 1.5 mm std per axis, so 78% of the demonstrations (of 200)
-  contain an F/T-guided walk.
+  approach stops 2.5-3 mm off (its visual dead band), so about 97% of the
+  demonstrations contain an F/T-guided walk.
 - Clearance: 0.1 mm (total). The expert succeeded 200/200 here. At 0.05 mm it made
   98/100 and at 0.02 mm 99/100; every failure was a jam 1.9 mm deep with the peg 0.03 mm
   inside a wall. That overlap is the size of the contact's own penetration, so below
@@ -422,16 +421,14 @@ class PegTask(Task):
     start_range_m = 0.006               # TCP start +-6 mm (x and y) around the hole
     start_height_m = (0.03, 0.05)       # TCP start above the block top
     start_yaw_range_rad = math.radians(10)
-    # The expert's eye: each control step it measures the hole's xy afresh, with an
-    # independent error of meas_noise_m (std per axis, clipped at 2.5 std), as a camera
-    # measurement would be; nothing private persists, so the image is the best
-    # predictor of its next move and no motion history predicts the error. Once the tip
-    # is within occlusion_height_m of the block top the peg hides the opening and it
-    # stops correcting xy: the error left then (about 1.5 mm std per axis) is larger
-    # than the 1.2 mm passive capture range in most episodes, and touch removes it.
-    meas_noise_m = 0.005
-    occlusion_height_m = 0.010
-    est_yaw_noise_rad = math.radians(1.0)
+    # The expert's eye sees the hole (as the wrist image does) and servos on it until the
+    # measured error is below vision_deadband_m: "close enough to feel for it". The rest
+    # is left to touch, so the approach ends 2.5-3 mm off (more than the 1.2 mm passive
+    # capture range) in all but the episodes that start inside the dead band. Its action
+    # is a function of what the image shows, with no noise and no private estimate, so
+    # the image is the best predictor of it (see PegExpert).
+    vision_deadband_m = 0.003
+    est_yaw_noise_rad = math.radians(1.0)   # the expert's hole yaw (walk axes): +-1 deg
     workspace_lo = np.array([0.45, -0.10, 0.0])
     workspace_hi = np.array([0.65, 0.10, 0.20])
 
@@ -541,28 +538,27 @@ class PegTask(Task):
 
 
 class PegExpert:
-    """Scripted leader for the peg. Its eye measures the hole's xy afresh every control
-    step with an independent error (PegTask.meas_noise_m, 5 mm std per axis) and knows
-    the yaw to +-1 deg and the block's height exactly (it stands on the table). Stages:
-    hold the start pose for the first step (as the policy must); approach: servo xy on
-    this step's measurement (15% of the measured error per step) while descending at a
-    constant 5 mm/s (also the touch-down speed), blind in xy once the tip is within
-    10 mm of the block top (the peg hides the opening); press with a regulated 1.5 N and
-    walk toward the opening along the centre of pressure read from the F/T torque
-    (0.8 mm a step per hole axis, halved when it overshoots); once the tip drops 0.8 mm,
-    push in at 8 mm/s with a bounded force.
+    """Scripted leader for the peg. Its eye sees the hole's xy (as the wrist image shows
+    it); it knows the yaw to +-1 deg and the block's height exactly (it stands on the
+    table). Stages: hold the start pose for the first step (as the policy must);
+    approach: servo xy on the hole (15% of the error per step) until it is within the
+    3 mm dead band (PegTask.vision_deadband_m), while descending at a constant 5 mm/s
+    (also the touch-down speed); press with a regulated 1.5 N and walk toward the
+    opening along the centre of pressure read from the F/T torque (0.4 mm a step per
+    hole axis); once the tip drops 0.8 mm, push in at 8 mm/s with a bounded force.
 
     Why this expert (measured with the quick-preset SO-TA policy, RESULTS.md): a policy
-    imitates what predicts the expert's action best. An earlier expert steered toward a
-    private estimate (hole + U(+-4 mm), fixed per episode) with a proportional step, so
-    each increment was 0.85 times the last: the pose history predicted the action
-    exactly (and revealed the private error, which no image shows), while late in the
-    approach the image contradicted it. The policy copied its history and ignored the
-    image (final offset larger than the start offset). A fresh measurement each step
-    leaves nothing for the history to reveal: the image predicts the mean action, and
-    the error left at the occlusion height (about 1.5 mm std per axis, more than the
-    1.2 mm capture range in most episodes) is what touch must remove. The descent is
-    constant because a height-proportional descent needs the height from 80 px, which a
+    imitates whatever predicts the expert's action best, and what it cannot predict it
+    reproduces as noise. Every action here is a function of what the policy observes:
+    the hole as seen (approach), the wrench (press and walk), the motion (insertion).
+    Two earlier experts were not learnable in the CPU budget. One steered toward a
+    private estimate (hole + U(+-4 mm), fixed per episode) with a proportional step:
+    each increment was 0.85 times the last, so the pose history predicted the action
+    and revealed the private error, and the policy copied its history and ignored the
+    image. One servoed on a fresh noisy measurement each step (5 mm std): nothing for
+    the history to reveal, but the labels were mostly noise, and the policy learned an
+    uncorrected random walk in xy (offset 4.8 -> 9.2 mm). The descent is constant
+    because a height-proportional descent needs the height from 80 px, which a
     CPU-budget policy did not learn (it hit the block at 30 mm/s).
 
     Centre of pressure: when the peg rests on one rim of the opening, the support acts
@@ -577,22 +573,18 @@ class PegExpert:
     max_step_m = 0.003               # at most 30 mm/s
     approach_speed_mps = 0.005       # constant descent speed = speed at first touch
     insert_speed_mps = 0.008
-    step0_m = 0.0008                 # first bisection step per axis per 0.1 s
-    step_min_m = 0.00005
+    walk_step_m = 0.0004             # per hole axis per 0.1 s: a third of the capture range
     cop_min_m = 0.002                # |CoP| below this: no rim on that axis
 
     def __init__(self, task, rng):
         self.task, self.env = task, task.env
-        self.rng = rng
-        self.aim_xy = task.hole_xy.copy()       # what the eye measures (the true hole)
-        self.meas_noise_m = task.meas_noise_m
+        self.aim_xy = task.hole_xy.copy()       # what the eye sees (the true hole)
+        self.deadband_m = task.vision_deadband_m
         self.est_yaw = task.hole_yaw + rng.uniform(-task.est_yaw_noise_rad, task.est_yaw_noise_rad)
         pos, quat, grip = self.env.commanded()
         self.pos, self.quat, self.grip = pos.copy(), quat.copy(), grip
         self.stage = "approach"
         self.z_contact = None
-        self.step = np.array([self.step0_m, self.step0_m])
-        self.last_dir = np.zeros(2)
         self.walk_steps = 0               # steps with a lateral, F/T-guided move
         # The first action holds the start pose, as the policy's must: the policy's first
         # window has no motion yet (02_preprocess pads with step 1, whose increment is the
@@ -619,14 +611,12 @@ class PegExpert:
             self.held_first = True
             return self.pos.copy(), self.quat.copy(), self.grip, 0
         if self.stage == "approach":
-            # xy: visual servoing on this step's measurement of the hole: each step
-            # closes a fixed fraction of the measured error; blind below the occlusion
-            # height (see PegTask.meas_noise_m).
+            # xy: visual servoing on the hole as seen: each step closes a fixed fraction
+            # of the error, until it is inside the dead band (PegTask.vision_deadband_m).
+            d_xy = self.aim_xy - self.pos[:2]
             step_xy = np.zeros(2)
-            if x[2] - top > self.task.occlusion_height_m:
-                s = self.meas_noise_m
-                meas = self.aim_xy + np.clip(self.rng.normal(0.0, s, 2), -2.5 * s, 2.5 * s)
-                step_xy = self.xy_gain * (meas - self.pos[:2])
+            if np.linalg.norm(d_xy) > self.deadband_m:
+                step_xy = self.xy_gain * d_xy
                 n = np.linalg.norm(step_xy)
                 if n > self.max_step_m:
                     step_xy *= self.max_step_m / n
@@ -654,11 +644,10 @@ class PegExpert:
                     R = quat_to_mat(obs["tcp_quat"])
                     r_tcp = np.array([-f[4] / fz, f[3] / fz, 0.0])
                     r_hole = self._world_to_hole((R @ r_tcp)[:2])
+                    # a constant step away from the rim on each hole axis that bears
+                    # on one: a function of the current wrench alone
                     dirs = np.where(np.abs(r_hole) > self.cop_min_m, -np.sign(r_hole), 0.0)
-                    flip = (dirs * self.last_dir) < 0
-                    self.step = np.where(flip, np.maximum(self.step / 2, self.step_min_m), self.step)
-                    self.last_dir = np.where(dirs != 0, dirs, self.last_dir)
-                    self.pos[:2] += self._hole_to_world(dirs * self.step)
+                    self.pos[:2] += self._hole_to_world(dirs * self.walk_step_m)
                     self.walk_steps += bool(np.any(dirs != 0))
                 return self.pos.copy(), self.quat.copy(), self.grip, 1
         if self.stage == "insert":
@@ -1144,8 +1133,7 @@ def _bench_no_touch(job):
     env.render_enabled = False
     obs = env.reset()
     ex = env.expert()
-    ex.step[:] = 0.0
-    ex.step_min_m = 0.0
+    ex.walk_step_m = 0.0
     while env.status == "running":
         pos, quat, grip, _ = ex.act(obs)
         obs = env.step(pos, quat, grip)
@@ -1170,9 +1158,8 @@ def measure_capture_range(task="peg", clearance_m=None, offsets_mm=(0.5, 1.0, 1.
                 ex = env.expert()
                 th = env.task.hole_yaw + ang
                 ex.aim_xy = env.task.hole_xy + d_mm * 1e-3 * np.array([math.cos(th), math.sin(th)])
-                ex.meas_noise_m = 0.0
-                ex.step[:] = 0.0
-                ex.step_min_m = 0.0
+                ex.deadband_m = 0.0
+                ex.walk_step_m = 0.0
                 n_press = 0
                 while env.status == "running" and n_press < 30 and ex.stage != "insert":
                     pos, quat, grip, _ = ex.act(obs)
