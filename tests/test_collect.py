@@ -164,44 +164,49 @@ def test_expert_succeeds_with_phases_and_small_force(seed):
     assert np.linalg.norm(arrays["action_pos"][0] - arrays["tcp_pos"][0]) < 0.005
 
 
-def test_expert_servos_on_the_true_hole_and_goes_blind_near_the_top():
-    """With its eye's noise off, the expert's approach converges on the hole itself (no
-    private estimate), and below the occlusion height its xy target no longer moves."""
+def test_expert_servos_on_the_hole_down_to_its_dead_band():
+    """The approach closes on the hole itself (no private estimate) and stops correcting
+    xy inside the visual dead band, more than the passive capture range away."""
     env = C.make_env("peg", seed=3, image_size=8)
     env.render_enabled = False
     obs = env.reset()
     ex = env.expert()
-    ex.meas_noise_m = 0.0
-    top, blind_xy = env.task.top_z, []
+    d0 = np.linalg.norm(ex.pos[:2] - env.task.hole_xy)
+    dist = []
     while env.status == "running" and ex.stage == "approach":
-        pos, quat, grip, _ = ex.act(obs)
-        if obs["tcp_pos"][2] - top < env.task.occlusion_height_m and ex.stage == "approach":
-            blind_xy.append(pos[:2].copy())
+        pos, quat, grip, stage = ex.act(obs)
+        if stage == 0:                                 # approach actions only
+            dist.append(np.linalg.norm(pos[:2] - env.task.hole_xy))
         obs = env.step(pos, quat, grip)
-    assert len(blind_xy) >= 5
-    np.testing.assert_array_equal(blind_xy[0], blind_xy[-1])     # blind: xy frozen
-    assert np.linalg.norm(blind_xy[0] - env.task.hole_xy) < 3e-4   # converged on the hole
+    band = env.task.vision_deadband_m
+    assert d0 > band                                   # this seed starts outside the band
+    assert np.all(np.diff(dist) <= 1e-12)              # never away from the hole
+    assert (1 - ex.xy_gain) * band <= dist[-1] <= band  # stopped at the band's edge
+    assert dist[-1] > 1.2e-3                           # beyond passive capture: touch needed
     env.close()
 
 
-def test_expert_measurement_noise_is_fresh_each_step():
-    """The approach steps' deviations from the noise-free servo are uncorrelated from one
-    step to the next: no persistent private error for a motion history to reveal."""
-    env = C.make_env("peg", seed=4, image_size=8)
+def test_expert_walk_step_is_a_function_of_the_wrench():
+    """Pressing on one rim, the walk moves a constant step away from the centre of
+    pressure r = (-ty / fz, tx / fz) (TCP frame), and not at all with no CoP offset."""
+    env = C.make_env("peg", seed=2, image_size=8)
     env.render_enabled = False
-    env.reset()
+    obs = env.reset()
     ex = env.expert()
-    ex.act(env._obs())                                              # the held first step
-    dev = []
-    for _ in range(40):
+    ex.held_first, ex.stage, ex.z_contact = True, "press", obs["tcp_pos"][2]
+    R = C.quat_to_mat(obs["tcp_quat"])
+    for r_tcp, moves in (((0.004, 0.0), True), ((0.0, -0.005), True), ((0.0005, 0.0), False)):
+        fz = 1.5
+        wrench = np.array([0, 0, fz, r_tcp[1] * fz, -r_tcp[0] * fz, 0.0])
         before = ex.pos[:2].copy()
-        pos, *_ = ex.act(dict(env._obs(), tcp_pos=np.r_[before, env.task.top_z + 0.04]))
-        clean = ex.xy_gain * (ex.aim_xy - before)
-        dev.append((pos[:2] - before) - clean)
-    dev = np.array(dev)
-    assert np.all(np.abs(dev).max(0) > 1e-4)                        # there is noise
-    r = [np.corrcoef(dev[:-1, k], dev[1:, k])[0, 1] for k in range(2)]
-    assert max(abs(v) for v in r) < 0.4, r
+        pos, *_ = ex.act(dict(obs, wrench=wrench))
+        step = pos[:2] - before
+        r_world = (R @ np.r_[r_tcp, 0.0])[:2]
+        if moves:
+            assert np.dot(step, r_world) < 0               # away from the rim it rests on
+            assert 0.9 * ex.walk_step_m < np.abs(step).max() < 1.5 * ex.walk_step_m
+        else:
+            np.testing.assert_allclose(step, 0.0, atol=1e-12)
     env.close()
 
 
