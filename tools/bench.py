@@ -80,8 +80,7 @@ def _bench_no_touch(job):
     env.render_enabled = False
     obs = env.reset()
     ex = env.expert()
-    ex.step[:] = 0.0
-    ex.step_min_m = 0.0
+    ex.walk_step_m = 0.0
     while env.status == "running":
         pos, quat, grip, _ = ex.act(obs)
         obs = env.step(pos, quat, grip)
@@ -106,9 +105,8 @@ def measure_capture_range(task="peg", clearance_m=None, offsets_mm=(0.5, 1.0, 1.
                 ex = env.expert()
                 th = env.task.hole_yaw + ang
                 ex.aim_xy = env.task.hole_xy + d_mm * 1e-3 * np.array([math.cos(th), math.sin(th)])
-                ex.meas_noise_m = 0.0
-                ex.step[:] = 0.0
-                ex.step_min_m = 0.0
+                ex.deadband_m = 0.0
+                ex.walk_step_m = 0.0
                 n_press = 0
                 while env.status == "running" and n_press < 30 and ex.stage != "insert":
                     pos, quat, grip, _ = ex.act(obs)
