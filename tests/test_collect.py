@@ -10,6 +10,8 @@ import os
 import numpy as np
 import pytest
 
+from lib import rotations as rot
+
 C = importlib.import_module("01_collect")
 
 
@@ -31,13 +33,28 @@ def go(env, target, speed_mps=0.02):
     return hold(env, 0.5)[-1]
 
 
-def test_contract_constants():
-    assert C.PHASES == ("approach", "search", "insertion", "done")
-    assert C.CONTROL_HZ == 10 and C.PHYSICS_HZ % C.CONTROL_HZ == 0 and C.PHYSICS_HZ >= 240
-    assert C.FORCE_LIMIT_N == 5.0 and C.TIMEOUT_S == 100.0
-    assert C.PERTURBATIONS == ("light", "distractor", "occlusion")
-    assert "peg" in C.TASKS
-    assert C.TASKS["peg"].clearance_m <= 0.001
+def test_the_world_steps_at_control_hz_and_ends_on_the_paper_limits():
+    """One env.step is 1/CONTROL_HZ s of simulated time made of PHYSICS_HZ / CONTROL_HZ
+    physics steps, with no drift of the clock; a world made with the defaults applies
+    the paper's 5 N and 100 s (Sec. VII-A); the timeout ends the episode on the step
+    that reaches it, not one later."""
+    env = C.make_env("peg", seed=1, image_size=8)
+    assert (env.force_limit_n, env.timeout_s) == (5.0, 100.0)
+    obs = env.reset()
+    assert obs["t"] == 0.0
+    for k in range(1, 31):
+        obs = env.step(*env.commanded())
+        assert env._n_phys == k * C.PHYSICS_HZ // C.CONTROL_HZ
+        assert obs["t"] == pytest.approx(k / C.CONTROL_HZ, abs=1e-12)
+    env.close()
+    env = C.make_env("peg", seed=1, image_size=8, timeout_s=0.3)
+    env.reset()
+    statuses = []
+    for _ in range(3):
+        env.step(*env.commanded())
+        statuses.append(env.status)
+    assert statuses == ["running", "running", "timeout"]
+    env.close()
 
 
 def test_rotation_helpers_against_pybullet():
@@ -51,12 +68,12 @@ def test_rotation_helpers_against_pybullet():
         axis = rng.normal(size=3)
         axis /= np.linalg.norm(axis)
         angle = rng.uniform(0.0, math.pi - 0.01)
-        qa = C.quat_from_axis_angle(axis, angle)
-        np.testing.assert_allclose(C.rotvec_from_mat(C.quat_to_mat(qa)), axis * angle, atol=1e-9)
-        qb = C.quat_mul(qa, q)
+        qa = rot.quat_from_axis_angle(axis, angle)
+        np.testing.assert_allclose(rot.rotvec_from_matrix(C.quat_to_mat(qa)), axis * angle, atol=1e-9)
+        qb = rot.quat_multiply(qa, q)
         np.testing.assert_allclose(C.quat_to_mat(qb), C.quat_to_mat(qa) @ R, atol=1e-12)
-        half = C.slerp(q, qb, 0.5)       # halfway = half the relative rotation
-        np.testing.assert_allclose(C.quat_to_mat(half), C.quat_to_mat(C.quat_from_axis_angle(axis, angle / 2)) @ R,
+        half = rot.slerp(q, qb, 0.5)       # halfway = half the relative rotation
+        np.testing.assert_allclose(C.quat_to_mat(half), C.quat_to_mat(rot.quat_from_axis_angle(axis, angle / 2)) @ R,
                                    atol=1e-9)
     # the tool-down orientation points the hand's z axis at the floor
     np.testing.assert_allclose(C.quat_to_mat(C.down_quat(0.3))[:, 2], [0, 0, -1], atol=1e-12)
@@ -140,7 +157,7 @@ def test_impedance_step_settles():
     target = p0 + np.array([0.05, 0.0, 0.0])
     obs = hold(env, 2.0, target, q0)
     err_mm = [1e3 * np.linalg.norm(o["tcp_pos"] - target) for o in obs]
-    ang_deg = [math.degrees(np.linalg.norm(C.rotvec_from_mat(
+    ang_deg = [math.degrees(np.linalg.norm(rot.rotvec_from_matrix(
         C.quat_to_mat(q0) @ C.quat_to_mat(o["tcp_quat"]).T))) for o in obs]
     assert err_mm[-1] < 1.0 and ang_deg[-1] < 1.0, (err_mm[-1], ang_deg[-1])
     # no oscillation growth: the last half second is quieter than the one before

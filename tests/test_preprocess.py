@@ -9,7 +9,11 @@ import sys
 import numpy as np
 import pytest
 
+from lib import rotations as rot
+from tools.synthetic import save_synthetic_episode, synthetic_episode
+
 pp = importlib.import_module("02_preprocess")
+C = importlib.import_module("01_collect")
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 S_IMG = 16  # small frames keep the tests fast
 
@@ -38,9 +42,9 @@ def write_episodes(folder, specs, image_size=S_IMG):
     """specs: list of (seed, T). Writes episode_NNNNN.npz files; returns their paths."""
     paths = []
     for i, (seed, T) in enumerate(specs):
-        a, m = pp.synthetic_episode(seed, T, image_size)
+        a, m = synthetic_episode(seed, T, image_size)
         p = os.path.join(folder, f"episode_{i:05d}.npz")
-        pp.save_synthetic_episode(p, a, m)
+        save_synthetic_episode(p, a, m)
         paths.append(p)
     return paths
 
@@ -64,7 +68,7 @@ def test_quat_to_matrix_matches_rodrigues():
         angle = rng.uniform(-np.pi, np.pi)
         k = axis / np.linalg.norm(axis)
         q = np.r_[k * np.sin(angle / 2), np.cos(angle / 2)]  # (x, y, z, w)
-        np.testing.assert_allclose(pp.quat_to_matrix(q), rodrigues(axis, angle), atol=1e-12)
+        np.testing.assert_allclose(rot.quat_to_matrix(q), rodrigues(axis, angle), atol=1e-12)
 
 
 def test_matrix_quat_round_trip_including_half_turns():
@@ -72,26 +76,26 @@ def test_matrix_quat_round_trip_including_half_turns():
     Rs = np.concatenate([random_rotations(rng, 200),
                          np.array([rodrigues(a, np.pi) for a in np.eye(3)]),
                          np.array([rodrigues(rng.normal(size=3), np.pi - 1e-9)])])
-    q = pp.matrix_to_quat(Rs)
+    q = rot.matrix_to_quat(Rs)
     np.testing.assert_allclose(np.linalg.norm(q, axis=-1), 1.0, atol=1e-12)
-    np.testing.assert_allclose(pp.quat_to_matrix(q), Rs, atol=1e-9)
+    np.testing.assert_allclose(rot.quat_to_matrix(q), Rs, atol=1e-9)
 
 
 def test_rot6d_round_trip_random_rotations():
     R = random_rotations(np.random.default_rng(2), 500)
-    d6 = pp.rot6d_from_matrix(R)
+    d6 = rot.rot6d_from_matrix(R)
     assert d6.shape == (500, 6)
     np.testing.assert_allclose(d6[:, :3], R[:, :, 0], atol=0)  # first two columns
     np.testing.assert_allclose(d6[:, 3:], R[:, :, 1], atol=0)
-    np.testing.assert_allclose(pp.matrix_from_rot6d(d6), R, atol=1e-6)
+    np.testing.assert_allclose(rot.matrix_from_rot6d(d6), R, atol=1e-6)
 
 
 def test_noisy_rot6d_maps_to_a_valid_rotation():
     rng = np.random.default_rng(3)
-    d6 = pp.rot6d_from_matrix(random_rotations(rng, 300)) + rng.normal(0, 0.3, (300, 6))
+    d6 = rot.rot6d_from_matrix(random_rotations(rng, 300)) + rng.normal(0, 0.3, (300, 6))
     d6 = np.concatenate([d6, rng.normal(0, 1, (100, 6)), np.zeros((1, 6)),
                          np.array([[1, 0, 0, 2, 0, 0.0]])])  # degenerate: zero, parallel
-    R = pp.matrix_from_rot6d(d6)
+    R = rot.matrix_from_rot6d(d6)
     assert np.all(np.isfinite(R))
     np.testing.assert_allclose(np.linalg.det(R), 1.0, atol=1e-9)
     np.testing.assert_allclose(R @ np.swapaxes(R, -1, -2), np.broadcast_to(np.eye(3), R.shape), atol=1e-9)
@@ -145,13 +149,13 @@ def test_pose_features_reference_increments():
     # the increment is the world-frame (left) one: R_k = dR R_{k-1}, not R_{k-1} dR
     R0 = rodrigues([1, 0, 0], np.pi)  # hand pointing down
     dR = rodrigues([0.3, -0.2, 1.0], 0.2)
-    qs = pp.matrix_to_quat(np.stack([R0, dR @ R0]))
+    qs = rot.matrix_to_quat(np.stack([R0, dR @ R0]))
     f = pp.pose_features(np.zeros((2, 3)), qs, np.zeros(2))
-    np.testing.assert_allclose(pp.matrix_from_rot6d(f[1, 3:9]), dR, atol=1e-9)
+    np.testing.assert_allclose(rot.matrix_from_rot6d(f[1, 3:9]), dR, atol=1e-9)
 
 
 def test_action_features_start_argument_and_sign_invariance():
-    a, _ = pp.synthetic_episode(5, 30, 8)
+    a, _ = synthetic_episode(5, 30, 8)
     f = pp.action_features(a["action_pos"], a["action_quat"], a["action_gripper"])
     g = pp.action_features(a["action_pos"], -a["action_quat"], a["action_gripper"])  # q ~ -q
     np.testing.assert_allclose(f, g, atol=1e-12)
@@ -169,12 +173,12 @@ def test_integrate_actions_reproduces_random_trajectory():
     Rs = [random_rotations(rng, 1)[0]]
     for _ in range(T - 1):  # large random steps (up to ~1 rad) to stress the chain
         Rs.append(rodrigues(rng.normal(size=3), rng.uniform(-1, 1)) @ Rs[-1])
-    quat = pp.matrix_to_quat(np.array(Rs)) * rng.choice([-1, 1], (T, 1))  # random signs
+    quat = rot.matrix_to_quat(np.array(Rs)) * rng.choice([-1, 1], (T, 1))  # random signs
     grip = rng.uniform(0, 0.04, T)
     act = pp.action_features(pos, quat, grip)
     p, q, g = pp.integrate_actions(act[1:], pos[0], quat[0])
     np.testing.assert_allclose(p, pos[1:], atol=1e-6)
-    np.testing.assert_allclose(pp.quat_to_matrix(q), np.array(Rs[1:]), atol=1e-6)
+    np.testing.assert_allclose(rot.quat_to_matrix(q), np.array(Rs[1:]), atol=1e-6)
     np.testing.assert_allclose(np.linalg.norm(q, axis=-1), 1, atol=1e-12)
     np.testing.assert_allclose(g, grip[1:])
     assert np.all(np.sum(q[1:] * q[:-1], -1) > 0) and np.dot(q[0], quat[0]) > 0  # continuous signs
@@ -182,7 +186,7 @@ def test_integrate_actions_reproduces_random_trajectory():
     P, Q, G = pp.integrate_actions(np.stack([act[1:17], act[5:21]]), np.stack([pos[0], pos[4]]),
                                    np.stack([quat[0], quat[4]]))
     np.testing.assert_allclose(P[1], pos[5:21], atol=1e-6)
-    np.testing.assert_allclose(pp.quat_to_matrix(Q[1]), np.array(Rs[5:21]), atol=1e-6)
+    np.testing.assert_allclose(rot.quat_to_matrix(Q[1]), np.array(Rs[5:21]), atol=1e-6)
 
 
 # ---------------------------------------------------------------- windows
@@ -276,7 +280,7 @@ def test_statistics_ignore_validation_episodes(tmp_path):
     val_file = ds1.meta["val_episodes"][0]
     a, m = pp.read_episode(val_file)
     a["wrench"] = a["wrench"] * 100  # an extreme validation episode
-    pp.save_synthetic_episode(val_file, a, m)
+    save_synthetic_episode(val_file, a, m)
     _build(tmp_path, val_frac=0.34, seed=1)
     ds2 = pp.load_dataset(str(tmp_path / "d.npz"))
     assert ds2.meta["val_episodes"] == [val_file] and s1["val_pairs"] == 13
@@ -339,7 +343,7 @@ def test_dataset_features_match_the_episode_files(built):
         pos, quat, _ = pp.integrate_actions(ds.action[k].astype(np.float64), a["action_pos"][i - 1],
                                             a["action_quat"][i - 1])
         np.testing.assert_allclose(pos, a["action_pos"][i:i + 16], atol=1e-6)  # float32 storage
-        np.testing.assert_allclose(pp.quat_to_matrix(quat), pp.quat_to_matrix(a["action_quat"][i:i + 16]),
+        np.testing.assert_allclose(rot.quat_to_matrix(quat), rot.quat_to_matrix(a["action_quat"][i:i + 16]),
                                    atol=1e-6)
 
 
@@ -375,9 +379,9 @@ def test_same_seed_same_dataset(built, tmp_path):
 
 def test_short_and_failed_episodes_are_skipped(tmp_path):
     write_episodes(str(tmp_path), [(0, 30), (1, 17), (2, 25)])
-    a, m = pp.synthetic_episode(3, 30, S_IMG)
+    a, m = synthetic_episode(3, 30, S_IMG)
     m["success"] = False
-    pp.save_synthetic_episode(str(tmp_path / "episode_00003.npz"), a, m)
+    save_synthetic_episode(str(tmp_path / "episode_00003.npz"), a, m)
     s = pp.build_dataset(str(tmp_path), str(tmp_path / "d.npz"), val_frac=0.0, progress=False)
     assert (s["episodes"], s["skipped"], s["pairs"], s["val_pairs"]) == (2, 2, 13 + 8, 0)
     s = pp.build_dataset(str(tmp_path), str(tmp_path / "d.npz"), val_frac=0.0, keep_failed=True,
@@ -427,24 +431,18 @@ def test_obswindow_rounds_live_values_like_the_recorder(built):
 
 
 def test_episodes_written_by_01_collect_are_read(tmp_path):
-    try:
-        collect = importlib.import_module("01_collect")
-    except ImportError:
-        pytest.skip("01_collect does not import")
-    if not hasattr(collect, "save_episode"):
-        pytest.skip("01_collect has no save_episode yet")
     for i in range(2):
-        a, m = pp.synthetic_episode(i, 25, S_IMG)
-        collect.save_episode(str(tmp_path / f"episode_{i:05d}.npz"), a, m)
+        a, m = synthetic_episode(i, 25, S_IMG)
+        C.save_episode(str(tmp_path / f"episode_{i:05d}.npz"), a, m)
     s = _build(tmp_path, val_frac=0.5)
     assert (s["episodes"], s["pairs"]) == (2, 16)
 
 
 # ---------------------------------------------------------------- synthetic episodes
 def test_synthetic_episode_is_in_the_episode_format():
-    a, m = pp.synthetic_episode(11, 120, 24)
+    a, m = synthetic_episode(11, 120, 24)
     pp.check_episode(a, m, "synthetic")
-    assert set(a) == set(pp.EPISODE_ARRAYS) and a["rgb"].shape == (120, 24, 24, 3)
+    assert set(a) == set(C.EPISODE_KEYS) and a["rgb"].shape == (120, 24, 24, 3)
     np.testing.assert_allclose(np.linalg.norm(a["tcp_quat"], axis=1), 1, atol=1e-12)
     np.testing.assert_allclose(np.linalg.norm(a["action_quat"], axis=1), 1, atol=1e-12)
     assert list(np.unique(a["phase"])) == [0, 1, 2, 3] and np.all(np.diff(a["phase"]) >= 0)
@@ -452,7 +450,7 @@ def test_synthetic_episode_is_in_the_episode_format():
     assert fn[a["phase"] == 1].mean() > 2.0 > 0.1 > fn[a["phase"] == 0].mean()
     assert np.abs(np.diff(a["tcp_pos"], axis=0)).max() < 0.01  # smooth: < 1 cm per step
     assert m["task"] == "peg" and m["image_size"] == 24 and m["success"] is True
-    b, _ = pp.synthetic_episode(11, 120, 24)
+    b, _ = synthetic_episode(11, 120, 24)
     np.testing.assert_array_equal(a["rgb"], b["rgb"])
 
 
@@ -479,7 +477,7 @@ def test_corrupt_npz_names_the_file(tmp_path, damage):
 
 
 def test_missing_array_names_the_array(tmp_path):
-    a, m = pp.synthetic_episode(0, 20, S_IMG)
+    a, m = synthetic_episode(0, 20, S_IMG)
     del a["wrench"]
     with open(tmp_path / "episode_00000.npz", "wb") as f:
         np.savez(f, meta=np.array(json.dumps(m)), **a)
@@ -489,29 +487,29 @@ def test_missing_array_names_the_array(tmp_path):
 
 def test_nan_names_the_episode_and_step(tmp_path):
     write_episodes(str(tmp_path), [(0, 20)])
-    a, m = pp.synthetic_episode(1, 25, S_IMG)
+    a, m = synthetic_episode(1, 25, S_IMG)
     a["tcp_pos"][13, 1] = np.nan
-    pp.save_synthetic_episode(str(tmp_path / "episode_00001.npz"), a, m)
+    save_synthetic_episode(str(tmp_path / "episode_00001.npz"), a, m)
     with pytest.raises(pp.PreprocessError, match=r"episode_00001\.npz.*tcp_pos.*step 13"):
         _build(tmp_path)
 
 
 def test_wrong_shape_and_length(tmp_path):
-    a, m = pp.synthetic_episode(0, 20, S_IMG)
+    a, m = synthetic_episode(0, 20, S_IMG)
     a["action_quat"] = a["action_quat"][:-1]
-    pp.save_synthetic_episode(str(tmp_path / "episode_00000.npz"), a, m)
+    save_synthetic_episode(str(tmp_path / "episode_00000.npz"), a, m)
     with pytest.raises(pp.PreprocessError, match="episode_00000.npz.*action_quat"):
         _build(tmp_path)
 
 
 def test_mixed_image_sizes_or_tasks(tmp_path):
     write_episodes(str(tmp_path), [(0, 20)], image_size=S_IMG)
-    a, m = pp.synthetic_episode(1, 20, S_IMG + 8)
-    pp.save_synthetic_episode(str(tmp_path / "episode_00001.npz"), a, m)
+    a, m = synthetic_episode(1, 20, S_IMG + 8)
+    save_synthetic_episode(str(tmp_path / "episode_00001.npz"), a, m)
     with pytest.raises(pp.PreprocessError, match="episode_00001.npz.*mixed image sizes"):
         _build(tmp_path)
-    a, m = pp.synthetic_episode(1, 20, S_IMG, task="wipe")
-    pp.save_synthetic_episode(str(tmp_path / "episode_00001.npz"), a, m)
+    a, m = synthetic_episode(1, 20, S_IMG, task="wipe")
+    save_synthetic_episode(str(tmp_path / "episode_00001.npz"), a, m)
     with pytest.raises(pp.PreprocessError, match="episode_00001.npz.*mixed tasks"):
         _build(tmp_path)
 

@@ -19,6 +19,9 @@ import pytest
 import torch
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+from lib import checkpoint as ck
+from tools.synthetic import save_synthetic_episode, synthetic_episode
+
 tr = importlib.import_module("03_train")
 pre = importlib.import_module("02_preprocess")
 sota = importlib.import_module("sota")
@@ -47,8 +50,8 @@ def data(tmp_path_factory):
     raw = root / "raw"
     raw.mkdir()
     for i in range(4):
-        arrays, meta = pre.synthetic_episode(seed=i, T=40, image_size=32)
-        pre.save_synthetic_episode(str(raw / f"episode_{i:05d}.npz"), arrays, meta)
+        arrays, meta = synthetic_episode(seed=i, T=40, image_size=32)
+        save_synthetic_episode(str(raw / f"episode_{i:05d}.npz"), arrays, meta)
     out = root / "dataset.npz"
     pre.build_dataset(str(raw), str(out), image_size=32, val_frac=0.25, seed=0, progress=False)
     return str(out)
@@ -107,8 +110,7 @@ def test_ema_matches_formula(data, tmp_path):
 
 
 def _state(run):
-    ck = torch.load(os.path.join(run, tr.CKPT_NAME), map_location="cpu", weights_only=True)
-    return ck
+    return torch.load(os.path.join(run, ck.CKPT_NAME), map_location="cpu", weights_only=True)
 
 
 def test_resume_is_exact(data, tmp_path):
@@ -136,7 +138,7 @@ def test_resume_is_exact(data, tmp_path):
     for ra, rb in zip(ma, mb):
         assert ra["loss"] == rb["loss"] and ra["val_loss"] == rb["val_loss"]
     assert os.path.exists(os.path.join(b, tr.CURVE_NAME))
-    meta = json.load(open(os.path.join(b, tr.META_NAME)))
+    meta = json.load(open(os.path.join(b, ck.META_NAME)))
     assert meta["step"] == 8 and meta["info"]["fusion"] == "ca"
     assert meta["info"]["mask"] == ["pose"]
 
@@ -151,8 +153,10 @@ SAMPLE_SCRIPT = r"""
 import importlib, sys, numpy as np, torch
 torch.set_num_threads(1)
 sys.path.insert(0, sys.argv[1])
+from lib.checkpoint import load_policy
+policy, normalizer, ckpt = load_policy(sys.argv[2])
+assert "03_train" not in sys.modules, "loading a checkpoint imported the trainer"
 tr = importlib.import_module("03_train"); pre = importlib.import_module("02_preprocess")
-policy, normalizer, ckpt = tr.load_policy(sys.argv[2])
 ds = pre.load_dataset(sys.argv[3])
 b = tr.BatchMaker(ds, normalizer).make(np.asarray(ds.val_pairs[:4]))
 noise = torch.from_numpy(np.load(sys.argv[4]))
@@ -183,13 +187,13 @@ def test_checkpoint_reloads_in_fresh_process(data, trained, tmp_path):
     assert got.shape == (4, 16, 10) and np.all(np.abs(got) <= 1.0)
     np.testing.assert_allclose(got, want, rtol=0, atol=1e-6)
     # the raw (non-EMA) weights are also stored and differ from the EMA ones
-    raw, normalizer, ck = tr.load_policy(run, use_ema=False)
+    raw, normalizer, ckpt = ck.load_policy(run, use_ema=False)
     assert any(not torch.equal(p, q) for p, q in zip(raw.parameters(), ema_policy.parameters()))
     assert normalizer.to_dict() == pre.load_dataset(data).normalizer.to_dict()
     for key in ("schema_version", "config", "fusion", "mask", "stats", "feature_layout",
                 "task", "image_size", "step"):
-        assert key in ck
-    assert ck["image_size"] == 32 and ck["task"] == "peg"
+        assert key in ckpt
+    assert ckpt["image_size"] == 32 and ckpt["task"] == "peg"
 
 
 def test_ddp_two_gloo_processes(data, tmp_path):
@@ -201,9 +205,9 @@ def test_ddp_two_gloo_processes(data, tmp_path):
     env = dict(os.environ, OMP_NUM_THREADS="1")
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=180, env=env, cwd=ROOT)
     assert r.returncode == 0, r.stderr[-3000:]
-    ck = _state(out)
-    assert ck["step"] == 3
-    assert ck["info"]["world_size"] == 2 and ck["info"]["ddp_weights_in_sync"] is True
+    state = _state(out)
+    assert state["step"] == 3
+    assert state["info"]["world_size"] == 2 and state["info"]["ddp_weights_in_sync"] is True
     rows = read_metrics(out)
     assert [row["step"] for row in rows] == [3] and math.isfinite(rows[0]["loss"])
 
@@ -298,11 +302,11 @@ def test_layout_mismatch(data, tmp_path):
     assert code.startswith("error:") and "d_force" in code and "9" in code and "8" in code
     code = _main_error(base + ["--model-json", json.dumps({**TINY, "T_w": 4})])
     assert code.startswith("error:") and "T_w" in code
-    code = _main_error(base)                                   # quick preset is 80 px
+    code = _main_error(base + ["--model-json", json.dumps({**TINY, "image_size": 80})])
     assert code.startswith("error:") and "image_size" in code and "80" in code
     code = _main_error(base + ["--model-json", '{"d_modle": 3}'])
     assert code.startswith("error:") and "d_modle" in code
-    assert not os.path.exists(os.path.join(tmp_path, "r", tr.CKPT_NAME))
+    assert not os.path.exists(os.path.join(tmp_path, "r", ck.CKPT_NAME))
 
 
 def test_unknown_fusion_and_mask(data, tmp_path, capsys):
@@ -318,38 +322,55 @@ def test_unknown_fusion_and_mask(data, tmp_path, capsys):
 
 def test_bad_checkpoints(trained, tmp_path):
     run, _ = trained
-    ck = _state(run)
-    ck["schema_version"] = 99
+    state = _state(run)
+    state["schema_version"] = 99
     other = str(tmp_path / "other.pt")
-    torch.save(ck, other)
-    with pytest.raises(tr.CheckpointError, match="schema_version 99"):
-        tr.load_policy(other)
-    ck["schema_version"] = tr.SCHEMA_VERSION
-    ck["feature_layout"] = dict(ck["feature_layout"], d_force=7)
-    torch.save(ck, other)
-    with pytest.raises(tr.CheckpointError, match="d_force"):
-        tr.load_policy(other)
+    torch.save(state, other)
+    with pytest.raises(ck.CheckpointError, match="schema_version 99"):
+        ck.load_policy(other)
+    state["schema_version"] = ck.SCHEMA_VERSION
+    state["feature_layout"] = dict(state["feature_layout"], d_force=7)
+    torch.save(state, other)
+    with pytest.raises(ck.CheckpointError, match="d_force"):
+        ck.load_policy(other)
     bad = tmp_path / "corrupt.pt"
     bad.write_bytes(b"this is not a checkpoint" * 10)
-    with pytest.raises(tr.CheckpointError, match="not a readable checkpoint"):
-        tr.load_policy(str(bad))
-    with pytest.raises(tr.CheckpointError, match="no such checkpoint"):
-        tr.load_policy(str(tmp_path / "missing.pt"))
-    with open(os.path.join(run, tr.CKPT_NAME), "rb") as f:     # truncated by a crash
+    with pytest.raises(ck.CheckpointError, match="not a readable checkpoint"):
+        ck.load_policy(str(bad))
+    with pytest.raises(ck.CheckpointError, match="no such checkpoint"):
+        ck.load_policy(str(tmp_path / "missing.pt"))
+    with open(os.path.join(run, ck.CKPT_NAME), "rb") as f:     # truncated by a crash
         (tmp_path / "cut.pt").write_bytes(f.read()[:5000])
-    with pytest.raises(tr.CheckpointError, match="not a readable checkpoint"):
-        tr.load_policy(str(tmp_path / "cut.pt"))
+    with pytest.raises(ck.CheckpointError, match="not a readable checkpoint"):
+        ck.load_policy(str(tmp_path / "cut.pt"))
 
 
-def test_bench_reports_figures(data, capsys):
-    tr.main(["--data", data, "--bench", "2", "--batch-size", "16", "--threads", "1",
-             "--model-json", json.dumps(TINY)])
+def test_bench_counts_what_a_training_step_does(data, capsys):
+    """tools/bench.py train describes the step 03_train runs: the distinct frames per batch
+    are those of the sampler's runs for the timed steps, the parameters those of the model
+    the flags ask for, and the FLOPs of forward + backward lie between 2x and 3x those of
+    the forward pass alone (each matmul and convolution: one product forward, one or two
+    backward)."""
+    from torch.utils.flop_counter import FlopCounterMode
+    from tools import bench
+    bench.main(["train", "--timed", "2", "--data", data, "--batch-size", "16", "--threads", "1",
+                "--fp32", "--model-json", json.dumps(TINY)])
     res = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
-    assert res["batch_size"] == 16 and res["steps"] == 2
-    # 2 runs of 8 windows: at most 2 * (8 + T_w - 1) distinct frames, at least T_w
-    assert 8 <= res["distinct_frames_mean"] <= 30
-    assert res["flops_per_step"] > 0 and res["samples_per_s"] > 0
-    assert res["samples_per_s"] == pytest.approx(16 / res["step_s_median"])
+    assert res["batch_size"] == 16 and res["steps"] == 2 and res["precision"] == "torch.float32"
+    ds = pre.load_dataset(data)
+    tcfg = tr.TRAIN_PRESETS["quick"]
+    sampler = tr.RunSampler(ds.train_pairs, ds.obs_idx, ds.episode, tcfg.run_len, tcfg.seed)
+    # the timed steps are 100 and 101; the FLOPs are counted on the warm-up step 0
+    distinct = [len(np.unique(ds.obs_idx[sampler.batch(step, 16)])) for step in (100, 101)]
+    assert res["distinct_frames_mean"] == np.mean(distinct)
+    policy = sota.Policy(tiny_cfg())
+    assert res["n_params"] == sum(p.numel() for p in policy.parameters())
+    b = tr.BatchMaker(ds, ds.normalizer).make(sampler.batch(0, 16))
+    fc = FlopCounterMode(display=False)
+    with fc, torch.no_grad():
+        tr.PolicyLoss(policy)(b.img, b.inv, b.force, b.pose, b.actions)
+    forward = fc.get_total_flops()
+    assert 2 * forward < res["flops_per_step"] <= 3 * forward, (res["flops_per_step"], forward)
 
 
 def test_cpu_mixed_precision_is_bf16_where_the_cpu_has_it_and_sinkhorn_stays_fp32():
@@ -370,4 +391,6 @@ def test_cpu_mixed_precision_is_bf16_where_the_cpu_has_it_and_sinkhorn_stays_fp3
         a = torch.randn(8, 8) @ torch.randn(8, 8)                      # autocast is on
         Pi = sota.sinkhorn(cost, gamma, beta, 0.2, 5)
     assert a.dtype == torch.bfloat16 and Pi.dtype == torch.float32
-    torch.testing.assert_close(Pi.double(), ref, atol=1e-6, rtol=1e-5)
+    # sinkhorn computes in float32 whatever its inputs (its information sits in the
+    # kernel's tail): under autocast it gives the plan of the plain call
+    torch.testing.assert_close(Pi.double(), ref.double(), atol=1e-6, rtol=1e-5)
