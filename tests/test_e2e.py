@@ -1,10 +1,11 @@
 """End-to-end smoke test: the five stages joined through their command lines and files.
 
-A couple of short expert episodes at a tiny image size, a few training steps of a tiny
-SO-TA policy, one closed-loop rollout with a short timeout, and the explain step. This
-is not a learning test (the policy is far too small and short-trained to insert the
-peg); it keeps the stages' file formats and command lines joined under CI. The real
-numbers come from `bash reproduce.sh` (RESULTS.md).
+Two short expert episodes at a tiny image size (one for training, one held out), a few
+training steps of a tiny SO-TA policy, one closed-loop rollout with a short timeout, and
+the explain step on the held-out episode. This is not a learning test (the policy is far
+too small and short-trained to insert the peg); it keeps the stages' file formats and
+command lines joined under CI. The real numbers come from `bash reproduce.sh`
+(RESULTS.md).
 """
 import json
 import os
@@ -15,8 +16,9 @@ import numpy as np
 import pytest
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-TINY_MODEL = {"image_size": 32, "resnet_width": 16, "d_model": 32, "d_att": 16,
-              "unet_dims": [32, 64], "d_step": 16, "n_heads": 2}
+# no image_size: 03_train takes the dataset's (32 px here, not the quick preset's 80)
+TINY_MODEL = {"resnet_width": 16, "d_model": 32, "d_att": 16, "unet_dims": [32, 64],
+              "d_step": 16, "n_heads": 2}
 
 
 def run_stage(*args, timeout=300):
@@ -33,25 +35,30 @@ def test_five_stages_join(tmp_path):
     data, run = tmp_path / "data", tmp_path / "run"
 
     # 01: two short expert demonstrations at 32 px
-    run_stage("01_collect.py", "--task", "peg", "--episodes", "3", "--out", str(data),
+    run_stage("01_collect.py", "--task", "peg", "--episodes", "2", "--out", str(data),
               "--seed", "0", "--workers", "1", "--image-size", "32", "--no-progress")
     summary = json.loads((data / "summary.json").read_text())
-    assert summary["episodes"] == 3 and summary["successes"] >= 3
+    assert summary["episodes"] == 2 and summary["successes"] == 2
     episodes = sorted(p for p in os.listdir(data) if p.startswith("episode_"))
-    assert len(episodes) == 3
+    assert episodes == ["episode_00000.npz", "episode_00001.npz"]
 
-    # 02: windows; the L-17 rule ties the pair count to the episode lengths
+    # 02: windows; the L-17 rule ties the pair count to the episode lengths; one episode
+    # is held out for validation
     run_stage("02_preprocess.py", "--raw", str(data), "--out", str(data / "dataset.npz"),
-              "--image-size", "32", "--val-frac", "0.34", "--quiet")
+              "--image-size", "32", "--val-frac", "0.5", "--quiet")
     lengths = [len(np.load(data / e)["t"]) for e in episodes]
     ds = np.load(data / "dataset.npz", allow_pickle=False)
     assert ds["obs_idx"].shape == (sum(L - 17 for L in lengths), 8)
+    meta = json.loads(str(ds["meta"][()]))
+    assert len(meta["train_episodes"]) == len(meta["val_episodes"]) == 1
+    held_out = meta["val_episodes"][0]
 
     # 03: a few optimiser steps of a tiny SO-TA policy
     run_stage("03_train.py", "--data", str(data / "dataset.npz"), "--fusion", "sota",
               "--preset", "quick", "--out", str(run), "--steps", "4", "--batch-size", "16",
               "--log-every", "2", "--model-json", json.dumps(TINY_MODEL), "--no-progress")
     assert (run / "ckpt.pt").exists() and (run / "meta.json").exists()
+    assert json.loads((run / "meta.json").read_text())["image_size"] == 32
     lines = [json.loads(l) for l in (run / "metrics.jsonl").read_text().splitlines() if l]
     assert lines and all(np.isfinite(l["loss"]) for l in lines)
 
@@ -67,13 +74,14 @@ def test_five_stages_join(tmp_path):
     s = json.loads((run / "eval" / "summary.json").read_text())
     assert s["n"] == 1
 
-    # 05: explain one episode (replay)
+    # 05: explain the held-out episode (replay), as the paper does
     out = run / "explain"
-    run_stage("05_explain.py", "--ckpt", str(run / "ckpt.pt"), "--episode",
-              str(data / episodes[0]), "--out", str(out), "--no-video", "--no-progress")
+    run_stage("05_explain.py", "--ckpt", str(run / "ckpt.pt"), "--episode", held_out,
+              "--out", str(out), "--no-video", "--no-progress")
     ratios = np.genfromtxt(out / "ratios.csv", delimiter=",", names=True)
-    assert len(ratios) == lengths[0]
+    assert len(ratios) == lengths[episodes.index(os.path.basename(held_out))]
     shares = np.stack([ratios["w_force"], ratios["w_pose"], ratios["w_vision"]], -1)
     assert np.all(shares >= 0)
     np.testing.assert_allclose(shares.sum(-1), 1.0, atol=1e-4)
-    assert (out / "explain.png").exists() and (out / "phases.json").exists()
+    assert (out / "explain.png").exists()
+    assert json.loads((out / "phases.json").read_text())["info"]["episode_split"] == "val"

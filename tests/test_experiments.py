@@ -16,6 +16,7 @@ import pytest
 from test_e2e import TINY_MODEL, run_stage
 
 stats = importlib.import_module("tools.stats")
+video = importlib.import_module("tools.video")
 ex = importlib.import_module("tools.experiments")
 R = importlib.import_module("04_rollout")
 
@@ -201,7 +202,7 @@ def test_experiments_command_end_to_end_and_resume(tmp_path):
     assert {v["experiment"] for v in vids} == {"fusion", "ablation", "perturbation"}
     for v in vids:
         assert v["reproduced"] and (rep / v["file"]).stat().st_size > 0
-        assert v["file"].endswith(R.video_format()[1])
+        assert v["file"].endswith(video.video_format()[1])
     assert doc["perturbation_sheet"]["check"]["same"]
     assert (rep / "perturbation_sheet.png").stat().st_size > 0
     md = (rep / "experiments.md").read_text()

@@ -15,9 +15,13 @@ import torch
 
 torch.set_num_threads(1)
 
+from lib import checkpoint as ck
+from lib.files import pyplot
+from tools import report, video
+from tools.synthetic import save_synthetic_episode, synthetic_episode
+
 sota = importlib.import_module("sota")
 pre = importlib.import_module("02_preprocess")
-train = importlib.import_module("03_train")
 ex = importlib.import_module("05_explain")
 
 IMAGE_PX = 48          # stride-2 stem, no max-pool, 3 halvings -> 3x3 grid
@@ -44,15 +48,15 @@ def make_policy(fusion="sota", seed=0, mask=()):
 
 
 def save_ckpt(path, policy, normalizer, task="peg"):
-    """A checkpoint with 03_train's fields (03_train writes it inside its training loop and
-    has no separate save function); read back with 03_train.load_policy."""
+    """A checkpoint with the fields of lib.checkpoint's schema (03_train writes it inside
+    its training loop); read back with lib.checkpoint.load_policy."""
     cfg = policy.cfg
     sd = policy.state_dict()
-    ckpt = dict(schema_version=train.SCHEMA_VERSION, step=0, config=dataclasses.asdict(cfg),
+    ckpt = dict(schema_version=ck.SCHEMA_VERSION, step=0, config=dataclasses.asdict(cfg),
                 fusion=policy.fusion, mask=list(policy.mask), stats=normalizer.to_dict(),
                 feature_layout=dict(pre.FEATURE_LAYOUT, T_w=cfg.T_w, T_h=cfg.T_h),
                 task=task, image_size=int(cfg.image_size), model=sd, ema=sd)
-    missing = [k for k in train.REQUIRED_KEYS if k not in ckpt]
+    missing = [k for k in ck.REQUIRED_KEYS if k not in ckpt]
     assert not missing, missing
     torch.save(ckpt, path)
     return path
@@ -60,7 +64,7 @@ def save_ckpt(path, policy, normalizer, task="peg"):
 
 @pytest.fixture(scope="module")
 def episode():
-    arrays, meta = pre.synthetic_episode(seed=3, T=T_EPISODE, image_size=IMAGE_PX)
+    arrays, meta = synthetic_episode(seed=3, T=T_EPISODE, image_size=IMAGE_PX)
     return arrays, meta
 
 
@@ -87,7 +91,7 @@ def test_heatmap_of_synthetic_zeta_sits_on_its_cell_scaled_by_ratio():
     np.testing.assert_allclose(heat[1], ref1, atol=1e-12)
     np.testing.assert_allclose(heat.sum((1, 2)), w_vis)
     # Upsampled to the 48 px image: cell (1, 2) is rows 16..31, columns 32..47.
-    up = ex.upsample_heatmap(heat[0], IMAGE_PX, "nearest")
+    up = report.upsample_heatmap(heat[0], IMAGE_PX, "nearest")
     cell = np.zeros((IMAGE_PX, IMAGE_PX), bool)
     cell[16:32, 32:48] = True
     np.testing.assert_allclose(up[cell], 0.3, atol=1e-7)
@@ -95,7 +99,7 @@ def test_heatmap_of_synthetic_zeta_sits_on_its_cell_scaled_by_ratio():
     # Overlay: inside the cell the colour map's top colour, outside its bottom colour.
     import matplotlib
     rgb = np.full((IMAGE_PX, IMAGE_PX, 3), 100, np.uint8)
-    ov = ex.overlay_heatmap(rgb, heat[0], vmax=0.3, alpha=0.5, cmap="jet")
+    ov = report.overlay_heatmap(rgb, heat[0], vmax=0.3, alpha=0.5, cmap="jet")
     for where, value in ((cell, 1.0), (~cell, 0.0)):
         c = np.asarray(matplotlib.colormaps["jet"](value)[:3]) * 255
         want = np.rint(0.5 * 100 + 0.5 * c)
@@ -168,8 +172,8 @@ def test_replay_equals_the_training_windows(tmp_path):
     raw = tmp_path / "raw"
     raw.mkdir()
     for s in range(2):
-        arrays, meta = pre.synthetic_episode(seed=10 + s, T=30, image_size=IMAGE_PX)
-        pre.save_synthetic_episode(str(raw / f"episode_{s:05d}.npz"), arrays, meta)
+        arrays, meta = synthetic_episode(seed=10 + s, T=30, image_size=IMAGE_PX)
+        save_synthetic_episode(str(raw / f"episode_{s:05d}.npz"), arrays, meta)
     out = str(tmp_path / "dataset.npz")
     pre.build_dataset(str(raw), out, image_size=IMAGE_PX, val_frac=0.5, seed=0, T_w=3, T_h=8,
                       progress=False)
@@ -227,10 +231,10 @@ def _fake_explanation(phase, heat=True):
     ([0] * 5 + [1] * 5 + [2] * 5, False, 6),            # concat: no overlay row
 ])
 def test_explain_figure_panel_count(phase, heat, panels):
-    fig = ex.make_explain_figure(_fake_explanation(phase, heat))
-    assert len(ex.panel_axes(fig)) == panels
+    fig = report.make_explain_figure(_fake_explanation(phase, heat))
+    assert len(report.panel_axes(fig)) == panels
     assert len(fig.axes) == panels + (1 if heat else 0)   # plus the heatmap colour bar
-    ex._plt().close(fig)
+    pyplot().close(fig)
 
 
 # ---------------------------------------------------------------------------------------
@@ -244,13 +248,13 @@ def _read_csv(path):
 def test_cli_writes_all_outputs(tmp_path, episode, normalizer, capsys):
     ckpt = save_ckpt(str(tmp_path / "ckpt.pt"), make_policy("sota"), normalizer)
     ep_path = str(tmp_path / "episode_00000.npz")
-    pre.save_synthetic_episode(ep_path, *episode)
+    save_synthetic_episode(ep_path, *episode)
     out = str(tmp_path / "explain")
     assert ex.main(["--ckpt", ckpt, "--episode", ep_path, "--out", out, "--no-progress"]) == 0
     assert "approach" in capsys.readouterr().out
-    video = "overlay" + importlib.import_module("04_rollout").video_format()[1]
+    overlay = "overlay" + video.video_format()[1]
     for name in ("ratios.csv", "phases.json", "phases.md", "explain.png", "ratios_time.png",
-                 video):
+                 overlay):
         assert os.path.getsize(os.path.join(out, name)) > 0, name
     assert not [n for n in os.listdir(out) if "tmp" in n]
     rows = _read_csv(os.path.join(out, "ratios.csv"))
@@ -271,7 +275,7 @@ def test_cli_writes_all_outputs(tmp_path, episode, normalizer, capsys):
     import cv2
     img = cv2.imread(os.path.join(out, "explain.png"))
     assert img is not None and img.shape[0] > 200 and img.shape[1] > 300
-    cap = cv2.VideoCapture(os.path.join(out, video))
+    cap = cv2.VideoCapture(os.path.join(out, overlay))
     n = 0
     while cap.read()[0]:
         n += 1
@@ -282,7 +286,7 @@ def test_concat_checkpoint_gives_norm_shares_and_no_heatmap(tmp_path, episode, n
     policy = make_policy("concat")
     ckpt = save_ckpt(str(tmp_path / "ckpt.pt"), policy, normalizer)
     ep_path = str(tmp_path / "episode_00000.npz")
-    pre.save_synthetic_episode(ep_path, *episode)
+    save_synthetic_episode(ep_path, *episode)
     out = str(tmp_path / "explain")
     assert ex.main(["--ckpt", ckpt, "--episode", ep_path, "--out", out, "--no-progress",
                     "--no-video"]) == 0
@@ -342,7 +346,7 @@ def test_zeta_contrast_is_bounded_by_the_supply_spread(episode, normalizer):
     policy = make_policy("sota", seed=4)
     frames, force, pose, obs_idx = ex.episode_inputs(episode[0], IMAGE_PX, policy.cfg.T_w)
     with torch.no_grad():
-        Z = policy.encode_frames(ex._frames_to_tensor(frames))
+        Z = policy.encode_frames(sota.frames_to_tensor(frames))
         i = torch.from_numpy(obs_idx)
         n = lambda k, x: torch.from_numpy(np.asarray(normalizer.normalize(k, x), np.float32))[i]
         _, aux = policy.fuse(Z[i], n("force", force), n("pose", pose))

@@ -14,6 +14,11 @@ import numpy as np
 import pytest
 import torch
 
+from lib import checkpoint as ck
+from lib import rotations as rot
+from tools import report, video
+from tools.synthetic import save_synthetic_episode, synthetic_episode
+
 R = importlib.import_module("04_rollout")
 pre = importlib.import_module("02_preprocess")
 sota = importlib.import_module("sota")
@@ -68,14 +73,14 @@ def test_wilson_textbook_value():
 
 def test_kde_single_point_is_a_gaussian_and_integrates_to_one():
     grid = np.linspace(-10, 30, 4001)
-    d = R.gaussian_kde([10.0], grid, bandwidth=2.0)
+    d = report.gaussian_kde([10.0], grid, bandwidth=2.0)
     ref = np.exp(-0.5 * ((grid - 10.0) / 2.0) ** 2) / (2.0 * math.sqrt(2 * math.pi))
     np.testing.assert_allclose(d, ref, rtol=1e-12)
     x = np.random.default_rng(0).gamma(3.0, 2.0, 300)
     g = np.linspace(-20, 80, 20001)
-    assert np.trapezoid(R.gaussian_kde(x, g), g) == pytest.approx(1.0, abs=1e-4)
+    assert np.trapezoid(report.gaussian_kde(x, g), g) == pytest.approx(1.0, abs=1e-4)
     # Scott's rule: sigma n^(-1/5)
-    assert R.kde_bandwidth(x) == pytest.approx(np.std(x, ddof=1) * 300 ** -0.2)
+    assert report.kde_bandwidth(x) == pytest.approx(np.std(x, ddof=1) * 300 ** -0.2)
 
 
 def test_summary_counts_and_success_only_times():
@@ -105,7 +110,7 @@ def test_plot_eval_with_no_and_all_successes(tmp_path):
     every = [dict(seed=i, success=True, reason="success", time_s=9.0 + i % 3, max_force_n=1.0,
                   steps=90) for i in range(40)]
     path = str(tmp_path / "eval.png")
-    R.plot_eval([("none", none), ("all", every)], path)
+    report.plot_eval([("none", none), ("all", every)], path)
     assert os.path.getsize(path) > 1000
 
 
@@ -216,9 +221,9 @@ def test_latency_table_writer(tmp_path):
                  cached_hz=200.0 / n, uncached_ms=20.0 + 5 * n, uncached_ms_median=20.0 + 5 * n,
                  uncached_ms_min=19.0 + 5 * n, uncached_hz=1000 / (20.0 + 5 * n),
                  z_mae_m=1e-3 / n, cache_speedup=(20.0 + 5 * n) / (5.0 * n)) for n in range(1, 31)]
-    info = dict(machine=R.machine_description(1), fusion="sota", image_size=32, data="d.npz",
+    info = dict(machine=report.machine_description(1), fusion="sota", image_size=32, data="d.npz",
                 n_windows=3, control_hz=10, mask=[], ckpt="c.pt")
-    text = R.write_latency(rows, info, str(tmp_path))
+    text = report.write_latency(rows, info, str(tmp_path))
     assert "fits the 100 ms deadline: 20." in text
     assert "| Median / min, frame cache (ms) | 5.0 / 4.0 | 10.0 / 8.0 |" in text
     assert json.load(open(tmp_path / "latency.json"))["rows"][0]["n_infer"] == 1
@@ -241,11 +246,11 @@ def test_clamp_limits_step_rotation_and_box():
         np_, nq, ng = cl(p, q, rng.normal(0, 1), prev_p, prev_q)
         assert np.linalg.norm(np_ - prev_p) <= 0.01 + 1e-12
         assert np.all(np_ >= lo) and np.all(np_ <= hi)
-        assert R.quat_angle(nq, prev_q) <= math.radians(5) + 1e-9
+        assert rot.quat_angle(nq, prev_q) <= math.radians(5) + 1e-9
         assert abs(np.linalg.norm(nq) - 1) < 1e-12 and 0.0 <= ng <= 0.08
         # a clamped rotation keeps the axis of the requested one
-        want = pre.quat_multiply(q, R._quat_conj(prev_q))
-        got = pre.quat_multiply(nq, R._quat_conj(prev_q))
+        want = rot.quat_multiply(q, rot.quat_conjugate(prev_q))
+        got = rot.quat_multiply(nq, rot.quat_conjugate(prev_q))
         want, got = want * np.sign(want[3]), got * np.sign(got[3])
         assert np.dot(want[:3], got[:3]) / np.linalg.norm(want[:3]) / np.linalg.norm(got[:3]) \
             == pytest.approx(1.0, abs=1e-9)
@@ -276,7 +281,7 @@ def tiny_config():
 
 
 def fit_normalizer(seed=0):
-    arrays, _ = pre.synthetic_episode(seed, T=80, image_size=IMAGE_PX)
+    arrays, _ = synthetic_episode(seed, T=80, image_size=IMAGE_PX)
     force = pre.force_features(arrays["wrench"], arrays["gripper_force"])
     pose = pre.pose_features(arrays["tcp_pos"], arrays["tcp_quat"], arrays["gripper_pos"])
     act = pre.action_features(arrays["action_pos"], arrays["action_quat"], arrays["action_gripper"])
@@ -326,7 +331,6 @@ def test_decision_noise_is_seeded_per_decision():
 # The control loop in the 01_collect world
 # ---------------------------------------------------------------------------------------
 C = importlib.import_module("01_collect")
-train = importlib.import_module("03_train")
 CKPT_STUB = {"task": "peg", "image_size": IMAGE_PX}
 
 
@@ -420,7 +424,7 @@ def test_wild_policy_never_leaves_the_clamp_limits(tiny):
     assert len(env.sent) == r["steps"] >= 15 and r["clamped"] > 0
     for (p0, q0, _), (p1, q1, g1) in env.sent:
         assert np.linalg.norm(p1 - p0) <= R.MAX_STEP_TRANSLATION_M + 1e-9
-        assert R.quat_angle(q1, q0) <= R.MAX_STEP_ROTATION_RAD + 1e-7
+        assert rot.quat_angle(q1, q0) <= R.MAX_STEP_ROTATION_RAD + 1e-7
         assert np.all(p1 >= lo - 1e-12) and np.all(p1 <= hi + 1e-12)
         assert R.GRIPPER_RANGE_M[0] <= g1 <= R.GRIPPER_RANGE_M[1]
     env.close()
@@ -470,10 +474,10 @@ def test_same_seed_same_outcome(tiny):
 # ---------------------------------------------------------------------------------------
 def save_tiny_checkpoint(path, policy, normalizer, task="peg", layout=None):
     """A checkpoint in 03_train's format (the keys load_policy reads)."""
-    ckpt = dict(schema_version=train.SCHEMA_VERSION, step=0,
-                config=train._plain(dataclasses.asdict(policy.cfg)), fusion=policy.fusion,
-                mask=list(policy.mask), stats=train._plain(normalizer.to_dict()),
-                feature_layout=train._plain(layout or pre.FEATURE_LAYOUT), task=task,
+    ckpt = dict(schema_version=ck.SCHEMA_VERSION, step=0,
+                config=ck.plain(dataclasses.asdict(policy.cfg)), fusion=policy.fusion,
+                mask=list(policy.mask), stats=ck.plain(normalizer.to_dict()),
+                feature_layout=ck.plain(layout or pre.FEATURE_LAYOUT), task=task,
                 image_size=int(policy.cfg.image_size), model=policy.state_dict(), ema=None)
     torch.save(ckpt, path)
     return path
@@ -570,8 +574,8 @@ def test_latency_on_validation_windows(tiny, ckpt_path, tmp_path):
     raw = tmp_path / "raw"
     os.makedirs(raw)
     for i in range(4):
-        arrays, meta = pre.synthetic_episode(i, T=40, image_size=IMAGE_PX)
-        pre.save_synthetic_episode(str(raw / f"episode_{i:05d}.npz"), arrays, meta)
+        arrays, meta = synthetic_episode(i, T=40, image_size=IMAGE_PX)
+        save_synthetic_episode(str(raw / f"episode_{i:05d}.npz"), arrays, meta)
     data = str(tmp_path / "dataset.npz")
     pre.build_dataset(str(raw), data, val_frac=0.25, seed=0, progress=False)
     ds = pre.load_dataset(data)
@@ -600,7 +604,7 @@ def test_latency_on_validation_windows(tiny, ckpt_path, tmp_path):
             "--threads", "1", "--out", str(tmp_path / "lat"), "--quiet"])
     md = open(tmp_path / "lat" / "latency.md").read()
     comp = json.load(open(tmp_path / "lat" / "latency.json"))["components"]
-    assert R.component_model_ms(comp, 3) == pytest.approx(
+    assert report.component_model_ms(comp, 3) == pytest.approx(
         comp["encode_frame_ms"] + comp["fuse_ms"] + comp["sample_1_ms"] + 2 * comp["ddim_step_ms"])
     assert "| N_infer | 1 | 2 | 3 | 4 | 5 | 6 | 7 | 8 | 9 | 10 |" in md and "threads" in md
 
@@ -610,7 +614,7 @@ def test_video_is_written(ckpt_path, tmp_path):
     out = tmp_path / "vid"
     R.main(["--ckpt", ckpt_path, "--out", str(out), "--seed", "1005", "--episodes", "1",
             "--timeout", "0.5", "--video", "--workers", "1", "--quiet", "--n-sim", "200"])
-    cap = cv2.VideoCapture(str(out / "videos" / ("seed_01005" + R.video_format()[1])))
+    cap = cv2.VideoCapture(str(out / "videos" / ("seed_01005" + video.video_format()[1])))
     n = 0
     while True:
         ok, frame = cap.read()
@@ -626,11 +630,11 @@ def test_pinned_opencv_writes_browser_playable_vp9_webm(tmp_path):
     """The pinned opencv-python-headless opens the VP9 writer: the file is a WebM
     (Matroska's EBML magic, codec id V_VP9) that reads back frame for frame."""
     import cv2
-    assert R.video_format() == ("VP90", ".webm")
+    assert video.video_format() == ("VP90", ".webm")
     H, W = 24, 32                                 # third-person size; the wrist is H x H
     frames = [(np.full((16, 16, 3), 40 * i, np.uint8), np.full((H, W, 3), 30 * i, np.uint8))
               for i in range(4)]
-    path = R.write_video(frames, str(tmp_path / "clip.mp4"), fps=10)
+    path = video.write_rollout_video(frames, str(tmp_path / "clip.mp4"), fps=10)
     assert path == str(tmp_path / "clip.webm") and os.listdir(tmp_path) == ["clip.webm"]
     data = open(path, "rb").read()
     assert data[:4] == b"\x1a\x45\xdf\xa3" and b"V_VP9" in data
@@ -661,8 +665,8 @@ def test_live_runner_sees_what_training_saw(tiny, tmp_path):
     policy, normalizer, _ = tiny
     raw = tmp_path / "raw"
     os.makedirs(raw)
-    arrays, meta = pre.synthetic_episode(11, T=40, image_size=IMAGE_PX)
-    pre.save_synthetic_episode(str(raw / "episode_00000.npz"), arrays, meta)
+    arrays, meta = synthetic_episode(11, T=40, image_size=IMAGE_PX)
+    save_synthetic_episode(str(raw / "episode_00000.npz"), arrays, meta)
     data = str(tmp_path / "dataset.npz")
     pre.build_dataset(str(raw), data, val_frac=0.0, seed=0, progress=False)
     ds = pre.load_dataset(data)
