@@ -62,14 +62,13 @@ import json
 import math
 import multiprocessing as mp
 import os
-import sys
 import time
 
 import numpy as np
 import torch
 
 import sota
-from lib import import_stage
+from lib import import_stage, run_command
 from lib.checkpoint import CheckpointError, load_policy
 from lib.files import atomic_write, atomic_write_json, json_default
 from lib.rotations import quat_conjugate, quat_multiply
@@ -282,15 +281,22 @@ def _fmt(v, spec=".1f"):
     return "-" if v is None else format(v, spec)
 
 
+def folder_results(out_dir, flag):
+    """The records of an evaluation folder; RolloutError (naming `flag`) when its
+    results.jsonl is missing or holds no episode."""
+    path = os.path.join(out_dir, "results.jsonl")
+    if not os.path.exists(path):
+        raise RolloutError(f"{flag}: {path} not found")
+    records = read_results(path)
+    if not records:
+        raise RolloutError(f"{flag}: {path} has no episodes")
+    return records
+
+
 def analyze(out_dir, records=None, title="", n_sim=CUTOFF_N_SIM):
     """summary.json, eval.png, and (for single-attempt runs) cutoff.json + cutoff.png."""
-    path = os.path.join(out_dir, "results.jsonl")
-    if records is None:
-        if not os.path.exists(path):
-            raise RolloutError(f"{path}: not found (nothing to analyse)")
-        records = read_results(path)
     if not records:
-        raise RolloutError(f"{path}: no episodes")
+        records = folder_results(out_dir, "--analyze")
     cfg_path = os.path.join(out_dir, "eval_config.json")
     cfg = json.load(open(cfg_path)) if os.path.exists(cfg_path) else {}
     top = {k: cfg[k] for k in ("task", "fusion", "mask", "perturb", "n_infer", "n_action",
@@ -317,15 +323,9 @@ def analyze(out_dir, records=None, title="", n_sim=CUTOFF_N_SIM):
 
 
 def compare(dirs, out_dir):
-    runs = []
-    for d in dirs:
-        path = os.path.join(d, "results.jsonl")
-        if not os.path.exists(path):
-            raise RolloutError(f"--compare: {path} not found")
-        rec = read_results(path)
-        if not rec:
-            raise RolloutError(f"--compare: {path} has no episodes")
-        runs.append((_label(d), rec))
+    """compare.png (tools/report.plot_eval of every folder) and compare.json (their
+    summaries), in out_dir."""
+    runs = [(_label(d), folder_results(d, "--compare")) for d in dirs]
     os.makedirs(out_dir, exist_ok=True)
     from tools.report import plot_eval
     plot_eval(runs, os.path.join(out_dir, "compare.png"))
@@ -417,8 +417,8 @@ def parse_list(text, allowed, flag):
 
 
 def load_checkpoint(path, task=None, extra_mask=()):
-    """03_train.load_policy plus the checks this stage needs: the checkpoint's task is a
-    world 01_collect knows (and the one asked for); 03_train.load_policy has already
+    """lib.checkpoint.load_policy plus the checks this stage needs: the checkpoint's task is
+    a world 01_collect knows (and the one asked for); load_policy has already
     checked the schema and that its feature layout is the one 02_preprocess computes now.
     extra_mask extends the checkpoint's zero-mask."""
     if not os.path.exists(path):
@@ -771,7 +771,7 @@ def measure_latency(policy, normalizer, ds, n_infer_list=LATENCY_N_INFER,
         raise RolloutError("--data: the dataset has no validation pairs")
     rng = np.random.default_rng(seed)
     pick = rng.choice(val, size=min(n_windows, val.size), replace=False)
-    z_idx = action_z_index()
+    z_idx = pre.ACTION_NAMES.index("dtarget_z_m")    # world z: Table III's first-step z MAE
     windows = []
     for p in pick:
         oi = np.asarray(ds.obs_idx[p])
@@ -826,16 +826,6 @@ def measure_latency(policy, normalizer, ds, n_infer_list=LATENCY_N_INFER,
             row["cache_speedup"] = row["uncached_ms_median"] / row["cached_ms_median"]
             rows.append(row)
     return rows, [int(p) for p in pick]
-
-
-def action_z_index():
-    """Index of the z translation increment in the 10-D action (02_preprocess names)."""
-    names = list(pre.ACTION_NAMES)
-    for cand in ("dz", "d_z", "dpos_z", "z"):
-        if cand in names:
-            return names.index(cand)
-    hits = [i for i, n in enumerate(names) if n.lower().endswith("z") and "rot" not in n.lower()]
-    return hits[0] if hits else 2
 
 
 def _progress(it, enabled):
@@ -1050,11 +1040,7 @@ def _print_summary(s, out):
 
 
 def main(argv=None):
-    args = build_parser().parse_args(argv)
-    try:
-        run(args)
-    except RolloutError as e:
-        print(f"error: {e}", file=sys.stderr)
+    if run_command(build_parser, run, RolloutError, argv):
         raise SystemExit(2)
 
 

@@ -77,7 +77,7 @@ import numpy as np
 import torch
 
 import sota
-from lib import import_stage
+from lib import import_stage, run_command
 from lib.checkpoint import CheckpointError, load_policy
 from lib.files import atomic_savez, atomic_write, save_figure
 
@@ -554,13 +554,7 @@ def run(args):
 
 
 def main(argv=None):
-    args = build_parser().parse_args(argv)
-    try:
-        run(args)
-    except ExplainError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    return 0
+    return run_command(build_parser, run, ExplainError, argv)
 
 
 if __name__ == "__main__":

@@ -6,10 +6,12 @@
     lib.checkpoint  the checkpoint schema and `load_policy`: what 03_train writes and
                     04_rollout / 05_explain read, without importing the trainer
     import_stage    (here) import a chapter whose file name starts with a digit
+    run_command     (here) the main() of a command: one-line errors, exit status 2
 
 The chapters keep the method; this package keeps the plumbing they would otherwise copy.
 """
 import importlib
+import sys
 
 
 def import_stage(name):
@@ -17,3 +19,17 @@ def import_stage(name):
     with a digit cannot be imported with an import statement; importlib caches the
     module, so every caller shares one copy. Importing a chapter only defines things."""
     return importlib.import_module(name)
+
+
+def run_command(build_parser, run, errors, argv=None):
+    """main() of a command line: parse argv with build_parser(), then run(args). An
+    expected error (an instance of `errors`, the command's bad-input exception) is
+    printed as one line "error: ..." on stderr and gives exit status 2; returns 0
+    otherwise. Unknown flags are argparse's error (exit status 2, usage printed)."""
+    args = build_parser().parse_args(argv)
+    try:
+        run(args)
+    except errors as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    return 0

@@ -58,6 +58,7 @@ import numpy as np
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 from lib import import_stage as _stage  # noqa: E402
+from lib import run_command  # noqa: E402
 from lib.checkpoint import CheckpointError, load_policy  # noqa: E402
 from lib.files import atomic_write, atomic_write_json, pyplot, save_figure  # noqa: E402
 from tools import perturb_sheet, report, stats  # noqa: E402
@@ -273,11 +274,8 @@ class Runner:
         if state == "complete":
             print(f"[train] {name}: complete (step {step}), skipped")
             return
-        argv = self.train_argv(t)
-        print(f"[train] {name}: {state}{'' if step is None else f' at step {step}'}: "
-              f"03_train.py {shlex.join(argv)}", flush=True)
-        if not self.args.dry_run:
-            call_stage(_stage("03_train"), argv, f"training {name}")
+        self.launch("03_train", self.train_argv(t), f"[train] {name}: {state}"
+                    f"{'' if step is None else f' at step {step}'}", f"training {name}")
 
     # -- evaluation
     def eval_argv(self, c):
@@ -317,11 +315,15 @@ class Runner:
         if state == "complete":
             print(f"[eval] {exp}/{c.key}: {rel} complete ({n}/{len(self.seeds)} seeds), skipped")
             return
-        argv = self.eval_argv(c)
-        print(f"[eval] {exp}/{c.key}: {rel} {state} ({n}/{len(self.seeds)} seeds): "
-              f"04_rollout.py {shlex.join(argv)}", flush=True)
+        self.launch("04_rollout", self.eval_argv(c),
+                    f"[eval] {exp}/{c.key}: {rel} {state} ({n}/{len(self.seeds)} seeds)",
+                    f"evaluation {exp}/{c.key}")
+
+    def launch(self, stage, argv, line, what):
+        """Print the stage command after `line`, then run it (not with --dry-run)."""
+        print(f"{line}: {stage}.py {shlex.join(argv)}", flush=True)
         if not self.args.dry_run:
-            call_stage(_stage("04_rollout"), argv, f"evaluation {exp}/{c.key}")
+            call_stage(_stage(stage), argv, what)
 
     def records(self, c):
         """This condition's records on the wanted seeds (seed order), or None if absent."""
@@ -822,13 +824,7 @@ def build_parser():
 
 
 def main(argv=None):
-    args = build_parser().parse_args(argv)
-    try:
-        run(args)
-    except ExperimentError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    return 0
+    return run_command(build_parser, run, ExperimentError, argv)
 
 
 if __name__ == "__main__":

@@ -124,6 +124,13 @@ def gaussian_kde(x, grid, bandwidth=None):
     return np.exp(-0.5 * u * u).sum(1) / (x.size * h * math.sqrt(2 * math.pi))
 
 
+def _density_axis(ax, xlabel):
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel("density (1/s)")
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(fontsize=8)
+
+
 def plot_eval(runs, path, title=""):
     """Success rate with its Wilson 95% interval (left) and success-only completion-time
     KDE (right), in the style of the paper's Figs. peg_ablation / peg_compare.
@@ -151,10 +158,7 @@ def plot_eval(runs, path, title=""):
                         ha="right", fontsize=8)
     ax0.set_ylim(0, 105)
     ax0.set_ylabel("success rate (%), Wilson 95%")
-    ax1.set_xlabel("completion time, successes only (s)")
-    ax1.set_ylabel("density (1/s)")
-    if ax1.get_legend_handles_labels()[0]:
-        ax1.legend(fontsize=8)
+    _density_axis(ax1, "completion time, successes only (s)")
     if title:
         fig.suptitle(title, fontsize=10)
     fig.tight_layout()
@@ -195,10 +199,7 @@ def plot_cutoff(sel, success, time_s, path):
     if tot.size:
         ax1.plot(grid, gaussian_kde(tot, grid), color="C0",
                  label=f"cutoff {sel['cutoff_s']:.1f} s ({100 * sel['success_rate']:.1f}%)")
-    ax1.set_xlabel("total time to success (s)")
-    ax1.set_ylabel("density (1/s)")
-    if ax1.get_legend_handles_labels()[0]:
-        ax1.legend(fontsize=8)
+    _density_axis(ax1, "total time to success (s)")
     fig.tight_layout()
     save_figure(fig, path)
 
