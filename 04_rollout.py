@@ -75,7 +75,6 @@ from lib.rotations import quat_conjugate, quat_multiply
 
 C = import_stage("01_collect")        # the world: make_env, TASKS, limits, CONTROL_HZ
 pre = import_stage("02_preprocess")   # ObsWindow, features, integrate_actions, Normalizer
-
 # ---------------------------------------------------------------------------------------
 # Config
 # ---------------------------------------------------------------------------------------
@@ -112,295 +111,6 @@ REASONS = ("success", "force", "timeout")
 
 class RolloutError(Exception):
     """Bad input (checkpoint, flags, folders): main() prints it as one line and exits 2."""
-
-
-# ---------------------------------------------------------------------------------------
-# Statistics: Wilson interval, summary
-# ---------------------------------------------------------------------------------------
-def wilson_interval(k, n, z=WILSON_Z):
-    """Wilson score interval for k successes in n trials: the p with
-    |k/n - p| <= z sqrt(p (1 - p) / n), in closed form. Returns (low, high)."""
-    if n <= 0:
-        return 0.0, 1.0
-    p_hat = k / n
-    denom = 1.0 + z * z / n
-    centre = (p_hat + z * z / (2 * n)) / denom
-    half = z / denom * math.sqrt(p_hat * (1 - p_hat) / n + z * z / (4 * n * n))
-    # At k = 0 (k = n) the bound is exactly 0 (1); floating point leaves ~1e-18 there.
-    lo = 0.0 if k <= 0 else max(0.0, centre - half)
-    hi = 1.0 if k >= n else min(1.0, centre + half)
-    return lo, hi
-
-
-def _median_of(records, key):
-    vals = [r[key] for r in records if r.get(key) is not None]
-    return float(np.median(vals)) if vals else None
-
-
-def summarize(records, extra=None):
-    """summary.json content from per-episode records (single attempts or wrapped)."""
-    n = len(records)
-    k = sum(1 for r in records if r["success"])
-    lo, hi = wilson_interval(k, n)
-    times = [r["time_s"] for r in records if r["success"]]
-    reasons = {name: 0 for name in REASONS}
-    for r in records:
-        reasons[r["reason"]] = reasons.get(r["reason"], 0) + 1
-    forces = [r["max_force_n"] for r in records]
-    s = {
-        "n": n, "successes": k, "success_rate": k / n if n else 0.0,
-        "ci_low": lo, "ci_high": hi, "ci": "Wilson 95%",
-        "success_time_mean_s": float(np.mean(times)) if times else None,
-        "success_time_median_s": float(np.median(times)) if times else None,
-        "success_time_p99_s": float(np.percentile(times, 99)) if times else None,
-        "reasons": reasons,
-        "failures": {name: c for name, c in reasons.items() if name != "success"},
-        "max_force_n_median": float(np.median(forces)) if forces else None,
-        "start_offset_mm_median": _median_of(records, "start_offset_mm"),
-        "final_offset_mm_median": _median_of(records, "final_offset_mm"),
-        "seeds": sorted(r["seed"] for r in records),
-    }
-    if extra:
-        s.update(extra)
-    return s
-
-
-# ---------------------------------------------------------------------------------------
-# Cutoff-and-reset (Sec. VII-C)
-# ---------------------------------------------------------------------------------------
-def simulate_cutoff(success, time_s, cutoff_s, n_sim=CUTOFF_N_SIM, budget_s=CUTOFF_BUDGET_S,
-                    reset_s=RESET_OVERHEAD_S, seed=0):
-    """Bootstrap the wrapper: each simulated episode draws single-attempt outcomes with
-    replacement. An attempt counts as a success if it succeeded within cutoff_s;
-    otherwise it costs min(its time, cutoff_s) (a force abort ends it early) plus the
-    reset, and the next attempt starts. An episode fails once the budget is spent.
-    Returns the total time-to-success per simulated episode (s), NaN for failures."""
-    success = np.asarray(success, bool)
-    time_s = np.asarray(time_s, float)
-    rng = np.random.default_rng(seed)
-    elapsed = np.zeros(n_sim)
-    total = np.full(n_sim, np.nan)
-    active = np.ones(n_sim, bool)
-    while active.any():
-        idx = np.flatnonzero(active)
-        draw = rng.integers(0, success.size, idx.size)
-        ok = success[draw] & (time_s[draw] <= cutoff_s)
-        cost = np.where(ok, time_s[draw], np.minimum(time_s[draw], cutoff_s))
-        finish = elapsed[idx] + cost
-        win = ok & (finish <= budget_s)
-        total[idx[win]] = finish[win]
-        elapsed[idx] = finish + reset_s
-        # done: succeeded, or out of budget (a success after the budget is a failure)
-        done = win | (finish >= budget_s) | (elapsed[idx] >= budget_s)
-        active[idx[done]] = False
-    return total
-
-
-def select_cutoff(success, time_s, candidates=None, n_sim=CUTOFF_N_SIM,
-                  budget_s=CUTOFF_BUDGET_S, reset_s=RESET_OVERHEAD_S,
-                  min_success=CUTOFF_MIN_SUCCESS, q=CUTOFF_PERCENTILE, seed=0):
-    """Pick the cutoff t minimising the q-th percentile of success-only total time,
-    subject to a success rate >= min_success (ties: the smaller t). Every candidate uses
-    the same random draws (common random numbers), so the curve is smooth."""
-    success = np.asarray(success, bool)
-    time_s = np.asarray(time_s, float)
-    if success.size == 0:
-        raise RolloutError("cutoff: no single-attempt outcomes to bootstrap")
-    if candidates is None:
-        grid = np.arange(CUTOFF_GRID_S, budget_s + 1e-9, CUTOFF_GRID_S)
-        candidates = np.union1d(grid, np.round(time_s[success], 3))
-    rows = []
-    for t in np.asarray(candidates, float):
-        tot = simulate_cutoff(success, time_s, t, n_sim, budget_s, reset_s, seed)
-        ok = ~np.isnan(tot)
-        rate = float(ok.mean())
-        # p_s None: no simulated episode succeeded (JSON has no infinity)
-        pq = float(np.percentile(tot[ok], q)) if ok.any() else None
-        rows.append({"cutoff_s": float(t), "success_rate": rate, "p_s": pq,
-                     "median_s": float(np.median(tot[ok])) if ok.any() else None})
-    feasible = [r for r in rows if r["success_rate"] >= min_success]
-    if feasible:
-        best = min(feasible, key=lambda r: (r["p_s"], r["cutoff_s"]))
-    else:  # report the most reliable cutoff, flagged
-        best = max(rows, key=lambda r: (r["success_rate"], -(r["p_s"] or math.inf)))
-    base_t = time_s[success]
-    return {
-        "cutoff_s": best["cutoff_s"], "feasible": bool(feasible), "percentile": q,
-        "p_s": best["p_s"], "success_rate": best["success_rate"],
-        "no_cutoff": {"success_rate": float(success.mean()),
-                      "p_s": float(np.percentile(base_t, q)) if base_t.size else None},
-        "reset_overhead_s": reset_s, "budget_s": budget_s, "min_success": min_success,
-        "n_sim": n_sim, "n_attempts": int(success.size), "seed": seed, "table": rows,
-    }
-
-
-# ---------------------------------------------------------------------------------------
-# results.jsonl: append as episodes finish, resume after a crash
-# ---------------------------------------------------------------------------------------
-def read_results(path):
-    """Records in results.jsonl. A line cut short by a crash (the last one) is dropped
-    and the file is rewritten without it, so appending can continue."""
-    if not os.path.exists(path):
-        return []
-    with open(path) as f:
-        text = f.read()
-    records, good = [], []
-    lines = text.split("\n")
-    for i, line in enumerate(lines):
-        if not line.strip():
-            continue
-        try:
-            rec = json.loads(line)
-        except json.JSONDecodeError:
-            if i >= len(lines) - 2:  # the last line: a torn write
-                break
-            raise RolloutError(f"{path}: line {i + 1} is not JSON")
-        for key in ("seed", "success", "reason", "time_s", "max_force_n", "steps"):
-            if key not in rec:
-                raise RolloutError(f"{path}: line {i + 1} lacks field '{key}'")
-        records.append(rec)
-        good.append(line)
-    clean = "".join(g + "\n" for g in good)
-    if clean != text:
-        atomic_write(path, clean)
-    return records
-
-
-def append_result(path, rec):
-    """One line per finished episode, flushed to disk at once."""
-    with open(path, "a") as f:
-        f.write(json.dumps(rec, sort_keys=True) + "\n")
-        f.flush()
-        os.fsync(f.fileno())
-
-
-# ---------------------------------------------------------------------------------------
-# An evaluation folder: summary, cutoff selection, comparison (figures: tools/report.py)
-# ---------------------------------------------------------------------------------------
-def _fmt(v, spec=".1f"):
-    return "-" if v is None else format(v, spec)
-
-
-def folder_results(out_dir, flag):
-    """The records of an evaluation folder; RolloutError (naming `flag`) when its
-    results.jsonl is missing or holds no episode."""
-    path = os.path.join(out_dir, "results.jsonl")
-    if not os.path.exists(path):
-        raise RolloutError(f"{flag}: {path} not found")
-    records = read_results(path)
-    if not records:
-        raise RolloutError(f"{flag}: {path} has no episodes")
-    return records
-
-
-def analyze(out_dir, records=None, title="", n_sim=CUTOFF_N_SIM):
-    """summary.json, eval.png, and (for single-attempt runs) cutoff.json + cutoff.png."""
-    if not records:
-        records = folder_results(out_dir, "--analyze")
-    cfg_path = os.path.join(out_dir, "eval_config.json")
-    cfg = json.load(open(cfg_path)) if os.path.exists(cfg_path) else {}
-    top = {k: cfg[k] for k in ("task", "fusion", "mask", "perturb", "n_infer", "n_action",
-                               "timeout_s", "force_limit_n", "cutoff_s") if k in cfg}
-    summary = summarize(records, {"config": cfg, **top})
-    atomic_write_json(os.path.join(out_dir, "summary.json"), summary, sort_keys=True)
-    from tools.report import plot_cutoff, plot_eval
-    plot_eval([(title or os.path.basename(os.path.normpath(out_dir)), records)],
-              os.path.join(out_dir, "eval.png"), title)
-    if cfg.get("cutoff_s") is None and any(r["success"] for r in records):
-        # single attempts are the input of the wrapper (with no success there is no
-        # cutoff to select)
-        success = [r["success"] for r in records]
-        times = [r["time_s"] for r in records]
-        # the single attempts' timeout is the budget of the wrapped episode
-        sel = select_cutoff(success, times, n_sim=n_sim,
-                            budget_s=float(cfg.get("timeout_s") or CUTOFF_BUDGET_S))
-        atomic_write_json(os.path.join(out_dir, "cutoff.json"), sel, sort_keys=True)
-        plot_cutoff(sel, success, times, os.path.join(out_dir, "cutoff.png"))
-        summary["cutoff"] = {k: sel[k] for k in ("cutoff_s", "p_s", "success_rate", "feasible",
-                                                 "no_cutoff")}
-        atomic_write_json(os.path.join(out_dir, "summary.json"), summary, sort_keys=True)
-    return summary
-
-
-def compare(dirs, out_dir):
-    """compare.png (tools/report.plot_eval of every folder) and compare.json (their
-    summaries), in out_dir."""
-    runs = [(_label(d), folder_results(d, "--compare")) for d in dirs]
-    os.makedirs(out_dir, exist_ok=True)
-    from tools.report import plot_eval
-    plot_eval(runs, os.path.join(out_dir, "compare.png"))
-    table = {label: summarize(rec) for label, rec in runs}
-    atomic_write_json(os.path.join(out_dir, "compare.json"), table, sort_keys=True)
-    return table
-
-
-def _label(d):
-    """runs/peg_sota/eval_mask_force -> peg_sota/eval_mask_force"""
-    parts = os.path.normpath(d).split(os.sep)
-    return "/".join(parts[-2:])
-
-
-# ---------------------------------------------------------------------------------------
-# Clamp: workspace box, max translation and rotation per step
-# ---------------------------------------------------------------------------------------
-class Clamp:
-    """Limits on each commanded target, relative to the previous commanded target:
-    |dp| <= max_step_m, rotation angle <= max_step_rad, p inside the workspace box,
-    gripper inside its range. Positions in the world frame (m), quaternions (x,y,z,w)."""
-
-    def __init__(self, box_lo, box_hi, max_step_m=MAX_STEP_TRANSLATION_M,
-                 max_step_rad=MAX_STEP_ROTATION_RAD, gripper_lo=0.0, gripper_hi=0.08):
-        self.box_lo = np.asarray(box_lo, float)
-        self.box_hi = np.asarray(box_hi, float)
-        self.max_step_m = float(max_step_m)
-        self.max_step_rad = float(max_step_rad)
-        self.gripper_lo, self.gripper_hi = float(gripper_lo), float(gripper_hi)
-        self.n_clamped = 0  # how many targets were changed (logged per episode)
-
-    @classmethod
-    def from_env(cls, env):
-        """The task's workspace box (01_collect Env.workspace) and the default step limits."""
-        lo, hi = env.workspace
-        return cls(lo, hi, gripper_lo=GRIPPER_RANGE_M[0], gripper_hi=GRIPPER_RANGE_M[1])
-
-    def __call__(self, pos, quat, gripper, prev_pos, prev_quat, prev_gripper=None):
-        """-> (pos (3,), quat (4,), gripper float) within the limits. A non-finite part
-        of the request holds the previous target's."""
-        pos = np.asarray(pos, float)
-        prev_pos = np.asarray(prev_pos, float)
-        if not np.all(np.isfinite(pos)):
-            pos = prev_pos.copy()
-        d = pos - prev_pos
-        n = float(np.linalg.norm(d))
-        if n > self.max_step_m:
-            d *= self.max_step_m / n
-        # The box projection cannot lengthen the step when prev_pos is inside the box
-        # (projection onto a convex set is non-expansive).
-        new_pos = np.clip(prev_pos + d, self.box_lo, self.box_hi)
-
-        quat = np.asarray(quat, float)
-        prev_quat = np.asarray(prev_quat, float) / np.linalg.norm(prev_quat)
-        if not np.all(np.isfinite(quat)) or np.linalg.norm(quat) < 1e-9:
-            quat = prev_quat.copy()
-        quat = quat / np.linalg.norm(quat)
-        q_rel = quat_multiply(quat, quat_conjugate(prev_quat))  # world-frame (left) increment
-        if q_rel[3] < 0:
-            q_rel = -q_rel
-        angle = 2.0 * math.atan2(float(np.linalg.norm(q_rel[:3])), float(q_rel[3]))
-        if angle > self.max_step_rad:
-            axis = q_rel[:3] / np.linalg.norm(q_rel[:3])
-            h = 0.5 * self.max_step_rad
-            q_rel = np.concatenate([axis * math.sin(h), [math.cos(h)]])
-            quat = quat_multiply(q_rel, prev_quat)  # same axis, angle cut to the limit
-        new_quat = quat / np.linalg.norm(quat)
-
-        g = float(gripper)
-        if not np.isfinite(g):
-            g = self.gripper_lo if prev_gripper is None else float(prev_gripper)
-        new_g = min(max(g, self.gripper_lo), self.gripper_hi)
-        if (not np.allclose(new_pos, pos)) or angle > self.max_step_rad or new_g != g:
-            self.n_clamped += 1
-        return new_pos, new_quat, new_g
 
 
 # ---------------------------------------------------------------------------------------
@@ -547,6 +257,69 @@ def decision_noise(cfg, seed, decision, attempt=0):
     s = np.random.SeedSequence([int(seed), int(attempt), int(decision)]).generate_state(2)
     g = torch.Generator().manual_seed(int(s[0]) << 32 | int(s[1]))
     return torch.randn((1, int(cfg.T_h), int(cfg.d_action)), generator=g)
+
+
+# ---------------------------------------------------------------------------------------
+# Clamp: workspace box, max translation and rotation per step
+# ---------------------------------------------------------------------------------------
+class Clamp:
+    """Limits on each commanded target, relative to the previous commanded target:
+    |dp| <= max_step_m, rotation angle <= max_step_rad, p inside the workspace box,
+    gripper inside its range. Positions in the world frame (m), quaternions (x,y,z,w)."""
+
+    def __init__(self, box_lo, box_hi, max_step_m=MAX_STEP_TRANSLATION_M,
+                 max_step_rad=MAX_STEP_ROTATION_RAD, gripper_lo=0.0, gripper_hi=0.08):
+        self.box_lo = np.asarray(box_lo, float)
+        self.box_hi = np.asarray(box_hi, float)
+        self.max_step_m = float(max_step_m)
+        self.max_step_rad = float(max_step_rad)
+        self.gripper_lo, self.gripper_hi = float(gripper_lo), float(gripper_hi)
+        self.n_clamped = 0  # how many targets were changed (logged per episode)
+
+    @classmethod
+    def from_env(cls, env):
+        """The task's workspace box (01_collect Env.workspace) and the default step limits."""
+        lo, hi = env.workspace
+        return cls(lo, hi, gripper_lo=GRIPPER_RANGE_M[0], gripper_hi=GRIPPER_RANGE_M[1])
+
+    def __call__(self, pos, quat, gripper, prev_pos, prev_quat, prev_gripper=None):
+        """-> (pos (3,), quat (4,), gripper float) within the limits. A non-finite part
+        of the request holds the previous target's."""
+        pos = np.asarray(pos, float)
+        prev_pos = np.asarray(prev_pos, float)
+        if not np.all(np.isfinite(pos)):
+            pos = prev_pos.copy()
+        d = pos - prev_pos
+        n = float(np.linalg.norm(d))
+        if n > self.max_step_m:
+            d *= self.max_step_m / n
+        # The box projection cannot lengthen the step when prev_pos is inside the box
+        # (projection onto a convex set is non-expansive).
+        new_pos = np.clip(prev_pos + d, self.box_lo, self.box_hi)
+
+        quat = np.asarray(quat, float)
+        prev_quat = np.asarray(prev_quat, float) / np.linalg.norm(prev_quat)
+        if not np.all(np.isfinite(quat)) or np.linalg.norm(quat) < 1e-9:
+            quat = prev_quat.copy()
+        quat = quat / np.linalg.norm(quat)
+        q_rel = quat_multiply(quat, quat_conjugate(prev_quat))  # world-frame (left) increment
+        if q_rel[3] < 0:
+            q_rel = -q_rel
+        angle = 2.0 * math.atan2(float(np.linalg.norm(q_rel[:3])), float(q_rel[3]))
+        if angle > self.max_step_rad:
+            axis = q_rel[:3] / np.linalg.norm(q_rel[:3])
+            h = 0.5 * self.max_step_rad
+            q_rel = np.concatenate([axis * math.sin(h), [math.cos(h)]])
+            quat = quat_multiply(q_rel, prev_quat)  # same axis, angle cut to the limit
+        new_quat = quat / np.linalg.norm(quat)
+
+        g = float(gripper)
+        if not np.isfinite(g):
+            g = self.gripper_lo if prev_gripper is None else float(prev_gripper)
+        new_g = min(max(g, self.gripper_lo), self.gripper_hi)
+        if (not np.allclose(new_pos, pos)) or angle > self.max_step_rad or new_g != g:
+            self.n_clamped += 1
+        return new_pos, new_quat, new_g
 
 
 # ---------------------------------------------------------------------------------------
@@ -745,6 +518,232 @@ def evaluate(settings, seeds, workers=1, progress=True):
 def _tqdm(total, enabled):
     from tqdm import tqdm
     return tqdm(total=total, disable=not enabled, desc="episodes", unit="ep")
+
+
+# ---------------------------------------------------------------------------------------
+# results.jsonl: append as episodes finish, resume after a crash
+# ---------------------------------------------------------------------------------------
+def read_results(path):
+    """Records in results.jsonl. A line cut short by a crash (the last one) is dropped
+    and the file is rewritten without it, so appending can continue."""
+    if not os.path.exists(path):
+        return []
+    with open(path) as f:
+        text = f.read()
+    records, good = [], []
+    lines = text.split("\n")
+    for i, line in enumerate(lines):
+        if not line.strip():
+            continue
+        try:
+            rec = json.loads(line)
+        except json.JSONDecodeError:
+            if i >= len(lines) - 2:  # the last line: a torn write
+                break
+            raise RolloutError(f"{path}: line {i + 1} is not JSON")
+        for key in ("seed", "success", "reason", "time_s", "max_force_n", "steps"):
+            if key not in rec:
+                raise RolloutError(f"{path}: line {i + 1} lacks field '{key}'")
+        records.append(rec)
+        good.append(line)
+    clean = "".join(g + "\n" for g in good)
+    if clean != text:
+        atomic_write(path, clean)
+    return records
+
+
+def append_result(path, rec):
+    """One line per finished episode, flushed to disk at once."""
+    with open(path, "a") as f:
+        f.write(json.dumps(rec, sort_keys=True) + "\n")
+        f.flush()
+        os.fsync(f.fileno())
+
+
+# ---------------------------------------------------------------------------------------
+# Statistics: Wilson interval, summary
+# ---------------------------------------------------------------------------------------
+def wilson_interval(k, n, z=WILSON_Z):
+    """Wilson score interval for k successes in n trials: the p with
+    |k/n - p| <= z sqrt(p (1 - p) / n), in closed form. Returns (low, high)."""
+    if n <= 0:
+        return 0.0, 1.0
+    p_hat = k / n
+    denom = 1.0 + z * z / n
+    centre = (p_hat + z * z / (2 * n)) / denom
+    half = z / denom * math.sqrt(p_hat * (1 - p_hat) / n + z * z / (4 * n * n))
+    # At k = 0 (k = n) the bound is exactly 0 (1); floating point leaves ~1e-18 there.
+    lo = 0.0 if k <= 0 else max(0.0, centre - half)
+    hi = 1.0 if k >= n else min(1.0, centre + half)
+    return lo, hi
+
+
+def _median_of(records, key):
+    vals = [r[key] for r in records if r.get(key) is not None]
+    return float(np.median(vals)) if vals else None
+
+
+def summarize(records, extra=None):
+    """summary.json content from per-episode records (single attempts or wrapped)."""
+    n = len(records)
+    k = sum(1 for r in records if r["success"])
+    lo, hi = wilson_interval(k, n)
+    times = [r["time_s"] for r in records if r["success"]]
+    reasons = {name: 0 for name in REASONS}
+    for r in records:
+        reasons[r["reason"]] = reasons.get(r["reason"], 0) + 1
+    forces = [r["max_force_n"] for r in records]
+    s = {
+        "n": n, "successes": k, "success_rate": k / n if n else 0.0,
+        "ci_low": lo, "ci_high": hi, "ci": "Wilson 95%",
+        "success_time_mean_s": float(np.mean(times)) if times else None,
+        "success_time_median_s": float(np.median(times)) if times else None,
+        "success_time_p99_s": float(np.percentile(times, 99)) if times else None,
+        "reasons": reasons,
+        "failures": {name: c for name, c in reasons.items() if name != "success"},
+        "max_force_n_median": float(np.median(forces)) if forces else None,
+        "start_offset_mm_median": _median_of(records, "start_offset_mm"),
+        "final_offset_mm_median": _median_of(records, "final_offset_mm"),
+        "seeds": sorted(r["seed"] for r in records),
+    }
+    if extra:
+        s.update(extra)
+    return s
+
+
+# ---------------------------------------------------------------------------------------
+# Cutoff-and-reset (Sec. VII-C)
+# ---------------------------------------------------------------------------------------
+def simulate_cutoff(success, time_s, cutoff_s, n_sim=CUTOFF_N_SIM, budget_s=CUTOFF_BUDGET_S,
+                    reset_s=RESET_OVERHEAD_S, seed=0):
+    """Bootstrap the wrapper: each simulated episode draws single-attempt outcomes with
+    replacement. An attempt counts as a success if it succeeded within cutoff_s;
+    otherwise it costs min(its time, cutoff_s) (a force abort ends it early) plus the
+    reset, and the next attempt starts. An episode fails once the budget is spent.
+    Returns the total time-to-success per simulated episode (s), NaN for failures."""
+    success = np.asarray(success, bool)
+    time_s = np.asarray(time_s, float)
+    rng = np.random.default_rng(seed)
+    elapsed = np.zeros(n_sim)
+    total = np.full(n_sim, np.nan)
+    active = np.ones(n_sim, bool)
+    while active.any():
+        idx = np.flatnonzero(active)
+        draw = rng.integers(0, success.size, idx.size)
+        ok = success[draw] & (time_s[draw] <= cutoff_s)
+        cost = np.where(ok, time_s[draw], np.minimum(time_s[draw], cutoff_s))
+        finish = elapsed[idx] + cost
+        win = ok & (finish <= budget_s)
+        total[idx[win]] = finish[win]
+        elapsed[idx] = finish + reset_s
+        # done: succeeded, or out of budget (a success after the budget is a failure)
+        done = win | (finish >= budget_s) | (elapsed[idx] >= budget_s)
+        active[idx[done]] = False
+    return total
+
+
+def select_cutoff(success, time_s, candidates=None, n_sim=CUTOFF_N_SIM,
+                  budget_s=CUTOFF_BUDGET_S, reset_s=RESET_OVERHEAD_S,
+                  min_success=CUTOFF_MIN_SUCCESS, q=CUTOFF_PERCENTILE, seed=0):
+    """Pick the cutoff t minimising the q-th percentile of success-only total time,
+    subject to a success rate >= min_success (ties: the smaller t). Every candidate uses
+    the same random draws (common random numbers), so the curve is smooth."""
+    success = np.asarray(success, bool)
+    time_s = np.asarray(time_s, float)
+    if success.size == 0:
+        raise RolloutError("cutoff: no single-attempt outcomes to bootstrap")
+    if candidates is None:
+        grid = np.arange(CUTOFF_GRID_S, budget_s + 1e-9, CUTOFF_GRID_S)
+        candidates = np.union1d(grid, np.round(time_s[success], 3))
+    rows = []
+    for t in np.asarray(candidates, float):
+        tot = simulate_cutoff(success, time_s, t, n_sim, budget_s, reset_s, seed)
+        ok = ~np.isnan(tot)
+        rate = float(ok.mean())
+        # p_s None: no simulated episode succeeded (JSON has no infinity)
+        pq = float(np.percentile(tot[ok], q)) if ok.any() else None
+        rows.append({"cutoff_s": float(t), "success_rate": rate, "p_s": pq,
+                     "median_s": float(np.median(tot[ok])) if ok.any() else None})
+    feasible = [r for r in rows if r["success_rate"] >= min_success]
+    if feasible:
+        best = min(feasible, key=lambda r: (r["p_s"], r["cutoff_s"]))
+    else:  # report the most reliable cutoff, flagged
+        best = max(rows, key=lambda r: (r["success_rate"], -(r["p_s"] or math.inf)))
+    base_t = time_s[success]
+    return {
+        "cutoff_s": best["cutoff_s"], "feasible": bool(feasible), "percentile": q,
+        "p_s": best["p_s"], "success_rate": best["success_rate"],
+        "no_cutoff": {"success_rate": float(success.mean()),
+                      "p_s": float(np.percentile(base_t, q)) if base_t.size else None},
+        "reset_overhead_s": reset_s, "budget_s": budget_s, "min_success": min_success,
+        "n_sim": n_sim, "n_attempts": int(success.size), "seed": seed, "table": rows,
+    }
+
+
+# ---------------------------------------------------------------------------------------
+# An evaluation folder: summary, cutoff selection, comparison (figures: tools/report.py)
+# ---------------------------------------------------------------------------------------
+def _fmt(v, spec=".1f"):
+    return "-" if v is None else format(v, spec)
+
+
+def folder_results(out_dir, flag):
+    """The records of an evaluation folder; RolloutError (naming `flag`) when its
+    results.jsonl is missing or holds no episode."""
+    path = os.path.join(out_dir, "results.jsonl")
+    if not os.path.exists(path):
+        raise RolloutError(f"{flag}: {path} not found")
+    records = read_results(path)
+    if not records:
+        raise RolloutError(f"{flag}: {path} has no episodes")
+    return records
+
+
+def analyze(out_dir, records=None, title="", n_sim=CUTOFF_N_SIM):
+    """summary.json, eval.png, and (for single-attempt runs) cutoff.json + cutoff.png."""
+    if not records:
+        records = folder_results(out_dir, "--analyze")
+    cfg_path = os.path.join(out_dir, "eval_config.json")
+    cfg = json.load(open(cfg_path)) if os.path.exists(cfg_path) else {}
+    top = {k: cfg[k] for k in ("task", "fusion", "mask", "perturb", "n_infer", "n_action",
+                               "timeout_s", "force_limit_n", "cutoff_s") if k in cfg}
+    summary = summarize(records, {"config": cfg, **top})
+    atomic_write_json(os.path.join(out_dir, "summary.json"), summary, sort_keys=True)
+    from tools.report import plot_cutoff, plot_eval
+    plot_eval([(title or os.path.basename(os.path.normpath(out_dir)), records)],
+              os.path.join(out_dir, "eval.png"), title)
+    if cfg.get("cutoff_s") is None and any(r["success"] for r in records):
+        # single attempts are the input of the wrapper (with no success there is no
+        # cutoff to select)
+        success = [r["success"] for r in records]
+        times = [r["time_s"] for r in records]
+        # the single attempts' timeout is the budget of the wrapped episode
+        sel = select_cutoff(success, times, n_sim=n_sim,
+                            budget_s=float(cfg.get("timeout_s") or CUTOFF_BUDGET_S))
+        atomic_write_json(os.path.join(out_dir, "cutoff.json"), sel, sort_keys=True)
+        plot_cutoff(sel, success, times, os.path.join(out_dir, "cutoff.png"))
+        summary["cutoff"] = {k: sel[k] for k in ("cutoff_s", "p_s", "success_rate", "feasible",
+                                                 "no_cutoff")}
+        atomic_write_json(os.path.join(out_dir, "summary.json"), summary, sort_keys=True)
+    return summary
+
+
+def compare(dirs, out_dir):
+    """compare.png (tools/report.plot_eval of every folder) and compare.json (their
+    summaries), in out_dir."""
+    runs = [(_label(d), folder_results(d, "--compare")) for d in dirs]
+    os.makedirs(out_dir, exist_ok=True)
+    from tools.report import plot_eval
+    plot_eval(runs, os.path.join(out_dir, "compare.png"))
+    table = {label: summarize(rec) for label, rec in runs}
+    atomic_write_json(os.path.join(out_dir, "compare.json"), table, sort_keys=True)
+    return table
+
+
+def _label(d):
+    """runs/peg_sota/eval_mask_force -> peg_sota/eval_mask_force"""
+    parts = os.path.normpath(d).split(os.sep)
+    return "/".join(parts[-2:])
 
 
 # ---------------------------------------------------------------------------------------
