@@ -564,6 +564,48 @@ def interpretability_markdown(interp):
     return lines
 
 
+def experiment_markdown(title, exp, conds, table, fig, sheet, videos):
+    """The report's section of one experiment: its rates table, the McNemar pairs, its
+    figure, the perturbation sheet and its videos (markdown lines)."""
+    md = [f"## {title}", "",
+          "| condition | folder | ours | 95% Wilson | paper | median success time (s) "
+          "| failures (force / timeout) |", "|---|---|---|---|---|---|---|"]
+    for r in table["conditions"]:
+        c = next(c for c in conds if c.key == r["key"])
+        if r.get("missing"):
+            md.append(f"| {r['label']} | `{r['folder']}` | not run | | {_paper(c)} | | |")
+            continue
+        f = r["failures"]
+        t = r["success_time_median_s"]
+        md.append(f"| {r['label']} | `{r['folder']}` | {r['k']}/{r['n']} = {_pct(r['rate'])} "
+                  f"| {_pct(r['ci_low'])}-{_pct(r['ci_high'])} | {_paper(c)} "
+                  f"| {'-' if t is None else f'{t:.1f}'} | {f.get('force', 0)} / "
+                  f"{f.get('timeout', 0)} |")
+    if table["pairs"]:
+        m = len(table["pairs"])
+        md += ["", f"McNemar, {m} pairs (Bonferroni threshold {ALPHA / m:.2g}):", "",
+               "| A | B | paired seeds | b (A only) | c (B only) | exact p |",
+               "|---|---|---|---|---|---|"]
+        for p in table["pairs"]:
+            star = " *" if p["p"] < ALPHA else ""
+            md.append(f"| {p['a']} | {p['vs']} | {p['n_paired']} | {p['b']} | {p['c']} "
+                      f"| {stats.fmt_p(p['p'])}{star} |")
+        if any(p["p"] < ALPHA for p in table["pairs"]):
+            md += ["", f"\\* p < {ALPHA:g}."]
+    if fig:
+        md += ["", f"![{exp}]({fig})"]
+    if exp == "perturbation" and sheet:
+        md += ["", f"![perturbation sheet]({sheet['file']})", "",
+               perturb_sheet.physics_line(sheet["check"]) + "."]
+    vids = [v for v in videos if v["experiment"] == exp]
+    if vids:
+        md += ["", "Videos (wrist view beside a third-person view): " + "; ".join(
+            f"[{v['outcome']}: {v['label']}, seed {v['seed']}]({v['file']})"
+            + ("" if v["reproduced"] else " (the replay differs from the evaluation)")
+            for v in vids) + "."]
+    return md
+
+
 def write_report(runner, plan, interp, videos, sheet):
     """experiments.md, experiments.json and one figure per experiment, from what is on
     disk now. Returns the JSON document."""
@@ -597,42 +639,8 @@ def write_report(runner, plan, interp, videos, sheet):
             report.plot_eval(named, os.path.join(runner.out, fig), title=titles[exp])
         table["figure"] = fig if named else None
         doc["experiments"][exp] = table
-        md += [f"## {titles[exp]}", "",
-               "| condition | folder | ours | 95% Wilson | paper | median success time (s) "
-               "| failures (force / timeout) |", "|---|---|---|---|---|---|---|"]
-        for r in table["conditions"]:
-            c = next(c for c in conds if c.key == r["key"])
-            if r.get("missing"):
-                md.append(f"| {r['label']} | `{r['folder']}` | not run | | {_paper(c)} | | |")
-                continue
-            f = r["failures"]
-            t = r["success_time_median_s"]
-            md.append(f"| {r['label']} | `{r['folder']}` | {r['k']}/{r['n']} = {_pct(r['rate'])} "
-                      f"| {_pct(r['ci_low'])}-{_pct(r['ci_high'])} | {_paper(c)} "
-                      f"| {'-' if t is None else f'{t:.1f}'} | {f.get('force', 0)} / "
-                      f"{f.get('timeout', 0)} |")
-        if table["pairs"]:
-            m = len(table["pairs"])
-            md += ["", f"McNemar, {m} pairs (Bonferroni threshold {ALPHA / m:.2g}):", "",
-                   "| A | B | paired seeds | b (A only) | c (B only) | exact p |",
-                   "|---|---|---|---|---|---|"]
-            for p in table["pairs"]:
-                star = " *" if p["p"] < ALPHA else ""
-                md.append(f"| {p['a']} | {p['vs']} | {p['n_paired']} | {p['b']} | {p['c']} "
-                          f"| {stats.fmt_p(p['p'])}{star} |")
-            if any(p["p"] < ALPHA for p in table["pairs"]):
-                md += ["", f"\\* p < {ALPHA:g}."]
-        if fig and named:
-            md += ["", f"![{exp}]({fig})"]
-        if exp == "perturbation" and sheet:
-            md += ["", f"![perturbation sheet]({sheet['file']})", "",
-                   perturb_sheet.physics_line(sheet["check"]) + "."]
-        vids = [v for v in videos if v["experiment"] == exp]
-        if vids:
-            md += ["", "Videos (wrist view beside a third-person view): " + "; ".join(
-                f"[{v['outcome']}: {v['label']}, seed {v['seed']}]({v['file']})"
-                + ("" if v["reproduced"] else " (the replay differs from the evaluation)")
-                for v in vids) + "."]
+        md += experiment_markdown(titles[exp], exp, conds, table, fig if named else None,
+                                  sheet, videos)
         md.append("")
     md += ["## 4. Interpretability: modal influence ratios by phase", ""]
     if interp and interp.get("phases"):
