@@ -316,8 +316,7 @@ class BatchMaker:
         frames = torch.from_numpy(np.asarray(self.frames[uniq]))   # (U, H, W, 3) uint8
         if shift_px > 0:
             frames = random_shift(frames, shift_px, rng)
-        # (U, H, W, 3) -> (U, 3, H, W) is a view whose strides are channels_last.
-        img = frames.permute(0, 3, 1, 2).float().div_(255.0)
+        img = sota.frames_to_tensor(frames)                        # (U, 3, H, W), channels_last
         return Batch(img, torch.from_numpy(inv.reshape(obs.shape)),
                      torch.from_numpy(self.force[obs]), torch.from_numpy(self.pose[obs]),
                      torch.from_numpy(self.action[act]))

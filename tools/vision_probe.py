@@ -64,8 +64,7 @@ def probe_frames(ds, episodes, holes):
 def encode(policy, frames, batch=64):
     feats = []
     for i in range(0, len(frames), batch):
-        img = torch.from_numpy(np.ascontiguousarray(frames[i:i + batch])).permute(0, 3, 1, 2)
-        Z = policy.encode_frames(img.float() / 255.0)             # (n, N_patch, d_model)
+        Z = policy.encode_frames(sota.frames_to_tensor(frames[i:i + batch]))  # (n, N_patch, d_model)
         feats.append(Z.flatten(1).float().numpy())
     return np.concatenate(feats)
 
