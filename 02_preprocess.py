@@ -66,7 +66,7 @@ import sys
 import numpy as np
 
 from lib import import_stage
-from lib.files import atomic_savez, atomic_write_json
+from lib.files import atomic_open, atomic_savez, atomic_write_json
 from lib.rotations import (ID6, matmul3, matrix_from_rot6d, matrix_to_quat, quat_normalize,
                            quat_to_matrix, rot6d_from_matrix, transpose3, vector_norm)
 
@@ -562,7 +562,7 @@ def _write_npy_header(f, shape, dtype):
             "shape": tuple(int(s) for s in shape)})
 
 
-def _read_all(files, tmp_frames, image_size, T_w, T_h, keep_failed, progress):
+def _read_all(files, frames_path, image_size, T_w, T_h, keep_failed, progress):
     """One pass over the episodes: check them, compute per-step features and window
     indices, and stream the frames into a .npy file (never all frames in memory)."""
     try:
@@ -575,7 +575,7 @@ def _read_all(files, tmp_frames, image_size, T_w, T_h, keep_failed, progress):
     kept, skipped = [], []
     task = src_size = S_out = None
     n = 0
-    with open(tmp_frames, "wb") as ff:
+    with atomic_open(frames_path) as ff:      # renamed into place when all frames are in
         for path in it:
             arrays, meta = read_episode(path)
             name = os.path.basename(path)
@@ -668,14 +668,8 @@ def build_dataset(raw_dir, out_path, image_size=None, val_frac=0.1, seed=0, T_w=
     params = _build_params(files, image_size, val_frac, seed, T_w, T_h, keep_failed)
     fr_path = frames_path_for(out_path)
     os.makedirs(os.path.dirname(os.path.abspath(out_path)), exist_ok=True)
-    tmp_frames = fr_path + ".tmp"
-    try:
-        cols, pairs, kept, skipped, task, src_size, S_out, n = _read_all(
-            files, tmp_frames, image_size, T_w, T_h, keep_failed, progress)
-    except BaseException:
-        if os.path.exists(tmp_frames):
-            os.remove(tmp_frames)
-        raise
+    cols, pairs, kept, skipped, task, src_size, S_out, n = _read_all(
+        files, fr_path, image_size, T_w, T_h, keep_failed, progress)
     step = {k: np.concatenate(v).astype(STEP_ARRAYS[k][1]) for k, v in cols.items()}
     pairs = {k: np.concatenate(v).astype(PAIR_ARRAYS[k][1]) for k, v in pairs.items()}
     # split by episode, seeded
@@ -712,7 +706,6 @@ def build_dataset(raw_dir, out_path, image_size=None, val_frac=0.1, seed=0, T_w=
         "build_params": params,
     }
     stats = norm.to_dict()
-    os.replace(tmp_frames, fr_path)
     atomic_savez(out_path, compressed=False, meta=np.array(json.dumps(meta)),
                  stats=np.array(json.dumps(stats)), train_pairs=train_pairs,
                  val_pairs=val_pairs, **step, **pairs)
