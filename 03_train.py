@@ -362,7 +362,7 @@ def validation_loss(policy, maker, pairs, batch_size, n_draws, device, amp):
 
 
 # ---------------------------------------------------------------------------------------
-# Training
+# One optimiser step: precision, AdamW, ranks, checks of the data
 # ---------------------------------------------------------------------------------------
 def cpu_has_fast_bf16():
     """True where the CPU multiplies bf16 in hardware (AMX tiles or AVX-512 BF16): there
