@@ -115,6 +115,7 @@ class TrainConfig:
     log_every: int = 100       # steps between metrics lines (and validation)
     ckpt_every: int = 500      # steps between checkpoints
     keep_every: int = 0        # >0: also keep ckpt_STEP.pt every this many steps (curves)
+    keyframe_weight: float = 1.0  # >1: draw windows where the action changes this much more often
     val_pairs_max: int = 256   # validation windows (fixed subset, fixed noise)
     seed: int = 0
     mixed_precision: bool = True  # autocast where the hardware has fast bf16 (or fp16)
@@ -131,9 +132,14 @@ TRAIN_PRESETS = {
     #   lr 3e-3: n_draws 1 (230) 0.082
     #   A short run is limited by optimiser steps: one noise draw per window, a small
     #   batch (4 runs of 8 windows) and a high peak lr win.
-    "quick": TrainConfig(epochs=22, samples_per_epoch=4096, batch_size=32, run_len=8,
-                         lr=1e-3, warmup_steps=200, n_draws=1, log_every=100,
-                         ckpt_every=250),
+    # Length: 6,400 steps (205k windows, about 27 min on 2 cores with bf16) is what the
+    # 45-minute main job leaves after collection and evaluation. keyframe_weight 4: the
+    # windows where the expert's action changes (the visual approach, touch-down, the
+    # walk) are 27% of the data and carry what must be learnt; drawn 4x as often they
+    # are 57% of the batches. keep_every: checkpoints for the learning curve.
+    "quick": TrainConfig(epochs=50, samples_per_epoch=4096, batch_size=32, run_len=8,
+                         lr=1e-3, warmup_steps=200, n_draws=1, log_every=200,
+                         ckpt_every=400, keep_every=1600, keyframe_weight=4.0),
     # Paper: 4,000 epochs x 8,192 samples, B = 256, lr 1e-4 with 500 warm-up steps
     # (Diffusion Policy's defaults). micro_batch 32 keeps a 224 px CPU step near 4 GB;
     # on a GPU pass --micro-batch 0.
@@ -225,6 +231,19 @@ def resolve_device(name):
 # ---------------------------------------------------------------------------------------
 # Batches: runs of consecutive windows, distinct frames, augmentation
 # ---------------------------------------------------------------------------------------
+def keyframe_weights(ds, weight, xy_min_m=5e-5, dz_change_m=1e-4):
+    """Per-pair sampling weights that favour the windows where the expert's action
+    changes (keyframe-focused imitation, Wen et al. 2021): `weight` for a window whose
+    action chunk moves in xy (the visual approach, the walk by touch) or whose z step
+    changes between consecutive actions (touch-down, entering the hole), 1 elsewhere
+    (the constant descent and the steady push, most of an episode). From the actions
+    alone, no privileged state."""
+    act = np.asarray(ds.action, np.float64)[np.asarray(ds.act_idx)]      # (P, T_h, 10)
+    moves_xy = np.abs(act[:, :, 0:2]).max(axis=(1, 2)) > xy_min_m
+    dz_changes = np.abs(np.diff(act[:, :, 2], axis=1)).max(axis=1) > dz_change_m
+    return np.where(moves_xy | dz_changes, float(weight), 1.0)
+
+
 class RunSampler:
     """Draws batches as runs of `run_len` consecutive windows of one episode.
 
@@ -237,7 +256,7 @@ class RunSampler:
     sampler state.
     """
 
-    def __init__(self, pairs, obs_idx, episode, run_len, seed=0, rank=0):
+    def __init__(self, pairs, obs_idx, episode, run_len, seed=0, rank=0, window_weight=None):
         pairs = np.asarray(pairs, dtype=np.int64)
         if pairs.size == 0:
             raise TrainError("the dataset has no training windows")
@@ -253,6 +272,14 @@ class RunSampler:
             hi.append(np.minimum(s + run_len, f + n))
         self.lo, self.hi = np.concatenate(lo), np.concatenate(hi)
         self.run_len, self.seed, self.rank = run_len, seed, rank
+        # window_weight (per pair id, optional): a run is drawn in proportion to the
+        # mean weight of its windows (keyframe_weights); None keeps the uniform draw.
+        self.p_run = None
+        if window_weight is not None:
+            w = np.asarray(window_weight, np.float64)[self.pairs]
+            c = np.r_[0.0, np.cumsum(w)]
+            run_w = (c[self.hi] - c[self.lo]) / (self.hi - self.lo)
+            self.p_run = run_w / run_w.sum()
 
     def runs(self, step, batch_size):
         """The runs of `step`: a list of pair-id arrays, batch_size ids in all."""
@@ -260,7 +287,9 @@ class RunSampler:
         out, have = [], 0
         while have < batch_size:
             n_runs = -(-(batch_size - have) // self.run_len)
-            for k in rng.integers(0, len(self.lo), size=n_runs):
+            ks = (rng.integers(0, len(self.lo), size=n_runs) if self.p_run is None
+                  else rng.choice(len(self.lo), size=n_runs, p=self.p_run))
+            for k in ks:
                 take = min(self.hi[k] - self.lo[k], batch_size - have)
                 if take > 0:
                     out.append(self.pairs[self.lo[k]:self.lo[k] + take])
@@ -685,8 +714,9 @@ def _train(data, out, fusion, mask, preset, cfg, tcfg, device, resume, steps, st
     check_dataset(ds, cfg, data)
     normalizer = ds.normalizer
     maker = BatchMaker(ds, normalizer, in_ram=in_ram)
+    weights = keyframe_weights(ds, tcfg.keyframe_weight) if tcfg.keyframe_weight != 1 else None
     sampler = RunSampler(ds.train_pairs, ds.obs_idx, ds.episode, tcfg.run_len,
-                         seed=tcfg.seed, rank=rank)
+                         seed=tcfg.seed, rank=rank, window_weight=weights)
     val_pairs = None
     if len(ds.val_pairs):
         val_pairs = RunSampler(ds.val_pairs, ds.obs_idx, ds.episode,
@@ -871,6 +901,9 @@ def build_parser():
     p.add_argument("--warmup-steps", type=int, help="linear warm-up steps")
     p.add_argument("--log-every", type=int, help="steps between metrics lines")
     p.add_argument("--ckpt-every", type=int, help="steps between checkpoints")
+    p.add_argument("--keyframe-weight", type=float,
+                   help="draw windows whose expert action changes (xy motion, a change of "
+                        "z step) this many times more often than the rest (1 = uniform)")
     p.add_argument("--keep-every", type=int,
                    help="also keep a copy ckpt_STEP.pt every this many steps (learning curves)")
     p.add_argument("--seed", type=int, help="seed of weights, batches, noise")
@@ -919,14 +952,15 @@ def _configs_from_args(args):
                         ("micro_batch", "micro_batch"), ("n_draws", "n_draws"),
                         ("lr", "lr"), ("warmup_steps", "warmup_steps"),
                         ("log_every", "log_every"), ("ckpt_every", "ckpt_every"),
-                        ("keep_every", "keep_every"),
+                        ("keep_every", "keep_every"), ("keyframe_weight", "keyframe_weight"),
                         ("seed", "seed")):
         v = getattr(args, flag)
         if v is not None:
             name = "--" + flag.replace("_", "-")
             if field == "lr" and not v > 0:
                 raise TrainError(f"{name} must be > 0 (got {v})")
-            least = {"lr": 0, "seed": 0, "micro_batch": 0, "warmup_steps": 0, "keep_every": 0}.get(field, 1)
+            least = {"lr": 0, "seed": 0, "micro_batch": 0, "warmup_steps": 0, "keep_every": 0,
+                     "keyframe_weight": 1}.get(field, 1)
             if v < least:
                 raise TrainError(f"{name} must be >= {least} (got {v})")
             setattr(tcfg, field, v)

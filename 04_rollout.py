@@ -90,6 +90,14 @@ DEFAULT_SEED = 1000             # first held-out seed (01_collect demonstrations
 # 5 mm + 1 deg per step kept it at 1.7-2.4 N (8 seeds).
 MAX_STEP_TRANSLATION_M = 0.005  # per control step (0.1 s), i.e. 5 cm/s
 MAX_STEP_ROTATION_RAD = math.radians(1.0)  # per control step, i.e. 10 deg/s
+# How far the commanded target may lead the measured TCP downward (world z, the
+# insertion axis). Under the impedance law the static contact force is K_z times this
+# lead, so 5 mm bounds a press at 2.5 N (K_z = 500 N/m), half the 5 N safety limit,
+# while the expert never leads by more than 3 mm (its 1.5 N press; measured over 200
+# demonstrations). Our choice, not the paper's: it is the "clamped" of the paper's
+# pipeline made force-aware, as force-limited impedance controllers on real arms do.
+# Off with --max-z-lead 0.
+MAX_Z_LEAD_M = 0.005
 # The workspace box is the task's (01_collect: env.workspace, world frame, m).
 GRIPPER_RANGE_M = (0.0, 0.08)   # Panda finger opening command (two fingers of 0-0.04 m)
 
@@ -513,7 +521,9 @@ class Clamp:
     gripper inside its range. Positions in the world frame (m), quaternions (x,y,z,w)."""
 
     def __init__(self, box_lo, box_hi, max_step_m=MAX_STEP_TRANSLATION_M,
-                 max_step_rad=MAX_STEP_ROTATION_RAD, gripper_lo=0.0, gripper_hi=0.08):
+                 max_step_rad=MAX_STEP_ROTATION_RAD, gripper_lo=0.0, gripper_hi=0.08,
+                 max_z_lead_m=MAX_Z_LEAD_M):
+        self.max_z_lead_m = float(max_z_lead_m)
         self.box_lo = np.asarray(box_lo, float)
         self.box_hi = np.asarray(box_hi, float)
         self.max_step_m = float(max_step_m)
@@ -522,14 +532,17 @@ class Clamp:
         self.n_clamped = 0  # how many targets were changed (logged per episode)
 
     @classmethod
-    def from_env(cls, env):
+    def from_env(cls, env, max_z_lead_m=MAX_Z_LEAD_M):
         """The task's workspace box (01_collect Env.workspace) and the default step limits."""
         lo, hi = env.workspace
-        return cls(lo, hi, gripper_lo=GRIPPER_RANGE_M[0], gripper_hi=GRIPPER_RANGE_M[1])
+        return cls(lo, hi, gripper_lo=GRIPPER_RANGE_M[0], gripper_hi=GRIPPER_RANGE_M[1],
+                   max_z_lead_m=max_z_lead_m)
 
-    def __call__(self, pos, quat, gripper, prev_pos, prev_quat, prev_gripper=None):
+    def __call__(self, pos, quat, gripper, prev_pos, prev_quat, prev_gripper=None,
+                 tcp_pos=None):
         """-> (pos (3,), quat (4,), gripper float) within the limits. A non-finite part
-        of the request holds the previous target's."""
+        of the request holds the previous target's. tcp_pos (the measured TCP, world):
+        with it, the target's z is kept at most max_z_lead_m below it (MAX_Z_LEAD_M)."""
         pos = np.asarray(pos, float)
         prev_pos = np.asarray(prev_pos, float)
         if not np.all(np.isfinite(pos)):
@@ -541,6 +554,8 @@ class Clamp:
         # The box projection cannot lengthen the step when prev_pos is inside the box
         # (projection onto a convex set is non-expansive).
         new_pos = np.clip(prev_pos + d, self.box_lo, self.box_hi)
+        if tcp_pos is not None and self.max_z_lead_m > 0:
+            new_pos[2] = max(new_pos[2], float(tcp_pos[2]) - self.max_z_lead_m)
 
         quat = np.asarray(quat, float)
         prev_quat = np.asarray(prev_quat, float) / np.linalg.norm(prev_quat)
@@ -728,7 +743,7 @@ def decision_noise(cfg, seed, decision, attempt=0):
 def rollout_episode(policy, normalizer, ckpt, seed, n_infer, n_action, timeout_s,
                     perturb=(), record=False, *, task=None, use_cache=True,
                     force_limit_n=None, attempt=0, clamp=None, env=None,
-                    video_size=(320, 240)):
+                    video_size=(320, 240), max_z_lead_m=MAX_Z_LEAD_M):
     """Run the policy in closed loop from the initial scene of `seed` until success, the
     force abort or the timeout. Returns dict(seed, success, reason, time_s, max_force_n,
     steps, decisions, decision_ms, clamped, final_tcp_pos[, frames]). With record=True,
@@ -748,7 +763,7 @@ def rollout_episode(policy, normalizer, ckpt, seed, n_infer, n_action, timeout_s
     if own_env:
         env = c.make_env(task=task, seed=int(seed), image_size=int(ckpt.get("image_size") or
                          policy.cfg.image_size), perturb=tuple(perturb), **kw)
-    clamp = clamp or Clamp.from_env(env)
+    clamp = clamp or Clamp.from_env(env, max_z_lead_m)
     runner = PolicyRunner(policy, normalizer, n_infer, use_cache)
     frames = []
     try:
@@ -779,7 +794,7 @@ def rollout_episode(policy, normalizer, ckpt, seed, n_infer, n_action, timeout_s
                 pos, quat, grip = prep().integrate_actions(act[j:j + 1], np.asarray(prev_pos),
                                                            np.asarray(prev_quat))
                 pos, quat, grip = clamp(pos[0], quat[0], float(np.ravel(grip)[0]),
-                                        prev_pos, prev_quat, prev_grip)
+                                        prev_pos, prev_quat, prev_grip, obs["tcp_pos"])
                 obs = env.step(pos, quat, grip)
                 steps += 1
                 runner.push(obs)
@@ -944,7 +959,8 @@ def _worker_init(settings):
 def _worker_run(seed):
     s = _W["settings"]
     record = seed in s["video_seeds"]
-    kw = dict(task=s["task"], use_cache=s["use_cache"], force_limit_n=s["force_limit_n"])
+    kw = dict(task=s["task"], use_cache=s["use_cache"], force_limit_n=s["force_limit_n"],
+              max_z_lead_m=s["max_z_lead_m"])
     if s["cutoff_s"] is not None:
         # the episode's timeout is the wrapper's total budget (100 s in the paper)
         r = rollout_with_cutoff(_W["policy"], _W["normalizer"], _W["ckpt"], seed,
@@ -968,7 +984,7 @@ def evaluate(settings, seeds, workers=1, progress=True):
     cfg_path = os.path.join(out, "eval_config.json")
     fixed = {k: settings[k] for k in ("ckpt", "task", "n_infer", "n_action", "timeout_s",
                                       "force_limit_n", "perturb", "mask", "use_cache",
-                                      "cutoff_s", "ckpt_step", "fusion")}
+                                      "cutoff_s", "ckpt_step", "fusion", "max_z_lead_m")}
     if os.path.exists(cfg_path):
         old = json.load(open(cfg_path))
         diff = sorted(k for k in fixed if _jsonable(old.get(k)) != _jsonable(fixed[k]))
@@ -1260,6 +1276,9 @@ def build_parser():
                     help="episode timeout in seconds (default 01_collect.TIMEOUT_S = 100)")
     ap.add_argument("--force-limit", type=float, default=None,
                     help="safety abort threshold in N on the filtered wrist force (default 01_collect.FORCE_LIMIT_N = 5)")
+    ap.add_argument("--max-z-lead", type=float, default=MAX_Z_LEAD_M,
+                    help="m: keep each target at most this far below the measured TCP in "
+                         "z (bounds the static press at K_z x this; 0 = off)")
     ap.add_argument("--no-cache", action="store_true",
                     help="re-encode all T_w frames at every decision (for checks; same actions)")
     ap.add_argument("--video", type=int, nargs="?", const=1, default=0,
@@ -1355,6 +1374,8 @@ def run(args):
         raise RolloutError(f"--n-infer {n_infer}: must be in 1..N_diff={policy.cfg.N_diff}")
     if args.timeout is not None and not args.timeout > 0:
         raise RolloutError(f"--timeout {args.timeout}: must be > 0 s")
+    if not args.max_z_lead >= 0:
+        raise RolloutError(f"--max-z-lead {args.max_z_lead}: must be >= 0 m")
     if args.force_limit is not None and not args.force_limit > 0:
         raise RolloutError(f"--force-limit {args.force_limit}: must be > 0 N")
     if not 1 <= args.n_action <= int(policy.cfg.T_h):
@@ -1370,7 +1391,7 @@ def run(args):
         "perturb": list(perturb), "mask": list(mask), "extra_mask": list(extra_mask),
         "use_cache": not args.no_cache, "cutoff_s": cutoff_s, "out": args.out,
         "video_seeds": seeds[:args.video] if cutoff_s is None else [],
-        "fusion": ckpt.get("fusion"),
+        "fusion": ckpt.get("fusion"), "max_z_lead_m": float(args.max_z_lead),
     }
     del policy  # the workers load their own copy
     records = evaluate(settings, seeds, args.workers, progress=not args.quiet)

@@ -105,6 +105,9 @@ total = sum(int(r[1]) for r in rows) or 1
 print(f"\nwall time {total / 60:.1f} min; share by stage:")
 for name, sec in rows:
     print(f"  {name:22s} {int(sec):6d} s  {100 * int(sec) / total:5.1f}%")
+print(f"\nlearning curve (success and vision probe vs training samples; RESULTS.md has the "
+      f"measured one): .venv/bin/python tools/learning_curve.py --run {runs}/peg_sota "
+      f"--data {data}/dataset.npz  (kept checkpoints {runs}/peg_sota/ckpt_*.pt)")
 print(f"\nfigures: {runs}/peg_sota/eval (success bar, time KDE), {runs}/peg_sota/explain "
       f"(heatmaps, ratios), {data} (contact sheet)")
 if os.path.exists(os.path.join(runs, "experiments", "experiments.md")):
