@@ -114,6 +114,7 @@ class TrainConfig:
     log_every: int = 100       # steps between metrics lines (and validation)
     ckpt_every: int = 500      # steps between checkpoints
     keep_every: int = 0        # >0: also keep ckpt_STEP.pt every this many steps (curves)
+    keyframe_weight: float = 1.0  # >1: draw windows where the action changes this much more often
     val_pairs_max: int = 256   # validation windows (fixed subset, fixed noise)
     seed: int = 0
     mixed_precision: bool = True  # autocast where the hardware has fast bf16 (or fp16)
@@ -130,9 +131,14 @@ TRAIN_PRESETS = {
     #   lr 3e-3: n_draws 1 (230) 0.082
     #   A short run is limited by optimiser steps: one noise draw per window, a small
     #   batch (4 runs of 8 windows) and a high peak lr win.
-    "quick": TrainConfig(epochs=22, samples_per_epoch=4096, batch_size=32, run_len=8,
-                         lr=1e-3, warmup_steps=200, n_draws=1, log_every=100,
-                         ckpt_every=250),
+    # Length: 6,400 steps (205k windows, about 27 min on 2 cores with bf16) is what the
+    # 45-minute main job leaves after collection and evaluation. keyframe_weight 4: the
+    # windows where the expert's action changes (the visual approach, touch-down, the
+    # walk) are 27% of the data and carry what must be learnt; drawn 4x as often they
+    # are 57% of the batches. keep_every: checkpoints for the learning curve.
+    "quick": TrainConfig(epochs=50, samples_per_epoch=4096, batch_size=32, run_len=8,
+                         lr=1e-3, warmup_steps=200, n_draws=1, log_every=200,
+                         ckpt_every=400, keep_every=1600, keyframe_weight=4.0),
     # Paper: 4,000 epochs x 8,192 samples, B = 256, lr 1e-4 with 500 warm-up steps
     # (Diffusion Policy's defaults). micro_batch 32 keeps a 224 px CPU step near 4 GB;
     # on a GPU pass --micro-batch 0.
@@ -194,6 +200,19 @@ def resolve_device(name):
 # ---------------------------------------------------------------------------------------
 # Batches: runs of consecutive windows, distinct frames, augmentation
 # ---------------------------------------------------------------------------------------
+def keyframe_weights(ds, weight, xy_min_m=5e-5, dz_change_m=1e-4):
+    """Per-pair sampling weights that favour the windows where the expert's action
+    changes (keyframe-focused imitation, Wen et al. 2021): `weight` for a window whose
+    action chunk moves in xy (the visual approach, the walk by touch) or whose z step
+    changes between consecutive actions (touch-down, entering the hole), 1 elsewhere
+    (the constant descent and the steady push, most of an episode). From the actions
+    alone, no privileged state."""
+    act = np.asarray(ds.action, np.float64)[np.asarray(ds.act_idx)]      # (P, T_h, 10)
+    moves_xy = np.abs(act[:, :, 0:2]).max(axis=(1, 2)) > xy_min_m
+    dz_changes = np.abs(np.diff(act[:, :, 2], axis=1)).max(axis=1) > dz_change_m
+    return np.where(moves_xy | dz_changes, float(weight), 1.0)
+
+
 class RunSampler:
     """Draws batches as runs of `run_len` consecutive windows of one episode.
 
@@ -206,7 +225,7 @@ class RunSampler:
     sampler state.
     """
 
-    def __init__(self, pairs, obs_idx, episode, run_len, seed=0, rank=0):
+    def __init__(self, pairs, obs_idx, episode, run_len, seed=0, rank=0, window_weight=None):
         pairs = np.asarray(pairs, dtype=np.int64)
         if pairs.size == 0:
             raise TrainError("the dataset has no training windows")
@@ -222,6 +241,14 @@ class RunSampler:
             hi.append(np.minimum(s + run_len, f + n))
         self.lo, self.hi = np.concatenate(lo), np.concatenate(hi)
         self.run_len, self.seed, self.rank = run_len, seed, rank
+        # window_weight (per pair id, optional): a run is drawn in proportion to the
+        # mean weight of its windows (keyframe_weights); None keeps the uniform draw.
+        self.p_run = None
+        if window_weight is not None:
+            w = np.asarray(window_weight, np.float64)[self.pairs]
+            c = np.r_[0.0, np.cumsum(w)]
+            run_w = (c[self.hi] - c[self.lo]) / (self.hi - self.lo)
+            self.p_run = run_w / run_w.sum()
 
     def runs(self, step, batch_size):
         """The runs of `step`: a list of pair-id arrays, batch_size ids in all."""
@@ -229,7 +256,9 @@ class RunSampler:
         out, have = [], 0
         while have < batch_size:
             n_runs = -(-(batch_size - have) // self.run_len)
-            for k in rng.integers(0, len(self.lo), size=n_runs):
+            ks = (rng.integers(0, len(self.lo), size=n_runs) if self.p_run is None
+                  else rng.choice(len(self.lo), size=n_runs, p=self.p_run))
+            for k in ks:
                 take = min(self.hi[k] - self.lo[k], batch_size - have)
                 if take > 0:
                     out.append(self.pairs[self.lo[k]:self.lo[k] + take])
@@ -727,8 +756,9 @@ def _setup(data, out, fusion, mask, preset, cfg, tcfg, device, resume, steps, th
         cfg = dataclasses.replace(cfg, image_size=int(ds.meta["image_size"]))
     check_dataset(ds, cfg, data)
     maker = BatchMaker(ds, ds.normalizer, in_ram=in_ram)
+    weights = keyframe_weights(ds, tcfg.keyframe_weight) if tcfg.keyframe_weight != 1 else None
     sampler = RunSampler(ds.train_pairs, ds.obs_idx, ds.episode, tcfg.run_len,
-                         seed=tcfg.seed, rank=rank)
+                         seed=tcfg.seed, rank=rank, window_weight=weights)
     val_pairs = None
     if len(ds.val_pairs):
         val_pairs = RunSampler(ds.val_pairs, ds.obs_idx, ds.episode,
@@ -816,6 +846,8 @@ TRAIN_FLAGS = (
     ("warmup_steps", int, 0, "linear warm-up steps"),
     ("log_every", int, 1, "steps between metrics lines"),
     ("ckpt_every", int, 1, "steps between checkpoints"),
+    ("keyframe_weight", float, 1, "draw windows whose expert action changes (xy motion, a "
+     "change of z step) this many times more often than the rest (1 = uniform)"),
     ("keep_every", int, 0, "also keep a copy ckpt_STEP.pt every this many steps (learning curves)"),
     ("seed", int, 0, "seed of weights, batches, noise"),
 )
