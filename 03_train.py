@@ -55,10 +55,9 @@ Multi-GPU
 Run
     .venv/bin/python 03_train.py --data data/peg/dataset.npz --fusion sota \
         --preset quick --out runs/peg_sota [--steps N] [--resume]
-prints one line per log interval (with a progress bar) and at the end
-"step 2816/2816  loss ...  val_loss ...  -> runs/peg_sota/ckpt.pt". Expected (quick
-preset, 80 px): about 12 minutes on an idle 2-core CPU; the eps-prediction loss falls
-from about 1 to below 0.05.
+shows a progress bar and ends with "step 6400/6400  loss ...  val_loss ...  ->
+runs/peg_sota/ckpt.pt". Expected (quick preset, 80 px): about 27 minutes on a 2-core CPU
+with bf16 (TRAIN_PRESETS); the eps-prediction loss falls from about 1 to below 0.05.
 
 Tests: tests/test_train.py (loss falls, EMA formula, exact resume, fresh-process reload,
 DDP on 2 gloo processes, sampler, augmentation, schedule, bad input).
