@@ -908,7 +908,7 @@ def _model_overrides(args):
         try:
             over["image_size"] = int(pre.dataset_meta(args.data)["image_size"])
         except (pre.PreprocessError, KeyError):
-            pass
+            pass        # a missing or bad dataset gets its own clear error when loaded
     return over
 
 

@@ -86,7 +86,7 @@ def loss_curves(metrics_path, png_path, title=""):
             try:
                 rows.append(json.loads(line))
             except ValueError:
-                pass
+                pass    # a line torn by a killed run: the rest still plots
     if not rows:
         return
     plt = pyplot()
@@ -214,7 +214,7 @@ def machine_description(threads):
                 cpu = line.split(":", 1)[1].strip()
                 break
     except OSError:
-        pass
+        pass            # no /proc (not Linux): the CPU stays unnamed
     return {"cpu": cpu, "logical_cpus": os.cpu_count(), "torch_threads": threads,
             "torch": torch.__version__, "device": "cpu", "python": platform.python_version()}
 
