@@ -693,3 +693,25 @@ def test_live_runner_sees_what_training_saw(tiny, tmp_path):
         np.testing.assert_allclose(live, ref, rtol=0, atol=1e-6)
         checked += 1
     assert checked == 4
+
+
+def test_clamp_keeps_the_target_within_its_z_lead_of_the_measured_tcp():
+    """The force-aware clamp: a target more than max_z_lead_m below the measured TCP is
+    raised to that depth (the static press is then at most K_z x lead); above it, and
+    with the clamp off (0), the target passes unchanged."""
+    lo, hi = np.array([0.3, -0.3, 0.0]), np.array([0.8, 0.3, 0.4])
+    tcp = np.array([0.55, 0.0, 0.035])
+    q = np.array([1.0, 0.0, 0.0, 0.0])
+    cl = R.Clamp(lo, hi, max_z_lead_m=0.005)
+    prev = tcp + np.array([0.0, 0.0, -0.0045])
+    pos, _, _ = cl(prev + np.array([0.001, 0.0, -0.003]), q, 0.02, prev, q, 0.02, tcp)
+    np.testing.assert_allclose(pos, [0.551, 0.0, tcp[2] - 0.005], atol=1e-12)
+    assert cl.n_clamped == 1
+    ok = prev + np.array([0.0, 0.0, 0.0004])
+    pos, _, _ = cl(ok, q, 0.02, prev, q, 0.02, tcp)
+    np.testing.assert_allclose(pos, ok, atol=1e-12)
+    assert cl.n_clamped == 1
+    off = R.Clamp(lo, hi, max_z_lead_m=0.0)
+    deep = prev + np.array([0.0, 0.0, -0.003])
+    np.testing.assert_allclose(off(deep, q, 0.02, prev, q, 0.02, tcp)[0], deep, atol=1e-12)
+    assert R.MAX_Z_LEAD_M * R.C.K_Z_N_PER_M <= 0.5 * R.C.FORCE_LIMIT_N + 1e-9   # 2.5 N

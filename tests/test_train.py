@@ -394,3 +394,32 @@ def test_cpu_mixed_precision_is_bf16_where_the_cpu_has_it_and_sinkhorn_stays_fp3
     # sinkhorn computes in float32 whatever its inputs (its information sits in the
     # kernel's tail): under autocast it gives the plan of the plain call
     torch.testing.assert_close(Pi.double(), ref.double(), atol=1e-6, rtol=1e-5)
+
+
+def test_keyframe_weights_mark_changing_actions_and_the_sampler_favours_them(data):
+    """keyframe_weights from the actions alone: a window is marked when its chunk moves
+    in xy or changes its z step; the weighted sampler then draws marked windows more
+    often than their share, and weight 1 gives back the uniform sampler exactly."""
+    ds = pre.load_dataset(data)
+    w = tr.keyframe_weights(ds, 4.0)
+    act = np.asarray(ds.action, np.float64)[np.asarray(ds.act_idx)]
+    ref = (np.abs(act[:, :, :2]).max(axis=(1, 2)) > 5e-5) | (
+        np.abs(np.diff(act[:, :, 2], axis=1)).max(axis=1) > 1e-4)
+    np.testing.assert_array_equal(w > 1, ref)
+    assert set(np.unique(w)) <= {1.0, 4.0}
+    # the sampler with a known marking: every 5th window weighted 4x
+    mark = np.zeros(len(ds.obs_idx), bool)
+    mark[ds.train_pairs[::5]] = True
+    wm = np.where(mark, 4.0, 1.0)
+    share = mark[ds.train_pairs].mean()
+    s = tr.RunSampler(ds.train_pairs, ds.obs_idx, ds.episode, 1, seed=1, window_weight=wm)
+    drawn = np.concatenate([s.batch(k, 16) for k in range(300)])
+    expected = 4 * share / (4 * share + (1 - share))       # run_len 1: exact proportions
+    assert abs(mark[drawn].mean() - expected) < 0.05, (mark[drawn].mean(), expected)
+    u = tr.RunSampler(ds.train_pairs, ds.obs_idx, ds.episode, 4, seed=1)
+    one = tr.RunSampler(ds.train_pairs, ds.obs_idx, ds.episode, 4, seed=1,
+                        window_weight=np.ones(len(ds.obs_idx)))
+    assert one.p_run is not None
+    np.testing.assert_allclose(one.p_run, 1.0 / len(one.p_run))
+    np.testing.assert_array_equal(u.batch(3, 16), tr.RunSampler(
+        ds.train_pairs, ds.obs_idx, ds.episode, 4, seed=1).batch(3, 16))
