@@ -121,11 +121,26 @@ def down_quat(yaw_rad):
 
 
 # ----------------------------------------------------------------------------- robot
-def panda_urdf_path():
-    """Write (once, to a cache dir) a Panda URDF with absolute mesh paths, the peg as a
-    fixed link of the hand, a TCP link at the peg tip and a camera link. Visuals are the
-    low-poly collision meshes: the wrist camera never sees the arm, and TinyRenderer's
-    cost is dominated by the stock visual meshes (about 20 ms a frame, measured)."""
+def peg_tool_xml():
+    """The peg's <link>: a 70 mm cylinder whose link origin is its tip (the TCP)."""
+    return f"""  <link name="peg">
+    <inertial><origin xyz="0 0 {-PEG_LENGTH_M / 2}"/><mass value="{PEG_MASS_KG}"/>
+      <inertia ixx="4.3e-5" ixy="0" ixz="0" iyy="4.3e-5" iyz="0" izz="5e-6"/></inertial>
+    <visual><origin xyz="0 0 {-PEG_LENGTH_M / 2}"/>
+      <geometry><cylinder radius="{PEG_RADIUS_M}" length="{PEG_LENGTH_M}"/></geometry>
+      <material name="peg_blue"><color rgba="0.15 0.35 0.85 1"/></material></visual>
+    <collision><origin xyz="0 0 {-PEG_LENGTH_M / 2}"/>
+      <geometry><cylinder radius="{PEG_RADIUS_M}" length="{PEG_LENGTH_M}"/></geometry></collision>
+  </link>"""
+
+
+def panda_urdf_path(tool_link="peg", tool_xml=None, tip_in_hand_m=PEG_TIP_IN_HAND_M):
+    """Write (once, to a cache dir) a Panda URDF with absolute mesh paths, the task's
+    tool (`tool_xml`, a <link> named `tool_link` whose origin is the tool tip) as a
+    fixed link of the hand `tip_in_hand_m` along hand z, a TCP link at that tip and a
+    camera link. Visuals are the low-poly collision meshes: the wrist camera never sees
+    the arm, and TinyRenderer's cost is dominated by the stock visual meshes (about
+    20 ms a frame, measured). The default is the peg."""
     import pybullet_data
     src = os.path.join(pybullet_data.getDataPath(), "franka_panda", "panda.urdf")
     mesh_dir = os.path.join(pybullet_data.getDataPath(), "franka_panda", "meshes")
@@ -135,20 +150,13 @@ def panda_urdf_path():
                             f"package://meshes/collision/{name}.obj")
     text = text.replace("package://meshes/", mesh_dir + "/")
     cx, cy, cz = CAMERA_IN_HAND["xyz"]
+    tool_xml = peg_tool_xml() if tool_xml is None else tool_xml
     extra = f"""
-  <link name="peg">
-    <inertial><origin xyz="0 0 {-PEG_LENGTH_M / 2}"/><mass value="{PEG_MASS_KG}"/>
-      <inertia ixx="4.3e-5" ixy="0" ixz="0" iyy="4.3e-5" iyz="0" izz="5e-6"/></inertial>
-    <visual><origin xyz="0 0 {-PEG_LENGTH_M / 2}"/>
-      <geometry><cylinder radius="{PEG_RADIUS_M}" length="{PEG_LENGTH_M}"/></geometry>
-      <material name="peg_blue"><color rgba="0.15 0.35 0.85 1"/></material></visual>
-    <collision><origin xyz="0 0 {-PEG_LENGTH_M / 2}"/>
-      <geometry><cylinder radius="{PEG_RADIUS_M}" length="{PEG_LENGTH_M}"/></geometry></collision>
-  </link>
-  <joint name="peg_joint" type="fixed"><parent link="panda_hand"/><child link="peg"/>
-    <origin xyz="0 0 {PEG_TIP_IN_HAND_M}"/></joint>
+{tool_xml}
+  <joint name="{tool_link}_joint" type="fixed"><parent link="panda_hand"/><child link="{tool_link}"/>
+    <origin xyz="0 0 {tip_in_hand_m}"/></joint>
   <link name="tcp"><inertial><mass value="0"/><inertia ixx="0" ixy="0" ixz="0" iyy="0" iyz="0" izz="0"/></inertial></link>
-  <joint name="tcp_joint" type="fixed"><parent link="peg"/><child link="tcp"/><origin xyz="0 0 0"/></joint>
+  <joint name="tcp_joint" type="fixed"><parent link="{tool_link}"/><child link="tcp"/><origin xyz="0 0 0"/></joint>
   <link name="wrist_camera"><inertial><mass value="0"/><inertia ixx="0" ixy="0" ixz="0" iyy="0" iyz="0" izz="0"/></inertial></link>
   <joint name="wrist_camera_joint" type="fixed"><parent link="panda_hand"/><child link="wrist_camera"/>
     <origin xyz="{cx} {cy} {cz}" rpy="0 {CAMERA_IN_HAND['pitch_rad']} 0"/></joint>
@@ -162,11 +170,15 @@ def panda_urdf_path():
 
 
 class Robot:
-    """The Panda with the peg, its impedance controller, F/T sensor and wrist camera."""
+    """The Panda with the task's tool (the peg by default), its impedance controller,
+    F/T sensor and wrist camera. `task` supplies the tool: Task.tool_link, tool_xml()
+    and tool_tip_in_hand_m."""
 
-    def __init__(self, p, cid):
+    def __init__(self, p, cid, task=None):
         self.p, self.cid = p, cid
-        self.id = p.loadURDF(panda_urdf_path(), [0, 0, 0], useFixedBase=True,
+        tool = ("peg", None, PEG_TIP_IN_HAND_M) if task is None else \
+            (task.tool_link, task.tool_xml(), task.tool_tip_in_hand_m)
+        self.id = p.loadURDF(panda_urdf_path(*tool), [0, 0, 0], useFixedBase=True,
                              flags=p.URDF_USE_IMPLICIT_CYLINDER, physicsClientId=cid)
         names = {p.getJointInfo(self.id, j, physicsClientId=cid)[1].decode(): j
                  for j in range(p.getNumJoints(self.id, physicsClientId=cid))}
@@ -174,7 +186,7 @@ class Robot:
         self.fingers = [names["panda_finger_joint1"], names["panda_finger_joint2"]]
         self.movable = self.arm + self.fingers           # the 9 DOFs J, M and ID take
         self.hand_joint = names["panda_hand_joint"]      # F/T sensor here
-        self.peg_link = names["peg_joint"]               # link index = its joint index
+        self.tool_link = names[f"{tool[0]}_joint"]       # link index = its joint index
         self.tcp_link = names["tcp_joint"]
         self.cam_link = names["wrist_camera_joint"]
         self.hand_link = names["panda_hand_joint"]
@@ -186,7 +198,7 @@ class Robot:
         self.q_rest = Q_REST.copy()
         self._finger_cmd = None
         com_in_hand = np.array(p.getDynamicsInfo(self.id, self.hand_link, physicsClientId=cid)[3])
-        self.com_minus_tcp = com_in_hand - np.array([0.0, 0.0, PEG_TIP_IN_HAND_M])   # hand axes
+        self.com_minus_tcp = com_in_hand - np.array([0.0, 0.0, tool[2]])   # hand axes
 
     # --- state
     def tcp_pose(self):
@@ -289,14 +301,29 @@ class Robot:
 
 
 # ----------------------------------------------------------------------------- tasks
-# A task is one self-contained block: scene + randomisation (build), privileged phase
-# and success rules, the scripted expert, and the visual perturbations. To add a task,
-# subclass Task and register it in TASKS.
+# A task is one self-contained block: the tool in the hand, scene + randomisation
+# (build), privileged phase and success rules, the scripted expert, and the visual
+# perturbations. The peg lives here, as the worked example; the other tasks live in
+# tasks/ (one file each) and are registered in TASKS by module name (README, "Adding a
+# task").
 class Task(abc.ABC):
     name = "base"
     clearance_m = 0.0
+    phases = PHASES                                 # names of the privileged phase indices
     workspace_lo = np.array([0.35, -0.20, 0.0])    # TCP target box, world frame (m)
     workspace_hi = np.array([0.75, 0.20, 0.35])
+    # The tool: a fixed link of the hand (so the F/T reads the contact force, with no
+    # grasp slip), named tool_link, its origin the TCP, tool_tip_in_hand_m along hand z.
+    tool_link = "peg"
+    tool_tip_in_hand_m = PEG_TIP_IN_HAND_M
+
+    def tool_xml(self):
+        """The tool's URDF <link name=tool_link> (origin = TCP, z out of the gripper)."""
+        return peg_tool_xml()
+
+    def view_target(self):
+        """World point the third-person camera looks at (videos)."""
+        return np.array([0.55, 0.0, 0.05])
 
     def __init__(self, env):
         self.env, self.p, self.cid = env, env.p, env.cid
@@ -424,6 +451,9 @@ class PegTask(Task):
 
     def target_offset_m(self):
         return self.tip_in_hole_frame()[:2]
+
+    def view_target(self):
+        return np.r_[self.hole_xy, 0.05]
 
     def success(self):
         h = self.tip_in_hole_frame()
@@ -604,7 +634,26 @@ class PegExpert:
         return self.pos.copy(), self.quat.copy(), self.grip, 3
 
 
+# name -> the Task subclass, or "module:Class" of a task in tasks/, imported on first use
+# (task_class) so that a task's file is read only by those who run it.
 TASKS = {"peg": PegTask}
+
+
+def task_class(name):
+    """The Task subclass registered as `name`; ValueError naming the valid tasks."""
+    if name not in TASKS:
+        raise ValueError(f"unknown task {name!r}; valid tasks: {', '.join(TASKS)}")
+    cls = TASKS[name]
+    if isinstance(cls, str):
+        import importlib
+        module, attr = cls.split(":")
+        cls = getattr(importlib.import_module(module), attr)
+    return cls
+
+
+def task_phases(name):
+    """The phase names of task `name` (index = the logged phase)."""
+    return tuple(task_class(name).phases)
 
 
 # ----------------------------------------------------------------------------- env
@@ -623,8 +672,7 @@ class Env:
     def __init__(self, task="peg", seed=0, image_size=IMAGE_SIZE_PX, perturb=(), gui=False,
                  timeout_s=TIMEOUT_S, force_limit_n=FORCE_LIMIT_N, clearance_m=None):
         import pybullet as p
-        if task not in TASKS:
-            raise ValueError(f"unknown task {task!r}; valid tasks: {', '.join(TASKS)}")
+        task_cls = task_class(task)
         if isinstance(perturb, str):
             perturb = tuple(x for x in perturb.split(",") if x)
         bad = [k for k in perturb if k not in PERTURBATIONS]
@@ -637,7 +685,7 @@ class Env:
         self.perturb = tuple(perturb)
         self.timeout_s, self.force_limit_n = float(timeout_s), float(force_limit_n)
         self.cid = p.connect(p.GUI if gui else p.DIRECT)
-        self.task = TASKS[task](self)
+        self.task = task_cls(self)
         if clearance_m is not None:          # experiments only; the task's default otherwise
             self.task.clearance_m = float(clearance_m)
         self.render_enabled = True           # False: rgb is all zeros (physics benchmarks)
@@ -662,7 +710,7 @@ class Env:
         import pybullet_data
         self.plane = p.loadURDF(os.path.join(pybullet_data.getDataPath(), "plane.urdf"),
                                 physicsClientId=cid)
-        self.robot = Robot(p, cid)
+        self.robot = Robot(p, cid, self.task)
         start_pos, start_quat, grip = self.task.build(rng_scene)
         q = self.robot.ik(start_pos, start_quat)
         self.robot.set_joints(q, grip / 2)
@@ -788,7 +836,7 @@ class Env:
         return self._render(eye, eye + 0.1 * R[:, 2], R[:, 0], CAMERA_FOV_DEG, size, size)
 
     def render_third_person(self, width=320, height=240):
-        target = np.r_[self.task.hole_xy if hasattr(self.task, "hole_xy") else [0.55, 0.0], 0.05]
+        target = self.task.view_target()
         eye = target + np.array([0.35, -0.45, 0.30])
         return self._render(eye, target, [0, 0, 1], 45.0, int(width), int(height))
 
@@ -1004,7 +1052,7 @@ def collect(task, episodes, out, seed=0, workers=2, image_size=IMAGE_SIZE_PX, pe
     summary = dict(task=task, episodes=successes, attempts=int(attempts), successes=successes,
                    expert_success_rate=successes / max(attempts, 1), steps=steps,
                    seconds=round(seconds + prev.get("seconds", 0.0) * (len(todo) < episodes), 2),
-                   clearance_m=clearance_m if clearance_m is not None else TASKS[task].clearance_m,
+                   clearance_m=clearance_m if clearance_m is not None else task_class(task).clearance_m,
                    image_size=image_size, seed=seed,
                    perturb=list(perturb), workers=workers, requested=episodes,
                    failed_episodes=[r["i"] for r in results if not r["ok"]],

@@ -137,7 +137,7 @@ def test_ft_moment_about_tcp_matches_r_cross_f():
         rob.apply(rob.torques(pos, R, np.zeros(6)), g)
         x, q, _, _ = rob.tcp_pose()
         Rw = C.quat_to_mat(q)
-        p.applyExternalForce(rob.id, rob.peg_link, list(Rw @ F_tcp), list(x + Rw @ r_tcp),
+        p.applyExternalForce(rob.id, rob.tool_link, list(Rw @ F_tcp), list(x + Rw @ r_tcp),
                              p.WORLD_FRAME, physicsClientId=env.cid)
         p.stepSimulation(physicsClientId=env.cid)
         ft += env._alpha * (rob.raw_wrench_tcp() - tare - ft)
