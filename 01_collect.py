@@ -636,7 +636,7 @@ class PegExpert:
 
 # name -> the Task subclass, or "module:Class" of a task in tasks/, imported on first use
 # (task_class) so that a task's file is read only by those who run it.
-TASKS = {"peg": PegTask}
+TASKS = {"peg": PegTask, "connector": "tasks.connector:ConnectorTask"}
 
 
 def task_class(name):
