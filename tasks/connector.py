@@ -373,6 +373,15 @@ class ConnectorExpert:
     approach_speed_mps = 0.005
     seat_speed_mps = 0.002          # final approach to the floor
     walk_step_m = 0.0003            # per socket axis per step; < the ~0.6 mm window
+    # The CoP is read only while the side force is small. A side force F_lat (friction
+    # of the walk) is balanced by the arm at the hand, about 0.14 m above the plug's
+    # face, and the wrist's moment balance then moves the contact load by about
+    # 0.14 m x F_lat / fz, toward the corner the walk drags: with fz = 1.5 N and
+    # friction 0.15 that is 2 cm, past the plug's edge (measured: the CoP jumped
+    # between opposite corners each step and the walk cycled in place). Above this
+    # force the expert first sets its xy target on the plug, which releases the load.
+    relaxed_side_force_n = 0.15
+    max_walk_lead_m = 0.0006        # 0.9 N of side push at most (K_xy = 1500 N/m)
     # |CoP| per socket axis below which no wall bears on that side: a plug on one long
     # wall has |ry| about 2.7 mm, on one short wall |rx| about 5.5 mm
     cop_min_m = np.array([0.0015, 0.0010])
@@ -418,13 +427,22 @@ class ConnectorExpert:
                 self.stage = "insert"
             else:
                 self.pos[2] -= self.force_gain * (self.press_force_n - fz) / C.K_Z_N_PER_M
-                if fz > 0.5:
+                relaxed = np.linalg.norm(f[:2]) < self.relaxed_side_force_n
+                if not relaxed:
+                    self.pos[:2] = x[:2]          # release the side load, read next step
+                elif fz > 0.5:
                     R = quat_to_matrix(obs["tcp_quat"], normalize=False)
                     r_world = (R @ np.array([-f[4] / fz, f[3] / fz, 0.0]))[:2]
                     r_sock = _rot2(-self.yaw, r_world)
                     dirs = np.where(np.abs(r_sock) > self.cop_min_m, -np.sign(r_sock), 0.0)
                     self.pos[:2] += _rot2(self.yaw, dirs * self.walk_step_m)
                     self.walk_steps += bool(np.any(dirs != 0))
+                # a bounded lateral lead: a plug caught on a wall edge is pushed with at
+                # most K_xy x max_walk_lead_m, far below the 5 N abort
+                lead = self.pos[:2] - x[:2]
+                n = np.linalg.norm(lead)
+                if n > self.max_walk_lead_m:
+                    self.pos[:2] = x[:2] + lead * (self.max_walk_lead_m / n)
                 return self._ret(1)
         if self.stage == "insert":
             self.pos[:2] = x[:2]
