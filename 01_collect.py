@@ -316,6 +316,11 @@ class Task(abc.ABC):
     # grasp slip), named tool_link, its origin the TCP, tool_tip_in_hand_m along hand z.
     tool_link = "peg"
     tool_tip_in_hand_m = PEG_TIP_IN_HAND_M
+    # 04_rollout's force-aware clamp: how far (m) a commanded target may lead the measured
+    # TCP downward. The static press is then at most K_Z_N_PER_M x this: 5 mm bounds the
+    # peg's at 2.5 N, half the 5 N limit, while its expert leads by at most 3 mm (its
+    # 1.5 N press; 200 demonstrations). A task that must press harder sets its own.
+    max_z_lead_m = 0.005
 
     def tool_xml(self):
         """The tool's URDF <link name=tool_link> (origin = TCP, z out of the gripper)."""

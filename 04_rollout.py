@@ -91,13 +91,12 @@ DEFAULT_SEED = 1000             # first held-out seed (01_collect demonstrations
 MAX_STEP_TRANSLATION_M = 0.005  # per control step (0.1 s), i.e. 5 cm/s
 MAX_STEP_ROTATION_RAD = math.radians(1.0)  # per control step, i.e. 10 deg/s
 # How far the commanded target may lead the measured TCP downward (world z, the
-# insertion axis). Under the impedance law the static contact force is K_z times this
-# lead, so 5 mm bounds a press at 2.5 N (K_z = 500 N/m), half the 5 N safety limit,
-# while the expert never leads by more than 3 mm (its 1.5 N press; measured over 200
-# demonstrations). Our choice, not the paper's: it is the "clamped" of the paper's
-# pipeline made force-aware, as force-limited impedance controllers on real arms do.
-# Off with --max-z-lead 0.
-MAX_Z_LEAD_M = 0.005
+# insertion axis) is the task's: 01_collect Task.max_z_lead_m (peg 5 mm, connector
+# 9.9 mm). Under the impedance law the static contact force is K_z times this lead, so
+# it bounds a learned press below the 5 N safety limit while leaving the expert's own
+# press room. Our choice, not the paper's: it is the "clamped" of the paper's pipeline
+# made force-aware, as force-limited impedance controllers on real arms do.
+# --max-z-lead overrides it; 0 turns it off.
 # The workspace box is the task's (01_collect: env.workspace, world frame, m).
 GRIPPER_RANGE_M = (0.0, 0.08)   # Panda finger opening command (two fingers of 0-0.04 m)
 
@@ -277,7 +276,7 @@ class Clamp:
 
     def __init__(self, box_lo, box_hi, max_step_m=MAX_STEP_TRANSLATION_M,
                  max_step_rad=MAX_STEP_ROTATION_RAD, gripper_lo=0.0, gripper_hi=0.08,
-                 max_z_lead_m=MAX_Z_LEAD_M):
+                 max_z_lead_m=C.Task.max_z_lead_m):
         self.max_z_lead_m = float(max_z_lead_m)
         self.box_lo = np.asarray(box_lo, float)
         self.box_hi = np.asarray(box_hi, float)
@@ -287,9 +286,12 @@ class Clamp:
         self.n_clamped = 0  # how many targets were changed (logged per episode)
 
     @classmethod
-    def from_env(cls, env, max_z_lead_m=MAX_Z_LEAD_M):
-        """The task's workspace box (01_collect Env.workspace) and the default step limits."""
+    def from_env(cls, env, max_z_lead_m=None):
+        """The task's workspace box (01_collect Env.workspace), the default step limits and
+        the task's z lead (Task.max_z_lead_m) unless max_z_lead_m is given."""
         lo, hi = env.workspace
+        if max_z_lead_m is None:
+            max_z_lead_m = env.task.max_z_lead_m
         return cls(lo, hi, gripper_lo=GRIPPER_RANGE_M[0], gripper_hi=GRIPPER_RANGE_M[1],
                    max_z_lead_m=max_z_lead_m)
 
@@ -297,7 +299,7 @@ class Clamp:
                  tcp_pos=None):
         """-> (pos (3,), quat (4,), gripper float) within the limits. A non-finite part
         of the request holds the previous target's. tcp_pos (the measured TCP, world):
-        with it, the target's z is kept at most max_z_lead_m below it (MAX_Z_LEAD_M)."""
+        with it, the target's z is kept at most max_z_lead_m below it (Task.max_z_lead_m)."""
         pos = np.asarray(pos, float)
         prev_pos = np.asarray(prev_pos, float)
         if not np.all(np.isfinite(pos)):
@@ -343,7 +345,7 @@ class Clamp:
 def rollout_episode(policy, normalizer, ckpt, seed, n_infer, n_action, timeout_s,
                     perturb=(), record=False, *, task=None, use_cache=True,
                     force_limit_n=None, attempt=0, clamp=None, env=None,
-                    video_size=(320, 240), max_z_lead_m=MAX_Z_LEAD_M):
+                    video_size=(320, 240), max_z_lead_m=None):
     """Run the policy in closed loop from the initial scene of `seed` until success, the
     force abort or the timeout. Returns dict(seed, success, reason, time_s, max_force_n,
     steps, decisions, decision_ms, clamped, final_tcp_pos[, frames]). With record=True,
@@ -879,9 +881,10 @@ def build_parser():
                     help="episode timeout in seconds (default 01_collect.TIMEOUT_S = 100)")
     ap.add_argument("--force-limit", type=float, default=None,
                     help="safety abort threshold in N on the filtered wrist force (default 01_collect.FORCE_LIMIT_N = 5)")
-    ap.add_argument("--max-z-lead", type=float, default=MAX_Z_LEAD_M,
+    ap.add_argument("--max-z-lead", type=float, default=None,
                     help="m: keep each target at most this far below the measured TCP in "
-                         "z (bounds the static press at K_z x this; 0 = off)")
+                         "z (bounds the static press at K_z x this; 0 = off; default: the "
+                         "task's Task.max_z_lead_m, 0.005 for the peg)")
     ap.add_argument("--no-cache", action="store_true",
                     help="re-encode all T_w frames at every decision (for checks; same actions)")
     ap.add_argument("--video", type=int, nargs="?", const=1, default=0,
@@ -976,7 +979,7 @@ def run(args):
         raise RolloutError(f"--n-infer {n_infer}: must be in 1..N_diff={policy.cfg.N_diff}")
     if args.timeout is not None and not args.timeout > 0:
         raise RolloutError(f"--timeout {args.timeout}: must be > 0 s")
-    if not args.max_z_lead >= 0:
+    if args.max_z_lead is not None and not args.max_z_lead >= 0:
         raise RolloutError(f"--max-z-lead {args.max_z_lead}: must be >= 0 m")
     if args.force_limit is not None and not args.force_limit > 0:
         raise RolloutError(f"--force-limit {args.force_limit}: must be > 0 N")
@@ -993,7 +996,9 @@ def run(args):
         "perturb": list(perturb), "mask": list(mask), "extra_mask": list(extra_mask),
         "use_cache": not args.no_cache, "cutoff_s": cutoff_s, "out": args.out,
         "video_seeds": seeds[:args.video] if cutoff_s is None else [],
-        "fusion": ckpt.get("fusion"), "max_z_lead_m": float(args.max_z_lead),
+        "fusion": ckpt.get("fusion"),
+        "max_z_lead_m": float(args.max_z_lead if args.max_z_lead is not None
+                              else C.task_class(args.task or ckpt["task"]).max_z_lead_m),
     }
     del policy  # the workers load their own copy
     records = evaluate(settings, seeds, args.workers, progress=not args.quiet)

@@ -382,6 +382,10 @@ class ConnectorExpert:
     # force the expert first sets its xy target on the plug, which releases the load.
     relaxed_side_force_n = 0.15
     max_walk_lead_m = 0.0006        # 0.9 N of side push at most (K_xy = 1500 N/m)
+    # Past the opening's edge (3.4 mm on the short axis) the CoP points away from it, and
+    # a walk that got there ran off the wall and dropped the plug on the board outside
+    # (measured: 6 of 200 seeds without this bound).
+    search_box_m = 0.003
     # |CoP| per socket axis below which no wall bears on that side: a plug on one long
     # wall has |ry| about 2.7 mm, on one short wall |rx| about 5.5 mm
     cop_min_m = np.array([0.0015, 0.0010])
@@ -437,6 +441,12 @@ class ConnectorExpert:
                     dirs = np.where(np.abs(r_sock) > self.cop_min_m, -np.sign(r_sock), 0.0)
                     self.pos[:2] += _rot2(self.yaw, dirs * self.walk_step_m)
                     self.walk_steps += bool(np.any(dirs != 0))
+                # the walk stays where the CoP is meaningful: the plug's centre over the
+                # opening, as the socket is seen (the image), never more than
+                # search_box_m from its centre on either socket axis
+                d = _rot2(-self.yaw, self.pos[:2] - self.aim_xy)
+                self.pos[:2] = self.aim_xy + _rot2(self.yaw, np.clip(d, -self.search_box_m,
+                                                                     self.search_box_m))
                 # a bounded lateral lead: a plug caught on a wall edge is pushed with at
                 # most K_xy x max_walk_lead_m, far below the 5 N abort
                 lead = self.pos[:2] - x[:2]

@@ -714,4 +714,8 @@ def test_clamp_keeps_the_target_within_its_z_lead_of_the_measured_tcp():
     off = R.Clamp(lo, hi, max_z_lead_m=0.0)
     deep = prev + np.array([0.0, 0.0, -0.003])
     np.testing.assert_allclose(off(deep, q, 0.02, prev, q, 0.02, tcp)[0], deep, atol=1e-12)
-    assert R.MAX_Z_LEAD_M * R.C.K_Z_N_PER_M <= 0.5 * R.C.FORCE_LIMIT_N + 1e-9   # 2.5 N
+    # the default is the task's: the peg's bounds its press at half the 5 N limit; the
+    # connector's leaves its 4.75 N seat room and stays under the limit
+    assert R.C.PegTask.max_z_lead_m * R.C.K_Z_N_PER_M <= 0.5 * R.C.FORCE_LIMIT_N + 1e-9   # 2.5 N
+    conn = R.C.task_class("connector").max_z_lead_m * R.C.K_Z_N_PER_M
+    assert 4.75 < conn < R.C.FORCE_LIMIT_N

@@ -72,11 +72,18 @@ def _bench_one(job):
     return meta
 
 
+# Episode timeout of the no-touch ablation: long enough for the expert's approach and
+# a few seconds of pressing where it lands (the connector's slow final approach and seat
+# take longer than the peg's push).
+NO_TOUCH_TIMEOUT_S = {"peg": 10.0, "connector": 40.0}
+
+
 def _bench_no_touch(job):
     """The expert with its F/T walk switched off (it presses where its approach left it
     and waits): succeeds only when that falls inside the passive capture range."""
     task, seed, clearance_m = job
-    env = C.make_env(task, seed, 8, clearance_m=clearance_m, timeout_s=10.0)
+    env = C.make_env(task, seed, 8, clearance_m=clearance_m,
+                     timeout_s=NO_TOUCH_TIMEOUT_S.get(task, 10.0))
     env.render_enabled = False
     obs = env.reset()
     ex = env.expert()
@@ -157,7 +164,7 @@ def bench_collect(task="peg", n_seeds=100, workers=2, seed=0, clearance_m=None, 
     t_expert = time.time() - t0
     blind = _map(_bench_no_touch, jobs[:min(n_seeds, 50)], workers, "no touch")
     ok = [m for m in metas if m["success"]]
-    res = dict(task=task, clearance_m=clearance_m if clearance_m is not None else C.TASKS[task].clearance_m,
+    res = dict(task=task, clearance_m=clearance_m if clearance_m is not None else C.task_class(task).clearance_m,
                n_seeds=n_seeds, seeds=[seed, seed + n_seeds - 1], workers=workers,
                expert_success_rate=len(ok) / n_seeds,
                failures={m["seed"]: m["status"] for m in metas if not m["success"]},
@@ -171,7 +178,10 @@ def bench_collect(task="peg", n_seeds=100, workers=2, seed=0, clearance_m=None, 
                contact_spike_max_n=float(max(m["contact_spike_n"] for m in ok)),
                contact_spike_mean_n=float(np.mean([m["contact_spike_n"] for m in ok])),
                contact_spike_raw_max_n=float(max(m["contact_spike_raw_n"] for m in ok)),
+               duration_s_median=float(np.median([m["duration_s"] for m in ok])),
+               duration_s_max=float(max(m["duration_s"] for m in ok)),
                expert_wall_s=round(t_expert, 1),
+               demos_per_min_no_render=60 * n_seeds / t_expert,
                # same seeds, F/T walk off: how often the estimate alone is good enough
                no_touch_success_rate=float(np.mean(blind)), no_touch_seeds=len(blind))
     # physics real-time factor without rendering, one process
@@ -182,18 +192,93 @@ def bench_collect(task="peg", n_seeds=100, workers=2, seed=0, clearance_m=None, 
     res["physics_realtime_factor_cpu"] = sim / (time.process_time() - c1)
     # full episodes (physics + rendering + compressed save) per minute on one core
     with tempfile.TemporaryDirectory() as d:
-        for size in (96, 224):
+        for size in (C.IMAGE_SIZE_PX, 96, 224):
             t1 = time.time()
             for i in range(speed_episodes):
                 a, m = C.run_episode(task, seed + 20_000 + i, size, clearance_m=clearance_m)
                 C.save_episode(os.path.join(d, f"e{i}.npz"), a, m)
             res[f"episodes_per_min_per_core_{size}px"] = 60 * speed_episodes / (time.time() - t1)
-    res["capture_range"] = measure_capture_range(task, clearance_m)
-    # (filtered, raw) peak |f| in N when touching the block top at each approach speed
-    res["impact_peak_n"] = {f"{v * 1e3:.0f}mm_s": measure_impact(task, v)
-                            for v in (C.PegExpert.approach_speed_mps, 0.01, 0.02, 0.05)}
+    if task == "peg":
+        res["capture_range"] = measure_capture_range(task, clearance_m)
+        # (filtered, raw) peak |f| in N when touching the block top at each approach speed
+        res["impact_peak_n"] = {f"{v * 1e3:.0f}mm_s": measure_impact(task, v)
+                                for v in (C.PegExpert.approach_speed_mps, 0.01, 0.02, 0.05)}
+    elif task == "connector":
+        res["socket_visibility"] = measure_socket_visibility(seeds=range(seed, seed + 20))
+        res["floor_impact_peak_n"] = {f"{v * 1e3:.0f}mm_s": measure_floor_impact(v, seed)
+                                      for v in (0.002, 0.005, 0.02)}
     res["seconds"] = round(time.time() - t0, 1)
     return res
+
+
+def _dilate(mask, px):
+    """Binary dilation by a (2 px + 1) square."""
+    out = mask.copy()
+    H, W = mask.shape
+    for dy in range(-px, px + 1):
+        for dx in range(-px, px + 1):
+            out[max(dy, 0):H + min(dy, 0), max(dx, 0):W + min(dx, 0)] |= \
+                mask[max(-dy, 0):H + min(-dy, 0), max(-dx, 0):W + min(-dx, 0)]
+    return out
+
+
+def _grey(rgb):
+    return rgb.astype(float) @ np.array([0.299, 0.587, 0.114])
+
+
+def measure_socket_visibility(seeds=range(20), size=C.IMAGE_SIZE_PX):
+    """The connector socket in the wrist image at the start pose of each seed: the
+    image is rendered as is and again with the fixture (board + socket walls) replaced
+    by a board alone, both with the same light; the socket's pixels are those whose grey
+    level changes. -> medians and ranges over the seeds of its share of the image (%),
+    its mean contrast against the board it replaces (grey levels of 255), and whether
+    it is in view at all."""
+    from tasks.connector import BOARD_COLOR, BOARD_CENTRE_XY, BOARD_HALF_M
+    share, contrast, local = [], [], []
+    for s in seeds:
+        env = C.make_env("connector", s, size)
+        obs = env.reset()
+        p, cid, t = env.p, env.cid, env.task
+        a = _grey(obs["rgb"])
+        p.removeBody(t.fixture_id, physicsClientId=cid)
+        vs = p.createVisualShape(p.GEOM_BOX, halfExtents=list(BOARD_HALF_M), rgbaColor=BOARD_COLOR,
+                                 physicsClientId=cid)
+        p.createMultiBody(0, -1, vs, [*BOARD_CENTRE_XY, BOARD_HALF_M[2]], physicsClientId=cid)
+        b = _grey(env.render_wrist())
+        env.close()
+        mask = np.abs(a - b) > 0.5
+        share.append(100.0 * mask.mean())
+        contrast.append(float(np.abs(a - b)[mask].mean()) if mask.any() else 0.0)
+        # against the board as the image shows it around the socket (a 3 px ring)
+        if mask.any():
+            ring = _dilate(mask, 3) & ~mask
+            local.append(float(abs(a[mask].mean() - a[ring].mean())))
+    q = lambda v: dict(median=float(np.median(v)), min=float(np.min(v)), max=float(np.max(v)))
+    return dict(image_size=size, seeds=[min(seeds), max(seeds)], in_view=float(np.mean(np.array(share) > 0)),
+                share_pct=q(share), contrast_grey=q(contrast),
+                socket_vs_ring_grey=q(local) if local else None)
+
+
+def measure_floor_impact(speed_mps, seed=0):
+    """The expert's episode with its final approach (plug in the socket, down to the
+    floor) at speed_mps and the safety stop lifted: -> (max filtered |f|, max raw |f|)
+    in N over the steps up to the one at which the expert feels the floor (fz > 1 N),
+    before its regulated press starts."""
+    env = C.make_env("connector", seed, 8, force_limit_n=1e6)
+    env.render_enabled = False
+    obs = env.reset()
+    ex = env.expert()
+    ex.seat_speed_mps = speed_mps
+    k_floor = None
+    while env.status == "running" and ex.stage != "seat":
+        pos, quat, grip, _ = ex.act(obs)
+        if ex.stage == "seat":             # this step's action is the press: not sent
+            break
+        k_floor = len(env.force_log)
+        obs = env.step(pos, quat, grip)
+    log = np.array(env.force_log[max(k_floor - 5, 0):] if k_floor is not None else [(0.0, 0.0)])
+    env.close()
+    return float(log[:, 0].max()), float(log[:, 1].max())
 
 
 # ----------------------------------------------------------------------------- 03_train

@@ -1,0 +1,195 @@
+"""Tests for tasks/connector.py: the success rule against contact physics (seated and
+pressed, not one without the other; a plug on a clutter box does not count), the decoys
+are visual only (a dropped box falls through a decoy and lands on a clutter box), and
+the expert seats the plug on fixed seeds, deterministically. Rendering is off or at
+8-16 px; the file takes about half a minute on 2 cores."""
+import importlib
+import math
+
+import numpy as np
+import pytest
+
+C = importlib.import_module("01_collect")
+CN = importlib.import_module("tasks.connector")
+
+
+def make(seed, size=8):
+    env = C.make_env("connector", seed=seed, image_size=size)
+    env.render_enabled = False
+    return env
+
+
+def run_expert(env, until=None, max_steps=1000, hook=None):
+    """Step the expert until the episode ends or until(expert) is true; hook(obs) after
+    each step. -> (last obs, expert)."""
+    obs = env.reset()
+    ex = env.expert()
+    for _ in range(max_steps):
+        if env.status != "running" or (until is not None and until(ex)):
+            break
+        pos, quat, grip, _ = ex.act(obs)
+        obs = env.step(pos, quat, grip)
+        if hook is not None:
+            hook(obs)
+    return obs, ex
+
+
+def press(env, force_n, seconds, hook=None):
+    """Hold xy, set the z target f / K_z below the measured TCP (the static press of the
+    impedance law), f ramping from the present lead's K_z x lead to force_n by 0.1 N a
+    step (a moving target adds its damping force: 0.25 N a step read 0.5 N over K_z x
+    lead), for `seconds`; returns the statuses."""
+    p0, q, g = env.commanded()
+    out = []
+    f = C.K_Z_N_PER_M * (env.robot.tcp_pose()[0][2] - p0[2])
+    for _ in range(int(round(seconds * C.CONTROL_HZ))):
+        f = min(force_n, f + 0.1) if f < force_n else max(force_n, f - 0.1)
+        x = env.robot.tcp_pose()[0]
+        obs = env.step(np.r_[p0[:2], x[2] - f / C.K_Z_N_PER_M], q, g)
+        out.append(env.status)
+        if hook is not None:
+            hook(obs)
+        if env.status != "running":
+            break
+    return out
+
+
+def floor_contacts(env):
+    """Contact points of the plug link on the fixture that carry the press (normal along
+    z; a plug side touching a wall is left out): (positions on the fixture, normal
+    forces), from PyBullet's contact solver, independent of the task's bookkeeping."""
+    r, t = env.robot, env.task
+    cps = [c for c in env.p.getContactPoints(r.id, t.fixture_id, physicsClientId=env.cid)
+           if c[3] == r.tool_link and abs(c[7][2]) > 0.9]
+    return np.array([c[6] for c in cps]).reshape(-1, 3), np.array([c[9] for c in cps])
+
+
+def test_success_needs_the_plug_on_the_floor_pressed_in_band_for_0_3_s():
+    """Seated (the solver's contact points lie on the socket floor) but pressed at 3 N:
+    never a success. Pressed to 4.7 N: success exactly on the 4th consecutive step that
+    holds (0.3 s after the first), not before. Pressed at 4.7 N on the wall top (not
+    seated): never a success."""
+    env = make(0)
+    run_expert(env, until=lambda ex: ex.stage == "seat")
+    assert env.status == "running"
+    fz_seen = []
+    assert set(press(env, 3.0, 2.0, lambda o: fz_seen.append(o["wrench"][2]))) == {"running"}
+    pts, fn = floor_contacts(env)
+    assert len(pts) > 0 and fn.sum() > 2.0
+    np.testing.assert_allclose(pts[:, 2], env.task.floor_z, atol=1e-4)   # on the floor
+    assert 2.8 < np.mean(fz_seen[-5:]) < 3.2                             # K_z x lead
+    steps_in_band = []
+
+    def note(o):
+        s = env.task.seat_state()
+        steps_in_band.append(s["seated"] and s["pressed"] and s["by_link"])
+    statuses = press(env, 4.7, 3.0, note)
+    assert statuses[-1] == "success"
+    k = len(statuses) - 1
+    first = k - int(round(CN.SEAT_HOLD_S * C.CONTROL_HZ))
+    assert all(steps_in_band[first:k + 1]) and not steps_in_band[first - 1]
+    assert CN.SEAT_FORCE_BAND_N[0] <= env._ft[2] <= CN.SEAT_FORCE_BAND_N[1]
+    env.close()
+
+    # not seated: the plug held on the wall top (beside the opening) at 4.7 N
+    env = make(0)
+    env.reset()
+    t = env.task
+    p0, q, g = env.commanded()
+    side = t.socket_xy + CN._rot2(t.socket_yaw, [0.0, t.half_open[1] + 0.003])
+    for k in range(1, 31):
+        env.step(np.r_[p0[:2] + (side - p0[:2]) * k / 30, p0[2]], q, g)
+    z = p0[2]
+    while env.status == "running" and env.robot.tcp_pose()[0][2] > t.top_z + 0.0005:
+        z -= 0.0002
+        env.step(np.r_[side, z], q, g)
+    assert set(press(env, 4.7, 6.0)) == {"running"}
+    pts, _ = floor_contacts(env)
+    np.testing.assert_allclose(pts[:, 2], t.top_z, atol=1e-4)             # on the wall top
+    assert env.task.seat_state()["pressed"] and not env.task.seat_state()["seated"]
+    env.close()
+
+
+def test_a_plug_pressed_on_clutter_in_the_socket_does_not_count():
+    """A 0.3 mm clutter shim on the socket floor: the plug sits within the 0.5 mm depth
+    tolerance and the wrist reads the 4.75 N press, but the load is on the shim, not on
+    the socket (contacts by link), so it never succeeds; the same seed without the shim
+    does."""
+    def episode(shim):
+        env = make(2)
+        obs = env.reset()
+        t = env.task
+        if shim:
+            p = env.p
+            half = [t.half_open[0] - 0.0002, t.half_open[1] - 0.0002, 0.00015]
+            col = p.createCollisionShape(p.GEOM_BOX, halfExtents=half, physicsClientId=env.cid)
+            t.clutter_ids.append(p.createMultiBody(0, col, -1, [*t.socket_xy, t.floor_z + half[2]],
+                                                   t.socket_quat, physicsClientId=env.cid))
+        ex = env.expert()
+        seen = []
+        while env.status == "running" and env.t < 40.0:
+            pos, quat, grip, _ = ex.act(obs)
+            obs = env.step(pos, quat, grip)
+            if ex.stage == "seat":
+                seen.append((t.seat_state(), t.robot_contacts(), obs["wrench"][2]))
+        status = env.status
+        env.close()
+        return status, seen
+    status, seen = episode(shim=True)
+    assert status == "running"                               # no success in 40 s
+    late = seen[-20:]
+    assert all(s["seated"] and s["pressed"] and not s["by_link"] for s, _, _ in late)
+    assert all(c["clutter"] > 0 for _, c, _ in late)
+    status, _ = episode(shim=False)
+    assert status == "success"
+
+
+def test_decoys_are_visual_only_and_look_like_the_socket():
+    """A box dropped onto a decoy's wall falls through it to the board; one dropped onto
+    a clutter box lands on top of it. The decoys carry the socket walls' colour."""
+    env = make(4)
+    env.reset()
+    p, cid, t = env.p, env.cid, env.task
+    assert p.getCollisionShapeData(t.decoy_id, -1, physicsClientId=cid) == ()
+    walls = [v[7] for v in p.getVisualShapeData(t.fixture_id, physicsClientId=cid)][1:]
+    decoy = [v[7] for v in p.getVisualShapeData(t.decoy_id, physicsClientId=cid)]
+    assert len(decoy) == 4 * CN.N_DECOYS and set(decoy) == set(walls)
+
+    def drop(xy):
+        half = 0.001
+        col = p.createCollisionShape(p.GEOM_BOX, halfExtents=[half] * 3, physicsClientId=cid)
+        b = p.createMultiBody(0.002, col, -1, [*xy, t.top_z + 0.01], physicsClientId=cid)
+        for _ in range(240):
+            p.stepSimulation(physicsClientId=cid)
+        z = p.getBasePositionAndOrientation(b, physicsClientId=cid)[0][2] - half
+        p.removeBody(b, physicsClientId=cid)
+        return z
+    # the centre of a decoy's first wall (the decoy body sits at the world origin)
+    wall_xy = np.array(p.getVisualShapeData(t.decoy_id, physicsClientId=cid)[0][5][:2])
+    assert drop(wall_xy) == pytest.approx(t.floor_z, abs=2e-4)          # fell to the board
+    xy, _, half, _ = t.clutter[0]
+    assert drop(xy) == pytest.approx(t.floor_z + 2 * half[2], abs=2e-4)  # rests on the box
+    env.close()
+
+
+@pytest.mark.parametrize("seed", [1, 5])
+def test_expert_seats_the_plug_on_fixed_seeds(seed):
+    """Success with phases 0 -> 3 never decreasing, the filtered force under the 5 N
+    limit, the plug's bottom on the socket floor (solver contacts) and inside the
+    opening; the same seed gives the same episode."""
+    arrays, meta = C.run_episode("connector", seed=seed, image_size=16)
+    assert meta["success"], meta
+    assert meta["max_force_n"] <= C.FORCE_LIMIT_N
+    ph = arrays["phase"]
+    assert ph[0] == 0 and ph[-1] == 3 and np.all(np.diff(ph) >= 0) and 1 in ph and 2 in ph
+    assert np.linalg.norm(arrays["action_pos"][0] - arrays["tcp_pos"][0]) < 1e-3  # holds the start
+    env = make(seed)
+    run_expert(env)
+    assert env.status == "success"
+    pts, fn = floor_contacts(env)
+    np.testing.assert_allclose(pts[:, 2], env.task.floor_z, atol=1e-4)
+    assert np.all(np.abs(env.task.plug_in_socket_frame()[:2]) < env.task.half_open)
+    again, _ = C.run_episode("connector", seed=seed, image_size=16)
+    assert np.array_equal(again["tcp_pos"], arrays["tcp_pos"])
+    assert np.array_equal(again["rgb"], arrays["rgb"])
+    env.close()
