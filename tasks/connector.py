@@ -85,7 +85,7 @@ SOCKET_FRICTION = 0.3
 # Colours: grey on grey. The socket walls are a few levels darker than the board; the
 # decoys are the socket's copy. Measured share and contrast: RESULTS.md.
 BOARD_COLOR = (0.46, 0.47, 0.45, 1.0)
-SOCKET_COLOR = (0.42, 0.43, 0.41, 1.0)
+SOCKET_COLOR = (0.53, 0.54, 0.52, 1.0)
 PLUG_COLOR = (0.12, 0.12, 0.13, 1.0)
 HOUSING_COLOR = (0.20, 0.20, 0.22, 1.0)
 
