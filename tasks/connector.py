@@ -107,11 +107,12 @@ class ConnectorTask(C.Task):
     start_range_m = 0.012                # plug start +-12 mm (x and y) around the socket
     start_height_m = (0.015, 0.030)      # plug bottom above the wall top
     start_yaw_error_rad = math.radians(1.0)
-    # The expert's eye servos on the socket until it is within this: more than the
-    # 0.3-0.4 mm passive capture (touch must finish the job), less than the 3.4 mm
+    # The expert's eye servos on the socket until it is within this: five times the
+    # 0.3-0.4 mm passive capture (touch must finish the job), well inside the 3.4 mm
     # half-opening on the short axis (the centre-of-pressure walk needs the plug's
-    # centre over the opening to point the right way).
-    vision_deadband_m = 0.0025
+    # centre over the opening to point the right way). Measured: 2.5 mm left 4 of 200
+    # seeds walking in slow cycles on a wall top past the 100 s timeout.
+    vision_deadband_m = 0.0020
     workspace_lo = np.array([0.45, -0.10, 0.0])
     workspace_hi = np.array([0.65, 0.10, 0.20])
     # 04_rollout's force-aware clamp: the seat needs a 4.75 N press = 9.5 mm of lead at
