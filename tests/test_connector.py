@@ -86,9 +86,9 @@ def test_success_needs_the_plug_on_the_floor_pressed_in_band_for_0_3_s():
     statuses = press(env, 4.7, 3.0, note)
     assert statuses[-1] == "success"
     k = len(statuses) - 1
-    first = k - int(round(CN.SEAT_HOLD_S * C.CONTROL_HZ))
+    first = k - int(round(0.3 * C.CONTROL_HZ))       # the task's rule: held for 0.3 s
     assert all(steps_in_band[first:k + 1]) and not steps_in_band[first - 1]
-    assert CN.SEAT_FORCE_BAND_N[0] <= env._ft[2] <= CN.SEAT_FORCE_BAND_N[1]
+    assert 4.5 <= env._ft[2] <= 5.0                  # the task's band, in N
     env.close()
 
     # not seated: the plug held on the wall top (beside the opening) at 4.7 N
@@ -193,3 +193,18 @@ def test_expert_seats_the_plug_on_fixed_seeds(seed):
     assert np.array_equal(again["tcp_pos"], arrays["tcp_pos"])
     assert np.array_equal(again["rgb"], arrays["rgb"])
     env.close()
+
+
+def test_the_rollout_clamp_defaults_to_the_tasks_z_lead():
+    """04_rollout's force-aware clamp takes the task's max_z_lead_m unless told: the
+    connector's lets the expert's 4.6 N seat through (9.2 mm of lead) and bounds a static
+    press under the 5 N abort; the peg's stays 5 mm (2.5 N)."""
+    R = importlib.import_module("04_rollout")
+    for task, lead in (("connector", 0.0099), ("peg", 0.005)):
+        env = C.make_env(task, seed=0, image_size=8)
+        assert R.Clamp.from_env(env).max_z_lead_m == lead
+        assert R.Clamp.from_env(env, 0.002).max_z_lead_m == 0.002
+        env.close()
+    lead = C.task_class("connector").max_z_lead_m
+    assert CN.ConnectorExpert.seat_force_n / C.K_Z_N_PER_M < lead
+    assert lead * C.K_Z_N_PER_M < C.FORCE_LIMIT_N
