@@ -208,3 +208,19 @@ def test_the_rollout_clamp_defaults_to_the_tasks_z_lead():
     lead = C.task_class("connector").max_z_lead_m
     assert CN.ConnectorExpert.seat_force_n / C.K_Z_N_PER_M < lead
     assert lead * C.K_Z_N_PER_M < C.FORCE_LIMIT_N
+
+
+def test_perturbations_are_visible_and_visual_only():
+    """Distractors (loose plugs, a third decoy) and the occluding plate change the wrist
+    image from the first frame on and leave the physics bit for bit as it was."""
+    a, _ = C.run_episode("connector", seed=3, image_size=16, perturb=("distractor", "occlusion"))
+    b, _ = C.run_episode("connector", seed=3, image_size=16)
+    assert np.array_equal(a["tcp_pos"], b["tcp_pos"]) and np.array_equal(a["wrench"], b["wrench"])
+    for kind in ("distractor", "occlusion"):
+        env = C.make_env("connector", seed=3, image_size=32, perturb=(kind,))
+        rgb = env.reset()["rgb"].astype(int)
+        env.close()
+        env = C.make_env("connector", seed=3, image_size=32)
+        clean = env.reset()["rgb"].astype(int)
+        env.close()
+        assert np.abs(rgb - clean).mean() > 0.3, kind      # measured 0.57-1.35 (seeds 3, 7, 11)
