@@ -5,7 +5,10 @@ Nothing here is needed to run the method; each command measures one chapter:
     .venv/bin/python tools/bench.py collect --episodes 200 --workers 2 --out runs/collect_bench
         01_collect's expert over 200 seeds (success, F/T walks, steps, forces), the same
         seeds without the walk, physics / rendering speed, passive capture range and the
-        touch-down force against speed; writes OUT/benchmark.json (about 3 min, 2 cores)
+        touch-down force against speed; writes OUT/benchmark.json (about 3 min, 2 cores).
+        With --task connector (--workers 1, 8 min): the same expert figures, the socket's
+        share of the wrist image and its contrast, and the floor impact against the
+        final-approach speed in place of the peg's capture range and touch-down
     .venv/bin/python tools/bench.py train --data data/peg/dataset.npz --timed 10 [03_train flags]
         03_train's optimiser steps timed in fp32 and, where the hardware has it, bf16
         autocast: one JSON line per precision (samples/s, FLOP/s against this machine's
