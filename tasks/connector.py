@@ -43,8 +43,9 @@ Success (ConnectorTask.success): all of, for SEAT_HOLD_S = 0.3 s in a row:
     so a press borne by a finger on a clutter box, or a plug on a box, never counts.
 
 The expert (ConnectorExpert) has PegExpert's shape: hold the start; servo xy on the socket
-as the image shows it down to a 2.5 mm dead band while descending at a constant 5 mm/s;
-on the wall top, press with 1.5 N and walk away from the centre of pressure; once the
+as the image shows it down to a 2.0 mm dead band while descending at a constant 5 mm/s;
+on the wall top, press with 1.5 N and walk away from the centre of pressure (read with
+the side load released, kept within 3 mm of the socket as seen); once the
 plug drops, follow it down at 2 mm/s to the floor; then regulate the press into the
 4.5-5 N band and hold.
 
@@ -357,7 +358,7 @@ class ConnectorExpert:
 
     Stages (the 4th value of act is the phase it is in):
     - approach (0): xy servo on the socket, 15% of the error a step (at most 3 mm) until
-      it is inside the 2.5 mm dead band; z a constant 5 mm/s descent, which is also the
+      it is inside the 2.0 mm dead band; z a constant 5 mm/s descent, which is also the
       touch-down speed. Contact (fz > 1 N) on the wall top starts the search; a plug that
       slides straight in (its bottom 0.8 mm below the wall top) goes on to insert.
     - search (1): press with a regulated 1.5 N and step walk_step_m away from the centre
@@ -365,7 +366,9 @@ class ConnectorExpert:
       (tool on environment, TCP frame, moments about the plug's bottom centre), a
       support force F at r = (rx, ry) reads fz = F, tx = F ry, ty = -F rx, so
       r = (-ty / fz, tx / fz). That points at the wall the plug rests on only while the
-      plug's centre is over the opening, which the dead band guarantees.
+      plug's centre is over the opening, which the dead band and a 3 mm box around the
+      socket as seen keep true. The CoP is read only with the side force released
+      (relaxed_side_force_n), and the walk's side lead is bounded (0.9 N).
     - insert (2): the plug dropped 0.8 mm: follow its xy (no side load on the walls)
       and descend at 2 mm/s, the slow final approach, until the floor pushes back.
     - seat (2): regulate the press to 4.75 N, the middle of the success band, closing
