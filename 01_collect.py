@@ -350,6 +350,18 @@ class Task(abc.ABC):
     def privileged(self):
         return {}
 
+    def after_step(self):
+        """Called by Env.step once per control step, after the physics and before the
+        success check: for task state that evolves with the contact (the erase task's
+        marks). The peg has none."""
+
+    def episode_metrics(self):
+        """Task-specific figures of the episode so far (a dict of JSON numbers), which
+        run_episode adds to the episode meta and 04_rollout to each rollout record
+        (erase: the fraction of marks erased, the normal-force statistics). The peg has
+        none."""
+        return {}
+
     def target_offset_m(self):
         """Analysis only (never observed): the tool's lateral offset from where it must
         go, in the target's frame (m, 2-vector), or None where a task has no such point.
@@ -636,7 +648,8 @@ class PegExpert:
 
 # name -> the Task subclass, or "module:Class" of a task in tasks/, imported on first use
 # (task_class) so that a task's file is read only by those who run it.
-TASKS = {"peg": PegTask}
+TASKS = {"peg": PegTask,
+         "erase": "tasks.erase:EraseTask"}
 
 
 def task_class(name):
@@ -777,6 +790,7 @@ class Env:
                 self.status = "force"
                 break
         self._cmd = (pos1, q1, g1)
+        self.task.after_step()
         self.force_log.append((step_max, step_raw))
         self.t = self._n_phys / PHYSICS_HZ
         if self.status == "running":
@@ -952,6 +966,7 @@ def run_episode(task="peg", seed=0, image_size=IMAGE_SIZE_PX, perturb=(), timeou
                 contact_spike_n=float(spike[0]),
                 contact_spike_raw_n=float(spike[1]), steps=len(arrays["t"]), duration_s=float(env.t),
                 force_limit_n=env.force_limit_n, timeout_s=env.timeout_s)
+    meta.update(env.task.episode_metrics())
     if own:
         env.close()
     return arrays, meta
