@@ -413,6 +413,9 @@ def rollout_episode(policy, normalizer, ckpt, seed, n_infer, n_action, timeout_s
         if final_offset is not None:          # analysis only: the policy never sees it
             out["start_offset_mm"] = round(1000 * float(np.linalg.norm(start_offset)), 3)
             out["final_offset_mm"] = round(1000 * float(np.linalg.norm(final_offset)), 3)
+        # task-specific figures (erase: the fraction of marks erased); none for the peg
+        out.update({k: round(v, 4) if isinstance(v, float) else v
+                    for k, v in env.task.episode_metrics().items()})
     finally:
         if own_env:
             env.close()
@@ -622,6 +625,8 @@ def summarize(records, extra=None):
         "final_offset_mm_median": _median_of(records, "final_offset_mm"),
         "seeds": sorted(r["seed"] for r in records),
     }
+    if any("marks_erased" in r for r in records):      # the erase task
+        s["marks_erased_mean"] = float(np.mean([r.get("marks_erased", 0.0) for r in records]))
     if extra:
         s.update(extra)
     return s

@@ -99,15 +99,30 @@ PAPER_PEG_PCT = {
     "search": {"force": None, "pose": None, "vision": 24.5},
     "insertion": {"force": 36.1, "pose": 45.2, "vision": 18.7},
 }
+# The paper's erase numbers (Sec. "Curved-surface mark erasing", Fig. erase_explain): the
+# text gives only the retreat's vision (about 17%) and pose (about 46%) shares; the other
+# phases are described in words (vision highest before contact, force near zero).
+PAPER_ERASE_PCT = {
+    "approach": {"force": None, "pose": None, "vision": None},
+    "erase": {"force": None, "pose": None, "vision": None},
+    "retreat": {"force": None, "pose": 46.0, "vision": 17.0},
+}
+PAPER_PCT = {"peg": PAPER_PEG_PCT, "erase": PAPER_ERASE_PCT}
+
+
+def paper_pct(task=None):
+    """The paper's per-phase shares (percent) for `task` (default the peg); {} if none."""
+    return PAPER_PCT.get(task or "peg", {})
 
 
 class ExplainError(Exception):
     """Bad input for this stage; main() prints it as one line and exits non-zero."""
 
 
-def phase_name(p):
-    """01_collect.PHASES name of phase index p."""
-    return C.PHASES[int(p)] if 0 <= int(p) < len(C.PHASES) else f"phase{int(p)}"
+def phase_name(p, task=None):
+    """Name of phase index p of `task` (01_collect.task_phases; default the peg's)."""
+    names = C.task_phases(task) if task else C.PHASES
+    return names[int(p)] if 0 <= int(p) < len(names) else f"phase{int(p)}"
 
 
 # ---- the explanation of one episode ------------------------------------------------
@@ -123,6 +138,7 @@ class Explanation:
     fusion: str = "sota"
     note: str = ""               # what the ratios mean for this fusion (concat caveat)
     gate: np.ndarray | None = None  # (T, 3) the softmax gate w_gate (sota / ca), for contrast
+    task: str = "peg"            # whose phase names the labels are
 
     def __post_init__(self):
         T = len(self.frames)
@@ -183,7 +199,7 @@ def zeta_contrast(zeta):
     return (zeta.max(-1) - zeta.min(-1)) / np.maximum(zeta.mean(-1), 1e-12)
 
 
-def phase_stats(ratios, phase, zeta=None):
+def phase_stats(ratios, phase, zeta=None, task=None):
     """Per phase present: frame count and mean / std / median / p10 / p90 of each ratio
     (fractions in [0, 1]); with zeta, also the mean zeta_contrast. Keys are phase names."""
     ratios, phase = np.asarray(ratios, np.float64), np.asarray(phase)
@@ -191,7 +207,7 @@ def phase_stats(ratios, phase, zeta=None):
     out = {}
     for p in sorted(set(phase.tolist())):
         r = ratios[phase == p]
-        out[phase_name(p)] = {
+        out[phase_name(p, task)] = {
             "phase": int(p), "frames": int(len(r)),
             **{m: {"mean": float(r[:, i].mean()), "std": float(r[:, i].std()),
                    "median": float(np.median(r[:, i])),
@@ -199,7 +215,7 @@ def phase_stats(ratios, phase, zeta=None):
                    "p90": float(np.percentile(r[:, i], 90))}
                for i, m in enumerate(MODALITIES)}}
         if contrast is not None:
-            out[phase_name(p)]["zeta_contrast"] = float(contrast[phase == p].mean())
+            out[phase_name(p, task)]["zeta_contrast"] = float(contrast[phase == p].mean())
     return out
 
 
@@ -214,7 +230,7 @@ def write_ratios_csv(path, expl: Explanation):
                  "heat_max", "heat_peak_row", "heat_peak_col", "gate_force", "gate_pose",
                  "gate_vision"])
     for k in range(len(expl.frames)):
-        row = [k, f"{expl.t_s[k]:.3f}", int(expl.phase[k]), phase_name(expl.phase[k])]
+        row = [k, f"{expl.t_s[k]:.3f}", int(expl.phase[k]), phase_name(expl.phase[k], expl.task)]
         row += [f"{v:.6f}" for v in expl.ratios[k]]
         if expl.heat is not None:
             hk = expl.heat[k]
@@ -227,11 +243,11 @@ def write_ratios_csv(path, expl: Explanation):
     atomic_write(path, buf.getvalue())
 
 
-def write_phases(out_dir, stats, info):
+def write_phases(out_dir, stats, info, task="peg"):
     """phases.json (the per-phase statistics with the paper's numbers) and phases.md."""
     from tools.report import phases_markdown
     doc = {"info": info, "modalities": list(MODALITIES), "phases": stats,
-           "paper_peg_pct": PAPER_PEG_PCT}
+           f"paper_{task}_pct": paper_pct(task)}
     atomic_write(os.path.join(out_dir, "phases.json"), json.dumps(doc, indent=2) + "\n")
     atomic_write(os.path.join(out_dir, "phases.md"), phases_markdown(stats, info))
 
@@ -249,12 +265,12 @@ def write_outputs(expl: Explanation, out_dir, info=None, video=True, fps=None,
     if expl.note:
         info.setdefault("note", expl.note)
     reps = representative_frames(expl.phase)
-    info["representative_frames"] = {phase_name(p): int(k) for p, k in reps.items()}
-    stats = phase_stats(expl.ratios, expl.phase, expl.zeta)
+    info["representative_frames"] = {phase_name(p, expl.task): int(k) for p, k in reps.items()}
+    stats = phase_stats(expl.ratios, expl.phase, expl.zeta, expl.task)
     paths = {n: os.path.join(out_dir, n) for n in
              ("ratios.csv", "phases.json", "phases.md", "explain.png", "ratios_time.png")}
     write_ratios_csv(paths["ratios.csv"], expl)
-    write_phases(out_dir, stats, info)
+    write_phases(out_dir, stats, info, expl.task)
     save_figure(report.make_explain_figure(expl, reps, stats, mode), paths["explain.png"],
                 bbox_inches="tight")
     save_figure(report.make_timeseries_figure(expl, reps), paths["ratios_time.png"],
@@ -368,8 +384,10 @@ def explain_steps(policy, normalizer, frames, force, pose, obs_idx, batch_size=6
     return out
 
 
-def explain_episode(policy, normalizer, arrays, image_size=None, batch_size=64, progress=False):
-    """Replays one episode (01_collect format) through the policy -> Explanation."""
+def explain_episode(policy, normalizer, arrays, image_size=None, batch_size=64, progress=False,
+                    task=None):
+    """Replays one episode (01_collect format) of `task` (default the peg) through the
+    policy -> Explanation."""
     image_size = int(image_size or policy.cfg.image_size)
     frames, force, pose, obs_idx = episode_inputs(arrays, image_size, policy.cfg.T_w)
     sig = explain_steps(policy, normalizer, frames, force, pose, obs_idx, batch_size, progress)
@@ -382,7 +400,7 @@ def explain_episode(policy, normalizer, arrays, image_size=None, batch_size=64, 
     expl = Explanation(frames=frames, t_s=t_s, phase=phase, ratios=sig["ratios"],
                        zeta=sig["zeta"], heat=sig["heat"], fusion=policy.fusion,
                        note=CONCAT_NOTE if policy.fusion == "concat" else "",
-                       gate=sig["gate"])
+                       gate=sig["gate"], task=task or "peg")
     return expl
 
 
@@ -536,14 +554,15 @@ def run(args):
             print(f"warning: --episode is a '{meta['task']}' episode, the checkpoint was "
                   f"trained on '{ckpt['task']}'", file=sys.stderr)
     expl = explain_episode(policy, normalizer, arrays, ckpt.get("image_size"),
-                           args.batch_size, progress=not args.no_progress)
+                           args.batch_size, progress=not args.no_progress,
+                           task=ckpt.get("task") or "peg")
     if policy.fusion == "concat":
         print(f"note: {CONCAT_NOTE}", file=sys.stderr)
     os.makedirs(args.out, exist_ok=True)
     if args.live:
         atomic_savez(os.path.join(args.out, "live_observations.npz"), **arrays)
     paths = write_outputs(expl, args.out, info, video=not args.no_video, mode=args.upsample)
-    stats = phase_stats(expl.ratios, expl.phase)
+    stats = phase_stats(expl.ratios, expl.phase, task=expl.task)
     print(f"{len(expl.frames)} frames explained ({policy.fusion}); mean share by phase (%):")
     print(f"  {'phase':10s} {'frames':>6s} " + " ".join(f"{m:>7s}" for m in MODALITIES))
     for name, s in stats.items():

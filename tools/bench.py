@@ -6,6 +6,10 @@ Nothing here is needed to run the method; each command measures one chapter:
         01_collect's expert over 200 seeds (success, F/T walks, steps, forces), the same
         seeds without the walk, physics / rendering speed, passive capture range and the
         touch-down force against speed; writes OUT/benchmark.json (about 3 min, 2 cores)
+    .venv/bin/python tools/bench.py collect --task erase --episodes 200 --workers 1 --out runs/erase_bench
+        tasks/erase.py's expert over 200 seeds (success, marks erased, normal force mean /
+        std / time in band), the same expert open loop on 50 seeds, demonstrations per
+        minute; writes OUT/benchmark.json
     .venv/bin/python tools/bench.py train --data data/peg/dataset.npz --timed 10 [03_train flags]
         03_train's optimiser steps timed in fp32 and, where the hardware has it, bf16
         autocast: one JSON line per precision (samples/s, FLOP/s against this machine's
@@ -20,6 +24,7 @@ Nothing here is needed to run the method; each command measures one chapter:
 minima are the repeatable figures.
 """
 import argparse
+import importlib
 import json
 import math
 import os
@@ -144,6 +149,69 @@ def measure_impact(task="peg", speed_mps=0.02, seed=0):
     log = np.array(env.force_log)
     env.close()
     return float(log[:, 0].max()), float(log[:, 1].max())
+
+
+def _bench_erase_open_loop(job):
+    """The erase expert without touch (EraseExpert(open_loop=True)): it presses to the
+    depth its surface estimate gives and never reads the F/T. -> its episode metrics."""
+    task, seed, _ = job
+    erase = importlib.import_module("tasks.erase")
+    env = C.make_env(task, seed, 8)
+    env.render_enabled = False
+    obs = env.reset(seed)
+    ex = erase.EraseExpert(env.task, env._rng_expert, open_loop=True)
+    while env.status == "running":
+        pos, quat, grip, _ = ex.act(obs)
+        obs = env.step(pos, quat, grip)
+    out = dict(seed=seed, success=env.status == "success", status=env.status,
+               max_force_n=float(env.max_force_n), **env.task.episode_metrics())
+    env.close()
+    return out
+
+
+def _erase_stats(metas):
+    """Success, marks erased and the erase-phase normal force (N) over episode metas."""
+    ok = [m for m in metas if m["success"]]
+    return dict(success_rate=len(ok) / len(metas),
+                failures={m["seed"]: m["status"] for m in metas if not m["success"]},
+                marks_erased_mean=float(np.mean([m["marks_erased"] for m in metas])),
+                marks_erased_min=float(min(m["marks_erased"] for m in metas)),
+                # per episode: mean and std of the contact normal force over the erase
+                # phase's contact steps; here their means over the episodes
+                erase_force_mean_n=float(np.mean([m["erase_force_mean_n"] for m in metas])),
+                erase_force_std_n=float(np.mean([m["erase_force_std_n"] for m in metas])),
+                erase_in_band=float(np.mean([m["erase_in_band"] for m in metas])),
+                max_force_n=float(max(m["max_force_n"] for m in metas)),
+                max_force_p50_n=float(np.median([m["max_force_n"] for m in metas])))
+
+
+def bench_erase(n_seeds=200, workers=1, seed=0, speed_episodes=3, open_loop_seeds=50):
+    """tasks/erase.py's figures: the expert over n_seeds seeds (success, marks erased,
+    normal force mean / std / time in FORCE_BAND_N, steps), the same expert open loop on
+    the first open_loop_seeds seeds, and full demonstrations (80 px wrist camera + saved
+    file) per minute on one core."""
+    t0 = time.time()
+    jobs = [("erase", seed + i, None) for i in range(n_seeds)]
+    metas = _map(_bench_one, jobs, workers, "expert")
+    t_expert = time.time() - t0
+    ok = [m for m in metas if m["success"]]
+    res = dict(task="erase", n_seeds=n_seeds, seeds=[seed, seed + n_seeds - 1], workers=workers,
+               **{f"expert_{k}": v for k, v in _erase_stats(metas).items()},
+               steps_mean=float(np.mean([m["steps"] for m in ok])),
+               steps_max=int(max(m["steps"] for m in ok)),
+               duration_mean_s=float(np.mean([m["duration_s"] for m in ok])),
+               expert_wall_s=round(t_expert, 1))
+    blind = _map(_bench_erase_open_loop, jobs[:min(n_seeds, open_loop_seeds)], workers, "open loop")
+    res.update({f"open_loop_{k}": v for k, v in _erase_stats(blind).items()},
+               open_loop_seeds=len(blind))
+    with tempfile.TemporaryDirectory() as d:
+        t1 = time.time()
+        for i in range(speed_episodes):
+            a, m = C.run_episode("erase", seed + 20_000 + i, C.IMAGE_SIZE_PX)
+            C.save_episode(os.path.join(d, f"e{i}.npz"), a, m)
+        res[f"demos_per_min_per_core_{C.IMAGE_SIZE_PX}px"] = 60 * speed_episodes / (time.time() - t1)
+    res["seconds"] = round(time.time() - t0, 1)
+    return res
 
 
 def bench_collect(task="peg", n_seeds=100, workers=2, seed=0, clearance_m=None, speed_episodes=3):
@@ -413,7 +481,10 @@ def main(argv=None):
         ap.error(f"unrecognized arguments: {' '.join(rest)}")
     if args.what == "collect":
         clearance_m = None if args.clearance_mm is None else args.clearance_mm * 1e-3
-        res = bench_collect(args.task, args.episodes, args.workers, args.seed, clearance_m)
+        if args.task == "erase":
+            res = bench_erase(args.episodes, args.workers, args.seed)
+        else:
+            res = bench_collect(args.task, args.episodes, args.workers, args.seed, clearance_m)
         print(json.dumps(res, indent=2))
         os.makedirs(args.out, exist_ok=True)
         atomic_write_json(os.path.join(args.out, "benchmark.json"), res)

@@ -58,7 +58,7 @@ def _fmt(v, spec=".1f"):
 def contact_sheet(arrays, meta, path, n=12):
     """A grid of wrist frames over one episode, with time, phase and |f| under each."""
     plt = pyplot()
-    phases = _collect().PHASES
+    phases = _collect().task_phases(meta.get("task") or "peg")
     T = len(arrays["t"])
     idx = np.unique(np.linspace(0, T - 1, min(n, T)).round().astype(int))
     cols = 6
@@ -339,30 +339,37 @@ def phases_markdown(stats, info):
             lines.append(f"- {key}: {info[key]}")
     if info.get("note"):
         lines += ["", f"Note: {info['note']}"]
+    figure = ("Sec. VII-B, Fig. peg_explain (peg-in-hole" if (info.get("task") or "peg") == "peg"
+              else "Sec. 'Curved-surface mark erasing', Fig. erase_explain (erasing")
     lines += ["", "Shares in percent of eq. (modal_ratio): ours = mean (std) over the phase's "
-              "frames; paper = the SO-TA policy of Sec. VII-B, Fig. peg_explain (peg-in-hole, "
+              f"frames; paper = the SO-TA policy of {figure}, "
               "real robot, its own demonstrations).", "",
               "| phase | frames | force ours | force paper | pose ours | pose paper "
               "| vision ours | vision paper |",
               "|---|---|---|---|---|---|---|---|"]
+    paper_all = ex.paper_pct(info.get("task"))
     for name, s in stats.items():
-        paper = ex.PAPER_PEG_PCT.get(name, {})
+        paper = paper_all.get(name, {})
         cells = [name, str(s["frames"])]
         for m in ex.MODALITIES:
             cells.append(f"{100 * s[m]['mean']:.1f} ({100 * s[m]['std']:.1f})")
-            cells.append(_fmt_pct(paper.get(m)) if name in ex.PAPER_PEG_PCT else "n/a")
+            cells.append(_fmt_pct(paper.get(m)) if name in paper_all else "n/a")
         lines.append("| " + " | ".join(cells) + " |")
     contrast = {n: s["zeta_contrast"] for n, s in stats.items() if "zeta_contrast" in s}
     if contrast:
         lines += ["", "Heatmap contrast, (max - min) / mean of zeta over the patches (0 = "
                   "uniform; bounded by the spread of the supply gamma, see 05_explain.py): "
                   + ", ".join(f"{n} {100 * c:.1f}%" for n, c in contrast.items()) + "."]
-    missing = [p for p in ex.PAPER_PEG_PCT if p not in stats]
+    missing = [p for p in paper_all if p not in stats]
     if missing:
         lines += ["", f"Phases absent from this episode: {', '.join(missing)}."]
-    lines += ["", "The paper reports vision for search but not its pose / force split; its "
-              "'after contact' pose 45.2% and force 36.1% are read as the insertion phase "
-              "(they sum to 100 with the insertion vision share 18.7%).", ""]
+    if (info.get("task") or "peg") == "peg":
+        lines += ["", "The paper reports vision for search but not its pose / force split; its "
+                  "'after contact' pose 45.2% and force 36.1% are read as the insertion phase "
+                  "(they sum to 100 with the insertion vision share 18.7%).", ""]
+    else:
+        lines += ["", "For this task the paper gives numbers only where shown; the rows above "
+                  "compare to its Sec. 'Curved-surface mark erasing' where it has them.", ""]
     return "\n".join(lines)
 
 
@@ -408,7 +415,7 @@ def make_explain_figure(expl, reps=None, stats=None, mode="nearest"):
     ex = _explain()
     plt = pyplot()
     reps = ex.representative_frames(expl.phase) if reps is None else reps
-    stats = ex.phase_stats(expl.ratios, expl.phase, expl.zeta) if stats is None else stats
+    stats = ex.phase_stats(expl.ratios, expl.phase, expl.zeta, expl.task) if stats is None else stats
     cols = list(reps.items())
     rows = 3 if expl.heat is not None else 2
     fig, axes = plt.subplots(rows, len(cols), figsize=(2.4 * len(cols) + 0.6, 2.3 * rows),
@@ -417,15 +424,15 @@ def make_explain_figure(expl, reps=None, stats=None, mode="nearest"):
     for c, (p, k) in enumerate(cols):
         ax = axes[0, c]
         ax.imshow(expl.frames[k])
-        ax.set_title(f"{ex.phase_name(p)}\nstep {k}, t={expl.t_s[k]:.1f} s", fontsize=8)
+        ax.set_title(f"{ex.phase_name(p, expl.task)}\nstep {k}, t={expl.t_s[k]:.1f} s", fontsize=8)
         ax.axis("off")
         if expl.heat is not None:
             ax = axes[1, c]
             ax.imshow(overlay_heatmap(expl.frames[k], expl.heat[k], vmax, mode=mode, vmin=vmin))
             ax.set_title(f"eq. (heatmap), peak {expl.heat[k].max():.3f}", fontsize=7)
             ax.axis("off")
-        _draw_bars(axes[rows - 1, c], expl.ratios[k], stats.get(ex.phase_name(p)),
-                   ex.PAPER_PEG_PCT.get(ex.phase_name(p)), legend=(c == 0))
+        _draw_bars(axes[rows - 1, c], expl.ratios[k], stats.get(ex.phase_name(p, expl.task)),
+                   ex.paper_pct(expl.task).get(ex.phase_name(p, expl.task)), legend=(c == 0))
         if c == 0:
             axes[rows - 1, c].set_ylabel("share (%)", fontsize=7)
     if expl.heat is not None:
@@ -451,7 +458,7 @@ def make_timeseries_figure(expl, reps=None):
     dt = float(np.median(np.diff(t))) if len(t) > 1 else 1.0 / _collect().CONTROL_HZ
     shaded = set()
     for p, s, e in ex.phase_segments(expl.phase):
-        lab = ex.phase_name(p) if p not in shaded else None
+        lab = ex.phase_name(p, expl.task) if p not in shaded else None
         shaded.add(p)
         ax.axvspan(t[s] - dt / 2, t[e - 1] + dt / 2,
                    color=PHASE_COLOURS[p % len(PHASE_COLOURS)], alpha=0.6, lw=0, label=lab)

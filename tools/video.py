@@ -154,7 +154,7 @@ def video_frames(expl, size_px=VIDEO_PANEL_PX, mode="nearest"):
                   for pn in panels]
         panels.append(_bar_panel(expl.ratios[k], size_px))
         frame = np.ascontiguousarray(np.concatenate(panels, axis=1))
-        label = f"t={expl.t_s[k]:.1f}s {ex.phase_name(expl.phase[k])}"
+        label = f"t={expl.t_s[k]:.1f}s {ex.phase_name(expl.phase[k], expl.task)}"
         (tw, th), _ = cv2.getTextSize(label, cv2.FONT_HERSHEY_SIMPLEX, 0.45, 1)
         cv2.rectangle(frame, (0, 0), (tw + 8, th + 10), (0, 0, 0), -1)   # dark box: readable on any image
         cv2.putText(frame, label, (4, th + 5), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1)
