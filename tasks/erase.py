@@ -361,12 +361,15 @@ class EraseTask(C.Task):
                     pad_height_m=self.pad_height_m())
 
     def episode_metrics(self):
-        """Fraction of marks erased, and the pad-surface normal force over the control
-        steps of the erase phase with the pad in contact (N)."""
-        f = np.array([f for ph, f in self._contact_log if ph == 1 and f > 0.0])
+        """Fraction of marks erased, and the pad-surface normal force (N) over the erase
+        phase from the first control step pressed above ERASE_FORCE_N on (the touch-down
+        ramp left out; a step with the pad off the surface counts as 0 N)."""
+        f = np.array([f for ph, f in self._contact_log if ph == 1])
+        pressed = np.flatnonzero(f > ERASE_FORCE_N)
+        f = f[pressed[0]:] if len(pressed) else f[:0]
         lo, hi = FORCE_BAND_N
         return dict(n_marks=int(len(self.erased)), marks_erased=float(self.erased.mean()),
-                    erase_contact_steps=int(len(f)),
+                    erase_pressed_steps=int(len(f)),
                     erase_force_mean_n=float(f.mean()) if len(f) else 0.0,
                     erase_force_std_n=float(f.std()) if len(f) else 0.0,
                     erase_force_max_n=float(f.max()) if len(f) else 0.0,
@@ -405,6 +408,8 @@ class EraseExpert:
     contact_force_n = 1.0
     touch_speed_mps = 0.005
     sweep_speed_mps = 0.03
+    corner_speed_mps = 0.01      # at the start of the raster and at each turn ...
+    corner_ramp_per_s = 2.0      # ... back to 3 cm/s 10 mm past it
     retreat_speed_mps = 0.03
     retreat_to_m = 0.03
     xy_gain = 0.15
@@ -414,6 +419,7 @@ class EraseExpert:
     # error adds Lambda D dh/dt, so one step's force response is about 2.5 times K_n dh
     # (measured): a gain of 0.4 alternated 2 N / 4 N from step to step; 0.15 does not.
     force_gain = 0.15
+    press_gain = 0.3             # standing still, the loop may be faster
     press_tol_n = 0.4            # preload reached: start sliding
     max_depth_step_m = 0.0005    # the loop moves the target at most 0.5 mm a step
     line_half_cover_m = PAD_HALF_M[1] - 0.004
@@ -456,25 +462,32 @@ class EraseExpert:
         return np.array(pts)
 
     def _path_point(self, ell):
-        """(s, u) at arc length ell along the waypoints, and whether the path is done."""
+        """(s, u) at arc length ell along the waypoints, the distance (m) to the nearest
+        waypoint (a corner or an end), and whether the path is done."""
         seg = np.diff(self.path, axis=0)
         lens = np.linalg.norm(seg, axis=1)
         for k, L in enumerate(lens):
             if ell <= L:
-                return self.path[k] + seg[k] * (ell / max(L, 1e-12)), False
+                return self.path[k] + seg[k] * (ell / max(L, 1e-12)), min(ell, L - ell), False
             ell -= L
-        return self.path[-1], True
+        return self.path[-1], 0.0, True
+
+    def _speed(self, corner_m):
+        """Sweep speed (m/s): sweep_speed_mps on the lines, down to corner_speed_mps at a
+        corner. A step change of the reference velocity is a step of the damping force
+        Lambda D dv (about 4 N at 3 cm/s), which a 90 deg turn at full speed adds to |f|."""
+        return min(self.sweep_speed_mps, self.corner_speed_mps + self.corner_ramp_per_s * corner_m)
 
     # --- the policy's view of the force
     def normal_force(self, obs):
         s = self.est.coords(obs["tcp_pos"])[0]
         return normal_force_n(obs["wrench"], obs["tcp_quat"], self.est.normal(s))
 
-    def _force_loop(self, f_n):
+    def _force_loop(self, f_n, gain=None):
         """Integral loop on the F/T normal force: more force than the setpoint raises
         the target along the normal (the sign of normal_force_n)."""
         k_n = self.est.normal_stiffness(self.est.coords(self.pos)[0])
-        dh = self.force_gain * (f_n - self.press_force_n) / k_n
+        dh = (gain or self.force_gain) * (f_n - self.press_force_n) / k_n
         self.h_cmd += float(np.clip(dh, -self.max_depth_step_m, self.max_depth_step_m))
 
     def act(self, obs):
@@ -512,7 +525,7 @@ class EraseExpert:
             # build up the preload where it touched before sliding, so the first
             # stroke is not spent below the erase threshold
             self.press_steps += 1
-            self._force_loop(f_n)
+            self._force_loop(f_n, self.press_gain)
             if abs(f_n - self.press_force_n) < self.press_tol_n or self.press_steps >= 15:
                 self.stage = "erase"
             s0, u0 = self.path[0]
@@ -525,8 +538,8 @@ class EraseExpert:
                 self.normal_log.append(f_n)
                 if not self.open_loop:
                     self._force_loop(f_n)
-                self.ell += self.sweep_speed_mps * dt
-                (s, u), done = self._path_point(self.ell)
+                self.ell += self._speed(self._path_point(self.ell)[1]) * dt
+                (s, u), _, done = self._path_point(self.ell)
                 if done:                               # ink left after the raster: again
                     self.path = np.vstack([[s, u], self._plan((s, u))])
                     self.ell = 0.0

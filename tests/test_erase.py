@@ -142,14 +142,24 @@ def test_expert_erases_everything_and_retreats(seed):
     env.close()
 
 
-def test_open_loop_expert_erases_fewer_marks():
-    """Touch is needed: the same expert without its F/T loop, on a seed where its height
-    estimate is off, presses too hard or too lightly."""
-    env = make(3, timeout_s=30.0)
-    ex = E.EraseExpert(env.task, env._rng_expert, open_loop=True)
+def run_expert(seed, open_loop, timeout_s=20.0):
+    """The erase expert on `seed`, with or without its F/T loop -> fraction erased."""
+    env = make(seed, timeout_s=timeout_s)
+    ex = E.EraseExpert(env.task, env._rng_expert, open_loop=open_loop)
     obs = env._obs()
     while env.status == "running":
         pos, quat, grip, _ = ex.act(obs)
         obs = env.step(pos, quat, grip)
-    assert env.status != "success" and env.task.erased.mean() < 0.9
+    erased = float(env.task.erased.mean())
     env.close()
+    return erased
+
+
+def test_touch_is_needed_open_loop_erases_fewer_marks():
+    """The same expert without its F/T loop presses to the depth its surface estimate
+    gives (+-4 mm in height): too light to erase, or over the 5 N limit."""
+    seeds = range(5)
+    closed = [run_expert(s, False) for s in seeds]
+    blind = [run_expert(s, True) for s in seeds]
+    assert min(closed) == 1.0
+    assert np.mean(blind) < 0.8                         # measured 0.52 on seeds 0-4
