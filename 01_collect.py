@@ -316,6 +316,9 @@ class Task(abc.ABC):
     # grasp slip), named tool_link, its origin the TCP, tool_tip_in_hand_m along hand z.
     tool_link = "peg"
     tool_tip_in_hand_m = PEG_TIP_IN_HAND_M
+    # How far 04_rollout's clamp lets a target lead the TCP downward (m); None: its
+    # default (5 mm, a 2.5 N static press at K_z), which a task that presses harder raises.
+    max_z_lead_m = None
 
     def tool_xml(self):
         """The tool's URDF <link name=tool_link> (origin = TCP, z out of the gripper)."""

@@ -267,6 +267,13 @@ def decision_noise(cfg, seed, decision, attempt=0):
     return torch.randn((1, int(cfg.T_h), int(cfg.d_action)), generator=g)
 
 
+def task_max_z_lead_m(task):
+    """The z-lead clamp for `task`: its Task.max_z_lead_m where it sets one (a task that
+    must press harder than the peg, e.g. erase), else MAX_Z_LEAD_M."""
+    lead = getattr(C.task_class(task), "max_z_lead_m", None)
+    return MAX_Z_LEAD_M if lead is None else float(lead)
+
+
 # ---------------------------------------------------------------------------------------
 # Clamp: workspace box, max translation and rotation per step
 # ---------------------------------------------------------------------------------------
@@ -287,9 +294,12 @@ class Clamp:
         self.n_clamped = 0  # how many targets were changed (logged per episode)
 
     @classmethod
-    def from_env(cls, env, max_z_lead_m=MAX_Z_LEAD_M):
-        """The task's workspace box (01_collect Env.workspace) and the default step limits."""
+    def from_env(cls, env, max_z_lead_m=None):
+        """The task's workspace box (01_collect Env.workspace) and the default step limits;
+        max_z_lead_m None: the task's (task_max_z_lead_m)."""
         lo, hi = env.workspace
+        if max_z_lead_m is None:
+            max_z_lead_m = task_max_z_lead_m(env.task_name)
         return cls(lo, hi, gripper_lo=GRIPPER_RANGE_M[0], gripper_hi=GRIPPER_RANGE_M[1],
                    max_z_lead_m=max_z_lead_m)
 
@@ -343,7 +353,7 @@ class Clamp:
 def rollout_episode(policy, normalizer, ckpt, seed, n_infer, n_action, timeout_s,
                     perturb=(), record=False, *, task=None, use_cache=True,
                     force_limit_n=None, attempt=0, clamp=None, env=None,
-                    video_size=(320, 240), max_z_lead_m=MAX_Z_LEAD_M):
+                    video_size=(320, 240), max_z_lead_m=None):
     """Run the policy in closed loop from the initial scene of `seed` until success, the
     force abort or the timeout. Returns dict(seed, success, reason, time_s, max_force_n,
     steps, decisions, decision_ms, clamped, final_tcp_pos[, frames]). With record=True,
@@ -884,9 +894,10 @@ def build_parser():
                     help="episode timeout in seconds (default 01_collect.TIMEOUT_S = 100)")
     ap.add_argument("--force-limit", type=float, default=None,
                     help="safety abort threshold in N on the filtered wrist force (default 01_collect.FORCE_LIMIT_N = 5)")
-    ap.add_argument("--max-z-lead", type=float, default=MAX_Z_LEAD_M,
+    ap.add_argument("--max-z-lead", type=float, default=None,
                     help="m: keep each target at most this far below the measured TCP in "
-                         "z (bounds the static press at K_z x this; 0 = off)")
+                         "z (bounds the static press at K_z x this; 0 = off; default the "
+                         f"task's, {MAX_Z_LEAD_M} for the peg)")
     ap.add_argument("--no-cache", action="store_true",
                     help="re-encode all T_w frames at every decision (for checks; same actions)")
     ap.add_argument("--video", type=int, nargs="?", const=1, default=0,
@@ -981,6 +992,8 @@ def run(args):
         raise RolloutError(f"--n-infer {n_infer}: must be in 1..N_diff={policy.cfg.N_diff}")
     if args.timeout is not None and not args.timeout > 0:
         raise RolloutError(f"--timeout {args.timeout}: must be > 0 s")
+    if args.max_z_lead is None:
+        args.max_z_lead = task_max_z_lead_m(args.task or ckpt["task"])
     if not args.max_z_lead >= 0:
         raise RolloutError(f"--max-z-lead {args.max_z_lead}: must be >= 0 m")
     if args.force_limit is not None and not args.force_limit > 0:

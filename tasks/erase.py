@@ -63,9 +63,16 @@ tests/test_erase.py measures both laws on the same slide.
 
 Run:
     python 01_collect.py --task erase --episodes 200 --out data/erase --workers 1
-    python tools/bench.py collect --task erase --episodes 200 --workers 1
-(the second: the expert over 200 seeds, the open-loop ablation, forces and speed;
-README "Benchmarks" and RESULTS.md "Erase world and expert" hold the figures).
+writes 200 demonstrations (about 137 steps, 13.6 s each) in a few minutes on one core.
+    python tools/bench.py collect --task erase --episodes 200 --workers 1 --out runs/erase_bench
+measures the expert over seeds 0-199 and the open-loop ablation on seeds 0-49 (about
+8 min on one shared core). Expected (README "Benchmarks" and RESULTS.md "Erase world
+and expert" hold the full table): the expert 200/200, every mark erased, normal force
+2.84 N mean with 0.25 N of spread while pressed, 99% of pressed steps in 2-4 N, worst
+filtered |f| 4.39 N; open loop 18/50, 47% of the marks (21 force trips; 11 timeouts pressing too
+light to erase). tests/test_erase.py measures the sliding law: 0.12 N of spread with
+the v_ref damping against 2.6 N with absolute-velocity damping (0.2 N one way, 5.8 N
+the other).
 """
 import math
 
@@ -73,7 +80,7 @@ import numpy as np
 
 from lib import import_stage
 from lib.files import atomic_write
-from lib.rotations import matrix_to_quat, quat_to_matrix, slerp
+from lib.rotations import matrix_to_quat, quat_angle, quat_to_matrix, slerp
 
 C = import_stage("01_collect")
 
@@ -236,6 +243,10 @@ class EraseTask(C.Task):
     est_yaw_noise_rad = math.radians(1.0)
     est_radius_noise_m = 0.001
     est_height_noise_m = 0.004
+    # 04_rollout's z-lead clamp for this task: the expert's target leads the TCP by up to
+    # 6.1 mm downward (3 N through K_z = 500 N/m, plus the tilt); 8 mm bounds the static
+    # press at 4 N, whose |f| with the friction (mu = 0.5) is 4.5 N, below the 5 N limit.
+    max_z_lead_m = 0.008
 
     def tool_xml(self):
         return eraser_tool_xml()
@@ -414,6 +425,9 @@ class EraseExpert:
     retreat_to_m = 0.03
     xy_gain = 0.15
     max_step_m = 0.003
+    # at most 0.9 deg a step, inside 04_rollout's clamp (1 deg a step), so that a policy
+    # imitating the turn is not clamped (the start yaw and the surface differ by <= 25 deg)
+    max_turn_rad = math.radians(0.9)
     # Fraction of the force error closed per 0.1 s step, through the static stiffness
     # K_n. While the target moves into a blocked contact, the damping on the tracking
     # error adds Lambda D dh/dt, so one step's force response is about 2.5 times K_n dh
@@ -505,7 +519,10 @@ class EraseExpert:
             if n > self.max_step_m:
                 step *= self.max_step_m / n
             self.pos[:2] += step
-            self.quat = slerp(self.quat, self.est.tool_quat(s0), self.xy_gain)
+            q_goal = self.est.tool_quat(s0)
+            angle = quat_angle(self.quat, q_goal)
+            frac = self.xy_gain if angle * self.xy_gain <= self.max_turn_rad else self.max_turn_rad / angle
+            self.quat = slerp(self.quat, q_goal, frac)
             if self.open_loop:
                 h_goal = -self.press_force_n / self.est.normal_stiffness(s0)
                 h = self.est.coords(self.pos)[2]

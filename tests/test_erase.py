@@ -163,3 +163,21 @@ def test_touch_is_needed_open_loop_erases_fewer_marks():
     blind = [run_expert(s, True) for s in seeds]
     assert min(closed) == 1.0
     assert np.mean(blind) < 0.8                         # measured 0.52 on seeds 0-4
+
+
+def test_expert_actions_pass_the_rollout_clamp_unchanged():
+    """What the policy imitates must be executable: 04_rollout's clamp (5 mm and 1 deg a
+    step, the task's z lead) leaves every one of the expert's targets as it is."""
+    ro = import_stage("04_rollout")
+    env = make(4)
+    clamp = ro.Clamp.from_env(env)
+    assert clamp.max_z_lead_m == env.task.max_z_lead_m
+    ex = env.expert()
+    obs = env._obs()
+    while env.status == "running":
+        pos, quat, grip, _ = ex.act(obs)
+        p0, q0, g0 = env.commanded()
+        clamp(pos, quat, grip, p0, q0, g0, obs["tcp_pos"])
+        obs = env.step(pos, quat, grip)
+    assert env.status == "success" and clamp.n_clamped == 0
+    env.close()
