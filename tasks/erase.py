@@ -15,12 +15,14 @@ The world:
   contact force): a 20 x 30 mm pad, 10 mm thick, on a handle the fingers close on. The
   TCP is the centre of the pad's face; the pad's 30 mm side lies along TCP y, which the
   expert keeps along the cylinder's axis.
-- Marks: N_MARKS ink discs (r = 4 mm, visual only) in an elliptical blob (semi-axes
-  15-25 mm along the arc, 10-20 mm along the axis), placed at random within +-15 mm of
-  the top line's centre. All the marks are two bodies (createVisualShapeArray): the ink
-  still there and the ink erased, rebuilt when a mark changes state. The physics cost
-  grows with the number of bodies, even visual-only ones; the rendering cost with the
-  number of discs, whatever the grouping.
+- Marks: N_MARKS = 40 ink discs (r = 4 mm, visual only) in an elliptical blob
+  (semi-axes 12-20 mm along the arc, 15-30 mm along the axis), its centre at random
+  within +-10 mm (arc) and +-15 mm (axis) of the top line's centre. The marks are
+  merged into at most 6 bodies (fixed groups of 16, each group one body of its ink and
+  one of its erased marks, rebuilt when one of its marks changes state): the physics
+  cost grows with the number of bodies, even visual-only ones, and the rendering cost
+  with the number of discs, whatever the grouping. Near the end the pad hides part of
+  the remaining ink from the wrist camera, as in the paper.
 - The erase rule (EraseTask.after_step, each 0.1 s control step, privileged state):
   a mark is erased once the pad covers it (its centre inside the 20 x 30 mm face),
   within ERASE_GAP_M = 1 mm of the face along the tool axis, while the pad-surface
@@ -36,9 +38,14 @@ The safety rule (5 N class): the Env's own rule, unchanged: the episode trips wh
 filtered |f| at the wrist exceeds 5 N. Sliding adds friction to the normal force N, so
 |f| = N sqrt(1 + mu^2). The pad-surface friction is mu = PAD_FRICTION x
 SURFACE_FRICTION = 0.5 (Bullet multiplies the two), and the expert regulates N to
-PRESS_FORCE_N = 3 N: |f| is then 3.35 N, with 1.65 N of margin for the force ripple
-while sliding (measured below), and N stays above the 2 N erase threshold. So the
-same 5 N limit that guards the peg guards the wipe, with no task-specific exception.
+EraseExpert.press_force_n = 3 N: |f| is then 3.35 N, and N stays 1 N above the 2 N
+erase threshold. Two more terms count against the limit: the tared F/T is not
+compensated for the tool's weight, so tilting the hand to follow the surface reads up
+to 1.4 N (MARK_BLOB_SEMI_S_M), and a step of the reference velocity is a step of the
+damping force (the expert slows at the raster's corners). Measured over 200 seeds, the
+worst filtered |f| of an expert episode is about 4.4 N. So the same 5 N limit that
+guards the peg guards the wipe, with no task-specific exception, and 04_rollout's
+z-lead clamp is raised for it (EraseTask.max_z_lead_m) so that a policy can press 3 N.
 
 Frames and signs (01_collect's, plus the surface's):
 - Surface coordinates (Cylinder): s = arc length from the top line (m, along the
