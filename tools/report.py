@@ -71,8 +71,11 @@ def contact_sheet(arrays, meta, path, n=12):
         fmag = float(np.linalg.norm(arrays["wrench"][k][:3]))
         ax.set_title(f"t={arrays['t'][k]:.1f}s {phases[int(arrays['phase'][k])]}\n|f|={fmag:.1f} N",
                      fontsize=8)
-    fig.suptitle(f"{meta['task']} seed {meta['seed']}: wrist camera {meta['image_size']} px "
-                 f"(clearance {meta['clearance_m'] * 1e3:.2f} mm)", fontsize=9)
+    extra = (f" (clearance {meta['clearance_m'] * 1e3:.2f} mm)" if meta.get("clearance_m")
+             else f" ({100 * meta['marks_erased']:.0f}% of the marks erased)"
+             if "marks_erased" in meta else "")
+    fig.suptitle(f"{meta['task']} seed {meta['seed']}: wrist camera {meta['image_size']} px"
+                 f"{extra}", fontsize=9)
     fig.tight_layout()
     save_figure(fig, path, dpi=100)
 
