@@ -354,3 +354,13 @@ def test_zeta_contrast_is_bounded_by_the_supply_spread(episode, normalizer):
     ratio = zeta * policy.cfg.N_patch                     # zeta_p / beta_p
     assert (ratio >= gamma.min(-1, keepdims=True) - 1e-5).all()
     assert (ratio <= gamma.max(-1, keepdims=True) + 1e-5).all()
+
+
+def test_phase_names_and_paper_shares_are_the_tasks():
+    assert [ex.phase_name(p) for p in range(4)] == ["approach", "search", "insertion", "done"]
+    assert [ex.phase_name(p, "erase") for p in range(4)] == ["approach", "erase", "retreat", "done"]
+    assert ex.phase_name(7, "erase") == "phase7"
+    assert ex.paper_pct() is ex.PAPER_PEG_PCT
+    assert ex.paper_pct("erase")["retreat"] == {"force": None, "pose": 46.0, "vision": 17.0}
+    stats = ex.phase_stats(np.full((4, 3), 1 / 3), np.array([0, 1, 1, 2]), task="erase")
+    assert list(stats) == ["approach", "erase", "retreat"]

@@ -95,6 +95,15 @@ def test_summary_counts_and_success_only_times():
     assert s["reasons"] == {"success": 3, "force": 1, "timeout": 1}
     assert s["failures"] == {"force": 1, "timeout": 1}        # successes are not failures
     assert (s["ci_low"], s["ci_high"]) == pytest.approx(R.wilson_interval(3, 5))
+    assert "marks_erased_mean" not in s                       # the peg has no marks
+    for r, m in zip(rec, [1.0, 1.0, 1.0, 0.25, 0.5]):         # the erase task's records
+        r["marks_erased"] = m
+    assert R.summarize(rec)["marks_erased_mean"] == pytest.approx(0.75)
+
+
+def test_z_lead_clamp_is_the_tasks():
+    assert R.task_max_z_lead_m("peg") == R.MAX_Z_LEAD_M == 0.005
+    assert R.task_max_z_lead_m("erase") == 0.008
 
 
 @pytest.mark.parametrize("n", [1, 7, 200])
