@@ -416,11 +416,16 @@ class EraseExpert:
     open_loop=True is the ablation without touch: it descends to the estimated surface
     minus the preload depth PRESS_FORCE_N / K_n and rasters at that fixed depth.
 
-    The estimate's error is private and fixed per episode, which a policy cannot
-    see (the lesson of PegExpert). Its height part (the largest) never reaches the
-    actions: the descent is at a constant speed until touch, and the depth is set by
-    the force loop. What remains is the shape of the path (+-2 mm, +-1 deg), which the
-    loop's corrections absorb along the normal."""
+    The estimate's error is private and fixed per episode, which a policy cannot see
+    and the pose history would reveal (the lesson of PegExpert), so it is kept out of
+    the actions where it can be. Height (the largest part): the descent is at a constant
+    speed until touch, and the depth is then set by the force loop. Position: the
+    raster is planned on the marks as seen, mapped into the estimate's (s, u) and back
+    through the same estimate, so the xy offset cancels (to about 0.5 mm, where the
+    estimate's height error moves a point along the tilted normal). What remains is
+    orientation: the raster's axes carry the +-1 deg of yaw and the pad's tilt the
+    estimate's normal (+-0.5 deg for +-2 mm at R = 0.25 m); the 4 mm coverage margin
+    of the lines absorbs them."""
 
     press_force_n = 3.0
     contact_force_n = 1.0
