@@ -1,16 +1,16 @@
 """Tests of the erase task (tasks/erase.py): the erase rule, the sign of the F/T normal
 force, the impedance law while sliding, and the expert on fixed seeds. Physics checks
 against independent references (the contact solver's normal forces, the surface's
-closed-form coordinates); about 30 s on one core."""
+closed-form coordinates); about 20 s on one core."""
 import math
 
 import numpy as np
 import pytest
 
+import tasks.erase as E
 from lib import import_stage
 
 C = import_stage("01_collect")
-E = pytest.importorskip("tasks.erase")
 
 
 def make(seed=0, **kw):
