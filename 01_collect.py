@@ -316,11 +316,9 @@ class Task(abc.ABC):
     # grasp slip), named tool_link, its origin the TCP, tool_tip_in_hand_m along hand z.
     tool_link = "peg"
     tool_tip_in_hand_m = PEG_TIP_IN_HAND_M
-    # 04_rollout's force-aware clamp: how far (m) a commanded target may lead the measured
-    # TCP downward. The static press is then at most K_Z_N_PER_M x this: 5 mm bounds the
-    # peg's at 2.5 N, half the 5 N limit, while its expert leads by at most 3 mm (its
-    # 1.5 N press; 200 demonstrations). A task that must press harder sets its own.
-    max_z_lead_m = 0.005
+    # How far 04_rollout's clamp lets a target lead the TCP downward (m); None: its
+    # default (5 mm, a 2.5 N static press at K_z), which a task that presses harder raises.
+    max_z_lead_m = None
 
     def tool_xml(self):
         """The tool's URDF <link name=tool_link> (origin = TCP, z out of the gripper)."""
@@ -353,6 +351,18 @@ class Task(abc.ABC):
         pass
 
     def privileged(self):
+        return {}
+
+    def after_step(self):
+        """Called by Env.step once per control step, after the physics and before the
+        success check: for task state that evolves with the contact (the erase task's
+        marks). The peg has none."""
+
+    def episode_metrics(self):
+        """Task-specific figures of the episode so far (a dict of JSON numbers), which
+        run_episode adds to the episode meta and 04_rollout to each rollout record
+        (erase: the fraction of marks erased, the normal-force statistics). The peg has
+        none."""
         return {}
 
     def target_offset_m(self):
@@ -641,7 +651,9 @@ class PegExpert:
 
 # name -> the Task subclass, or "module:Class" of a task in tasks/, imported on first use
 # (task_class) so that a task's file is read only by those who run it.
-TASKS = {"peg": PegTask, "connector": "tasks.connector:ConnectorTask"}
+TASKS = {"peg": PegTask,
+         "erase": "tasks.erase:EraseTask",
+         "connector": "tasks.connector:ConnectorTask"}
 
 
 def task_class(name):
@@ -782,6 +794,7 @@ class Env:
                 self.status = "force"
                 break
         self._cmd = (pos1, q1, g1)
+        self.task.after_step()
         self.force_log.append((step_max, step_raw))
         self.t = self._n_phys / PHYSICS_HZ
         if self.status == "running":
@@ -957,6 +970,7 @@ def run_episode(task="peg", seed=0, image_size=IMAGE_SIZE_PX, perturb=(), timeou
                 contact_spike_n=float(spike[0]),
                 contact_spike_raw_n=float(spike[1]), steps=len(arrays["t"]), duration_s=float(env.t),
                 force_limit_n=env.force_limit_n, timeout_s=env.timeout_s)
+    meta.update(env.task.episode_metrics())
     if own:
         env.close()
     return arrays, meta

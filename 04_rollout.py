@@ -91,12 +91,13 @@ DEFAULT_SEED = 1000             # first held-out seed (01_collect demonstrations
 MAX_STEP_TRANSLATION_M = 0.005  # per control step (0.1 s), i.e. 5 cm/s
 MAX_STEP_ROTATION_RAD = math.radians(1.0)  # per control step, i.e. 10 deg/s
 # How far the commanded target may lead the measured TCP downward (world z, the
-# insertion axis) is the task's: 01_collect Task.max_z_lead_m (peg 5 mm, connector
-# 9.9 mm). Under the impedance law the static contact force is K_z times this lead, so
-# it bounds a learned press below the 5 N safety limit while leaving the expert's own
-# press room. Our choice, not the paper's: it is the "clamped" of the paper's pipeline
-# made force-aware, as force-limited impedance controllers on real arms do.
-# --max-z-lead overrides it; 0 turns it off.
+# insertion axis). Under the impedance law the static contact force is K_z times this
+# lead, so 5 mm bounds a press at 2.5 N (K_z = 500 N/m), half the 5 N safety limit,
+# while the expert never leads by more than 3 mm (its 1.5 N press; measured over 200
+# demonstrations). Our choice, not the paper's: it is the "clamped" of the paper's
+# pipeline made force-aware, as force-limited impedance controllers on real arms do.
+# Off with --max-z-lead 0.
+MAX_Z_LEAD_M = 0.005
 # The workspace box is the task's (01_collect: env.workspace, world frame, m).
 GRIPPER_RANGE_M = (0.0, 0.08)   # Panda finger opening command (two fingers of 0-0.04 m)
 
@@ -266,6 +267,13 @@ def decision_noise(cfg, seed, decision, attempt=0):
     return torch.randn((1, int(cfg.T_h), int(cfg.d_action)), generator=g)
 
 
+def task_max_z_lead_m(task):
+    """The z-lead clamp for `task`: its Task.max_z_lead_m where it sets one (a task that
+    must press harder than the peg, e.g. erase), else MAX_Z_LEAD_M."""
+    lead = getattr(C.task_class(task), "max_z_lead_m", None)
+    return MAX_Z_LEAD_M if lead is None else float(lead)
+
+
 # ---------------------------------------------------------------------------------------
 # Clamp: workspace box, max translation and rotation per step
 # ---------------------------------------------------------------------------------------
@@ -276,7 +284,7 @@ class Clamp:
 
     def __init__(self, box_lo, box_hi, max_step_m=MAX_STEP_TRANSLATION_M,
                  max_step_rad=MAX_STEP_ROTATION_RAD, gripper_lo=0.0, gripper_hi=0.08,
-                 max_z_lead_m=C.Task.max_z_lead_m):
+                 max_z_lead_m=MAX_Z_LEAD_M):
         self.max_z_lead_m = float(max_z_lead_m)
         self.box_lo = np.asarray(box_lo, float)
         self.box_hi = np.asarray(box_hi, float)
@@ -287,11 +295,11 @@ class Clamp:
 
     @classmethod
     def from_env(cls, env, max_z_lead_m=None):
-        """The task's workspace box (01_collect Env.workspace), the default step limits and
-        the task's z lead (Task.max_z_lead_m) unless max_z_lead_m is given."""
+        """The task's workspace box (01_collect Env.workspace) and the default step limits;
+        max_z_lead_m None: the task's (task_max_z_lead_m)."""
         lo, hi = env.workspace
         if max_z_lead_m is None:
-            max_z_lead_m = env.task.max_z_lead_m
+            max_z_lead_m = task_max_z_lead_m(env.task_name)
         return cls(lo, hi, gripper_lo=GRIPPER_RANGE_M[0], gripper_hi=GRIPPER_RANGE_M[1],
                    max_z_lead_m=max_z_lead_m)
 
@@ -299,7 +307,7 @@ class Clamp:
                  tcp_pos=None):
         """-> (pos (3,), quat (4,), gripper float) within the limits. A non-finite part
         of the request holds the previous target's. tcp_pos (the measured TCP, world):
-        with it, the target's z is kept at most max_z_lead_m below it (Task.max_z_lead_m)."""
+        with it, the target's z is kept at most max_z_lead_m below it (MAX_Z_LEAD_M)."""
         pos = np.asarray(pos, float)
         prev_pos = np.asarray(prev_pos, float)
         if not np.all(np.isfinite(pos)):
@@ -415,6 +423,9 @@ def rollout_episode(policy, normalizer, ckpt, seed, n_infer, n_action, timeout_s
         if final_offset is not None:          # analysis only: the policy never sees it
             out["start_offset_mm"] = round(1000 * float(np.linalg.norm(start_offset)), 3)
             out["final_offset_mm"] = round(1000 * float(np.linalg.norm(final_offset)), 3)
+        # task-specific figures (erase: the fraction of marks erased); none for the peg
+        out.update({k: round(v, 4) if isinstance(v, float) else v
+                    for k, v in env.task.episode_metrics().items()})
     finally:
         if own_env:
             env.close()
@@ -624,6 +635,8 @@ def summarize(records, extra=None):
         "final_offset_mm_median": _median_of(records, "final_offset_mm"),
         "seeds": sorted(r["seed"] for r in records),
     }
+    if any("marks_erased" in r for r in records):      # the erase task
+        s["marks_erased_mean"] = float(np.mean([r.get("marks_erased", 0.0) for r in records]))
     if extra:
         s.update(extra)
     return s
@@ -883,8 +896,8 @@ def build_parser():
                     help="safety abort threshold in N on the filtered wrist force (default 01_collect.FORCE_LIMIT_N = 5)")
     ap.add_argument("--max-z-lead", type=float, default=None,
                     help="m: keep each target at most this far below the measured TCP in "
-                         "z (bounds the static press at K_z x this; 0 = off; default: the "
-                         "task's Task.max_z_lead_m, 0.005 for the peg)")
+                         "z (bounds the static press at K_z x this; 0 = off; default the "
+                         f"task's, {MAX_Z_LEAD_M} for the peg)")
     ap.add_argument("--no-cache", action="store_true",
                     help="re-encode all T_w frames at every decision (for checks; same actions)")
     ap.add_argument("--video", type=int, nargs="?", const=1, default=0,
@@ -979,7 +992,9 @@ def run(args):
         raise RolloutError(f"--n-infer {n_infer}: must be in 1..N_diff={policy.cfg.N_diff}")
     if args.timeout is not None and not args.timeout > 0:
         raise RolloutError(f"--timeout {args.timeout}: must be > 0 s")
-    if args.max_z_lead is not None and not args.max_z_lead >= 0:
+    if args.max_z_lead is None:
+        args.max_z_lead = task_max_z_lead_m(args.task or ckpt["task"])
+    if not args.max_z_lead >= 0:
         raise RolloutError(f"--max-z-lead {args.max_z_lead}: must be >= 0 m")
     if args.force_limit is not None and not args.force_limit > 0:
         raise RolloutError(f"--force-limit {args.force_limit}: must be > 0 N")
@@ -996,9 +1011,7 @@ def run(args):
         "perturb": list(perturb), "mask": list(mask), "extra_mask": list(extra_mask),
         "use_cache": not args.no_cache, "cutoff_s": cutoff_s, "out": args.out,
         "video_seeds": seeds[:args.video] if cutoff_s is None else [],
-        "fusion": ckpt.get("fusion"),
-        "max_z_lead_m": float(args.max_z_lead if args.max_z_lead is not None
-                              else C.task_class(args.task or ckpt["task"]).max_z_lead_m),
+        "fusion": ckpt.get("fusion"), "max_z_lead_m": float(args.max_z_lead),
     }
     del policy  # the workers load their own copy
     records = evaluate(settings, seeds, args.workers, progress=not args.quiet)

@@ -95,6 +95,17 @@ def test_summary_counts_and_success_only_times():
     assert s["reasons"] == {"success": 3, "force": 1, "timeout": 1}
     assert s["failures"] == {"force": 1, "timeout": 1}        # successes are not failures
     assert (s["ci_low"], s["ci_high"]) == pytest.approx(R.wilson_interval(3, 5))
+    assert "marks_erased_mean" not in s                       # the peg has no marks
+    for r, m in zip(rec, [1.0, 1.0, 1.0, 0.25, 0.5]):         # the erase task's records
+        r["marks_erased"] = m
+    assert R.summarize(rec)["marks_erased_mean"] == pytest.approx(0.75)
+
+
+def test_z_lead_clamp_is_the_tasks():
+    assert R.task_max_z_lead_m("peg") == R.MAX_Z_LEAD_M == 0.005
+    assert R.task_max_z_lead_m("erase") == 0.008
+    # the connector's seat needs 4.5-5 N: its lead passes a 4.75 N press, not a 5 N one
+    assert 4.75 < R.task_max_z_lead_m("connector") * R.C.K_Z_N_PER_M < R.C.FORCE_LIMIT_N
 
 
 @pytest.mark.parametrize("n", [1, 7, 200])
@@ -714,8 +725,4 @@ def test_clamp_keeps_the_target_within_its_z_lead_of_the_measured_tcp():
     off = R.Clamp(lo, hi, max_z_lead_m=0.0)
     deep = prev + np.array([0.0, 0.0, -0.003])
     np.testing.assert_allclose(off(deep, q, 0.02, prev, q, 0.02, tcp)[0], deep, atol=1e-12)
-    # the default is the task's: the peg's bounds its press at half the 5 N limit; the
-    # connector's leaves its 4.75 N seat room and stays under the limit
-    assert R.C.PegTask.max_z_lead_m * R.C.K_Z_N_PER_M <= 0.5 * R.C.FORCE_LIMIT_N + 1e-9   # 2.5 N
-    conn = R.C.task_class("connector").max_z_lead_m * R.C.K_Z_N_PER_M
-    assert 4.75 < conn < R.C.FORCE_LIMIT_N
+    assert R.MAX_Z_LEAD_M * R.C.K_Z_N_PER_M <= 0.5 * R.C.FORCE_LIMIT_N + 1e-9   # 2.5 N
