@@ -6,8 +6,9 @@ Nothing here is needed to run the method; each command measures one chapter:
         01_collect's expert over 200 seeds (success, F/T walks, steps, forces), the same
         seeds without the walk, physics / rendering speed, passive capture range and the
         touch-down force against speed; writes OUT/benchmark.json (about 3 min, 2 cores).
-        With --task connector (--workers 1, 8 min): the same expert figures, the socket's
-        share of the wrist image and its contrast, and the floor impact against the
+        With --task connector (--workers 1, 10 min): the same expert figures, the expert
+        blind (touch only, 50 seeds), the socket's share of the wrist image and its
+        contrast, and the floor impact against the
         final-approach speed in place of the peg's capture range and touch-down
     .venv/bin/python tools/bench.py collect --task erase --episodes 200 --workers 1 --out runs/erase_bench
         tasks/erase.py's expert over 200 seeds (success, marks erased, normal force mean /
@@ -275,6 +276,8 @@ def bench_collect(task="peg", n_seeds=100, workers=2, seed=0, clearance_m=None, 
         res["impact_peak_n"] = {f"{v * 1e3:.0f}mm_s": measure_impact(task, v)
                                 for v in (C.PegExpert.approach_speed_mps, 0.01, 0.02, 0.05)}
     elif task == "connector":
+        sight = _map(_bench_connector_no_vision, jobs[:min(n_seeds, 50)], workers, "no vision")
+        res.update(no_vision_success_rate=float(np.mean(sight)), no_vision_seeds=len(sight))
         res["socket_visibility"] = measure_socket_visibility(seeds=range(seed, seed + 20))
         res["floor_impact_peak_n"] = {f"{v * 1e3:.0f}mm_s": measure_floor_impact(v, seed)
                                       for v in (0.002, 0.005, 0.02)}
@@ -328,6 +331,25 @@ def measure_socket_visibility(seeds=range(20), size=C.IMAGE_SIZE_PX):
     return dict(image_size=size, seeds=[min(seeds), max(seeds)], in_view=float(np.mean(np.array(share) > 0)),
                 share_pct=q(share), contrast_grey=q(contrast),
                 socket_vs_ring_grey=q(local) if local else None)
+
+
+def _bench_connector_no_vision(job):
+    """The connector expert blind: it takes the socket to be right under its start
+    (aim_xy = the start xy, no visual servo), then searches by touch as usual, for 40 s.
+    Succeeds only where touch alone recovers the start offset."""
+    task, seed, clearance_m = job
+    env = C.make_env(task, seed, 8, clearance_m=clearance_m, timeout_s=40.0)
+    env.render_enabled = False
+    obs = env.reset()
+    ex = env.expert()
+    ex.aim_xy = obs["tcp_pos"][:2].copy()
+    ex.deadband_m = float("inf")
+    while env.status == "running":
+        pos, quat, grip, _ = ex.act(obs)
+        obs = env.step(pos, quat, grip)
+    ok = env.status == "success"
+    env.close()
+    return ok
 
 
 def measure_floor_impact(speed_mps, seed=0):
