@@ -55,11 +55,11 @@ writes 200 demonstrations at 80 px in about 6-9 minutes on one core of the share
 machine (35 a minute per core at 80 px when it is quiet, 50 a minute without rendering).
     python tools/bench.py collect --task connector --episodes 200 --workers 1 \
         --out runs/connector_bench
-measures the expert (8 minutes). On seeds 0-199 (RESULTS.md "Connector world and
-expert" has the full table): 198/200 seated (the 2 misses are search timeouts), every
-one after a touch search; with the walk switched off 0/50, blind (touch only) 5/50;
-median 13.5 s (136 steps),
-at most 25.7 s; largest filtered |f| 4.64 N (the seat), touch-down 1.6 N filtered. At
+measures the expert (about 10 minutes). On seeds 0-199 (RESULTS.md "Connector world
+and expert" has the full table): 198/200 seated (the 2 misses are search timeouts),
+every one after a touch search; with the walk switched off 0/50, blind (touch only)
+5/50; median 13.5 s (136 steps), at most 25.7 s; largest filtered |f| 4.64 N (the
+seat), touch-down 1.6 N filtered. At
 80 px the socket is 0.76% of the start image (0.61-1.03%, 20 seeds) and its mean grey
 level differs from the board around it by 4.3 levels of 255 (0.1-9.5).
 """
