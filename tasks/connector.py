@@ -11,7 +11,8 @@ The world (all sizes in mm unless named otherwise):
   F/T then reads the contact force and nothing slips). Above it a 16 x 10 x 43 housing,
   part of the same link, sits between the closed fingers. The TCP is the centre of the
   plug's bottom face, PLUG_TIP_PAST_FINGERS_M = 22 mm past the fingertips: with less
-  (15 mm) the closed fingertips reach the socket's top before the plug reaches its floor.
+  (15 mm, in an earlier probe) the closed fingertips hit the socket's top before the plug
+  reached its floor.
 - Socket: four 2 mm walls, 8 deep, around a (12 + c) x (6 + c) opening, c = clearance_m
   = 0.8 mm total (0.4 per side); its floor is the board's top. Board and walls are one
   static body (the "fixture"), so "plug on the socket" is one pair of bodies to check.
@@ -125,13 +126,13 @@ class ConnectorTask(C.Task):
     workspace_lo = np.array([0.45, -0.10, 0.0])
     workspace_hi = np.array([0.65, 0.10, 0.20])
     # 04_rollout's force-aware clamp: the seat needs a 4.75 N press = 9.5 mm of lead at
-    # K_z = 500 N/m; 9.9 mm (4.95 N static) leaves the expert's measured maximum lead
-    # room and stays under the 5 N abort (RESULTS.md "Connector world and expert").
+    # K_z = 500 N/m; 9.9 mm (4.95 N static) passes the expert's largest lead (9.18 mm
+    # over 200 demonstrations: it succeeds at about 4.6 N) and stays under the 5 N abort.
     max_z_lead_m = 0.0099
 
     def tool_xml(self):
-        """The plug link: origin = the plug's bottom face centre (the TCP), z up into the
-        hand (hand z points out of the gripper, so the plug lies at negative z)."""
+        """The plug link: origin = the plug's bottom face centre (the TCP), axes the
+        hand's (z out of the gripper), so plug and housing lie at negative z."""
         px, py, pz = PLUG_SIZE_M
         hx, hy, hz = HOUSING_SIZE_M
         plug_c, house_c = -pz / 2, -pz - hz / 2
