@@ -43,7 +43,9 @@ Run (knobs default to reproduce.sh's environment variables, flags override them)
     .venv/bin/python tools/experiments.py --report-only      # tables/figures from disk
 prints one line per training and evaluation (skipped, or the stage command it runs), then
 each experiment's rates next to the paper's and the McNemar pairs with p < 0.05. Wall time
-of the full set (6 trainings, 17 evaluations of 200 seeds) on 2 cores: not yet measured.
+of the full set (6 trainings, 17 evaluations of 200 seeds) on 2 cores: about 4 h alone
+beyond the main job (a training about 29 min, an evaluation about 5 min, measured by
+stage; README "Experiments"), so it spans sessions and resumes.
 """
 import argparse
 import dataclasses
