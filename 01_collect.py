@@ -339,9 +339,15 @@ class Task(abc.ABC):
     def success(self):
         """True once the task's success rule holds (privileged state)."""
 
-    @abc.abstractmethod
     def phase(self):
-        """The current PHASES index, from privileged state."""
+        """The current phase index (into `phases`), never decreasing within an episode:
+        the largest phase_now() since build() (which sets self._phase = 0)."""
+        self._phase = max(self._phase, self.phase_now())
+        return self._phase
+
+    @abc.abstractmethod
+    def phase_now(self):
+        """The phase index that the privileged state shows at this instant."""
 
     @abc.abstractmethod
     def expert(self, rng):
@@ -475,8 +481,7 @@ class PegTask(Task):
         return bool(h[2] <= -self.insert_depth_m and abs(h[0]) < self.half_w
                     and abs(h[1]) < self.half_w)
 
-    def phase(self):
-        """Privileged phase, never decreasing within an episode."""
+    def phase_now(self):
         h = self.tip_in_hole_frame()
         inside = abs(h[0]) < self.half_w + 1e-4 and abs(h[1]) < self.half_w + 1e-4
         if self.success():
@@ -487,8 +492,7 @@ class PegTask(Task):
             ph = 1
         else:
             ph = 0
-        self._phase = max(self._phase, ph)
-        return self._phase
+        return ph
 
     def expert(self, rng):
         return PegExpert(self, rng)

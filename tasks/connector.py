@@ -302,10 +302,10 @@ class ConnectorTask(C.Task):
                 self._seat_since_t, self._success = None, False
         return self._success
 
-    def phase(self):
+    def phase_now(self):
         """approach (0) until the plug touches the fixture, search (1), insertion (2) once
         its centre is over the opening and its bottom 1 mm below the wall top, done (3)
-        on success; never decreasing."""
+        on success (Task.phase keeps it from decreasing)."""
         h = self.plug_in_socket_frame()
         inside = bool(np.all(np.abs(h[:2]) < self.half_open + 1e-4))
         if self.success():
@@ -316,8 +316,7 @@ class ConnectorTask(C.Task):
             ph = 1
         else:
             ph = 0
-        self._phase = max(self._phase, ph)
-        return self._phase
+        return ph
 
     def expert(self, rng):
         return ConnectorExpert(self, rng)

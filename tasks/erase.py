@@ -354,8 +354,7 @@ class EraseTask(C.Task):
     def success(self):
         return bool(self.erased.all() and self.pad_height_m() >= RETREAT_HEIGHT_M)
 
-    def phase(self):
-        """Privileged phase, never decreasing within an episode."""
+    def phase_now(self):
         if self.erased.all():
             ph = 3 if self.pad_height_m() >= RETREAT_HEIGHT_M else 2
         elif self._phase >= 1 or self.p.getContactPoints(self.env.robot.id, self.surface_id,
@@ -363,8 +362,7 @@ class EraseTask(C.Task):
             ph = 1
         else:
             ph = 0
-        self._phase = max(self._phase, ph)
-        return self._phase
+        return ph
 
     def expert(self, rng):
         return EraseExpert(self, rng)
