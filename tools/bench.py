@@ -87,6 +87,15 @@ def _bench_one(job):
 NO_TOUCH_TIMEOUT_S = {"peg": 10.0, "connector": 40.0}
 
 
+def _run_to_end(env, ex, obs):
+    """Step expert `ex` (often one with a sense switched off) from observation `obs`
+    until the episode ends. -> the final status."""
+    while env.status == "running":
+        pos, quat, grip, _ = ex.act(obs)
+        obs = env.step(pos, quat, grip)
+    return env.status
+
+
 def _bench_no_touch(job):
     """The expert with its F/T walk switched off (it presses where its approach left it
     and waits): succeeds only when that falls inside the passive capture range."""
@@ -97,10 +106,7 @@ def _bench_no_touch(job):
     obs = env.reset()
     ex = env.expert()
     ex.walk_step_m = 0.0
-    while env.status == "running":
-        pos, quat, grip, _ = ex.act(obs)
-        obs = env.step(pos, quat, grip)
-    ok = env.status == "success"
+    ok = _run_to_end(env, ex, obs) == "success"
     env.close()
     return ok
 
@@ -171,9 +177,7 @@ def _bench_erase_open_loop(job):
     env.render_enabled = False
     obs = env.reset(seed)
     ex = erase.EraseExpert(env.task, env._rng_expert, open_loop=True)
-    while env.status == "running":
-        pos, quat, grip, _ = ex.act(obs)
-        obs = env.step(pos, quat, grip)
+    _run_to_end(env, ex, obs)
     out = dict(seed=seed, success=env.status == "success", status=env.status,
                max_force_n=float(env.max_force_n), **env.task.episode_metrics())
     env.close()
@@ -344,10 +348,7 @@ def _bench_connector_no_vision(job):
     ex = env.expert()
     ex.aim_xy = obs["tcp_pos"][:2].copy()
     ex.deadband_m = float("inf")
-    while env.status == "running":
-        pos, quat, grip, _ = ex.act(obs)
-        obs = env.step(pos, quat, grip)
-    ok = env.status == "success"
+    ok = _run_to_end(env, ex, obs) == "success"
     env.close()
     return ok
 
