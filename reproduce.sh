@@ -1,10 +1,15 @@
 #!/usr/bin/env bash
-# The quick end-to-end reproduction on `peg` (README "Main job"), stage by stage:
+# The quick end-to-end reproduction (README "Main job"), stage by stage:
 #   01 collect expert demonstrations -> 02 preprocess -> 03 train SO-TA (quick preset)
 #   -> 04 evaluate on held-out seeds -> 05 explain one held-out episode,
-# then a final report with each stage's share of the wall time.
+# then a final report with each stage's share of the wall time. The task is peg unless
+# TASK says otherwise (TASK=connector or TASK=erase: the same stages, unchanged).
 #
 #   bash reproduce.sh              # the quick reproduction (SO-TA only)
+#   TASK=connector bash reproduce.sh cutoff
+#                                  # then the cutoff-and-reset wrapper (Sec. VII-C) live
+#                                  # on the next EVAL_EPISODES seeds, its cutoff selected
+#                                  # by bootstrapping the single-attempt evaluation
 #   bash reproduce.sh baselines    # then CA and concatenation on the same data and
 #                                  # seeds, and the SO-TA checkpoint with force / image
 #                                  # zero-masked at evaluation (longer)
@@ -13,7 +18,7 @@
 #                                  # and their report in $RUNS/experiments (much longer)
 #
 # Every stage is resumable: rerunning the script skips what is already on disk.
-# Knobs (environment variables): EPISODES (demonstrations), EVAL_EPISODES (rollouts),
+# Knobs (environment variables): TASK (peg, connector, erase), EPISODES (demonstrations), EVAL_EPISODES (rollouts),
 # EVAL_SEED (first held-out seed), IMAGE_SIZE, DATA, RUNS, STEPS (training steps; empty
 # keeps the preset's), PY (python interpreter); for experiments also EXPLAIN_EPISODES,
 # VIDEOS=0, TIMEOUT, N_INFER, TRAIN_THREADS (tools/experiments.py --help).
@@ -25,12 +30,14 @@ EPISODES=${EPISODES:-200}
 EVAL_EPISODES=${EVAL_EPISODES:-200}
 EVAL_SEED=${EVAL_SEED:-1000}
 IMAGE_SIZE=${IMAGE_SIZE:-80}
-DATA=${DATA:-data/peg}
+TASK=${TASK:-peg}
+DATA=${DATA:-data/$TASK}
 RUNS=${RUNS:-runs}
 STEPS=${STEPS:-}
 WORKERS=${WORKERS:-2}
 MODE=${1:-quick}
-case "$MODE" in quick|baselines|experiments) ;; *) echo "error: unknown mode '$MODE' (use: quick, baselines, experiments)" >&2; exit 2;; esac
+case "$MODE" in quick|baselines|experiments|cutoff) ;; *) echo "error: unknown mode '$MODE' (use: quick, baselines, experiments, cutoff)" >&2; exit 2;; esac
+case "$TASK" in peg|connector|erase) ;; *) echo "error: TASK='$TASK' is not a task (use: peg, connector, erase)" >&2; exit 2;; esac
 
 TIMES_FILE="$RUNS/reproduce_times.tsv"
 mkdir -p "$RUNS"
@@ -48,29 +55,39 @@ steps_flag=(); [ -n "$STEPS" ] && steps_flag=(--steps "$STEPS")
 train_and_eval() {  # train_and_eval FUSION
   local f=$1
   stage "train_$f" "$PY" 03_train.py --data "$DATA/dataset.npz" --fusion "$f" --preset quick \
-        --out "$RUNS/peg_$f" "${steps_flag[@]}" --resume
-  stage "eval_$f" "$PY" 04_rollout.py --ckpt "$RUNS/peg_$f/ckpt.pt" --episodes "$EVAL_EPISODES" \
-        --seed "$EVAL_SEED" --workers "$WORKERS" --out "$RUNS/peg_$f/eval"
+        --out "$RUNS/${TASK}_$f" "${steps_flag[@]}" --resume
+  stage "eval_$f" "$PY" 04_rollout.py --ckpt "$RUNS/${TASK}_$f/ckpt.pt" --episodes "$EVAL_EPISODES" \
+        --seed "$EVAL_SEED" --workers "$WORKERS" --out "$RUNS/${TASK}_$f/eval"
 }
 
-stage collect "$PY" 01_collect.py --task peg --episodes "$EPISODES" --out "$DATA" --seed 0 \
+stage collect "$PY" 01_collect.py --task "$TASK" --episodes "$EPISODES" --out "$DATA" --seed 0 \
       --workers "$WORKERS" --image-size "$IMAGE_SIZE"
 stage preprocess "$PY" 02_preprocess.py --raw "$DATA" --out "$DATA/dataset.npz" --image-size "$IMAGE_SIZE"
 train_and_eval sota
 # Explain a validation episode (never trained on): the dataset records the split.
 EXPLAIN_EP=$("$PY" -c "import importlib,sys; d=importlib.import_module('02_preprocess').load_dataset(sys.argv[1]); print(d.meta['val_episodes'][0])" "$DATA/dataset.npz")
-stage explain "$PY" 05_explain.py --ckpt "$RUNS/peg_sota/ckpt.pt" --episode "$EXPLAIN_EP" \
-      --out "$RUNS/peg_sota/explain"
+stage explain "$PY" 05_explain.py --ckpt "$RUNS/${TASK}_sota/ckpt.pt" --episode "$EXPLAIN_EP" \
+      --out "$RUNS/${TASK}_sota/explain"
 
 if [ "$MODE" = baselines ]; then
   train_and_eval ca
   train_and_eval concat
-  stage eval_sota_mask_force "$PY" 04_rollout.py --ckpt "$RUNS/peg_sota/ckpt.pt" --episodes "$EVAL_EPISODES" \
-        --seed "$EVAL_SEED" --workers "$WORKERS" --mask force --out "$RUNS/peg_sota/eval_mask_force"
-  stage eval_sota_mask_image "$PY" 04_rollout.py --ckpt "$RUNS/peg_sota/ckpt.pt" --episodes "$EVAL_EPISODES" \
-        --seed "$EVAL_SEED" --workers "$WORKERS" --mask image --out "$RUNS/peg_sota/eval_mask_image"
-  stage compare "$PY" 04_rollout.py --compare "$RUNS/peg_sota/eval" "$RUNS/peg_ca/eval" "$RUNS/peg_concat/eval" \
-        "$RUNS/peg_sota/eval_mask_force" "$RUNS/peg_sota/eval_mask_image" --out "$RUNS/compare"
+  stage eval_sota_mask_force "$PY" 04_rollout.py --ckpt "$RUNS/${TASK}_sota/ckpt.pt" --episodes "$EVAL_EPISODES" \
+        --seed "$EVAL_SEED" --workers "$WORKERS" --mask force --out "$RUNS/${TASK}_sota/eval_mask_force"
+  stage eval_sota_mask_image "$PY" 04_rollout.py --ckpt "$RUNS/${TASK}_sota/ckpt.pt" --episodes "$EVAL_EPISODES" \
+        --seed "$EVAL_SEED" --workers "$WORKERS" --mask image --out "$RUNS/${TASK}_sota/eval_mask_image"
+  stage compare "$PY" 04_rollout.py --compare "$RUNS/${TASK}_sota/eval" "$RUNS/${TASK}_ca/eval" "$RUNS/${TASK}_concat/eval" \
+        "$RUNS/${TASK}_sota/eval_mask_force" "$RUNS/${TASK}_sota/eval_mask_image" --out "$RUNS/compare"
+fi
+if [ "$MODE" = cutoff ]; then
+  # held-out seeds after the evaluation's: the cutoff is selected on those, tested on these
+  stage cutoff "$PY" 04_rollout.py --ckpt "$RUNS/${TASK}_sota/ckpt.pt" --episodes "$EVAL_EPISODES" \
+        --seed "$((EVAL_SEED + EVAL_EPISODES))" --workers "$WORKERS" --cutoff auto \
+        --cutoff-from "$RUNS/${TASK}_sota/eval" --out "$RUNS/${TASK}_sota/eval_cutoff"
+fi
+if [ "$TASK" != peg ]; then   # the policy beside its expert: rates, time densities, task metrics
+  stage task_report "$PY" tools/task_report.py --data "$DATA" --eval "$RUNS/${TASK}_sota/eval" \
+        --out "$RUNS/${TASK}_sota/report"
 fi
 if [ "$MODE" = experiments ]; then
   stage experiments "$PY" tools/experiments.py --data "$DATA/dataset.npz" --runs "$RUNS" \
@@ -79,15 +96,16 @@ fi
 mv "$TIMES_FILE.new" "$TIMES_FILE"
 
 # ---- final report -------------------------------------------------------------------
-"$PY" - "$DATA" "$RUNS" "$TIMES_FILE" <<'EOF'
+"$PY" - "$DATA" "$RUNS" "$TIMES_FILE" "$TASK" <<'EOF'
 import json, sys, os
-data, runs, times_file = sys.argv[1:4]
+data, runs, times_file, task = sys.argv[1:5]
 expert = json.load(open(os.path.join(data, "summary.json")))
-print("\n================ SO-TA quick reproduction: report ================")
+print(f"\n================ SO-TA quick reproduction on {task}: report ================")
 print(f"expert: {expert['successes']}/{expert['attempts']} attempts succeeded "
       f"({100 * expert['expert_success_rate']:.1f}%), {expert['episodes']} demonstrations")
-for name in ("peg_sota/eval", "peg_ca/eval", "peg_concat/eval",
-             "peg_sota/eval_mask_force", "peg_sota/eval_mask_image"):
+for name in (f"{task}_sota/eval", f"{task}_ca/eval", f"{task}_concat/eval",
+             f"{task}_sota/eval_mask_force", f"{task}_sota/eval_mask_image",
+             f"{task}_sota/eval_cutoff"):
     p = os.path.join(runs, name, "summary.json")
     if not os.path.exists(p):
         continue
@@ -97,6 +115,12 @@ for name in ("peg_sota/eval", "peg_ca/eval", "peg_concat/eval",
           f"(95% Wilson {100 * s['ci_low']:.1f}-{100 * s['ci_high']:.1f}%), "
           f"success-only time mean {mean_t if mean_t is None else round(mean_t, 1)} s, "
           f"median {med_t if med_t is None else round(med_t, 1)} s, failures {s.get('failures', {})}")
+    if name.endswith("eval_cutoff") and s.get("success_time_p99_s") is not None:
+        cfg = json.load(open(os.path.join(runs, name, "eval_config.json")))
+        pred = json.load(open(os.path.join(runs, f"{task}_sota/eval/cutoff.json")))
+        print(f"{'':28s} live cutoff {cfg['cutoff_s']:g} s: total time-to-success p99 "
+              f"{s['success_time_p99_s']:.1f} s at {100 * s['success_rate']:.1f}% (bootstrap "
+              f"predicted p99 {pred['p_s']:.1f} s at {100 * pred['success_rate']:.1f}%)")
     if s.get("final_offset_mm_median") is not None:
         print(f"{'':28s} lateral offset from the hole (analysis only), median: start "
               f"{s['start_offset_mm_median']:.2f} mm -> end {s['final_offset_mm_median']:.2f} mm")
@@ -106,9 +130,9 @@ print(f"\nwall time {total / 60:.1f} min; share by stage:")
 for name, sec in rows:
     print(f"  {name:22s} {int(sec):6d} s  {100 * int(sec) / total:5.1f}%")
 print(f"\nlearning curve (success and vision probe vs training samples; RESULTS.md has the "
-      f"measured one): .venv/bin/python tools/learning_curve.py --run {runs}/peg_sota "
-      f"--data {data}/dataset.npz  (kept checkpoints {runs}/peg_sota/ckpt_*.pt)")
-print(f"\nfigures: {runs}/peg_sota/eval (success bar, time KDE), {runs}/peg_sota/explain "
+      f"measured one): .venv/bin/python tools/learning_curve.py --run {runs}/{task}_sota "
+      f"--data {data}/dataset.npz  (kept checkpoints {runs}/{task}_sota/ckpt_*.pt)")
+print(f"\nfigures: {runs}/{task}_sota/eval (success bar, time KDE), {runs}/{task}_sota/explain "
       f"(heatmaps, ratios), {data} (contact sheet)")
 if os.path.exists(os.path.join(runs, "experiments", "experiments.md")):
     print(f"experiments: {runs}/experiments/experiments.md (tables, McNemar, figures, videos)")

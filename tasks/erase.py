@@ -279,6 +279,7 @@ class EraseTask(C.Task):
         semi = np.array([rng.uniform(*MARK_BLOB_SEMI_S_M), rng.uniform(*MARK_BLOB_SEMI_U_M)])
         ang = rng.uniform(0, 2 * math.pi, N_MARKS)
         rad = np.sqrt(rng.uniform(0, 1, N_MARKS))
+        self.blob_centre_su = centre     # (s, u) m, within +-MARK_CENTRE_RANGE_M (reports)
         self.marks_su = centre + semi * np.c_[rad * np.cos(ang), rad * np.sin(ang)]   # (M, 2)
         self.marks_world = np.array([S.point(s, u) for s, u in self.marks_su])        # (M, 3)
         self.erased = np.zeros(N_MARKS, bool)

@@ -197,6 +197,12 @@ def test_experiments_command_end_to_end_and_resume(tmp_path):
     for row in interp["phases"].values():
         assert sum(row[m]["mean"] for m in ("force", "pose", "vision")) == pytest.approx(1.0)
     assert (rep / "interpretability.png").stat().st_size > 0
+    assert interp["task"] == "peg" and (rep / "heatmaps.png").stat().st_size > 0
+    maps = ex.phase_maps(interp["per_episode"], str(rep / "explain"))
+    assert sorted(m[0] for m in maps) == sorted(interp["phases"])      # every phase
+    order = [m[0] for m in maps]                                      # in task order
+    assert order == [n for n in ("approach", "search", "insertion", "done") if n in order]
+    assert all(rgb.shape == (32, 32, 3) and rgb.dtype.name == "uint8" for _, _, rgb, _ in maps)
     # videos: an untrained policy only fails; the replay repeats the evaluated episode
     vids = doc["videos"]
     assert {v["experiment"] for v in vids} == {"fusion", "ablation", "perturbation"}

@@ -62,7 +62,7 @@ sys.path.insert(0, ROOT)
 from lib import import_stage as _stage  # noqa: E402
 from lib import run_command  # noqa: E402
 from lib.checkpoint import CheckpointError, load_policy  # noqa: E402
-from lib.files import atomic_write, atomic_write_json, pyplot, save_figure  # noqa: E402
+from lib.files import atomic_savez, atomic_write, atomic_write_json, pyplot, save_figure  # noqa: E402
 from tools import perturb_sheet, report, stats  # noqa: E402
 from tools.video import write_rollout_video  # noqa: E402
 
@@ -350,10 +350,11 @@ def validation_episodes(meta, data_path):
     return out
 
 
-def explain_episodes(ckpt_path, episodes, out_dir, progress=False):
+def explain_episodes(ckpt_path, episodes, out_dir, progress=False, task=None):
     """05_explain.explain_episode on each episode, its per-phase statistics
-    (05_explain.phase_stats) cached in out_dir/EPISODE.json for this checkpoint step.
-    -> [per-episode dict(episode, frames, phases)]."""
+    (05_explain.phase_stats) cached in out_dir/EPISODE.json for this checkpoint step, and
+    per phase the mean frame and the mean eq. (heatmap) in out_dir/EPISODE_maps.npz
+    (none for concat). -> [per-episode dict(episode, frames, phases, maps)]."""
     ex, pre = _stage("05_explain"), _stage("02_preprocess")
     os.makedirs(out_dir, exist_ok=True)
     policy = normalizer = ckpt = None
@@ -361,9 +362,11 @@ def explain_episodes(ckpt_path, episodes, out_dir, progress=False):
     out = []
     for ep in episodes:
         cache = os.path.join(out_dir, os.path.splitext(os.path.basename(ep))[0] + ".json")
-        if os.path.exists(cache) and _read_json(cache).get("ckpt_step") == step:
-            out.append(_read_json(cache))
-            continue
+        if os.path.exists(cache):
+            doc = _read_json(cache)
+            if doc.get("ckpt_step") == step and "maps" in doc:
+                out.append(doc)
+                continue
         if policy is None:
             try:
                 policy, normalizer, ckpt = load_policy(ckpt_path, device="cpu", use_ema=True)
@@ -377,7 +380,15 @@ def explain_episodes(ckpt_path, episodes, out_dir, progress=False):
                                   progress=progress)
         doc = {"episode": ep, "ckpt": ckpt_path, "ckpt_step": step, "fusion": policy.fusion,
                "frames": int(len(expl.frames)), "success": bool(meta.get("success", True)),
-               "phases": ex.phase_stats(expl.ratios, expl.phase, expl.zeta)}
+               "phases": ex.phase_stats(expl.ratios, expl.phase, expl.zeta, task=task),
+               "maps": None}
+        if expl.heat is not None:
+            phases = sorted(set(expl.phase.tolist()))
+            maps = os.path.splitext(cache)[0] + "_maps.npz"
+            atomic_savez(maps, phase=np.array(phases),
+                         rgb_mean=np.stack([expl.frames[expl.phase == p].mean(0) for p in phases]),
+                         heat_mean=np.stack([expl.heat[expl.phase == p].mean(0) for p in phases]))
+            doc["maps"] = os.path.basename(maps)
         _write_json(cache, doc)
         out.append(doc)
     return out
@@ -414,9 +425,9 @@ def _phase_index(per_episode, name):
     return 99
 
 
-def plot_phase_shares(agg, per_episode, path, title=""):
+def plot_phase_shares(agg, per_episode, path, title="", task=None):
     """Grouped bars: per phase, each modality's mean share over episodes with its sd,
-    each episode's mean as a dot, and the paper's peg value as a black bar."""
+    each episode's mean as a dot, and the paper's value for the task as a black bar."""
     ex = _stage("05_explain")
     plt = pyplot()
     names = list(agg)
@@ -431,7 +442,7 @@ def plot_phase_shares(agg, per_episode, path, title=""):
         for i, n in enumerate(names):
             pts = [100 * d["phases"][n][m]["mean"] for d in per_episode if n in d["phases"]]
             ax.plot(np.full(len(pts), x[i]), pts, ".", color="k", ms=3, alpha=0.5)
-            paper = ex.PAPER_PEG_PCT.get(n, {}).get(m)
+            paper = ex.paper_pct(task).get(n, {}).get(m)
             if paper is not None:
                 ax.hlines(paper, x[i] - width / 2, x[i] + width / 2, colors="k", lw=2.5,
                           label="paper" if (i, j) == (0, 2) else None)
@@ -544,6 +555,50 @@ def experiment_table(runner, exp, conds):
     return {"conditions": rows, "pairs": pairs}, named
 
 
+def phase_maps(per_episode, maps_dir):
+    """Per phase (task order): the mean over episodes of each episode's mean frame and
+    mean eq. (heatmap). -> [(name, episodes, rgb (S, S, 3) uint8, heat (h, w))]."""
+    acc = {}
+    for doc in per_episode:
+        if not doc.get("maps"):
+            continue
+        with np.load(os.path.join(maps_dir, doc["maps"])) as z:
+            for i, p in enumerate(z["phase"].tolist()):
+                name = next(n for n, v in doc["phases"].items() if v["phase"] == p)
+                a = acc.setdefault(name, [p, 0, 0.0, 0.0])
+                a[1] += 1
+                a[2] = a[2] + z["rgb_mean"][i]
+                a[3] = a[3] + z["heat_mean"][i]
+    return [(n, a[1], np.clip(np.rint(a[2] / a[1]), 0, 255).astype(np.uint8), a[3] / a[1])
+            for n, a in sorted(acc.items(), key=lambda kv: kv[1][0])]
+
+
+def plot_phase_maps(maps, path, title=""):
+    """Top row: each phase's mean wrist frame over the episodes; bottom row: the mean
+    eq. (heatmap) over it, on one colour scale for all phases (so the vision weight's
+    fall from phase to phase stays visible)."""
+    plt = pyplot()
+    vmin = min(float(h.min()) for *_, h in maps)
+    vmax = max(float(h.max()) for *_, h in maps)
+    fig, axes = plt.subplots(2, len(maps), figsize=(2.3 * len(maps) + 0.8, 4.9), squeeze=False)
+    for j, (name, n, rgb, heat) in enumerate(maps):
+        axes[0, j].imshow(rgb, interpolation="nearest")
+        axes[0, j].set_title(f"{name} ({n} ep)", fontsize=9)
+        axes[1, j].imshow(report.overlay_heatmap(rgb, heat, vmax, vmin=vmin),
+                          interpolation="nearest")
+        for ax in axes[:, j]:
+            ax.set_xticks([])
+            ax.set_yticks([])
+    axes[0, 0].set_ylabel("mean frame", fontsize=9)
+    axes[1, 0].set_ylabel("mean heatmap", fontsize=9)
+    sm = plt.cm.ScalarMappable(cmap=report.HEATMAP_CMAP, norm=plt.Normalize(vmin, vmax))
+    fig.colorbar(sm, ax=axes[1, :].tolist(), fraction=0.03, pad=0.02,
+                 label="w_vision zeta (eq. heatmap)")
+    if title:
+        fig.suptitle(title, fontsize=9)
+    save_figure(fig, path)
+
+
 def interpretability_markdown(interp):
     ex = _stage("05_explain")
     lines = [f"Checkpoint `{interp['ckpt']}` (step {interp['ckpt_step']}), "
@@ -560,7 +615,7 @@ def interpretability_markdown(interp):
             r = row[m]
             sd = "-" if r["sd"] is None else f"{100 * r['sd']:.1f}"
             cells.append(f"{100 * r['mean']:.1f} ({sd}) [{100 * r['min']:.1f}-{100 * r['max']:.1f}]")
-            paper = ex.PAPER_PEG_PCT.get(name, {}).get(m)
+            paper = ex.paper_pct(interp.get("task")).get(name, {}).get(m)
             cells.append("-" if paper is None else f"{paper:.1f}")
         lines.append("| " + " | ".join(cells) + " |")
     return lines
@@ -648,9 +703,17 @@ def write_report(runner, plan, interp, videos, sheet):
     if interp and interp.get("phases"):
         plot_phase_shares(interp["phases"], interp["per_episode"],
                           os.path.join(runner.out, "interpretability.png"),
-                          title=f"SO-TA modal shares by phase, {interp['n_episodes']} "
-                                f"validation episodes")
+                          title=f"{runner.task}: SO-TA modal shares by phase, "
+                                f"{interp['n_episodes']} validation episodes", task=runner.task)
         md += interpretability_markdown(interp) + ["", "![interpretability](interpretability.png)"]
+        maps = phase_maps(interp["per_episode"], os.path.join(runner.out, "explain"))
+        if maps:
+            plot_phase_maps(maps, os.path.join(runner.out, "heatmaps.png"),
+                            title=f"{runner.task}: where the OT weights go, per phase, averaged "
+                                  f"over {interp['n_episodes']} validation episodes")
+            md += ["", "Per phase, the mean wrist frame and the mean eq. (heatmap) over it, "
+                   "averaged over the same episodes (one colour scale for all phases):", "",
+                   "![heatmaps](heatmaps.png)"]
     else:
         md.append("not run")
     md.append("")
@@ -678,7 +741,7 @@ def print_summary(doc):
     if interp and interp.get("phases"):
         print(f"\ninterpretability ({interp['n_episodes']} validation episodes), vision share "
               f"mean (sd over episodes), paper:")
-        paper = _stage("05_explain").PAPER_PEG_PCT
+        paper = _stage("05_explain").paper_pct(doc.get("task"))
         for name, row in interp["phases"].items():
             v = row["vision"]
             sd = "-" if v["sd"] is None else f"{100 * v['sd']:.1f}"
@@ -769,8 +832,9 @@ def run_explain(runner, args):
     if args.dry_run or not take:
         return None
     per = explain_episodes(ckpt, take, os.path.join(runner.out, "explain"),
-                           progress=not args.quiet)
+                           progress=not args.quiet, task=runner.task)
     return {"ckpt": ckpt, "ckpt_step": per[0]["ckpt_step"], "asked": args.explain_episodes,
+            "task": runner.task,
             "n_episodes": len(per), "phases": aggregate_phases(per), "per_episode": per}
 
 
