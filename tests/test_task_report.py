@@ -1,8 +1,8 @@
-"""Tests of tools/task_report.py: the density modes against samples of a known two-
-component mixture, the expert and policy rates against counts written into the files
+"""Tests of tools/task_report.py and tools/lead_trace.py: the density modes against
+samples of a known two-component mixture, the expert and policy rates against counts written into the files
 (Wilson bounds from 04_rollout, tested there), the erase placement bins by hand, and
-clear errors for missing folders. Under 5 s: synthetic episodes and hand-written
-records, no simulation."""
+clear errors for missing folders (synthetic episodes and hand-written records, no
+simulation), and the lead tracer's log against one real Env.step. A few seconds."""
 import importlib
 import json
 import os
@@ -84,3 +84,24 @@ def test_missing_folders_are_one_line_errors(tmp_path, capsys):
     assert "--eval" in capsys.readouterr().err
     os.remove(os.path.join(ev, "eval_config.json"))
     assert tr.main(["--data", data, "--eval", ev, "--labels", "a,b", "--out", str(tmp_path)]) == 2
+
+
+def test_lead_trace_logs_what_the_env_did():
+    lt = importlib.import_module("tools.lead_trace")
+    C = importlib.import_module("01_collect")
+    env = C.make_env("peg", seed=0, image_size=16)
+    try:
+        env.reset()
+        log = lt.traced(env)
+        pos, quat, g = env.commanded()
+        target = pos + np.array([0.002, 0.0, 0.0])          # 2 mm sideways in free space
+        obs = env.step(target, quat, g)
+        assert len(log) == 1
+        e = log[0]
+        assert e["target"] == pytest.approx(target.tolist())
+        assert e["tcp"] == obs["tcp_pos"].tolist() and e["ft"] == env._ft.tolist()
+        lead_x = e["target"][0] - e["tcp"][0]
+        assert 0.0 < lead_x < 0.002                          # moving towards it, not there
+        assert "lead x" in lt.trace_line(e) and e["status"] == "running"
+    finally:
+        env.close()
