@@ -18,7 +18,7 @@
 #                                  # and their report in $RUNS/experiments (much longer)
 #
 # Every stage is resumable: rerunning the script skips what is already on disk.
-# Knobs (environment variables): TASK (peg, connector, erase), EPISODES (demonstrations), EVAL_EPISODES (rollouts),
+# Knobs (environment variables): TASK (a name in 01_collect.TASKS: peg, connector, erase), EPISODES (demonstrations), EVAL_EPISODES (rollouts),
 # EVAL_SEED (first held-out seed), IMAGE_SIZE, DATA, RUNS, STEPS (training steps; empty
 # keeps the preset's), PY (python interpreter); for experiments also EXPLAIN_EPISODES,
 # VIDEOS=0, TIMEOUT, N_INFER, TRAIN_THREADS (tools/experiments.py --help).
@@ -37,7 +37,6 @@ STEPS=${STEPS:-}
 WORKERS=${WORKERS:-2}
 MODE=${1:-quick}
 case "$MODE" in quick|baselines|experiments|cutoff) ;; *) echo "error: unknown mode '$MODE' (use: quick, baselines, experiments, cutoff)" >&2; exit 2;; esac
-case "$TASK" in peg|connector|erase) ;; *) echo "error: TASK='$TASK' is not a task (use: peg, connector, erase)" >&2; exit 2;; esac
 
 TIMES_FILE="$RUNS/reproduce_times.tsv"
 mkdir -p "$RUNS"
