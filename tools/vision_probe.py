@@ -16,6 +16,15 @@ Run:
         --ckpt runs/peg_sota/ckpt_*.pt [--init]
 prints one line per checkpoint (step, R^2 of x and y, RMSE in mm) and, with --out,
 appends them to a JSON lines file. About 20 s per checkpoint on 2 cores.
+
+With --supervised STEPS the question changes from "has training taught the encoder to
+look?" to "can this encoder see the target in these frames at all?": the encoder (of each
+checkpoint, or freshly initialised with --init) is trained end to end with a linear head
+on its flattened tokens to regress the same offset (MSE, AdamW, no image augmentation:
+a shift would move the target in the image without changing the label), then scored on
+the validation episodes. A high R^2 here and a low one in the linear probe means the
+diffusion loss did not ask for the target; a low one here means the frames do not show
+it to this encoder. About 1 min per 200 steps on one core.
 """
 import argparse
 import json
@@ -45,7 +54,8 @@ def hole_positions(ds, episodes):
         env = c.make_env(meta["task"], int(meta["seed"]), 8)
         env.render_enabled = False
         env.reset()
-        out[e] = np.asarray(env.privileged()["hole_xy"], float)
+        priv = env.privileged()          # the peg's hole, or the connector's socket
+        out[e] = np.asarray(priv["hole_xy"] if "hole_xy" in priv else priv["socket_xy"], float)
         env.close()
     return out
 
@@ -101,6 +111,40 @@ def probe(policy, ds, train_eps, val_eps, holes):
                 target_std_mm=float(y_va.std(0).mean()))
 
 
+def supervised_probe(policy, ds, train_eps, val_eps, holes, steps, batch=32, lr=3e-4, seed=0):
+    """Train a copy of policy's encoder + a linear head on the offset; score on val_eps."""
+    import copy
+    enc = copy.deepcopy(policy).train()
+    i_tr, y_tr = probe_frames(ds, train_eps, holes)
+    i_va, y_va = probe_frames(ds, val_eps, holes)
+    y_mu, y_sd = y_tr.mean(0), y_tr.std(0) + 1e-6
+    with torch.no_grad():
+        d = enc.encode_frames(sota.frames_to_tensor(ds.frames[i_tr[:2]])).flatten(1).shape[1]
+    head = torch.nn.Linear(d, 2)
+    params = [q for q in enc.parameters() if q.requires_grad] + list(head.parameters())
+    opt = torch.optim.AdamW(params, lr=lr, weight_decay=1e-4)
+    g = np.random.default_rng(seed)
+    yt = torch.tensor((y_tr - y_mu) / y_sd, dtype=torch.float32)
+    for _ in range(int(steps)):
+        b = g.integers(0, len(i_tr), batch)
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            z = enc.encode_frames(sota.frames_to_tensor(ds.frames[i_tr[b]])).flatten(1)
+        loss = torch.nn.functional.mse_loss(head(z.float()), yt[b])
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+    enc.eval()
+    with torch.no_grad():
+        pred = np.concatenate([head(enc.encode_frames(sota.frames_to_tensor(
+            ds.frames[i_va[k:k + 64]])).flatten(1).float()).numpy()
+            for k in range(0, len(i_va), 64)]) * y_sd + y_mu
+    r = r2(y_va, pred)
+    rmse = np.sqrt(((y_va - pred) ** 2).mean(0))
+    return dict(r2_x=float(r[0]), r2_y=float(r[1]), rmse_x_mm=float(rmse[0]),
+                rmse_y_mm=float(rmse[1]), steps=int(steps), n_train=len(i_tr), n_val=len(i_va),
+                target_std_mm=float(y_va.std(0).mean()), supervised=True)
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--data", required=True, help="dataset.npz of 02_preprocess")
@@ -109,6 +153,9 @@ def main(argv=None):
     p.add_argument("--train-episodes", type=int, default=80, help="episodes to fit the probe on")
     p.add_argument("--out", help="append one JSON line per checkpoint to this file")
     p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--supervised", type=int, default=0, metavar="STEPS",
+                   help="train each encoder end to end on the offset for STEPS steps first "
+                        "(can it see the target at all?); 0: the linear probe of frozen tokens")
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
     pre = _stage("02_preprocess")
@@ -131,7 +178,11 @@ def main(argv=None):
         policy, _, ckpt = load_policy(path, device="cpu", use_ema=True)
         jobs.append((path, int(ckpt["step"]), policy.eval()))
     for name, step, policy in jobs:
-        res = dict(ckpt=name, step=step, **probe(policy, ds, train_eps, val_eps, holes))
+        if args.supervised < 0:
+            p.error(f"--supervised {args.supervised}: must be >= 0")
+        fit = (supervised_probe(policy, ds, train_eps, val_eps, holes, args.supervised)
+               if args.supervised else probe(policy, ds, train_eps, val_eps, holes))
+        res = dict(ckpt=name, step=step, **fit)
         print(f"{name}: step {step}  R2 x {res['r2_x']:.3f} y {res['r2_y']:.3f}  RMSE "
               f"{res['rmse_x_mm']:.2f} / {res['rmse_y_mm']:.2f} mm (target std "
               f"{res['target_std_mm']:.2f} mm, {res['n_val']} val frames)", flush=True)
