@@ -575,28 +575,33 @@ def phase_maps(per_episode, maps_dir):
 
 def plot_phase_maps(maps, path, title=""):
     """Top row: each phase's mean wrist frame over the episodes; bottom row: the mean
-    eq. (heatmap) over it, on one colour scale for all phases (so the vision weight's
-    fall from phase to phase stays visible)."""
+    eq. (heatmap) over it, each on its own colour scale (the vision weight w_vision
+    changes several-fold between phases and would otherwise hide where within the
+    image the weight goes); the panel gives the scale's range."""
     plt = pyplot()
-    vmin = min(float(h.min()) for *_, h in maps)
-    vmax = max(float(h.max()) for *_, h in maps)
-    fig, axes = plt.subplots(2, len(maps), figsize=(2.3 * len(maps) + 0.8, 4.9), squeeze=False)
+    fig, axes = plt.subplots(2, len(maps), figsize=(2.3 * len(maps) + 0.4, 5.1), squeeze=False)
     for j, (name, n, rgb, heat) in enumerate(maps):
+        lo, hi = report.heat_range(heat)
         axes[0, j].imshow(rgb, interpolation="nearest")
         axes[0, j].set_title(f"{name} ({n} ep)", fontsize=9)
-        axes[1, j].imshow(report.overlay_heatmap(rgb, heat, vmax, vmin=vmin),
-                          interpolation="nearest")
+        axes[1, j].imshow(report.overlay_heatmap(rgb, heat, hi, vmin=lo), interpolation="nearest")
+        mid = 0.5 * (lo + hi)
+        axes[1, j].set_xlabel(f"{mid:.2g} +- {100 * (hi - lo) / max(2 * mid, 1e-12):.1f}% "
+                              f"(blue-red)", fontsize=7)
         for ax in axes[:, j]:
             ax.set_xticks([])
             ax.set_yticks([])
     axes[0, 0].set_ylabel("mean frame", fontsize=9)
-    axes[1, 0].set_ylabel("mean heatmap", fontsize=9)
-    sm = plt.cm.ScalarMappable(cmap=report.HEATMAP_CMAP, norm=plt.Normalize(vmin, vmax))
-    fig.colorbar(sm, ax=axes[1, :].tolist(), fraction=0.03, pad=0.02,
-                 label="w_vision zeta (eq. heatmap)")
+    axes[1, 0].set_ylabel("mean w_vision zeta\n(eq. heatmap)", fontsize=9)
     if title:
         fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
     save_figure(fig, path)
+
+
+PAPER_FIGURE = {"peg": "Sec. VII-B, Fig. peg_explain",
+                "erase": "the erasing section, Fig. erase_explain (retreat only: the text "
+                         "gives no other number)"}
 
 
 def interpretability_markdown(interp):
@@ -605,7 +610,7 @@ def interpretability_markdown(interp):
              f"{interp['n_episodes']} validation demonstration(s), never trained on (asked for "
              f"{interp['asked']}). Shares of eq. (modal_ratio) in percent, per phase: the mean "
              f"over episodes of each episode's mean, (sd over episodes), [min-max over "
-             f"episodes]; paper = Sec. VII-B, Fig. peg_explain.", "",
+             f"episodes]; paper = {PAPER_FIGURE.get(interp.get('task') or 'peg', '-')}.", "",
              "| phase | episodes | frames | " + " | ".join(f"{m} ours | {m} paper"
                                                         for m in ex.MODALITIES) + " |",
              "|---|---|---|" + "---|---|" * len(ex.MODALITIES)]
@@ -712,7 +717,9 @@ def write_report(runner, plan, interp, videos, sheet):
                             title=f"{runner.task}: where the OT weights go, per phase, averaged "
                                   f"over {interp['n_episodes']} validation episodes")
             md += ["", "Per phase, the mean wrist frame and the mean eq. (heatmap) over it, "
-                   "averaged over the same episodes (one colour scale for all phases):", "",
+                   "averaged over the same episodes (each phase on its own colour scale: under "
+                   "the panel its mid value and how far the cells depart from it; a "
+                   "uniform zeta would be 1/N_patch everywhere):", "",
                    "![heatmaps](heatmaps.png)"]
     else:
         md.append("not run")
