@@ -78,15 +78,17 @@ if [ "$MODE" = baselines ]; then
   stage compare "$PY" 04_rollout.py --compare "$RUNS/${TASK}_sota/eval" "$RUNS/${TASK}_ca/eval" "$RUNS/${TASK}_concat/eval" \
         "$RUNS/${TASK}_sota/eval_mask_force" "$RUNS/${TASK}_sota/eval_mask_image" --out "$RUNS/compare"
 fi
+if [ "$TASK" != peg ]; then   # the policy beside its expert: rates, time densities, task metrics
+  stage task_report "$PY" tools/task_report.py --data "$DATA" --eval "$RUNS/${TASK}_sota/eval" \
+        --out "$RUNS/${TASK}_sota/report"
+fi
 if [ "$MODE" = cutoff ]; then
   # held-out seeds after the evaluation's: the cutoff is selected on those, tested on these
   stage cutoff "$PY" 04_rollout.py --ckpt "$RUNS/${TASK}_sota/ckpt.pt" --episodes "$EVAL_EPISODES" \
         --seed "$((EVAL_SEED + EVAL_EPISODES))" --workers "$WORKERS" --cutoff auto \
         --cutoff-from "$RUNS/${TASK}_sota/eval" --out "$RUNS/${TASK}_sota/eval_cutoff"
-fi
-if [ "$TASK" != peg ]; then   # the policy beside its expert: rates, time densities, task metrics
-  stage task_report "$PY" tools/task_report.py --data "$DATA" --eval "$RUNS/${TASK}_sota/eval" \
-        --out "$RUNS/${TASK}_sota/report"
+  stage task_report_cutoff "$PY" tools/task_report.py --data "$DATA" --eval "$RUNS/${TASK}_sota/eval" \
+        "$RUNS/${TASK}_sota/eval_cutoff" --out "$RUNS/${TASK}_sota/report"
 fi
 if [ "$MODE" = experiments ]; then
   stage experiments "$PY" tools/experiments.py --data "$DATA/dataset.npz" --runs "$RUNS" \
