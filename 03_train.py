@@ -527,7 +527,7 @@ def _num_params(module):
 # ---------------------------------------------------------------------------------------
 def train(data, out, fusion="sota", mask=(), preset="quick", cfg=None, tcfg=None,
           device="auto", resume=False, steps=None, stop_after=None, threads=None,
-          in_ram=False, progress=True, argv=None, callback=None):
+          in_ram=False, progress=True, argv=None, callback=None, init_encoder=None):
     """Train a policy; returns a dict(step, total_steps, loss, val_loss, policy, ema, info).
 
     cfg (sota.Config) and tcfg (TrainConfig) default to the preset's; the preset's model
@@ -535,12 +535,14 @@ def train(data, out, fusion="sota", mask=(), preset="quick", cfg=None, tcfg=None
     `steps` overrides the preset's length; `stop_after` ends this call after that many
     steps (with a checkpoint) as if the run had been killed, for time-boxed jobs and
     resume tests. callback(step, policy, ema), if given, runs after every optimiser step
-    (tests, probes). The torch thread count is set for the run and restored afterwards.
+    (tests, probes). init_encoder: a file of image-pathway weights (load_encoder) that
+    replaces the fresh initialisation of a new run. The torch thread count is set for
+    the run and restored afterwards.
     """
     threads_before = torch.get_num_threads()
     try:
         run = _setup(data, out, fusion, mask, preset, cfg, tcfg, device, resume, steps,
-                     threads, in_ram, argv)
+                     threads, in_ram, argv, init_encoder)
         return _train_loop(run, stop_after, progress, callback)
     finally:
         torch.set_num_threads(threads_before)
@@ -724,8 +726,27 @@ def save_checkpoint(run, step, last_loss, last_val):
     atomic_write(os.path.join(run.out, META_NAME), json.dumps(meta, indent=1) + "\n")
 
 
+def load_encoder(policy, path):
+    """Copy image-pathway weights (the ResNet and the patch projection; written by
+    tools/vision_probe.py --save-encoder) into a new policy. Everything else keeps its
+    seeded initialisation, and training then goes on as usual: the policy's loss is
+    unchanged, only where its encoder starts."""
+    if not os.path.exists(path):
+        raise TrainError(f"--init-encoder {path}: file not found")
+    blob = torch.load(path, map_location="cpu", weights_only=False)
+    own = policy.state_dict()
+    bad = [k for k, v in blob["weights"].items() if k not in own or own[k].shape != v.shape]
+    if bad or not blob["weights"]:
+        raise TrainError(f"--init-encoder {path}: weights do not fit this model "
+                         f"({len(bad)} of {len(blob['weights'])} tensors, e.g. {bad[:1]}); "
+                         f"it was written for {blob.get('config', {}).get('resnet_width')}-"
+                         f"channel stage 1, this model has {policy.cfg.resnet_width}")
+    policy.load_state_dict(blob["weights"], strict=False)
+    return len(blob["weights"])
+
+
 def _setup(data, out, fusion, mask, preset, cfg, tcfg, device, resume, steps, threads,
-           in_ram, argv):
+           in_ram, argv, init_encoder=None):
     """Check the arguments, start the ranks, load the data, build the model, optimiser
     and EMA (seeded), and resume from RUN/ckpt.pt when asked -> Run."""
     if fusion not in FUSIONS:
@@ -765,6 +786,8 @@ def _setup(data, out, fusion, mask, preset, cfg, tcfg, device, resume, steps, th
 
     torch.manual_seed(tcfg.seed)                 # the initial weights
     policy = sota.Policy(cfg, fusion=fusion, mask=mask).to(device)  # channels_last inside
+    if init_encoder:                             # before the EMA copies the weights
+        load_encoder(policy, init_encoder)
     opt = make_optimizer(policy, tcfg)
     ema = sota.EMA(policy, power=cfg.ema_power, max_decay=cfg.ema_max)
     amp_dtype, amp, scaler = mixed_precision(device, tcfg.mixed_precision)
@@ -772,7 +795,7 @@ def _setup(data, out, fusion, mask, preset, cfg, tcfg, device, resume, steps, th
                 world_size=world, device=str(device), threads=int(threads),
                 amp=str(amp_dtype) if amp_dtype else None, total_steps=total_steps,
                 n_params=_num_params(policy), frames_in_ram=maker.frames_in_ram,
-                argv=argv)
+                argv=argv, init_encoder=os.path.abspath(init_encoder) if init_encoder else None)
     run = Run(data, out, fusion, mask, cfg, tcfg, total_steps, rank, world, device,
               tcfg.batch_size // world, ds, maker, sampler, val_pairs, policy, opt, ema,
               amp, scaler, info)
@@ -881,6 +904,9 @@ def build_parser():
     p.add_argument("--stop-after", type=int,
                    help="stop (with a checkpoint) after this many steps of this call")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--init-encoder", metavar="FILE",
+                   help="start a new run's image encoder from these weights "
+                        "(tools/vision_probe.py --supervised N --save-encoder FILE)")
     p.add_argument("--fp32", action="store_true",
                    help="no autocast: plain fp32 even where the CPU or GPU has fast bf16")
     return p
@@ -942,7 +968,8 @@ def main(argv=None):
                     preset=args.preset, cfg=cfg, tcfg=tcfg, device=args.device,
                     resume=args.resume, steps=args.steps, stop_after=args.stop_after,
                     threads=args.threads, in_ram=args.in_ram,
-                    progress=not args.no_progress, argv=list(sys.argv if argv is None else argv))
+                    progress=not args.no_progress, argv=list(sys.argv if argv is None else argv),
+                    init_encoder=args.init_encoder)
     except (TrainError, CheckpointError) as e:
         raise SystemExit(f"error: {e}")
     finally:

@@ -27,6 +27,7 @@ diffusion loss did not ask for the target; a low one here means the frames do no
 it to this encoder. About 1 min per 200 steps on one core.
 """
 import argparse
+import dataclasses
 import json
 import os
 import sys
@@ -111,8 +112,21 @@ def probe(policy, ds, train_eps, val_eps, holes):
                 target_std_mm=float(y_va.std(0).mean()))
 
 
-def supervised_probe(policy, ds, train_eps, val_eps, holes, steps, batch=32, lr=3e-4, seed=0):
-    """Train a copy of policy's encoder + a linear head on the offset; score on val_eps."""
+ENCODER_PREFIXES = ("resnet.", "patch_proj.")   # the image pathway, before any fusion
+
+
+def save_encoder(policy, path):
+    """The image-pathway weights, for 03_train.py --init-encoder."""
+    from lib.files import atomic_torch_save
+    weights = {k: v.detach().clone() for k, v in policy.state_dict().items()
+               if k.startswith(ENCODER_PREFIXES)}
+    atomic_torch_save({"weights": weights, "config": dataclasses.asdict(policy.cfg)}, path)
+
+
+def supervised_probe(policy, ds, train_eps, val_eps, holes, steps, batch=32, lr=3e-4, seed=0,
+                     save=None):
+    """Train a copy of policy's encoder + a linear head on the offset; score on val_eps;
+    with save, write the trained encoder there (save_encoder)."""
     import copy
     enc = copy.deepcopy(policy).train()
     i_tr, y_tr = probe_frames(ds, train_eps, holes)
@@ -134,6 +148,8 @@ def supervised_probe(policy, ds, train_eps, val_eps, holes, steps, batch=32, lr=
         loss.backward()
         opt.step()
     enc.eval()
+    if save:
+        save_encoder(enc, save)
     with torch.no_grad():
         pred = np.concatenate([head(enc.encode_frames(sota.frames_to_tensor(
             ds.frames[i_va[k:k + 64]])).flatten(1).float()).numpy()
@@ -156,6 +172,9 @@ def main(argv=None):
     p.add_argument("--supervised", type=int, default=0, metavar="STEPS",
                    help="train each encoder end to end on the offset for STEPS steps first "
                         "(can it see the target at all?); 0: the linear probe of frozen tokens")
+    p.add_argument("--save-encoder", metavar="FILE",
+                   help="with --supervised and one encoder: write the trained image pathway "
+                        "there (03_train.py --init-encoder FILE)")
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
     pre = _stage("02_preprocess")
@@ -167,6 +186,8 @@ def main(argv=None):
     val_files = {os.path.basename(f) for f in ds.meta["val_episodes"]}
     val_eps = np.array([i for i, f in enumerate(names) if f in val_files])
     train_eps = np.array([i for i, f in enumerate(names) if f not in val_files])[: args.train_episodes]
+    if args.save_encoder and (not args.supervised or len(args.ckpt) + bool(args.init) != 1):
+        p.error("--save-encoder needs --supervised STEPS and exactly one encoder (--init or one --ckpt)")
     holes = hole_positions(ds, np.r_[train_eps, val_eps])
     jobs = []
     if args.init:
@@ -180,7 +201,8 @@ def main(argv=None):
     for name, step, policy in jobs:
         if args.supervised < 0:
             p.error(f"--supervised {args.supervised}: must be >= 0")
-        fit = (supervised_probe(policy, ds, train_eps, val_eps, holes, args.supervised)
+        fit = (supervised_probe(policy, ds, train_eps, val_eps, holes, args.supervised,
+                                save=args.save_encoder)
                if args.supervised else probe(policy, ds, train_eps, val_eps, holes))
         res = dict(ckpt=name, step=step, **fit)
         print(f"{name}: step {step}  R2 x {res['r2_x']:.3f} y {res['r2_y']:.3f}  RMSE "
