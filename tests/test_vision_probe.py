@@ -1,6 +1,8 @@
 """Tests of tools/vision_probe.py's arithmetic: R^2 against its definition (1 for a perfect
 fit, 0 for predicting the mean), and the dual-form ridge regression against the primal
-closed form (X^T X + lam n I) w = X^T y on standardised features. No encoder, < 1 s."""
+closed form (X^T X + lam n I) w = X^T y on standardised features, and the encoder hand-over
+to 03_train (--save-encoder / --init-encoder: the image pathway copied, nothing else). A
+few seconds."""
 import importlib
 
 import numpy as np
@@ -28,3 +30,35 @@ def test_dual_ridge_equals_the_primal_closed_form():
     W = np.linalg.solve(Xs.T @ Xs + lam * n * np.eye(d), Xs.T @ (Y - Y.mean(0)))
     expect = ((Xn - mu) / sd) @ W + Y.mean(0)
     assert vp.ridge_fit(X, Y, lam)(Xn) == pytest.approx(expect, rel=1e-9, abs=1e-9)
+
+
+def _tiny(seed, **kw):
+    import dataclasses
+    import torch
+    sota = importlib.import_module("sota")
+    from test_e2e import TINY_MODEL
+    cfg = dataclasses.replace(sota.PRESETS["quick"], image_size=32, **{**TINY_MODEL, **kw})
+    torch.manual_seed(seed)
+    return sota.Policy(cfg, fusion="sota")
+
+
+def test_saved_encoder_loads_into_a_new_policy_and_nothing_else(tmp_path):
+    import torch
+    T = importlib.import_module("03_train")
+    src, dst = _tiny(1), _tiny(2)
+    before = {k: v.clone() for k, v in dst.state_dict().items()}
+    path = str(tmp_path / "enc.pt")
+    vp.save_encoder(src, path)
+    n = T.load_encoder(dst, path)
+    enc_keys = [k for k in before if k.startswith(vp.ENCODER_PREFIXES)]
+    assert n == len(enc_keys) > 0
+    s, d = src.state_dict(), dst.state_dict()
+    for k in before:
+        if k.startswith(vp.ENCODER_PREFIXES):
+            assert torch.equal(d[k], s[k]), k                    # copied
+        else:
+            assert torch.equal(d[k], before[k]), k               # untouched
+    with pytest.raises(T.TrainError, match="--init-encoder"):
+        T.load_encoder(_tiny(3, resnet_width=8), path)           # another width: refused
+    with pytest.raises(T.TrainError, match="not found"):
+        T.load_encoder(dst, str(tmp_path / "missing.pt"))
