@@ -99,7 +99,7 @@ def test_lead_trace_logs_what_the_env_did():
         assert len(log) == 1
         e = log[0]
         assert e["target"] == pytest.approx(target.tolist())
-        assert e["tcp"] == obs["tcp_pos"].tolist() and e["ft"] == env._ft.tolist()
+        assert e["tcp"] == obs["tcp_pos"].tolist() and e["ft"] == obs["wrench"].tolist()
         lead_x = e["target"][0] - e["tcp"][0]
         assert 0.0 < lead_x < 0.002                          # moving towards it, not there
         assert "lead x" in lt.trace_line(e) and e["status"] == "running"

@@ -35,7 +35,7 @@ def traced(env):
     def logged(pos, quat, grip):
         obs = step(pos, quat, grip)
         log.append({"target": np.asarray(pos, float).tolist(), "tcp": obs["tcp_pos"].tolist(),
-                    "ft": np.asarray(env._ft, float).tolist(), "t": float(env.t),
+                    "ft": np.asarray(obs["wrench"], float).tolist(), "t": float(env.t),
                     "status": env.status})
         return obs
     env.step = logged

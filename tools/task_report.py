@@ -128,11 +128,14 @@ def erase_placements(seeds, cache):
 
 def placement_table(records, placements):
     """Success rate and mean marks erased by |placement| = max(|s|, |u|) bins."""
+    def bin_of(r):                       # the last bin includes its upper edge, 1.0
+        c = max(abs(v) for v in placements[r["seed"]])
+        return min(int(np.searchsorted(PLACEMENT_BINS, c, side="right")) - 1,
+                   len(PLACEMENT_BINS) - 2)
     rows = []
     edges = PLACEMENT_BINS
-    for lo, hi in zip(edges[:-1], edges[1:]):
-        sel = [r for r in records
-               if lo <= max(abs(v) for v in placements[r["seed"]]) < hi + (hi == edges[-1])]
+    for i, (lo, hi) in enumerate(zip(edges[:-1], edges[1:])):
+        sel = [r for r in records if bin_of(r) == i]
         k = sum(1 for r in sel if r["success"])
         ci = _rollout().wilson_interval(k, len(sel))
         rows.append({"bin": [lo, hi], "n": len(sel), "successes": k,

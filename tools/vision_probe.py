@@ -186,6 +186,8 @@ def main(argv=None):
     val_files = {os.path.basename(f) for f in ds.meta["val_episodes"]}
     val_eps = np.array([i for i, f in enumerate(names) if f in val_files])
     train_eps = np.array([i for i, f in enumerate(names) if f not in val_files])[: args.train_episodes]
+    if args.supervised < 0:
+        p.error(f"--supervised {args.supervised}: must be >= 0")
     if args.save_encoder and (not args.supervised or len(args.ckpt) + bool(args.init) != 1):
         p.error("--save-encoder needs --supervised STEPS and exactly one encoder (--init or one --ckpt)")
     holes = hole_positions(ds, np.r_[train_eps, val_eps])
@@ -199,8 +201,6 @@ def main(argv=None):
         policy, _, ckpt = load_policy(path, device="cpu", use_ema=True)
         jobs.append((path, int(ckpt["step"]), policy.eval()))
     for name, step, policy in jobs:
-        if args.supervised < 0:
-            p.error(f"--supervised {args.supervised}: must be >= 0")
         fit = (supervised_probe(policy, ds, train_eps, val_eps, holes, args.supervised,
                                 save=args.save_encoder)
                if args.supervised else probe(policy, ds, train_eps, val_eps, holes))
