@@ -23,8 +23,9 @@ Run:
         --out runs/erase_sota/report
 prints one line per run (success, Wilson interval, time mean / median / p99, modes) and
 for erase the success rate by placement, and writes OUT/task_report.png and
-OUT/task_report.json. A few seconds, plus about 0.1 s per seed to rebuild erase scenes
-(their blob placement is not in the records; it is cached in the JSON).
+OUT/task_report.json. A few seconds, plus for erase about 3 s per seed on a shared core
+to rebuild its scene (the blob placement is not in the records; it is cached in the
+JSON, so a rerun rebuilds only new seeds).
 """
 import argparse
 import glob
