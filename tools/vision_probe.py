@@ -151,9 +151,7 @@ def supervised_probe(policy, ds, train_eps, val_eps, holes, steps, batch=32, lr=
     if save:
         save_encoder(enc, save)
     with torch.no_grad():
-        pred = np.concatenate([head(enc.encode_frames(sota.frames_to_tensor(
-            ds.frames[i_va[k:k + 64]])).flatten(1).float()).numpy()
-            for k in range(0, len(i_va), 64)]) * y_sd + y_mu
+        pred = head(torch.from_numpy(encode(enc, ds.frames[i_va]))).numpy() * y_sd + y_mu
     r = r2(y_va, pred)
     rmse = np.sqrt(((y_va - pred) ** 2).mean(0))
     return dict(r2_x=float(r[0]), r2_y=float(r[1]), rmse_x_mm=float(rmse[0]),
