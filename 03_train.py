@@ -114,6 +114,7 @@ class TrainConfig:
     ckpt_every: int = 500      # steps between checkpoints
     keep_every: int = 0        # >0: also keep ckpt_STEP.pt every this many steps (curves)
     keyframe_weight: float = 1.0  # >1: draw windows where the action changes this much more often
+    start_weight: float = 1.0  # >1: draw the windows whose history still holds the start this much more often
     val_pairs_max: int = 256   # validation windows (fixed subset, fixed noise)
     seed: int = 0
     mixed_precision: bool = True  # autocast where the hardware has fast bf16 (or fp16)
@@ -210,6 +211,21 @@ def keyframe_weights(ds, weight, xy_min_m=5e-5, dz_change_m=1e-4):
     moves_xy = np.abs(act[:, :, 0:2]).max(axis=(1, 2)) > xy_min_m
     dz_changes = np.abs(np.diff(act[:, :, 2], axis=1)).max(axis=1) > dz_change_m
     return np.where(moves_xy | dz_changes, float(weight), 1.0)
+
+
+def start_weights(ds, weight, n_start):
+    """Per-pair weights: `weight` for the windows whose newest observation is one of the
+    first `n_start` steps of its episode, 1 elsewhere. There the history is the start
+    hold and says nothing about where to go: the first decision must come from the image
+    (and it is one window in a hundred). Every later window of a smooth approach can be
+    predicted from the motion it has already made, which is what a copycat policy
+    learns instead (Wen et al. 2020)."""
+    newest = np.asarray(ds.obs_idx)[:, -1].astype(np.int64)
+    ep = np.asarray(ds.episode)
+    first = np.full(ep.max() + 1, np.iinfo(np.int64).max)
+    np.minimum.at(first, ep, np.arange(len(ep)))      # each episode's first step
+    local = newest - first[ep[newest]]
+    return np.where(local < int(n_start), float(weight), 1.0)
 
 
 class RunSampler:
@@ -777,6 +793,9 @@ def _setup(data, out, fusion, mask, preset, cfg, tcfg, device, resume, steps, th
     check_dataset(ds, cfg, data)
     maker = BatchMaker(ds, ds.normalizer, in_ram=in_ram)
     weights = keyframe_weights(ds, tcfg.keyframe_weight) if tcfg.keyframe_weight != 1 else None
+    if tcfg.start_weight != 1:
+        w_start = start_weights(ds, tcfg.start_weight, cfg.T_w)
+        weights = w_start if weights is None else weights * w_start
     sampler = RunSampler(ds.train_pairs, ds.obs_idx, ds.episode, tcfg.run_len,
                          seed=tcfg.seed, rank=rank, window_weight=weights)
     val_pairs = None
@@ -870,6 +889,8 @@ TRAIN_FLAGS = (
     ("ckpt_every", int, 1, "steps between checkpoints"),
     ("keyframe_weight", float, 1, "draw windows whose expert action changes (xy motion, a "
      "change of z step) this many times more often than the rest (1 = uniform)"),
+    ("start_weight", float, 1, "draw the windows whose history still holds the start (the "
+     "first T_w steps of an episode) this many times more often (1 = off)"),
     ("keep_every", int, 0, "also keep a copy ckpt_STEP.pt every this many steps (learning curves)"),
     ("seed", int, 0, "seed of weights, batches, noise"),
 )
