@@ -230,10 +230,11 @@ def integrate_actions(act, start_pos, start_quat):
 # ---------------------------------------------------------------------------------------
 # Windows (eq. (windowchunk)): which steps are observed, predicted, executed
 # ---------------------------------------------------------------------------------------
-def episode_windows(L, T_w=T_W, T_h=T_H):
+def episode_windows(L, T_w=T_W, T_h=T_H, pad_after=0):
     """Window and chunk indices of one episode of L steps -> obs_idx (P, T_w),
-    act_idx (P, T_h) int32, local step indices; P = max(0, L - T_h - 1) (L - 17 for the
-    paper's T_h = 16, matching its counts: 198 episodes / 32,974 steps -> 29,608 pairs).
+    act_idx (P, T_h) int32, local step indices; P = max(0, L - T_h - 1 + pad_after)
+    (L - 17 for the paper's T_h = 16 and no padding, matching its counts: 198 episodes /
+    32,974 steps -> 29,608 pairs).
 
     Logging convention (01_collect): step k = observation k, then action k (the target for
     [t_k, t_k+1)). The last step L-1 is the terminal observation; its action is recorded
@@ -255,11 +256,20 @@ def episode_windows(L, T_w=T_W, T_h=T_H):
     Count: L - 1 - T_h pairs (= L-17, which fits both of the paper's totals: 198 episodes
     of 32,974 steps give 29,608 pairs, 199 of 35,374 give 31,991). The same count as
     (L-1) + (T_w-1) - (T_w+T_h) + 1 = L - T_h - 1.
+
+    pad_after (0 .. T_h-1) adds the last pad_after windows, whose chunks run past the
+    episode's end, padded by repeating the terminal step's recorded action (the expert's
+    next target increment, never executed), as Diffusion Policy's sampler pads the end
+    with copies of the last element. Without it, no window observes the last T_h steps:
+    a task whose final decision falls there (erase: the retreat starts about 10 steps
+    before the end, when the image shows no ink) never shows the policy that moment.
     """
-    P = max(0, L - T_h - 1)
+    if not 0 <= int(pad_after) < T_h:
+        raise PreprocessError(f"--pad-after {pad_after}: must be in 0..T_h-1 = {T_h - 1}")
+    P = max(0, L - T_h - 1 + int(pad_after))
     i = np.arange(1, P + 1)
     obs_idx = np.maximum(i[:, None] + np.arange(-T_w + 1, 1)[None, :], 1)
-    act_idx = i[:, None] + np.arange(T_h)[None, :]
+    act_idx = np.minimum(i[:, None] + np.arange(T_h)[None, :], L - 1)
     return obs_idx.astype(np.int32).reshape(P, T_w), act_idx.astype(np.int32).reshape(P, T_h)
 
 
@@ -562,7 +572,7 @@ def _write_npy_header(f, shape, dtype):
             "shape": tuple(int(s) for s in shape)})
 
 
-def _read_all(files, frames_path, image_size, T_w, T_h, keep_failed, progress):
+def _read_all(files, frames_path, image_size, T_w, T_h, keep_failed, progress, pad_after=0):
     """One pass over the episodes: check them, compute per-step features and window
     indices, and stream the frames into a .npy file (never all frames in memory)."""
     try:
@@ -607,7 +617,7 @@ def _read_all(files, frames_path, image_size, T_w, T_h, keep_failed, progress):
             for k in ("phase", "t", "tcp_pos", "tcp_quat", "action_pos", "action_quat",
                       "action_gripper", "wrench"):
                 cols[k].append(arrays[k])
-            o, a = episode_windows(L, T_w, T_h)
+            o, a = episode_windows(L, T_w, T_h, pad_after)
             pairs["obs_idx"].append(o + n)  # global row indices into the per-step arrays
             pairs["act_idx"].append(a + n)
             pairs["pair_episode"].append(np.full(len(o), e))
@@ -629,16 +639,19 @@ def _read_all(files, frames_path, image_size, T_w, T_h, keep_failed, progress):
     return cols, pairs, kept, skipped, task, src_size, S_out, n
 
 
-def _build_params(files, image_size, val_frac, seed, T_w, T_h, keep_failed):
+def _build_params(files, image_size, val_frac, seed, T_w, T_h, keep_failed, pad_after=0):
     """What a dataset depends on, to tell whether a rebuild is needed."""
-    return {"episode_files": [os.path.basename(f) for f in files],
-            "image_size": None if image_size is None else int(image_size),
-            "val_frac": float(val_frac), "seed": int(seed), "T_w": int(T_w), "T_h": int(T_h),
-            "keep_failed": bool(keep_failed), "schema_version": SCHEMA_VERSION}
+    params = {"episode_files": [os.path.basename(f) for f in files],
+              "image_size": None if image_size is None else int(image_size),
+              "val_frac": float(val_frac), "seed": int(seed), "T_w": int(T_w), "T_h": int(T_h),
+              "keep_failed": bool(keep_failed), "schema_version": SCHEMA_VERSION}
+    if pad_after:              # only when set: datasets built before the option stay valid
+        params["pad_after"] = int(pad_after)
+    return params
 
 
 def dataset_up_to_date(out_path, raw_dir, image_size=None, val_frac=0.1, seed=0, T_w=T_W,
-                       T_h=T_H, keep_failed=False):
+                       T_h=T_H, keep_failed=False, pad_after=0):
     """True if out_path loads and was built from the same episode files (none newer than
     it) with the same settings: rerunning the stage then skips the work."""
     try:
@@ -646,7 +659,7 @@ def dataset_up_to_date(out_path, raw_dir, image_size=None, val_frac=0.1, seed=0,
         ds = load_dataset(out_path)
     except PreprocessError:
         return False
-    want = _build_params(files, image_size, val_frac, seed, T_w, T_h, keep_failed)
+    want = _build_params(files, image_size, val_frac, seed, T_w, T_h, keep_failed, pad_after)
     if ds.meta.get("build_params") != want:
         return False
     t_out = os.path.getmtime(out_path)
@@ -654,7 +667,7 @@ def dataset_up_to_date(out_path, raw_dir, image_size=None, val_frac=0.1, seed=0,
 
 
 def build_dataset(raw_dir, out_path, image_size=None, val_frac=0.1, seed=0, T_w=T_W, T_h=T_H,
-                  keep_failed=False, progress=True):
+                  keep_failed=False, progress=True, pad_after=0):
     """Episodes of raw_dir (episode_*.npz) -> out_path (.npz) + frames .npy + stats.json.
     image_size None keeps the episodes' size. Failed episodes (meta success false) are
     skipped unless keep_failed, and so are episodes too short for one pair (L < T_h + 2).
@@ -665,11 +678,13 @@ def build_dataset(raw_dir, out_path, image_size=None, val_frac=0.1, seed=0, T_w=
     if image_size is not None and int(image_size) < 1:
         raise PreprocessError(f"--image-size {image_size}: must be positive")
     files = episode_files(raw_dir)
-    params = _build_params(files, image_size, val_frac, seed, T_w, T_h, keep_failed)
+    if not 0 <= int(pad_after) < T_h:
+        raise PreprocessError(f"--pad-after {pad_after}: must be in 0..T_h-1 = {T_h - 1}")
+    params = _build_params(files, image_size, val_frac, seed, T_w, T_h, keep_failed, pad_after)
     fr_path = frames_path_for(out_path)
     os.makedirs(os.path.dirname(os.path.abspath(out_path)), exist_ok=True)
     cols, pairs, kept, skipped, task, src_size, S_out, n = _read_all(
-        files, fr_path, image_size, T_w, T_h, keep_failed, progress)
+        files, fr_path, image_size, T_w, T_h, keep_failed, progress, pad_after)
     step = {k: np.concatenate(v).astype(STEP_ARRAYS[k][1]) for k, v in cols.items()}
     pairs = {k: np.concatenate(v).astype(PAIR_ARRAYS[k][1]) for k, v in pairs.items()}
     # split by episode, seeded
@@ -702,7 +717,10 @@ def build_dataset(raw_dir, out_path, image_size=None, val_frac=0.1, seed=0, T_w=
         "val_frac": float(val_frac), "seed": int(seed),
         "frames_file": os.path.basename(fr_path),
         "n_steps": int(n), "n_pairs": int(len(pairs["obs_idx"])),
-        "window_rule": "pair i = 1..L-T_h-1: obs steps max(1, i-T_w+1..i), actions i..i+T_h-1",
+        "window_rule": ("pair i = 1..L-T_h-1: obs steps max(1, i-T_w+1..i), actions i..i+T_h-1"
+                        if not pad_after else
+                        f"pair i = 1..L-T_h-1+{int(pad_after)}: obs steps max(1, i-T_w+1..i), "
+                        "actions min(i..i+T_h-1, L-1)"),
         "build_params": params,
     }
     stats = norm.to_dict()
@@ -802,6 +820,10 @@ def main(argv=None):
                     help=f"observation window length T_w (default {T_W}, Table I)")
     ap.add_argument("--T-h", dest="T_h", type=int, default=T_H,
                     help=f"action chunk length T_h (default {T_H}, Table I)")
+    ap.add_argument("--pad-after", type=int, default=0,
+                    help="also use the last PAD windows of each episode, their action chunks "
+                    "padded with the terminal action (0 = the paper's L - T_h - 1 windows; "
+                    "at most T_h - 1; erase needs it to see its retreat)")
     ap.add_argument("--keep-failed", action="store_true",
                     help="also use episodes whose meta says success=false")
     ap.add_argument("--size-report", action="store_true",
@@ -819,7 +841,8 @@ def main(argv=None):
     if args.T_w < 1 or args.T_h < 1:
         raise SystemExit(f"error: --T-w {args.T_w} / --T-h {args.T_h}: must be positive")
     if not args.force and dataset_up_to_date(args.out, args.raw, args.image_size, args.val_frac,
-                                             args.seed, args.T_w, args.T_h, args.keep_failed):
+                                             args.seed, args.T_w, args.T_h, args.keep_failed,
+                                             args.pad_after):
         ds = load_dataset(args.out)
         print(f"{args.out} is up to date ({len(ds.meta['episode_files'])} episodes, "
               f"{len(ds.force)} steps, {len(ds)} pairs); --force rebuilds it")
@@ -827,7 +850,7 @@ def main(argv=None):
     try:
         s = build_dataset(args.raw, args.out, args.image_size, args.val_frac, args.seed,
                           args.T_w, args.T_h, keep_failed=args.keep_failed,
-                          progress=not args.quiet)
+                          progress=not args.quiet, pad_after=args.pad_after)
     except PreprocessError as e:
         raise SystemExit(f"error: {e}")
     print(f"episodes {s['episodes']} (skipped {s['skipped']}), steps {s['steps']}, pairs "

@@ -220,11 +220,7 @@ def start_weights(ds, weight, n_start):
     (and it is one window in a hundred). Every later window of a smooth approach can be
     predicted from the motion it has already made, which is what a copycat policy
     learns instead (Wen et al. 2020)."""
-    newest = np.asarray(ds.obs_idx)[:, -1].astype(np.int64)
-    ep = np.asarray(ds.episode)
-    first = np.full(ep.max() + 1, np.iinfo(np.int64).max)
-    np.minimum.at(first, ep, np.arange(len(ep)))      # each episode's first step
-    local = newest - first[ep[newest]]
+    local = np.asarray(ds.step)[np.asarray(ds.obs_idx)[:, -1]]    # step within its episode
     return np.where(local < int(n_start), float(weight), 1.0)
 
 

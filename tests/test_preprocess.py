@@ -210,6 +210,26 @@ def test_window_count_rule_random_lengths():
         assert sum(len(pp.episode_windows(int(x))[0]) for x in L) == pairs
 
 
+def test_pad_after_adds_the_last_windows_with_the_terminal_action_repeated():
+    """pad_after = k: k more windows per episode; their chunks run into the terminal step
+    L-1 (its recorded action) and repeat it; the first L-17 windows are unchanged, and
+    the newest observed step never passes L-2 (the last executed action)."""
+    L = 40
+    o0, a0 = pp.episode_windows(L)
+    for k in (1, 7, 15):
+        o, a = pp.episode_windows(L, pad_after=k)
+        assert len(o) == L - 17 + k
+        np.testing.assert_array_equal(o[:len(o0)], o0)
+        np.testing.assert_array_equal(a[:len(a0)], a0)
+        assert a.max() == L - 1 and o[:, -1].max() == L - 17 + k <= L - 2
+        last = a[-1]                            # i = L - 17 + k, by hand
+        i = L - 17 + k
+        np.testing.assert_array_equal(last, [min(i + j, L - 1) for j in range(16)])
+        np.testing.assert_array_equal(o[:, -1], a[:, 0])
+    with pytest.raises(pp.PreprocessError, match="pad-after"):
+        pp.episode_windows(L, pad_after=16)
+
+
 def test_padding_repeats_the_edge_step_never_zeros():
     o, _ = pp.episode_windows(40)
     np.testing.assert_array_equal(o[0], np.ones(8))  # pair i = 1: all copies of step 1

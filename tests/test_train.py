@@ -396,6 +396,19 @@ def test_cpu_mixed_precision_is_bf16_where_the_cpu_has_it_and_sinkhorn_stays_fp3
     torch.testing.assert_close(Pi.double(), ref.double(), atol=1e-6, rtol=1e-5)
 
 
+def test_start_weights_mark_the_windows_whose_history_is_the_start(data):
+    """start_weights: weight for the windows whose newest observed step is one of the
+    first n_start of its episode (by hand from ds.step), 1 elsewhere."""
+    ds = pre.load_dataset(data)
+    w = tr.start_weights(ds, 5.0, 4)
+    newest = np.asarray(ds.obs_idx)[:, -1]
+    ref = np.array([ds.step[k] < 4 for k in newest])
+    np.testing.assert_array_equal(w > 1, ref)
+    assert set(np.unique(w)) == {1.0, 5.0}
+    # each episode's windows ending at steps 1, 2, 3 (step 0 is never observed)
+    assert ref.sum() == 3 * len(np.unique(ds.pair_episode))
+
+
 def test_keyframe_weights_mark_changing_actions_and_the_sampler_favours_them(data):
     """keyframe_weights from the actions alone: a window is marked when its chunk moves
     in xy or changes its z step; the weighted sampler then draws marked windows more

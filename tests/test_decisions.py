@@ -1,0 +1,86 @@
+"""Tests of tools/decisions.py: which windows are decisions (by hand on a small layout),
+the demonstration's displacement against the actions summed by hand, the scores of an
+oracle and of holding still, and predict() through the normaliser with a stand-in
+policy that returns the demonstration: it must give back the demonstration's own
+displacement. A few seconds."""
+import importlib
+import types
+
+import numpy as np
+import pytest
+import torch
+
+from tools.synthetic import save_synthetic_episode, synthetic_episode
+
+dec = importlib.import_module("tools.decisions")
+pre = importlib.import_module("02_preprocess")
+
+
+@pytest.fixture(scope="module")
+def ds(tmp_path_factory):
+    root = tmp_path_factory.mktemp("decisions")
+    raw = root / "raw"
+    raw.mkdir()
+    for i in range(3):
+        arrays, meta = synthetic_episode(seed=i, T=40, image_size=16)
+        save_synthetic_episode(str(raw / f"episode_{i:05d}.npz"), arrays, meta)
+    out = str(root / "dataset.npz")
+    pre.build_dataset(str(raw), out, val_frac=0.0, progress=False)
+    return pre.load_dataset(out)
+
+
+def test_decision_windows_by_hand():
+    # two episodes: steps 0..5 and 0..4; phases 0 0 1 1 2 2 | 0 1 1 1 1
+    step = np.r_[np.arange(6), np.arange(5)]
+    phase = np.r_[0, 0, 1, 1, 2, 2, 0, 1, 1, 1, 1]
+    # one window per step k >= 1 of each episode; newest observed step = k
+    newest = np.r_[1, 2, 3, 4, 5, 7, 8, 9, 10]
+    d = types.SimpleNamespace(step=step, phase=phase, obs_idx=newest[:, None].repeat(2, 1))
+    got = dec.decision_windows(d, np.arange(len(newest)))
+    assert sorted(got) == ["start", "switch 0>1", "switch 1>2"]
+    np.testing.assert_array_equal(got["start"], [0, 5])          # steps 1 and 7 (= 1 of ep 2)
+    np.testing.assert_array_equal(got["switch 0>1"], [1, 5])     # step 2; step 7 (ep 2's 1)
+    np.testing.assert_array_equal(got["switch 1>2"], [3])        # step 4
+
+
+def test_displacements_and_scores_by_hand(ds):
+    pairs = np.asarray(ds.train_pairs)[:5]
+    demo, copy = dec.displacements(ds, pairs, n_action=4)
+    for j, p in enumerate(pairs):
+        np.testing.assert_allclose(demo[j], sum(ds.action[ds.act_idx[p, k], :3] for k in range(4)))
+        np.testing.assert_allclose(copy[j], 4 * ds.pose[ds.obs_idx[p, -1], :3])
+    demo = np.array([[0.003, 0.004, -0.001], [0.0, 0.0002, 0.0], [-0.006, 0.0, 0.002]])
+    oracle = dec.score(demo, demo)
+    assert oracle["err_xy_mm"] == 0 and oracle["err_z_mm"] == 0
+    assert oracle["cos_xy"] == pytest.approx(1.0) and oracle["n_moving"] == 2   # 0.2 mm < 0.5
+    hold = dec.score(np.zeros_like(demo), demo)
+    assert hold["err_xy_mm"] == pytest.approx(5.0)               # median of 5, 0.2, 6 mm
+    assert hold["err_z_mm"] == pytest.approx(1.0) and hold["cos_xy"] == 0.0
+    flip = dec.score(-demo, demo)
+    assert flip["cos_xy"] == pytest.approx(-1.0)
+
+
+def test_predict_gives_back_the_demonstration_through_the_normaliser(ds):
+    """A stand-in policy whose sampler returns the normalised demonstration chunks of the
+    windows it is asked about (in order): predict must recover displacements' demo."""
+    pairs = np.asarray(ds.train_pairs)[::7][:10]
+    norm = ds.normalizer
+    chunks = norm.normalize("action", np.asarray(ds.action, np.float64)[ds.act_idx[pairs]])
+    calls = []
+
+    class Stand:
+        def encode_frames(self, img):
+            return torch.zeros(img.shape[0], 2, 4)
+
+        def fuse(self, Z_img, f, p):
+            return torch.zeros(Z_img.shape[0], 1, 4), {}
+
+        def sample(self, Z_fused, generator=None):
+            a = len(calls) * 4
+            calls.append(Z_fused.shape[0])
+            return torch.as_tensor(chunks[a:a + Z_fused.shape[0]], dtype=torch.float64)
+
+    got = dec.predict(Stand(), norm, ds, pairs, n_action=8, batch=4)
+    demo, _ = dec.displacements(ds, pairs, 8)
+    np.testing.assert_allclose(got, demo, atol=1e-9)
+    assert calls == [4, 4, 2]

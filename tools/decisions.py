@@ -1,0 +1,147 @@
+"""Does the policy make the decisions its own history cannot? Offline, on held-out windows.
+
+A copycat policy (Wen et al. 2020, "Fighting copycat agents") predicts the next actions
+from the motion it has already made. That is right almost everywhere in a smooth
+demonstration, so its loss is low, and wrong exactly where it matters: at the first
+move (the history is the start hold; only the image says where the target is) and at
+each switch of phase (the history is still the old phase; the image or the wrench says
+it is time to change). This tool scores a checkpoint on those windows only.
+
+For each validation window of a kind (below), it compares the xyz displacement that
+the policy's first n_action predicted actions add up to (the part 04_rollout executes
+before it replans) with the demonstration's, and with two policies that need no
+network: "hold" (no motion) and "copy" (the last observed pose increment, repeated).
+Kinds:
+  start          the first window of each episode (newest observation = step 1);
+  switch P>Q     the window whose newest observation is the first one in phase Q,
+                 after phase P (01_collect's phase labels, e.g. peg 0>1: first contact).
+Per kind it prints the median error |pred - demo| in mm, lateral (xy) and vertical (z)
+apart, and the mean cosine of the lateral parts (over windows where the demonstration
+moves more than MIN_MOVE_MM sideways). A policy
+that reads the image has a cosine near 1 on "start"; a copycat has about 0 there and
+the copy baseline's cosine on the switches.
+
+Run:
+    .venv/bin/python tools/decisions.py --data data/connector/dataset.npz \
+        --ckpt runs/connector_sota/ckpt.pt [more checkpoints]
+About 10 s per checkpoint for 20 validation episodes on one core.
+"""
+import argparse
+import os
+import sys
+
+import numpy as np
+import torch
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+import sota  # noqa: E402
+from lib import import_stage as _stage  # noqa: E402
+
+N_ACTION = 8          # 04_rollout's default: actions executed per decision
+MIN_MOVE_MM = 0.5     # cosines only where the demonstration moves at least this much
+NOISE_SEED = 0        # the sampler's initial noise, fixed: two runs print the same
+
+
+def decision_windows(ds, pairs):
+    """{kind: pair ids} among `pairs`: 'start' and one 'switch P>Q' per phase change."""
+    newest = np.asarray(ds.obs_idx)[pairs, -1].astype(np.int64)
+    step, phase = np.asarray(ds.step), np.asarray(ds.phase)
+    out = {"start": pairs[step[newest] == 1]}
+    prev = np.maximum(newest - 1, 0)                # the step before, in the same episode
+    change = (step[newest] >= 1) & (phase[newest] != phase[prev])
+    for a, b in sorted(set(zip(phase[prev][change].tolist(), phase[newest][change].tolist()))):
+        out[f"switch {a}>{b}"] = pairs[change & (phase[prev] == a) & (phase[newest] == b)]
+    return {k: v for k, v in out.items() if len(v)}
+
+
+def displacements(ds, pairs, n_action=N_ACTION):
+    """(demo, copy) xyz displacements (n, 3) in m over the first n_action actions."""
+    act = np.asarray(ds.action, np.float64)[np.asarray(ds.act_idx)[pairs, :n_action], :3]
+    last = np.asarray(ds.pose, np.float64)[np.asarray(ds.obs_idx)[pairs, -1], :3]
+    return act.sum(axis=1), n_action * last
+
+
+def score(pred, demo, min_move_m=MIN_MOVE_MM / 1000):
+    """dict(err_xy_mm, err_z_mm: median |pred - demo| of the lateral and the vertical part;
+    cos_xy: mean cosine of the lateral parts, where the demonstration's moves > min_move).
+    Lateral and vertical apart: a constant descent makes any xyz cosine look good."""
+    pred, demo = np.asarray(pred, np.float64), np.asarray(demo, np.float64)
+    a, b = pred[:, :2], demo[:, :2]
+    moving = np.linalg.norm(b, axis=1) > min_move_m
+    cos = ((a * b).sum(1) / np.maximum(np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1),
+                                       1e-12))[moving]
+    return dict(err_xy_mm=float(np.median(1000 * np.linalg.norm(a - b, axis=1))),
+                err_z_mm=float(np.median(1000 * np.abs(pred[:, 2] - demo[:, 2]))),
+                cos_xy=float(cos.mean()) if moving.any() else float("nan"),
+                n=len(pred), n_moving=int(moving.sum()))
+
+
+@torch.no_grad()
+def predict(policy, normalizer, ds, pairs, n_action=N_ACTION, batch=32):
+    """The policy's xyz displacement (n, 3) in m over its first n_action actions, per window."""
+    obs_idx, out = np.asarray(ds.obs_idx), []
+    g = torch.Generator().manual_seed(NOISE_SEED)
+    for a in range(0, len(pairs), batch):
+        obs = obs_idx[pairs[a:a + batch]]                         # (b, T_w)
+        uniq, inv = np.unique(obs, return_inverse=True)
+        Z = policy.encode_frames(sota.frames_to_tensor(torch.from_numpy(np.asarray(ds.frames[uniq]))))
+        Z_img = Z[torch.from_numpy(inv.reshape(obs.shape))]
+        f = torch.from_numpy(normalizer.normalize("force", np.asarray(ds.force)[obs]).astype(np.float32))
+        p = torch.from_numpy(normalizer.normalize("pose", np.asarray(ds.pose)[obs]).astype(np.float32))
+        Z_fused, _ = policy.fuse(Z_img, f, p)
+        x = policy.sample(Z_fused, generator=g).float().numpy().astype(np.float64)
+        act = normalizer.unnormalize("action", x)                 # (b, T_h, 10)
+        out.append(act[:, :n_action, :3].sum(axis=1))
+    return np.concatenate(out)
+
+
+def evaluate(policy, normalizer, ds, pairs, n_action=N_ACTION):
+    """{kind: {'policy'|'hold'|'copy': score}} on the decision windows among `pairs`."""
+    res = {}
+    for kind, ids in decision_windows(ds, pairs).items():
+        demo, copy = displacements(ds, ids, n_action)
+        res[kind] = {"policy": score(predict(policy, normalizer, ds, ids, n_action), demo),
+                     "hold": score(np.zeros_like(demo), demo),
+                     "copy": score(copy, demo)}
+    return res
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--data", required=True, help="dataset.npz of 02_preprocess")
+    p.add_argument("--ckpt", nargs="+", required=True, help="checkpoints of 03_train")
+    p.add_argument("--split", choices=("val", "train"), default="val",
+                   help="windows of the validation episodes (default) or of the training ones")
+    p.add_argument("--n-action", type=int, default=N_ACTION, help="actions summed per decision")
+    p.add_argument("--threads", type=int, default=1)
+    args = p.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    pre, rollout = _stage("02_preprocess"), _stage("04_rollout")
+    if not os.path.exists(args.data):
+        raise SystemExit(f"error: --data {args.data}: file not found")
+    try:
+        ds = pre.load_dataset(args.data)
+    except pre.PreprocessError as e:
+        raise SystemExit(f"error: --data: {e}")
+    pairs = np.asarray(ds.val_pairs if args.split == "val" else ds.train_pairs, np.int64)
+    if len(pairs) == 0:
+        raise SystemExit(f"error: --data {args.data}: no {args.split} windows")
+    if not 1 <= args.n_action <= int(ds.meta["T_h"]):
+        raise SystemExit(f"error: --n-action {args.n_action}: must be in 1..T_h={ds.meta['T_h']}")
+    for path in args.ckpt:
+        try:
+            policy, normalizer, ckpt, _ = rollout.load_checkpoint(path)
+        except rollout.RolloutError as e:
+            raise SystemExit(f"error: {e}")
+        print(f"{path} (step {ckpt['step']}, {args.split} windows; per policy: median "
+              f"error xy, z in mm, mean cosine xy):")
+        for kind, r in evaluate(policy, normalizer, ds, pairs, args.n_action).items():
+            cells = " | ".join(f"{who} {s['err_xy_mm']:5.2f} {s['err_z_mm']:5.2f} {s['cos_xy']:+.2f}"
+                               for who, s in r.items())
+            print(f"  {kind:10s} n {r['policy']['n']:3d} ({r['policy']['n_moving']:3d} move in xy)"
+                  f"  {cells}", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
