@@ -539,7 +539,8 @@ def _num_params(module):
 # ---------------------------------------------------------------------------------------
 def train(data, out, fusion="sota", mask=(), preset="quick", cfg=None, tcfg=None,
           device="auto", resume=False, steps=None, stop_after=None, threads=None,
-          in_ram=False, progress=True, argv=None, callback=None, init_encoder=None):
+          in_ram=False, progress=True, argv=None, callback=None, init_encoder=None,
+          freeze_encoder=False):
     """Train a policy; returns a dict(step, total_steps, loss, val_loss, policy, ema, info).
 
     cfg (sota.Config) and tcfg (TrainConfig) default to the preset's; the preset's model
@@ -548,13 +549,14 @@ def train(data, out, fusion="sota", mask=(), preset="quick", cfg=None, tcfg=None
     steps (with a checkpoint) as if the run had been killed, for time-boxed jobs and
     resume tests. callback(step, policy, ema), if given, runs after every optimiser step
     (tests, probes). init_encoder: a file of image-pathway weights (load_encoder) that
-    replaces the fresh initialisation of a new run. The torch thread count is set for
+    replaces the fresh initialisation of a new run; freeze_encoder keeps those weights
+    fixed (no gradient, no update). The torch thread count is set for
     the run and restored afterwards.
     """
     threads_before = torch.get_num_threads()
     try:
         run = _setup(data, out, fusion, mask, preset, cfg, tcfg, device, resume, steps,
-                     threads, in_ram, argv, init_encoder)
+                     threads, in_ram, argv, init_encoder, freeze_encoder)
         return _train_loop(run, stop_after, progress, callback)
     finally:
         torch.set_num_threads(threads_before)
@@ -742,7 +744,7 @@ def load_encoder(policy, path):
     """Copy image-pathway weights (the ResNet and the patch projection; written by
     tools/vision_probe.py --save-encoder) into a new policy. Everything else keeps its
     seeded initialisation, and training then goes on as usual: the policy's loss is
-    unchanged, only where its encoder starts."""
+    unchanged, only where its encoder starts. Returns the names of the tensors copied."""
     if not os.path.exists(path):
         raise TrainError(f"--init-encoder {path}: file not found")
     blob = torch.load(path, map_location="cpu", weights_only=False)
@@ -754,11 +756,11 @@ def load_encoder(policy, path):
                          f"it was written for {blob.get('config', {}).get('resnet_width')}-"
                          f"channel stage 1, this model has {policy.cfg.resnet_width}")
     policy.load_state_dict(blob["weights"], strict=False)
-    return len(blob["weights"])
+    return set(blob["weights"])
 
 
 def _setup(data, out, fusion, mask, preset, cfg, tcfg, device, resume, steps, threads,
-           in_ram, argv, init_encoder=None):
+           in_ram, argv, init_encoder=None, freeze_encoder=False):
     """Check the arguments, start the ranks, load the data, build the model, optimiser
     and EMA (seeded), and resume from RUN/ckpt.pt when asked -> Run."""
     if fusion not in FUSIONS:
@@ -801,8 +803,14 @@ def _setup(data, out, fusion, mask, preset, cfg, tcfg, device, resume, steps, th
 
     torch.manual_seed(tcfg.seed)                 # the initial weights
     policy = sota.Policy(cfg, fusion=fusion, mask=mask).to(device)  # channels_last inside
+    if freeze_encoder and not init_encoder:
+        raise TrainError("--freeze-encoder needs --init-encoder FILE (the weights to keep)")
     if init_encoder:                             # before the EMA copies the weights
-        load_encoder(policy, init_encoder)
+        loaded = load_encoder(policy, init_encoder)
+        if freeze_encoder:   # exactly the tensors from the file; AdamW skips grad-less ones
+            for name, q in policy.named_parameters():
+                if name in loaded:
+                    q.requires_grad_(False)
     opt = make_optimizer(policy, tcfg)
     ema = sota.EMA(policy, power=cfg.ema_power, max_decay=cfg.ema_max)
     amp_dtype, amp, scaler = mixed_precision(device, tcfg.mixed_precision)
@@ -810,7 +818,8 @@ def _setup(data, out, fusion, mask, preset, cfg, tcfg, device, resume, steps, th
                 world_size=world, device=str(device), threads=int(threads),
                 amp=str(amp_dtype) if amp_dtype else None, total_steps=total_steps,
                 n_params=_num_params(policy), frames_in_ram=maker.frames_in_ram,
-                argv=argv, init_encoder=os.path.abspath(init_encoder) if init_encoder else None)
+                argv=argv, init_encoder=os.path.abspath(init_encoder) if init_encoder else None,
+                freeze_encoder=bool(freeze_encoder))
     run = Run(data, out, fusion, mask, cfg, tcfg, total_steps, rank, world, device,
               tcfg.batch_size // world, ds, maker, sampler, val_pairs, policy, opt, ema,
               amp, scaler, info)
@@ -924,6 +933,8 @@ def build_parser():
     p.add_argument("--init-encoder", metavar="FILE",
                    help="start a new run's image encoder from these weights "
                         "(tools/vision_probe.py --supervised N --save-encoder FILE)")
+    p.add_argument("--freeze-encoder", action="store_true",
+                   help="with --init-encoder: keep those weights fixed while the rest trains")
     p.add_argument("--fp32", action="store_true",
                    help="no autocast: plain fp32 even where the CPU or GPU has fast bf16")
     return p
@@ -986,7 +997,7 @@ def main(argv=None):
                     resume=args.resume, steps=args.steps, stop_after=args.stop_after,
                     threads=args.threads, in_ram=args.in_ram,
                     progress=not args.no_progress, argv=list(sys.argv if argv is None else argv),
-                    init_encoder=args.init_encoder)
+                    init_encoder=args.init_encoder, freeze_encoder=args.freeze_encoder)
     except (TrainError, CheckpointError) as e:
         raise SystemExit(f"error: {e}")
     finally:

@@ -396,6 +396,33 @@ def test_cpu_mixed_precision_is_bf16_where_the_cpu_has_it_and_sinkhorn_stays_fp3
     torch.testing.assert_close(Pi.double(), ref.double(), atol=1e-6, rtol=1e-5)
 
 
+def test_freeze_encoder_keeps_the_loaded_weights_and_trains_the_rest(data, tmp_path):
+    """--init-encoder FILE --freeze-encoder: after training steps, every tensor from
+    the file is bit-identical to the file's in the weights (in the EMA to rounding: the
+    average d e + (1 - d) w of equal values), while the other parameters have moved;
+    without --init-encoder the flag is refused."""
+    vp = importlib.import_module("tools.vision_probe")
+    torch.manual_seed(5)
+    src = sota.Policy(tiny_cfg(), fusion="sota")
+    enc = str(tmp_path / "enc.pt")
+    vp.save_encoder(src, enc)
+    res = tr.train(data, str(tmp_path / "frozen"), cfg=tiny_cfg(), tcfg=tiny_tcfg(), steps=3,
+                   threads=1, progress=False, init_encoder=enc, freeze_encoder=True)
+    want = torch.load(enc, weights_only=False)["weights"]
+    got, ema = res["policy"].state_dict(), res["ema"].model.state_dict()
+    for k, v in want.items():
+        assert torch.equal(got[k], v), k
+        torch.testing.assert_close(ema[k], v, rtol=1e-6, atol=1e-7)
+    fresh = sota.Policy(tiny_cfg(), fusion="sota").state_dict()
+    moved = [k for k, v in got.items() if k not in want and v.dtype.is_floating_point
+             and not torch.equal(v, fresh[k])]
+    assert len(moved) > 10
+    assert res["info"]["freeze_encoder"] is True
+    with pytest.raises(tr.TrainError, match="--freeze-encoder needs --init-encoder"):
+        tr.train(data, str(tmp_path / "bad"), cfg=tiny_cfg(), tcfg=tiny_tcfg(), steps=1,
+                 threads=1, progress=False, freeze_encoder=True)
+
+
 def test_start_weights_mark_the_windows_whose_history_is_the_start(data):
     """start_weights: weight for the windows whose newest observed step is one of the
     first n_start of its episode (by hand from ds.step), 1 elsewhere."""

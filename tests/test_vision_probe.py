@@ -51,7 +51,7 @@ def test_saved_encoder_loads_into_a_new_policy_and_nothing_else(tmp_path):
     vp.save_encoder(src, path)
     n = T.load_encoder(dst, path)
     enc_keys = [k for k in before if k.startswith(vp.ENCODER_PREFIXES)]
-    assert n == len(enc_keys) > 0
+    assert n == set(enc_keys) and len(enc_keys) > 0
     s, d = src.state_dict(), dst.state_dict()
     for k in before:
         if k.startswith(vp.ENCODER_PREFIXES):

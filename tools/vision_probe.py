@@ -123,8 +123,17 @@ def save_encoder(policy, path):
     atomic_torch_save({"weights": weights, "config": dataclasses.asdict(policy.cfg)}, path)
 
 
+def readout(Z, how):
+    """Tokens (n, N_patch, d) -> the head's input: 'flat' keeps every patch (n, N_patch*d);
+    'mean' averages them (n, d), which is what SO-TA's read-out reduces to when its OT
+    weights are uniform (eq. sota_merge with gamma one-hot): the target's position
+    survives only if the encoder writes it into the features themselves."""
+    Z = torch.as_tensor(Z)
+    return Z.mean(1) if how == "mean" else Z.flatten(1)
+
+
 def supervised_probe(policy, ds, train_eps, val_eps, holes, steps, batch=32, lr=3e-4, seed=0,
-                     save=None):
+                     save=None, how="flat"):
     """Train a copy of policy's encoder + a linear head on the offset; score on val_eps;
     with save, write the trained encoder there (save_encoder)."""
     import copy
@@ -133,7 +142,7 @@ def supervised_probe(policy, ds, train_eps, val_eps, holes, steps, batch=32, lr=
     i_va, y_va = probe_frames(ds, val_eps, holes)
     y_mu, y_sd = y_tr.mean(0), y_tr.std(0) + 1e-6
     with torch.no_grad():
-        d = enc.encode_frames(sota.frames_to_tensor(ds.frames[i_tr[:2]])).flatten(1).shape[1]
+        d = readout(enc.encode_frames(sota.frames_to_tensor(ds.frames[i_tr[:2]])), how).shape[1]
     head = torch.nn.Linear(d, 2)
     params = [q for q in enc.parameters() if q.requires_grad] + list(head.parameters())
     opt = torch.optim.AdamW(params, lr=lr, weight_decay=1e-4)
@@ -142,7 +151,7 @@ def supervised_probe(policy, ds, train_eps, val_eps, holes, steps, batch=32, lr=
     for _ in range(int(steps)):
         b = g.integers(0, len(i_tr), batch)
         with torch.autocast("cpu", dtype=torch.bfloat16):
-            z = enc.encode_frames(sota.frames_to_tensor(ds.frames[i_tr[b]])).flatten(1)
+            z = readout(enc.encode_frames(sota.frames_to_tensor(ds.frames[i_tr[b]])), how)
         loss = torch.nn.functional.mse_loss(head(z.float()), yt[b])
         opt.zero_grad(set_to_none=True)
         loss.backward()
@@ -151,7 +160,10 @@ def supervised_probe(policy, ds, train_eps, val_eps, holes, steps, batch=32, lr=
     if save:
         save_encoder(enc, save)
     with torch.no_grad():
-        pred = head(torch.from_numpy(encode(enc, ds.frames[i_va]))).numpy() * y_sd + y_mu
+        X = encode(enc, ds.frames[i_va])                      # (n, N_patch * d_model)
+        if how == "mean":
+            X = X.reshape(len(X), -1, d).mean(1)
+        pred = head(torch.from_numpy(X)).numpy() * y_sd + y_mu
     r = r2(y_va, pred)
     rmse = np.sqrt(((y_va - pred) ** 2).mean(0))
     return dict(r2_x=float(r[0]), r2_y=float(r[1]), rmse_x_mm=float(rmse[0]),
@@ -170,6 +182,9 @@ def main(argv=None):
     p.add_argument("--supervised", type=int, default=0, metavar="STEPS",
                    help="train each encoder end to end on the offset for STEPS steps first "
                         "(can it see the target at all?); 0: the linear probe of frozen tokens")
+    p.add_argument("--readout", choices=("flat", "mean"), default="flat",
+                   help="with --supervised: the head sees every patch token (flat) or their "
+                        "mean (what uniform OT weights pass on to the policy)")
     p.add_argument("--save-encoder", metavar="FILE",
                    help="with --supervised and one encoder: write the trained image pathway "
                         "there (03_train.py --init-encoder FILE)")
@@ -200,9 +215,9 @@ def main(argv=None):
         jobs.append((path, int(ckpt["step"]), policy.eval()))
     for name, step, policy in jobs:
         fit = (supervised_probe(policy, ds, train_eps, val_eps, holes, args.supervised,
-                                save=args.save_encoder)
+                                save=args.save_encoder, how=args.readout)
                if args.supervised else probe(policy, ds, train_eps, val_eps, holes))
-        res = dict(ckpt=name, step=step, **fit)
+        res = dict(ckpt=name, step=step, readout=args.readout if args.supervised else "flat", **fit)
         print(f"{name}: step {step}  R2 x {res['r2_x']:.3f} y {res['r2_y']:.3f}  RMSE "
               f"{res['rmse_x_mm']:.2f} / {res['rmse_y_mm']:.2f} mm (target std "
               f"{res['target_std_mm']:.2f} mm, {res['n_val']} val frames)", flush=True)
