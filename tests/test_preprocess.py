@@ -230,6 +230,23 @@ def test_pad_after_adds_the_last_windows_with_the_terminal_action_repeated():
         pp.episode_windows(L, pad_after=16)
 
 
+def test_build_dataset_with_pad_after_adds_k_windows_per_episode(built, tmp_path):
+    """The same episodes built with pad_after = 5: 5 more pairs per episode, their actions
+    the terminal step's row repeated; the settings are recorded, so the unpadded dataset
+    is not taken for up to date with them."""
+    out = str(tmp_path / "pad.npz")
+    s = pp.build_dataset(built["dir"], out, image_size=12, val_frac=0.34, seed=3,
+                         progress=False, pad_after=5)
+    assert s["pairs"] == built["summary"]["pairs"] + 5 * built["summary"]["episodes"]
+    ds = pp.load_dataset(out)
+    assert ds.meta["build_params"]["pad_after"] == 5 and "L-1" in ds.meta["window_rule"]
+    last = np.flatnonzero(ds.pair_episode == 0)[-1]
+    end = np.flatnonzero(ds.episode == 0)[-1]                   # episode 0's terminal step
+    assert ds.act_idx[last, -1] == end and ds.obs_idx[last, -1] == end - 16 + 5
+    assert pp.dataset_up_to_date(out, built["dir"], 12, 0.34, 3, pad_after=5)
+    assert not pp.dataset_up_to_date(built["out"], built["dir"], 12, 0.34, 3, pad_after=5)
+
+
 def test_padding_repeats_the_edge_step_never_zeros():
     o, _ = pp.episode_windows(40)
     np.testing.assert_array_equal(o[0], np.ones(8))  # pair i = 1: all copies of step 1

@@ -62,3 +62,10 @@ def test_saved_encoder_loads_into_a_new_policy_and_nothing_else(tmp_path):
         T.load_encoder(_tiny(3, resnet_width=8), path)           # another width: refused
     with pytest.raises(T.TrainError, match="not found"):
         T.load_encoder(dst, str(tmp_path / "missing.pt"))
+
+
+def test_readout_mean_and_flat():
+    import torch
+    Z = torch.arange(24.0).reshape(2, 3, 4)                   # (n, N_patch, d)
+    assert vp.readout(Z, "flat").shape == (2, 12)
+    torch.testing.assert_close(vp.readout(Z, "mean"), Z.sum(1) / 3)
