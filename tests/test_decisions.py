@@ -84,3 +84,12 @@ def test_predict_gives_back_the_demonstration_through_the_normaliser(ds):
     demo, _ = dec.displacements(ds, pairs, 8)
     np.testing.assert_allclose(got, demo, atol=1e-9)
     assert calls == [4, 4, 2]
+
+
+def test_plot_first_moves_writes_a_png(tmp_path):
+    rng = np.random.default_rng(0)
+    demo = rng.normal(scale=0.004, size=(6, 3))
+    path = str(tmp_path / "moves.png")
+    dec.plot_first_moves([("a", demo, demo), ("b", demo, -demo)], path)
+    with open(path, "rb") as f:
+        assert f.read(8) == b"\x89PNG\r\n\x1a\n"

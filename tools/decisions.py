@@ -95,6 +95,33 @@ def predict(policy, normalizer, ds, pairs, n_action=N_ACTION, batch=32):
     return np.concatenate(out)
 
 
+def plot_first_moves(panels, path):
+    """One panel per checkpoint: each start window's xy displacement over the executed
+    actions, the demonstration's (grey) and the policy's (red), both from the origin,
+    in mm. panels: [(title, demo (n, 3), pred (n, 3))]."""
+    from lib.files import pyplot, save_figure
+    plt = pyplot()
+    fig, axes = plt.subplots(1, len(panels), figsize=(3.6 * len(panels), 3.8), squeeze=False)
+    lim = max(np.abs(1000 * np.r_[d[:, :2], q[:, :2]]).max() for _, d, q in panels) * 1.1
+    for ax, (title, demo, pred) in zip(axes[0], panels):
+        for d, q in zip(1000 * demo[:, :2], 1000 * pred[:, :2]):
+            ax.annotate("", d, (0, 0), arrowprops=dict(arrowstyle="->", color="0.6", lw=1.2))
+            ax.annotate("", q, (0, 0), arrowprops=dict(arrowstyle="->", color="tab:red", lw=1.0))
+            ax.plot(*np.c_[d, q], ":", color="tab:red", lw=0.6)    # which arrow is whose
+        sc = score(pred, demo)
+        ax.set_title(f"{title}\ncos {sc['cos_xy']:+.2f}, error {sc['err_xy_mm']:.1f} mm", fontsize=9)
+        ax.set_xlim(-lim, lim)
+        ax.set_ylim(-lim, lim)
+        ax.set_aspect("equal")
+        ax.axhline(0, color="0.85", lw=0.5)
+        ax.axvline(0, color="0.85", lw=0.5)
+        ax.set_xlabel("x (mm, world)")
+    axes[0][0].set_ylabel("y (mm, world)")
+    fig.suptitle("First move, 8 executed actions: demonstration (grey) vs policy (red)", fontsize=10)
+    fig.tight_layout()
+    save_figure(fig, path, bbox_inches="tight")
+
+
 def evaluate(policy, normalizer, ds, pairs, n_action=N_ACTION):
     """{kind: {'policy'|'hold'|'copy': score}} on the decision windows among `pairs`."""
     res = {}
@@ -114,6 +141,8 @@ def main(argv=None):
                    help="windows of the validation episodes (default) or of the training ones")
     p.add_argument("--n-action", type=int, default=N_ACTION, help="actions summed per decision")
     p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--plot", metavar="PNG",
+                   help="also draw each checkpoint's first moves beside the demonstration's")
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
     pre, rollout = _stage("02_preprocess"), _stage("04_rollout")
@@ -128,6 +157,7 @@ def main(argv=None):
         raise SystemExit(f"error: --data {args.data}: no {args.split} windows")
     if not 1 <= args.n_action <= int(ds.meta["T_h"]):
         raise SystemExit(f"error: --n-action {args.n_action}: must be in 1..T_h={ds.meta['T_h']}")
+    panels = []
     for path in args.ckpt:
         try:
             policy, normalizer, ckpt, _ = rollout.load_checkpoint(path)
@@ -140,6 +170,14 @@ def main(argv=None):
                                for who, s in r.items())
             print(f"  {kind:10s} n {r['policy']['n']:3d} ({r['policy']['n_moving']:3d} move in xy)"
                   f"  {cells}", flush=True)
+        if args.plot:
+            ids = decision_windows(ds, pairs)["start"]
+            panels.append((f"{os.path.basename(os.path.dirname(os.path.abspath(path)))} "
+                           f"step {ckpt['step']}", displacements(ds, ids, args.n_action)[0],
+                           predict(policy, normalizer, ds, ids, args.n_action)))
+    if args.plot:
+        plot_first_moves(panels, args.plot)
+        print(f"wrote {args.plot}")
     return 0
 
 
