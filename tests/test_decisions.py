@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from tools.synthetic import save_synthetic_episode, synthetic_episode
+from tools.synthetic import synthetic_dataset
 
 dec = importlib.import_module("tools.decisions")
 pre = importlib.import_module("02_preprocess")
@@ -18,15 +18,8 @@ pre = importlib.import_module("02_preprocess")
 
 @pytest.fixture(scope="module")
 def ds(tmp_path_factory):
-    root = tmp_path_factory.mktemp("decisions")
-    raw = root / "raw"
-    raw.mkdir()
-    for i in range(3):
-        arrays, meta = synthetic_episode(seed=i, T=40, image_size=16)
-        save_synthetic_episode(str(raw / f"episode_{i:05d}.npz"), arrays, meta)
-    out = str(root / "dataset.npz")
-    pre.build_dataset(str(raw), out, val_frac=0.0, progress=False)
-    return pre.load_dataset(out)
+    return pre.load_dataset(synthetic_dataset(tmp_path_factory.mktemp("decisions"), 3, T=40,
+                                              image_size=16, val_frac=0.0))
 
 
 def test_decision_windows_by_hand():

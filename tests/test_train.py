@@ -20,7 +20,7 @@ import torch
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 from lib import checkpoint as ck
-from tools.synthetic import save_synthetic_episode, synthetic_episode
+from tools.synthetic import synthetic_dataset
 
 tr = importlib.import_module("03_train")
 pre = importlib.import_module("02_preprocess")
@@ -46,15 +46,8 @@ def tiny_tcfg(**kw):
 @pytest.fixture(scope="module")
 def data(tmp_path_factory):
     """4 synthetic episodes of 40 steps at 32 px -> dataset.npz (1 episode held out)."""
-    root = tmp_path_factory.mktemp("train_data")
-    raw = root / "raw"
-    raw.mkdir()
-    for i in range(4):
-        arrays, meta = synthetic_episode(seed=i, T=40, image_size=32)
-        save_synthetic_episode(str(raw / f"episode_{i:05d}.npz"), arrays, meta)
-    out = root / "dataset.npz"
-    pre.build_dataset(str(raw), str(out), image_size=32, val_frac=0.25, seed=0, progress=False)
-    return str(out)
+    return synthetic_dataset(tmp_path_factory.mktemp("train_data"), 4, T=40, image_size=32,
+                             val_frac=0.25, seed=0)
 
 
 @pytest.fixture(scope="module")

@@ -8,6 +8,7 @@ but it is not the simulated task: learning results on it mean nothing.
     from tools.synthetic import synthetic_episode, save_synthetic_episode
     arrays, meta = synthetic_episode(seed=0, T=40, image_size=32)
     save_synthetic_episode("raw/episode_00000.npz", arrays, meta)
+    out = synthetic_dataset("tmp/data", n_episodes=4, T=40, image_size=32)  # dataset.npz
 """
 import json
 import os
@@ -103,3 +104,17 @@ def save_synthetic_episode(path, arrays, meta):
     write broken episodes too."""
     atomic_savez(path, meta=np.array(json.dumps(meta)), **arrays)
 
+
+
+def synthetic_dataset(root, n_episodes=4, T=40, image_size=32, val_frac=0.25, **build_kw):
+    """n_episodes synthetic episodes (seeds 0..n-1) in root/raw, built by 02_preprocess
+    into root/dataset.npz; returns that path."""
+    raw = os.path.join(str(root), "raw")
+    os.makedirs(raw, exist_ok=True)
+    for i in range(n_episodes):
+        arrays, meta = synthetic_episode(seed=i, T=T, image_size=image_size)
+        save_synthetic_episode(os.path.join(raw, f"episode_{i:05d}.npz"), arrays, meta)
+    out = os.path.join(str(root), "dataset.npz")
+    import_stage("02_preprocess").build_dataset(raw, out, image_size=image_size,
+                                                val_frac=val_frac, progress=False, **build_kw)
+    return out
