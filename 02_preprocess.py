@@ -678,8 +678,6 @@ def build_dataset(raw_dir, out_path, image_size=None, val_frac=0.1, seed=0, T_w=
     if image_size is not None and int(image_size) < 1:
         raise PreprocessError(f"--image-size {image_size}: must be positive")
     files = episode_files(raw_dir)
-    if not 0 <= int(pad_after) < T_h:
-        raise PreprocessError(f"--pad-after {pad_after}: must be in 0..T_h-1 = {T_h - 1}")
     params = _build_params(files, image_size, val_frac, seed, T_w, T_h, keep_failed, pad_after)
     fr_path = frames_path_for(out_path)
     os.makedirs(os.path.dirname(os.path.abspath(out_path)), exist_ok=True)
@@ -820,8 +818,8 @@ def main(argv=None):
                     help=f"observation window length T_w (default {T_W}, Table I)")
     ap.add_argument("--T-h", dest="T_h", type=int, default=T_H,
                     help=f"action chunk length T_h (default {T_H}, Table I)")
-    ap.add_argument("--pad-after", type=int, default=0,
-                    help="also use the last PAD windows of each episode, their action chunks "
+    ap.add_argument("--pad-after", type=int, default=0, metavar="K",
+                    help="also use the last K windows of each episode, their action chunks "
                     "padded with the terminal action (0 = the paper's L - T_h - 1 windows; "
                     "at most T_h - 1; erase needs it to see its retreat)")
     ap.add_argument("--keep-failed", action="store_true",
