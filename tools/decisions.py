@@ -34,7 +34,6 @@ import numpy as np
 import torch
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-import sota  # noqa: E402
 from lib import import_stage as _stage  # noqa: E402
 
 N_ACTION = 8          # 04_rollout's default: actions executed per decision
@@ -78,17 +77,15 @@ def score(pred, demo, min_move_m=MIN_MOVE_MM / 1000):
 
 @torch.no_grad()
 def predict(policy, normalizer, ds, pairs, n_action=N_ACTION, batch=32):
-    """The policy's xyz displacement (n, 3) in m over its first n_action actions, per window."""
-    obs_idx, out = np.asarray(ds.obs_idx), []
+    """The policy's xyz displacement (n, 3) in m over its first n_action actions, per
+    window. The windows are batched as in training (03_train.BatchMaker: distinct frames
+    encoded once, features normalised by the checkpoint's normaliser)."""
+    maker = _stage("03_train").BatchMaker(ds, normalizer)
     g = torch.Generator().manual_seed(NOISE_SEED)
+    out = []
     for a in range(0, len(pairs), batch):
-        obs = obs_idx[pairs[a:a + batch]]                         # (b, T_w)
-        uniq, inv = np.unique(obs, return_inverse=True)
-        Z = policy.encode_frames(sota.frames_to_tensor(torch.from_numpy(np.asarray(ds.frames[uniq]))))
-        Z_img = Z[torch.from_numpy(inv.reshape(obs.shape))]
-        f = torch.from_numpy(normalizer.normalize("force", np.asarray(ds.force)[obs]).astype(np.float32))
-        p = torch.from_numpy(normalizer.normalize("pose", np.asarray(ds.pose)[obs]).astype(np.float32))
-        Z_fused, _ = policy.fuse(Z_img, f, p)
+        bt = maker.make(np.asarray(pairs[a:a + batch]))
+        Z_fused, _ = policy.fuse(policy.encode_frames(bt.img)[bt.inv], bt.force, bt.pose)
         x = policy.sample(Z_fused, generator=g).float().numpy().astype(np.float64)
         act = normalizer.unnormalize("action", x)                 # (b, T_h, 10)
         out.append(act[:, :n_action, :3].sum(axis=1))

@@ -142,7 +142,8 @@ def supervised_probe(policy, ds, train_eps, val_eps, holes, steps, batch=32, lr=
     i_va, y_va = probe_frames(ds, val_eps, holes)
     y_mu, y_sd = y_tr.mean(0), y_tr.std(0) + 1e-6
     with torch.no_grad():
-        d = readout(enc.encode_frames(sota.frames_to_tensor(ds.frames[i_tr[:2]])), how).shape[1]
+        tok_shape = enc.encode_frames(sota.frames_to_tensor(ds.frames[i_tr[:2]])).shape[1:]
+    d = readout(torch.zeros(1, *tok_shape), how).shape[1]
     head = torch.nn.Linear(d, 2)
     params = [q for q in enc.parameters() if q.requires_grad] + list(head.parameters())
     opt = torch.optim.AdamW(params, lr=lr, weight_decay=1e-4)
@@ -160,10 +161,8 @@ def supervised_probe(policy, ds, train_eps, val_eps, holes, steps, batch=32, lr=
     if save:
         save_encoder(enc, save)
     with torch.no_grad():
-        X = encode(enc, ds.frames[i_va])                      # (n, N_patch * d_model)
-        if how == "mean":
-            X = X.reshape(len(X), -1, d).mean(1)
-        pred = head(torch.from_numpy(X)).numpy() * y_sd + y_mu
+        Z = encode(enc, ds.frames[i_va]).reshape(len(i_va), *tok_shape)
+        pred = head(readout(Z, how)).numpy() * y_sd + y_mu
     r = r2(y_va, pred)
     rmse = np.sqrt(((y_va - pred) ** 2).mean(0))
     return dict(r2_x=float(r[0]), r2_y=float(r[1]), rmse_x_mm=float(rmse[0]),
