@@ -891,6 +891,9 @@ EPISODE_FORMAT = {
     "phase": (np.int8, ()), "t": (np.float64, ()),
 }
 EPISODE_KEYS = tuple(EPISODE_FORMAT)
+# Written only by a collection with recovery noise (--recovery-noise-mm): the target
+# actually executed at step k, when it differs from the expert's label action_pos[k].
+OPTIONAL_FORMAT = {"exec_pos": (np.float64, (3,))}
 META_KEYS = ("task", "seed", "success", "clearance_m", "image_size", "schema_version", "control_hz")
 
 
@@ -905,7 +908,8 @@ def save_episode(path, arrays, meta):
     if missing:
         raise EpisodeError(f"{path}: missing arrays {missing}")
     atomic_savez(path, meta=np.array(json.dumps(meta)),
-                 **{k: np.asarray(arrays[k]) for k in EPISODE_KEYS})
+                 **{k: np.asarray(arrays[k]) for k in EPISODE_KEYS + tuple(OPTIONAL_FORMAT)
+                    if k in arrays})
 
 
 def load_episode(path):
@@ -930,27 +934,65 @@ def load_episode(path):
     if meta["schema_version"] != SCHEMA_VERSION:
         raise EpisodeError(f"{path}: schema_version {meta['schema_version']} != {SCHEMA_VERSION}")
     T = len(arrays["t"])
-    bad = [k for k in EPISODE_KEYS if len(arrays[k]) != T]
+    bad = [k for k in EPISODE_KEYS + tuple(OPTIONAL_FORMAT) if k in arrays and len(arrays[k]) != T]
     if bad:
         raise EpisodeError(f"{path}: field {bad[0]!r} has {len(arrays[bad[0]])} steps, 't' has {T}")
     return arrays, meta
 
 
+# Recovery demonstrations (DART, Laskey et al. 2017). A scripted expert's approach is a
+# smooth servo, so after its first move the pose history alone predicts every later
+# action, and a policy trained on it copies the history instead of looking (RESULTS.md:
+# the first move decides the whole approach). With recovery noise the executed xy target
+# is kicked off the expert's now and then during the approach (phase 0): always on the
+# first move, then on RECOVERY_KICK_P of the later approach steps, each kick N(0, s^2) per
+# world axis. The expert continues from where it was kicked (its target, `expert.pos`,
+# takes the kick: every expert here keeps its target there), so the steps after a kick
+# record the expert's correction from a state its clean self never visits, and only the
+# image says which way that correction goes. The label stays the expert's own action
+# (action_pos); the executed target is saved as exec_pos, and 02_preprocess takes each
+# action increment from the executed target before it, the target in force at run time.
+RECOVERY_KICK_P = 0.1
+
+
+def recovery_kick(rng, sigma_m, step, phase):
+    """xy kick (m, world) added to the executed target at control step `step`, or None."""
+    if sigma_m <= 0 or phase != 0 or step < 1:
+        return None                     # step 0 is the start hold; kicks only in the approach
+    if step > 1 and rng.random() >= RECOVERY_KICK_P:
+        return None
+    return rng.normal(0.0, sigma_m, 2)
+
+
 def run_episode(task="peg", seed=0, image_size=IMAGE_SIZE_PX, perturb=(), timeout_s=TIMEOUT_S,
-                force_limit_n=FORCE_LIMIT_N, env=None, clearance_m=None):
+                force_limit_n=FORCE_LIMIT_N, env=None, clearance_m=None, recovery_noise_m=0.0):
     """Roll the expert out once. -> (arrays, meta). Step k holds obs_k and action_k;
-    the last step is the terminal observation, its action recorded, never executed."""
+    the last step is the terminal observation, its action recorded, never executed.
+    recovery_noise_m > 0 kicks the executed approach targets (see RECOVERY_KICK_P) and
+    adds arrays["exec_pos"]; the kicks have their own random stream, seeded by `seed`."""
     own = env is None
     env = env or make_env(task, seed, image_size, perturb, timeout_s=timeout_s,
                           force_limit_n=force_limit_n, clearance_m=clearance_m)
     obs = env.reset(seed)
     expert = env.expert()
     rec = {k: [] for k in EPISODE_KEYS}
+    kick_rng = np.random.default_rng([int(seed), 0xDA27])
+    exec_log, n_kicks = [], 0
     n_search = 0
     first_contact = None
     while True:
         pos, quat, grip, ph_expert = expert.act(obs)
         n_search += ph_expert == 1
+        exec_pos = pos
+        # the approach as both see it: the expert's stage and no contact yet
+        kick = recovery_kick(kick_rng, recovery_noise_m, len(rec["t"]),
+                             max(int(ph_expert), int(obs["phase"])))
+        if kick is not None:
+            exec_pos = pos.copy()
+            exec_pos[:2] += kick
+            expert.pos[:2] += kick          # the expert goes on from the executed target
+            n_kicks += 1
+        exec_log.append(exec_pos)
         if first_contact is None and obs["phase"] >= 1:
             first_contact = len(rec["t"])
         for k in ("rgb", "wrench", "gripper_force", "tcp_pos", "tcp_quat", "gripper_pos", "t", "phase"):
@@ -960,8 +1002,10 @@ def run_episode(task="peg", seed=0, image_size=IMAGE_SIZE_PX, perturb=(), timeou
         rec["action_gripper"].append(grip)
         if env.status != "running":
             break
-        obs = env.step(pos, quat, grip)
+        obs = env.step(exec_pos, quat, grip)
     arrays = {k: np.array(rec[k], dtype) for k, (dtype, _) in EPISODE_FORMAT.items()}
+    if recovery_noise_m > 0:
+        arrays["exec_pos"] = np.array(exec_log, np.float64)
     # first-contact spike: the largest force in the 0.5 s around the first contact step
     k0 = first_contact if first_contact is not None else len(env.force_log)
     window = env.force_log[max(k0 - 2, 0):k0 + 5]
@@ -974,6 +1018,8 @@ def run_episode(task="peg", seed=0, image_size=IMAGE_SIZE_PX, perturb=(), timeou
                 contact_spike_n=float(spike[0]),
                 contact_spike_raw_n=float(spike[1]), steps=len(arrays["t"]), duration_s=float(env.t),
                 force_limit_n=env.force_limit_n, timeout_s=env.timeout_s)
+    if recovery_noise_m > 0:
+        meta.update(recovery_noise_m=float(recovery_noise_m), recovery_kicks=n_kicks)
     meta.update(env.task.episode_metrics())
     if own:
         env.close()
@@ -992,14 +1038,14 @@ def _collect_one(job):
     """Worker: episode i, retrying with new seeds until the expert succeeds.
     Each worker process has its own PyBullet DIRECT client (torch is never imported)."""
     (i, base_seed, task, image_size, perturb, out, keep_failures, max_attempts, timeout_s,
-     clearance_m) = job
+     clearance_m, recovery_noise_m) = job
     env = make_env(task, base_seed + i, image_size, perturb, timeout_s=timeout_s, clearance_m=clearance_m)
     t0 = time.time()
     failures = []
     try:
         for j in range(max_attempts):
             seed = base_seed + i + j * RETRY_SEED_STRIDE
-            arrays, meta = run_episode(seed=seed, env=env)
+            arrays, meta = run_episode(seed=seed, env=env, recovery_noise_m=recovery_noise_m)
             meta.update(episode=i, attempts=j + 1)
             if meta["success"]:
                 save_episode(episode_path(out, i), arrays, meta)
@@ -1024,7 +1070,8 @@ def existing_episode_ok(path):
 
 
 def collect(task, episodes, out, seed=0, workers=2, image_size=IMAGE_SIZE_PX, perturb=(),
-            keep_failures=False, max_attempts=5, timeout_s=TIMEOUT_S, progress=True, clearance_m=None):
+            keep_failures=False, max_attempts=5, timeout_s=TIMEOUT_S, progress=True, clearance_m=None,
+            recovery_noise_m=0.0):
     """Collect `episodes` successful expert episodes into `out` (resumable). -> summary."""
     from tqdm import tqdm
     make_env(task, seed, image_size, perturb).close()          # validates names early
@@ -1038,7 +1085,7 @@ def collect(task, episodes, out, seed=0, workers=2, image_size=IMAGE_SIZE_PX, pe
     todo = [i for i in range(episodes) if not existing_episode_ok(episode_path(out, i))]
     t0 = time.time()
     jobs = [(i, seed, task, image_size, tuple(perturb), out, keep_failures, max_attempts, timeout_s,
-             clearance_m) for i in todo]
+             clearance_m, recovery_noise_m) for i in todo]
     results = []
     bar = tqdm(total=episodes, initial=episodes - len(todo), desc=f"collect {task}",
                unit="ep", disable=not progress)
@@ -1112,6 +1159,10 @@ def parse_args(argv=None):
     ap.add_argument("--timeout", type=float, default=TIMEOUT_S, help="episode timeout in s")
     ap.add_argument("--clearance-mm", type=float, default=None,
                     help="override the task's total clearance in mm (experiments; default: the task's)")
+    ap.add_argument("--recovery-noise-mm", type=float, default=0.0,
+                    help="recovery demonstrations: sd (mm, per xy axis) of the kicks given to the "
+                         "executed approach target, on the first move and on "
+                         f"{RECOVERY_KICK_P:.0%} of later approach steps (0 = none)")
     ap.add_argument("--gui", action="store_true", help="watch one episode in the PyBullet GUI (no saving)")
     ap.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     return ap.parse_args(argv)
@@ -1130,6 +1181,8 @@ def main(argv=None):
     clearance_m = None if args.clearance_mm is None else args.clearance_mm * 1e-3
     if clearance_m is not None and not 0.0 <= clearance_m < 0.01:
         raise SystemExit(f"error: --clearance-mm must be in [0, 10), got {args.clearance_mm}")
+    if not 0.0 <= args.recovery_noise_mm <= 10.0:
+        raise SystemExit(f"error: --recovery-noise-mm must be in [0, 10], got {args.recovery_noise_mm}")
     if args.gui:
         env = make_env(args.task, args.seed, args.image_size, perturb, gui=True,
                        timeout_s=args.timeout, clearance_m=clearance_m)
@@ -1139,7 +1192,7 @@ def main(argv=None):
         return 0
     s = collect(args.task, args.episodes, args.out, args.seed, args.workers, args.image_size, perturb,
                 args.keep_failures, args.max_attempts, args.timeout, progress=not args.no_progress,
-                clearance_m=clearance_m)
+                clearance_m=clearance_m, recovery_noise_m=args.recovery_noise_mm * 1e-3)
     print(json.dumps(s, indent=2))
     return 0
 

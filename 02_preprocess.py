@@ -184,12 +184,19 @@ def pose_features(tcp_pos, tcp_quat, gripper_pos):
     return _increments(tcp_pos, tcp_quat, gripper_pos)
 
 
-def action_features(action_pos, action_quat, action_gripper, start_pos=None, start_quat=None):
+def action_features(action_pos, action_quat, action_gripper, start_pos=None, start_quat=None,
+                    exec_pos=None):
     """(T,3), (T,4), (T,) commanded targets -> (T, 10) float64. Row k is target_k relative
     to target_{k-1} (world translation, 6D of the world rotation increment), then the
     gripper command (absolute). Row 0 is relative to (start_pos, start_quat), the target in
-    force before step 0, when given; otherwise the zero increment (no window uses it)."""
+    force before step 0, when given; otherwise the zero increment (no window uses it).
+    exec_pos (T,3), from a collection with recovery noise: the targets actually executed.
+    The translation of row k is then target_k - exec_pos_{k-1}, the expert's move from the
+    target in force (a kick the expert did not choose is never in a label)."""
     f = _increments(action_pos, action_quat, action_gripper)
+    if exec_pos is not None:
+        e = np.asarray(exec_pos, np.float64)
+        f[1:, 0:3] = np.asarray(action_pos, np.float64)[1:] - e[:-1]
     if start_pos is not None and start_quat is not None:
         first = _increments(np.stack([np.asarray(start_pos, np.float64),
                                       np.asarray(action_pos, np.float64)[0]]),
@@ -611,7 +618,8 @@ def _read_all(files, frames_path, image_size, T_w, T_h, keep_failed, progress, p
             cols["force"].append(force_features(arrays["wrench"], arrays["gripper_force"]))
             cols["pose"].append(pose_features(arrays["tcp_pos"], arrays["tcp_quat"], arrays["gripper_pos"]))
             cols["action"].append(action_features(arrays["action_pos"], arrays["action_quat"],
-                                                  arrays["action_gripper"]))
+                                                  arrays["action_gripper"],
+                                                  exec_pos=arrays.get("exec_pos")))
             cols["episode"].append(np.full(L, e))
             cols["step"].append(np.arange(L))
             for k in ("phase", "t", "tcp_pos", "tcp_quat", "action_pos", "action_quat",
