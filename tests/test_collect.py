@@ -248,6 +248,35 @@ def test_same_seed_same_episode():
     assert not np.array_equal(a1["tcp_pos"][0], a3["tcp_pos"][0])
 
 
+def test_recovery_noise_kicks_the_executed_approach_target(tmp_path):
+    """--recovery-noise-mm: the executed target differs from the expert's label on the
+    kicked steps only (always the first move, then approach steps without contact), the
+    kicked target is what the arm tracks, the expert continues from it, and exec_pos
+    survives a save/load round trip. Without noise the episode has no exec_pos."""
+    sigma = 0.002
+    clean, _ = C.run_episode("peg", seed=4, image_size=16)
+    a, m = C.run_episode("peg", seed=4, image_size=16, recovery_noise_m=sigma)
+    assert "exec_pos" not in clean and m["success"]
+    d = a["exec_pos"] - a["action_pos"]
+    kicked = np.flatnonzero(np.any(d != 0, axis=1))
+    assert kicked[0] == 1 and len(kicked) == m["recovery_kicks"] >= 2
+    assert np.all(d[:, 2] == 0) and np.all(a["phase"][kicked] == 0)
+    assert np.all(np.abs(d[kicked, :2]) < 5 * sigma)
+    # up to the first move's label the two episodes are the same; the kick is then executed
+    np.testing.assert_array_equal(a["action_pos"][:2], clean["action_pos"][:2])
+    np.testing.assert_array_equal(a["tcp_pos"][:2], clean["tcp_pos"][:2])
+    kick = d[1, :2]
+    moved = a["tcp_pos"][4, :2] - clean["tcp_pos"][4, :2]
+    assert np.dot(moved, kick) > 0.3 * np.dot(kick, kick)
+    # the expert's next label starts from the kicked target, not from its own
+    assert np.linalg.norm(a["action_pos"][2, :2] - a["exec_pos"][1, :2]) < \
+        np.linalg.norm(a["action_pos"][2, :2] - a["action_pos"][1, :2])
+    path = str(tmp_path / "episode_00000.npz")
+    C.save_episode(path, a, m)
+    b, _ = C.load_episode(path)
+    np.testing.assert_array_equal(b["exec_pos"], a["exec_pos"])
+
+
 def test_reset_reproduces_scene_and_hard_push_trips_force_limit():
     env = C.make_env("peg", seed=9, image_size=16)
     o1 = env.reset()

@@ -166,6 +166,45 @@ def test_action_features_start_argument_and_sign_invariance():
     np.testing.assert_allclose(h[1:], f[1:])
 
 
+def test_action_features_from_executed_targets():
+    """Recovery noise (01_collect --recovery-noise-mm): each label is taken from the target
+    executed before it. By hand: row k's translation is action_pos[k] - exec_pos[k-1], the
+    rotation and gripper columns are untouched, and integrating a row from the executed
+    target in force gives back the label."""
+    a, _ = synthetic_episode(5, 30, 8)
+    rng = np.random.default_rng(3)
+    e = a["action_pos"].copy()
+    kicked = [1, 7, 8, 20]
+    e[kicked, :2] += rng.normal(0, 0.002, (len(kicked), 2))
+    f = pp.action_features(a["action_pos"], a["action_quat"], a["action_gripper"])
+    g = pp.action_features(a["action_pos"], a["action_quat"], a["action_gripper"], exec_pos=e)
+    for k in range(1, 30):
+        np.testing.assert_allclose(g[k, :3], a["action_pos"][k] - e[k - 1], atol=1e-15)
+    np.testing.assert_array_equal(g[:, 3:], f[:, 3:])
+    unaffected = [k for k in range(1, 30) if k - 1 not in kicked]
+    np.testing.assert_allclose(g[unaffected], f[unaffected], atol=1e-15)
+    assert not np.allclose(g[2, :3], f[2, :3])        # the step after the kick at 1
+    for k in (2, 9, 21):
+        p, _, _ = pp.integrate_actions(g[k:k + 1], e[k - 1], a["action_quat"][k - 1])
+        np.testing.assert_allclose(p[0], a["action_pos"][k], atol=1e-12)
+    h = pp.action_features(a["action_pos"], a["action_quat"], a["action_gripper"],
+                           exec_pos=a["action_pos"])
+    np.testing.assert_allclose(h, f, atol=1e-15)       # no kick: the plain labels
+
+
+def test_build_dataset_uses_exec_pos_when_an_episode_has_it(tmp_path):
+    a, m = synthetic_episode(0, 30, 8)
+    e = a["action_pos"].copy()
+    e[5, :2] += 0.003
+    save_synthetic_episode(str(tmp_path / "episode_00000.npz"), dict(a, exec_pos=e), m)
+    pp.build_dataset(str(tmp_path), str(tmp_path / "dataset.npz"), image_size=8, val_frac=0.0,
+                     progress=False)
+    ds = pp.load_dataset(str(tmp_path / "dataset.npz"))
+    want = pp.action_features(a["action_pos"], a["action_quat"], a["action_gripper"], exec_pos=e)
+    np.testing.assert_allclose(ds.action[6, :3], want[6, :3], atol=1e-7)     # float32 storage
+    np.testing.assert_allclose(ds.action[6, :2], a["action_pos"][6, :2] - e[5, :2], atol=1e-7)
+
+
 def test_integrate_actions_reproduces_random_trajectory():
     rng = np.random.default_rng(6)
     T = 40
