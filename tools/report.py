@@ -149,8 +149,10 @@ def plot_eval(runs, path, title=""):
         rate = 100 * s["success_rate"]
         err = [[max(0.0, rate - 100 * s["ci_low"])], [max(0.0, 100 * s["ci_high"] - rate)]]
         ax0.bar(i, rate, color=c, yerr=err, capsize=4)
+        # upright counts overflow narrow bars: beyond 6 bars they are written vertically
         ax0.text(i, 2, f"{s['successes']}/{s['n']}", ha="center", va="bottom",
-                 fontsize=8 if len(runs) <= 6 else 6, color="white" if rate > 12 else "black")
+                 rotation=0 if len(runs) <= 6 else 90, fontsize=8 if len(runs) <= 6 else 7,
+                 color="white" if rate > 25 else "black")
         times = [r["time_s"] for r in rec if r["success"]]
         if times:
             ax1.plot(grid, gaussian_kde(times, grid), color=c, label=f"{label} (n={len(times)})")
