@@ -944,32 +944,40 @@ def load_episode(path):
 # smooth servo, so after its first move the pose history alone predicts every later
 # action, and a policy trained on it copies the history instead of looking (RESULTS.md:
 # the first move decides the whole approach). With recovery noise the executed xy target
-# is kicked off the expert's now and then during the approach (phase 0): always on the
-# first move, then on RECOVERY_KICK_P of the later approach steps, each kick N(0, s^2) per
-# world axis. The expert continues from where it was kicked (its target, `expert.pos`,
-# takes the kick: every expert here keeps its target there), so the steps after a kick
-# record the expert's correction from a state its clean self never visits, and only the
-# image says which way that correction goes. The label stays the expert's own action
-# (action_pos); the executed target is saved as exec_pos, and 02_preprocess takes each
-# action increment from the executed target before it, the target in force at run time.
+# is kicked off the expert's now and then: in the approach (phase 0) always on the first
+# move and then on RECOVERY_KICK_P of the steps, in the touch search (phase 1, optional,
+# smaller kicks) on RECOVERY_KICK_P of its steps; each kick is N(0, s^2) per world axis.
+# A step is kicked only where the expert's stage and the task's phase agree (an expert
+# still approaching while the task already reports contact is left alone). The expert
+# continues from where it was kicked (its target, `expert.pos`, takes the kick: every
+# expert here keeps its target there), so the steps after a kick record the expert's
+# correction from a state its clean self never visits, and only the image (or, in the
+# search, the touch) says which way that correction goes. The label stays the expert's
+# own action (action_pos); the executed target is saved as exec_pos, and 02_preprocess
+# takes each action increment from the executed target before it, the target in force
+# at run time.
 RECOVERY_KICK_P = 0.1
 
 
 def recovery_kick(rng, sigma_m, step, phase):
-    """xy kick (m, world) added to the executed target at control step `step`, or None."""
-    if sigma_m <= 0 or phase != 0 or step < 1:
-        return None                     # step 0 is the start hold; kicks only in the approach
-    if step > 1 and rng.random() >= RECOVERY_KICK_P:
+    """xy kick (m, world) added to the executed target at control step `step`, or None.
+    sigma_m: (approach sd, search sd) in m; phase: 0 approach, 1 search, else none."""
+    if phase not in (0, 1) or sigma_m[phase] <= 0 or step < 1:
+        return None                     # step 0 is the start hold
+    first_move = phase == 0 and step == 1
+    if not first_move and rng.random() >= RECOVERY_KICK_P:
         return None
-    return rng.normal(0.0, sigma_m, 2)
+    return rng.normal(0.0, sigma_m[phase], 2)
 
 
 def run_episode(task="peg", seed=0, image_size=IMAGE_SIZE_PX, perturb=(), timeout_s=TIMEOUT_S,
-                force_limit_n=FORCE_LIMIT_N, env=None, clearance_m=None, recovery_noise_m=0.0):
+                force_limit_n=FORCE_LIMIT_N, env=None, clearance_m=None, recovery_noise_m=0.0,
+                search_noise_m=0.0):
     """Roll the expert out once. -> (arrays, meta). Step k holds obs_k and action_k;
     the last step is the terminal observation, its action recorded, never executed.
-    recovery_noise_m > 0 kicks the executed approach targets (see RECOVERY_KICK_P) and
-    adds arrays["exec_pos"]; the kicks have their own random stream, seeded by `seed`."""
+    recovery_noise_m / search_noise_m > 0 kick the executed targets of the approach / the
+    touch search (see RECOVERY_KICK_P) and add arrays["exec_pos"]; the kicks have their
+    own random stream, seeded by `seed`."""
     own = env is None
     env = env or make_env(task, seed, image_size, perturb, timeout_s=timeout_s,
                           force_limit_n=force_limit_n, clearance_m=clearance_m)
@@ -984,9 +992,8 @@ def run_episode(task="peg", seed=0, image_size=IMAGE_SIZE_PX, perturb=(), timeou
         pos, quat, grip, ph_expert = expert.act(obs)
         n_search += ph_expert == 1
         exec_pos = pos
-        # the approach as both see it: the expert's stage and no contact yet
-        kick = recovery_kick(kick_rng, recovery_noise_m, len(rec["t"]),
-                             max(int(ph_expert), int(obs["phase"])))
+        agreed = int(ph_expert) if int(ph_expert) == int(obs["phase"]) else -1
+        kick = recovery_kick(kick_rng, (recovery_noise_m, search_noise_m), len(rec["t"]), agreed)
         if kick is not None:
             exec_pos = pos.copy()
             exec_pos[:2] += kick
@@ -1004,7 +1011,8 @@ def run_episode(task="peg", seed=0, image_size=IMAGE_SIZE_PX, perturb=(), timeou
             break
         obs = env.step(exec_pos, quat, grip)
     arrays = {k: np.array(rec[k], dtype) for k, (dtype, _) in EPISODE_FORMAT.items()}
-    if recovery_noise_m > 0:
+    noisy = recovery_noise_m > 0 or search_noise_m > 0
+    if noisy:
         arrays["exec_pos"] = np.array(exec_log, np.float64)
     # first-contact spike: the largest force in the 0.5 s around the first contact step
     k0 = first_contact if first_contact is not None else len(env.force_log)
@@ -1018,8 +1026,9 @@ def run_episode(task="peg", seed=0, image_size=IMAGE_SIZE_PX, perturb=(), timeou
                 contact_spike_n=float(spike[0]),
                 contact_spike_raw_n=float(spike[1]), steps=len(arrays["t"]), duration_s=float(env.t),
                 force_limit_n=env.force_limit_n, timeout_s=env.timeout_s)
-    if recovery_noise_m > 0:
-        meta.update(recovery_noise_m=float(recovery_noise_m), recovery_kicks=n_kicks)
+    if noisy:
+        meta.update(recovery_noise_m=float(recovery_noise_m), search_noise_m=float(search_noise_m),
+                    recovery_kicks=n_kicks)
     meta.update(env.task.episode_metrics())
     if own:
         env.close()
@@ -1038,14 +1047,15 @@ def _collect_one(job):
     """Worker: episode i, retrying with new seeds until the expert succeeds.
     Each worker process has its own PyBullet DIRECT client (torch is never imported)."""
     (i, base_seed, task, image_size, perturb, out, keep_failures, max_attempts, timeout_s,
-     clearance_m, recovery_noise_m) = job
+     clearance_m, recovery_noise_m, search_noise_m) = job
     env = make_env(task, base_seed + i, image_size, perturb, timeout_s=timeout_s, clearance_m=clearance_m)
     t0 = time.time()
     failures = []
     try:
         for j in range(max_attempts):
             seed = base_seed + i + j * RETRY_SEED_STRIDE
-            arrays, meta = run_episode(seed=seed, env=env, recovery_noise_m=recovery_noise_m)
+            arrays, meta = run_episode(seed=seed, env=env, recovery_noise_m=recovery_noise_m,
+                                       search_noise_m=search_noise_m)
             meta.update(episode=i, attempts=j + 1)
             if meta["success"]:
                 save_episode(episode_path(out, i), arrays, meta)
@@ -1071,7 +1081,7 @@ def existing_episode_ok(path):
 
 def collect(task, episodes, out, seed=0, workers=2, image_size=IMAGE_SIZE_PX, perturb=(),
             keep_failures=False, max_attempts=5, timeout_s=TIMEOUT_S, progress=True, clearance_m=None,
-            recovery_noise_m=0.0):
+            recovery_noise_m=0.0, search_noise_m=0.0):
     """Collect `episodes` successful expert episodes into `out` (resumable). -> summary."""
     from tqdm import tqdm
     make_env(task, seed, image_size, perturb).close()          # validates names early
@@ -1085,7 +1095,7 @@ def collect(task, episodes, out, seed=0, workers=2, image_size=IMAGE_SIZE_PX, pe
     todo = [i for i in range(episodes) if not existing_episode_ok(episode_path(out, i))]
     t0 = time.time()
     jobs = [(i, seed, task, image_size, tuple(perturb), out, keep_failures, max_attempts, timeout_s,
-             clearance_m, recovery_noise_m) for i in todo]
+             clearance_m, recovery_noise_m, search_noise_m) for i in todo]
     results = []
     bar = tqdm(total=episodes, initial=episodes - len(todo), desc=f"collect {task}",
                unit="ep", disable=not progress)
@@ -1163,6 +1173,9 @@ def parse_args(argv=None):
                     help="recovery demonstrations: sd (mm, per xy axis) of the kicks given to the "
                          "executed approach target, on the first move and on "
                          f"{RECOVERY_KICK_P:.0%} of later approach steps (0 = none)")
+    ap.add_argument("--search-noise-mm", type=float, default=0.0,
+                    help="recovery demonstrations in the touch search: sd (mm, per xy axis) of the "
+                         f"kicks on {RECOVERY_KICK_P:.0%} of its steps (0 = none)")
     ap.add_argument("--gui", action="store_true", help="watch one episode in the PyBullet GUI (no saving)")
     ap.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     return ap.parse_args(argv)
@@ -1181,8 +1194,9 @@ def main(argv=None):
     clearance_m = None if args.clearance_mm is None else args.clearance_mm * 1e-3
     if clearance_m is not None and not 0.0 <= clearance_m < 0.01:
         raise SystemExit(f"error: --clearance-mm must be in [0, 10), got {args.clearance_mm}")
-    if not 0.0 <= args.recovery_noise_mm <= 10.0:
-        raise SystemExit(f"error: --recovery-noise-mm must be in [0, 10], got {args.recovery_noise_mm}")
+    for flag, v in (("--recovery-noise-mm", args.recovery_noise_mm), ("--search-noise-mm", args.search_noise_mm)):
+        if not 0.0 <= v <= 10.0:
+            raise SystemExit(f"error: {flag} must be in [0, 10], got {v}")
     if args.gui:
         env = make_env(args.task, args.seed, args.image_size, perturb, gui=True,
                        timeout_s=args.timeout, clearance_m=clearance_m)
@@ -1192,7 +1206,8 @@ def main(argv=None):
         return 0
     s = collect(args.task, args.episodes, args.out, args.seed, args.workers, args.image_size, perturb,
                 args.keep_failures, args.max_attempts, args.timeout, progress=not args.no_progress,
-                clearance_m=clearance_m, recovery_noise_m=args.recovery_noise_mm * 1e-3)
+                clearance_m=clearance_m, recovery_noise_m=args.recovery_noise_mm * 1e-3,
+                search_noise_m=args.search_noise_mm * 1e-3)
     print(json.dumps(s, indent=2))
     return 0
 

@@ -277,6 +277,22 @@ def test_recovery_noise_kicks_the_executed_approach_target(tmp_path):
     np.testing.assert_array_equal(b["exec_pos"], a["exec_pos"])
 
 
+def test_search_noise_kicks_only_the_touch_search():
+    """--search-noise-mm alone: kicks on search steps only (the task and the expert both
+    in phase 1), never on the first move; the episode before the first contact is the
+    clean one."""
+    clean, _ = C.run_episode("peg", seed=6, image_size=16)
+    a, m = C.run_episode("peg", seed=6, image_size=16, search_noise_m=0.0005)
+    d = a["exec_pos"] - a["action_pos"]
+    kicked = np.flatnonzero(np.any(d != 0, axis=1))
+    assert len(kicked) == m["recovery_kicks"] >= 1 and np.all(a["phase"][kicked] == 1)
+    first_contact = int(np.flatnonzero(clean["phase"] >= 1)[0])
+    np.testing.assert_array_equal(a["tcp_pos"][:first_contact], clean["tcp_pos"][:first_contact])
+    assert (C.recovery_kick(np.random.default_rng(0), (0.002, 0.0), 1, 1) is None
+            and C.recovery_kick(np.random.default_rng(0), (0.002, 0.0), 1, 0) is not None
+            and C.recovery_kick(np.random.default_rng(0), (0.002, 0.001), 5, 2) is None)
+
+
 def test_reset_reproduces_scene_and_hard_push_trips_force_limit():
     env = C.make_env("peg", seed=9, image_size=16)
     o1 = env.reset()
