@@ -1172,10 +1172,10 @@ def parse_args(argv=None):
     ap.add_argument("--recovery-noise-mm", type=float, default=0.0,
                     help="recovery demonstrations: sd (mm, per xy axis) of the kicks given to the "
                          "executed approach target, on the first move and on "
-                         f"{RECOVERY_KICK_P:.0%} of later approach steps (0 = none)")
+                         f"{RECOVERY_KICK_P:.0%}% of later approach steps (0 = none)")
     ap.add_argument("--search-noise-mm", type=float, default=0.0,
                     help="recovery demonstrations in the touch search: sd (mm, per xy axis) of the "
-                         f"kicks on {RECOVERY_KICK_P:.0%} of its steps (0 = none)")
+                         f"kicks on {RECOVERY_KICK_P:.0%}% of its steps (0 = none)")
     ap.add_argument("--gui", action="store_true", help="watch one episode in the PyBullet GUI (no saving)")
     ap.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     return ap.parse_args(argv)
