@@ -34,6 +34,25 @@ def test_decision_windows_by_hand():
     np.testing.assert_array_equal(got["start"], [0, 5])          # steps 1 and 7 (= 1 of ep 2)
     np.testing.assert_array_equal(got["switch 0>1"], [1, 5])     # step 2; step 7 (ep 2's 1)
     np.testing.assert_array_equal(got["switch 1>2"], [3])        # step 4
+    # --context: windows in each phase past its first step, and around each switch
+    ctx = dec.context_windows(d, np.arange(len(newest)))
+    assert sorted(ctx) == ["0>1, k -3..-1", "0>1, k 1..2", "0>1, k 3..5", "1>2, k -3..-1",
+                           "1>2, k 1..2", "in phase 1", "in phase 2"]   # no approach steps 2+
+    np.testing.assert_array_equal(ctx["in phase 1"], [2, 6, 7, 8])
+    np.testing.assert_array_equal(ctx["in phase 2"], [4])
+    np.testing.assert_array_equal(ctx["0>1, k -3..-1"], [0])      # one step before contact
+    np.testing.assert_array_equal(ctx["0>1, k 1..2"], [2, 3, 6, 7])
+    np.testing.assert_array_equal(ctx["0>1, k 3..5"], [4, 8])
+    np.testing.assert_array_equal(ctx["1>2, k -3..-1"], [0, 1, 2])  # episode 2 never reaches 2
+    np.testing.assert_array_equal(ctx["1>2, k 1..2"], [4])
+    # later approach steps: one episode, phase 0 for steps 0..5, contact at step 6
+    d = types.SimpleNamespace(step=np.arange(7), phase=np.r_[0, 0, 0, 0, 0, 0, 1],
+                              obs_idx=np.arange(1, 7)[:, None].repeat(2, 1))
+    ctx = dec.context_windows(d, np.arange(6))
+    np.testing.assert_array_equal(ctx["phase 0, steps 2-4"], [1, 2, 3])
+    np.testing.assert_array_equal(ctx["phase 0, steps 5-9"], [4])
+    np.testing.assert_array_equal(ctx["0>1, k -6..-4"], [0, 1])
+    assert "phase 0, steps 10-19" not in ctx
 
 
 def test_displacements_and_scores_by_hand(ds):

@@ -15,8 +15,18 @@ Kinds:
   start          the first window of each episode (newest observation = step 1);
   switch P>Q     the window whose newest observation is the first one in phase Q,
                  after phase P (01_collect's phase labels, e.g. peg 0>1: first contact).
+With --context, also the windows around them (context_windows), to see where a policy
+stops following the demonstration:
+  phase 0, steps a-b   approach windows whose newest step is in a..b (2-4, 5-9, 10-19):
+                       after the first move, is the approach continued or corrected?
+  in phase Q           every window whose newest observation is in phase Q, past its
+                       first step (e.g. the connector's touch search, phase 1);
+  P>Q, k a..b          windows whose newest step is k steps after the episode's first
+                       step of phase Q (negative: before it), k in -6..-4, -3..-1,
+                       1..2, 3..5: does the policy start the new phase, or only
+                       continue it once its history shows it (erase 1>2: the lift)?
 Per kind it prints the median error |pred - demo| in mm, lateral (xy) and vertical (z)
-apart, and the mean cosine of the lateral parts (over windows where the demonstration
+apart, the median vertical displacement dz in mm, and the mean cosine of the lateral parts (over windows where the demonstration
 moves more than MIN_MOVE_MM sideways). A policy
 that reads the image has a cosine near 1 on "start"; a copycat has about 0 there and
 the copy baseline's cosine on the switches.
@@ -24,7 +34,7 @@ the copy baseline's cosine on the switches.
 Run:
     .venv/bin/python tools/decisions.py --data data/connector/dataset.npz \
         --ckpt runs/connector_sota/ckpt.pt [more checkpoints]
-About 10 s per checkpoint for 20 validation episodes on one core.
+About 10 s per checkpoint for 20 validation episodes on one core (a minute with --context).
 """
 import argparse
 import os
@@ -53,6 +63,32 @@ def decision_windows(ds, pairs):
     return {k: v for k, v in out.items() if len(v)}
 
 
+APPROACH_BINS = ((2, 4), (5, 9), (10, 19))             # newest step, phase 0
+SWITCH_BINS = ((-6, -4), (-3, -1), (1, 2), (3, 5))     # newest step - first step of phase Q
+
+
+def context_windows(ds, pairs):
+    """{kind: pair ids} among `pairs` for the kinds of --context (module docstring)."""
+    newest = np.asarray(ds.obs_idx)[pairs, -1].astype(np.int64)
+    step, phase = np.asarray(ds.step), np.asarray(ds.phase)
+    episode = np.cumsum(step == 0) - 1                  # frames are stored episode by episode
+    prev = np.maximum(newest - 1, 0)
+    st, ph, ep = step[newest], phase[newest], episode[newest]
+    out = {}
+    for a, b in APPROACH_BINS:
+        out[f"phase 0, steps {a}-{b}"] = pairs[(ph == 0) & (st >= a) & (st <= b)]
+    for q in sorted(set(ph.tolist()) - {0}):
+        out[f"in phase {q}"] = pairs[(ph == q) & (phase[prev] == q) & (st >= 1)]
+    # the first frame of each phase in each episode, and the phase before it
+    first = np.flatnonzero((step >= 1) & (phase != np.roll(phase, 1)))
+    for a_ph, q in sorted(set(zip(phase[first - 1].tolist(), phase[first].tolist()))):
+        at = {int(episode[i]): int(i) for i in first if phase[i - 1] == a_ph and phase[i] == q}
+        k = np.array([newest[j] - at[e] if e in at else 10 ** 6 for j, e in enumerate(ep)])
+        for a, b in SWITCH_BINS:
+            out[f"{a_ph}>{q}, k {a}..{b}"] = pairs[(k >= a) & (k <= b)]
+    return {k: v for k, v in out.items() if len(v)}
+
+
 def displacements(ds, pairs, n_action=N_ACTION):
     """(demo, copy) xyz displacements (n, 3) in m over the first n_action actions."""
     act = np.asarray(ds.action, np.float64)[np.asarray(ds.act_idx)[pairs, :n_action], :3]
@@ -71,6 +107,7 @@ def score(pred, demo, min_move_m=MIN_MOVE_MM / 1000):
                                        1e-12))[moving]
     return dict(err_xy_mm=float(np.median(1000 * np.linalg.norm(a - b, axis=1))),
                 err_z_mm=float(np.median(1000 * np.abs(pred[:, 2] - demo[:, 2]))),
+                dz_mm=float(np.median(1000 * pred[:, 2])),
                 cos_xy=float(cos.mean()) if moving.any() else float("nan"),
                 n=len(pred), n_moving=int(moving.sum()))
 
@@ -119,14 +156,21 @@ def plot_first_moves(panels, path):
     save_figure(fig, path, bbox_inches="tight")
 
 
-def evaluate(policy, normalizer, ds, pairs, n_action=N_ACTION):
-    """{kind: {'policy'|'hold'|'copy': score}} on the decision windows among `pairs`."""
+def evaluate(policy, normalizer, ds, pairs, n_action=N_ACTION, context=False):
+    """{kind: {'policy'|'hold'|'copy'|'demo': score}} on the decision windows among
+    `pairs` (and the context windows, with context=True). 'demo' scores the
+    demonstration against itself: only its dz (the demonstrated descent or lift) says
+    anything."""
     res = {}
-    for kind, ids in decision_windows(ds, pairs).items():
+    kinds = decision_windows(ds, pairs)
+    if context:
+        kinds.update(context_windows(ds, pairs))
+    for kind, ids in kinds.items():
         demo, copy = displacements(ds, ids, n_action)
         res[kind] = {"policy": score(predict(policy, normalizer, ds, ids, n_action), demo),
                      "hold": score(np.zeros_like(demo), demo),
-                     "copy": score(copy, demo)}
+                     "copy": score(copy, demo),
+                     "demo": score(demo, demo)}
     return res
 
 
@@ -138,6 +182,9 @@ def main(argv=None):
                    help="windows of the validation episodes (default) or of the training ones")
     p.add_argument("--n-action", type=int, default=N_ACTION, help="actions summed per decision")
     p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--context", action="store_true",
+                   help="also score the windows around the decisions: later approach steps, "
+                        "every window in each phase, and the steps before and after each switch")
     p.add_argument("--plot", metavar="PNG",
                    help="also draw each checkpoint's first moves beside the demonstration's")
     args = p.parse_args(argv)
@@ -161,12 +208,14 @@ def main(argv=None):
         except rollout.RolloutError as e:
             raise SystemExit(f"error: {e}")
         print(f"{path} (step {ckpt['step']}, {args.split} windows; per policy: median "
-              f"error xy, z in mm, mean cosine xy):")
-        for kind, r in evaluate(policy, normalizer, ds, pairs, args.n_action).items():
+              f"error xy, z in mm, mean cosine xy; then the median dz in mm of the "
+              f"policy and of the demonstration):")
+        for kind, r in evaluate(policy, normalizer, ds, pairs, args.n_action, args.context).items():
             cells = " | ".join(f"{who} {s['err_xy_mm']:5.2f} {s['err_z_mm']:5.2f} {s['cos_xy']:+.2f}"
-                               for who, s in r.items())
-            print(f"  {kind:10s} n {r['policy']['n']:3d} ({r['policy']['n_moving']:3d} move in xy)"
-                  f"  {cells}", flush=True)
+                               for who, s in r.items() if who != "demo")
+            print(f"  {kind:16s} n {r['policy']['n']:4d} ({r['policy']['n_moving']:4d} move in xy)"
+                  f"  {cells} | dz {r['policy']['dz_mm']:+6.2f} / {r['demo']['dz_mm']:+6.2f}",
+                  flush=True)
         if args.plot:
             ids = decision_windows(ds, pairs)["start"]
             panels.append((f"{os.path.basename(os.path.dirname(os.path.abspath(path)))} "
