@@ -21,6 +21,7 @@ ENTRY_POINTS = [
     ("05_explain.py", "--ckpt"),
     ("tools/bench.py", "--help"),
     ("tools/decisions.py", "--ckpt"),
+    ("tools/erase_visibility.py", "--seeds"),
     ("tools/experiments.py", "--help"),
     ("tools/lead_trace.py", "--help"),
     ("tools/learning_curve.py", "--help"),
