@@ -658,7 +658,8 @@ class PegExpert:
 TASKS = {"peg": PegTask,
          "erase": "tasks.erase:EraseTask",
          "erase_lineend": "tasks.erase:EraseLineEndTask",     # the same world, a later lift
-         "connector": "tasks.connector:ConnectorTask"}
+         "connector": "tasks.connector:ConnectorTask",
+         "connector_spiral": "tasks.connector:ConnectorSpiralTask"}   # the same world, a spiral search
 
 
 def task_class(name):

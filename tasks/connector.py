@@ -479,3 +479,72 @@ class ConnectorExpert:
         self.pos[:2] = x[:2]
         self.pos[2] -= self.force_gain * (self.seat_force_n - fz) / C.K_Z_N_PER_M
         return self._ret(2)
+
+
+class ConnectorSpiralTask(ConnectorTask):
+    """The same world; only the expert's touch search differs (`--task connector_spiral`).
+
+    ConnectorExpert's search walks away from the centre of pressure, a ratio of two
+    F/T components read only while the side force is released: 0.3 mm steps whose
+    direction a policy has to compute from its min-max scaled F/T inputs, and which it
+    barely learns (RESULTS.md: on the search windows the trained policies move about as
+    far from the demonstration as holding still). Here the search is a pattern instead:
+    an Archimedean spiral around the point of first contact, at a constant speed, pitch
+    0.4 mm (so it passes within 0.2 mm of every point, inside the 0.3-0.4 mm a side the
+    clearance leaves), until the plug drops. Each step of a spiral follows from the
+    last few (their direction turns at v / r, and r grows by the pitch per turn), so a
+    policy that continues its own motion, as ours do, continues the search. The task's
+    world, rules and success are ConnectorTask's."""
+    name = "connector_spiral"
+
+    def expert(self, rng):
+        return ConnectorSpiralExpert(self, rng)
+
+
+class ConnectorSpiralExpert(ConnectorExpert):
+    """ConnectorExpert with a spiral touch search (ConnectorSpiralTask); approach, insert
+    and seat unchanged. The press is regulated to press_force_n as before, and the
+    lateral lead is bounded as before."""
+
+    spiral_pitch_m = 0.0004         # radial growth per turn
+    spiral_speed_mps = 0.003        # along the spiral: 0.3 mm a step
+    spiral_max_r_m = 0.0028         # the approach ends within the 2 mm dead band (+ lag)
+
+    def __init__(self, task, rng):
+        super().__init__(task, rng)
+        self.spiral_centre, self.spiral_s = None, 0.0
+
+    def spiral_offset(self, s):
+        """xy offset (m) from the centre at arc length s: r = b theta, and s = b theta^2 / 2
+        (exact for the arc length from the centre up to the small-angle term)."""
+        b = self.spiral_pitch_m / (2 * math.pi)
+        theta = math.sqrt(2 * s / b)
+        return b * theta * np.array([math.cos(theta), math.sin(theta)])
+
+    def act(self, obs):
+        x, f = obs["tcp_pos"], obs["wrench"]
+        fz = f[2]
+        if (self.stage == "approach" and self.held_first and x[2] >= self.task.top_z - self.drop_m
+                and fz > self.contact_force_n):
+            self.stage, self.z_contact = "search", x[2]
+        if self.stage != "search":
+            return super().act(obs)
+        if x[2] < self.z_contact - self.drop_m:
+            self.stage = "insert"
+            return super().act(obs)
+        dt = 1.0 / C.CONTROL_HZ
+        if self.spiral_centre is None:
+            self.spiral_centre = x[:2].copy()
+        self.pos[2] -= self.force_gain * (self.press_force_n - fz) / C.K_Z_N_PER_M
+        self.spiral_s += self.spiral_speed_mps * dt
+        off = self.spiral_offset(self.spiral_s)
+        if np.linalg.norm(off) > self.spiral_max_r_m:        # searched the disc: again
+            self.spiral_s = self.spiral_speed_mps * dt
+            off = self.spiral_offset(self.spiral_s)
+        self.pos[:2] = self.spiral_centre + off
+        lead = self.pos[:2] - x[:2]
+        n = np.linalg.norm(lead)
+        if n > self.max_walk_lead_m:
+            self.pos[:2] = x[:2] + lead * (self.max_walk_lead_m / n)
+        self.walk_steps += 1
+        return self._ret(1)
