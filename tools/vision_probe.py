@@ -149,9 +149,12 @@ def supervised_probe(policy, ds, train_eps, val_eps, holes, steps, batch=32, lr=
     opt = torch.optim.AdamW(params, lr=lr, weight_decay=1e-4)
     g = np.random.default_rng(seed)
     yt = torch.tensor((y_tr - y_mu) / y_sd, dtype=torch.float32)
+    # bf16 autocast only where the CPU has bf16 hardware (03_train's rule): without AMX
+    # or AVX-512 BF16 torch emulates it, about 20 times slower than fp32 (an AVX2 EPYC)
+    fast_bf16 = _stage("03_train").cpu_has_fast_bf16()
     for _ in range(int(steps)):
         b = g.integers(0, len(i_tr), batch)
-        with torch.autocast("cpu", dtype=torch.bfloat16):
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=fast_bf16):
             z = readout(enc.encode_frames(sota.frames_to_tensor(ds.frames[i_tr[b]])), how)
         loss = torch.nn.functional.mse_loss(head(z.float()), yt[b])
         opt.zero_grad(set_to_none=True)
