@@ -47,7 +47,7 @@ def test_saved_encoder_loads_into_a_new_policy_and_nothing_else(tmp_path):
     T = importlib.import_module("03_train")
     src, dst = _tiny(1), _tiny(2)
     before = {k: v.clone() for k, v in dst.state_dict().items()}
-    path = str(tmp_path / "enc.pt")
+    path = str(tmp_path / "new_dir" / "enc.pt")      # a folder not made yet: made
     vp.save_encoder(src, path)
     n = T.load_encoder(dst, path)
     enc_keys = [k for k in before if k.startswith(vp.ENCODER_PREFIXES)]

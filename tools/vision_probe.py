@@ -120,6 +120,7 @@ def save_encoder(policy, path):
     from lib.files import atomic_torch_save
     weights = {k: v.detach().clone() for k, v in policy.state_dict().items()
                if k.startswith(ENCODER_PREFIXES)}
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     atomic_torch_save({"weights": weights, "config": dataclasses.asdict(policy.cfg)}, path)
 
 
@@ -205,6 +206,12 @@ def main(argv=None):
         p.error(f"--supervised {args.supervised}: must be >= 0")
     if args.save_encoder and (not args.supervised or len(args.ckpt) + bool(args.init) != 1):
         p.error("--save-encoder needs --supervised STEPS and exactly one encoder (--init or one --ckpt)")
+    if args.save_encoder:
+        # made now, not after the training: a path that cannot be written fails at once
+        try:
+            os.makedirs(os.path.dirname(os.path.abspath(args.save_encoder)), exist_ok=True)
+        except OSError as e:
+            raise SystemExit(f"error: --save-encoder {args.save_encoder}: {e.strerror}")
     holes = hole_positions(ds, np.r_[train_eps, val_eps])
     jobs = []
     if args.init:
