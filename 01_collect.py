@@ -854,10 +854,15 @@ class Env:
         size = size or self.image_size
         if not self.render_enabled:
             return np.zeros((size, size, 3), np.uint8)
+        return self._render(*self.wrist_view(), CAMERA_FOV_DEG, size, size)
+
+    def wrist_view(self):
+        """The wrist camera's (eye, target, up) in the world frame (m): its optical axis
+        is the camera link's z, its image up the link's x."""
         ls = self.p.getLinkState(self.robot.id, self.robot.cam_link, computeForwardKinematics=1,
                                  physicsClientId=self.cid)
         eye, R = np.array(ls[4]), quat_to_mat(ls[5])
-        return self._render(eye, eye + 0.1 * R[:, 2], R[:, 0], CAMERA_FOV_DEG, size, size)
+        return eye, eye + 0.1 * R[:, 2], R[:, 0]
 
     def render_third_person(self, width=320, height=240):
         target = self.task.view_target()

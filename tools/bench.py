@@ -400,8 +400,8 @@ def bench_train(args, cfg, tcfg):
     rates = {}
     if device.type == "cpu":
         rates = {False: matmul_rate()}
-        # the bf16 reference only where bf16 is hardware: emulated (an AVX2 CPU), a 2048^3
-        # bf16 matmul takes about 13 s, and the figure would describe nothing we run
+        # the bf16 reference only where bf16 is hardware: emulated, a 2048^3 bf16 matmul
+        # takes seconds, and the figure would describe nothing 03_train runs
         if tr.cpu_has_fast_bf16():
             rates[True] = matmul_rate(dtype=torch.bfloat16)
     return [_bench_train_one(args, cfg, tcfg, ds, device, amp_on, rates)

@@ -43,11 +43,8 @@ def wrist_buffers(env):
     (H, W) of body ids, linear depth (H, W) in m, view (4, 4), projection (4, 4))."""
     C = import_stage("01_collect")
     p, size = env.p, env.image_size
-    ls = p.getLinkState(env.robot.id, env.robot.cam_link, computeForwardKinematics=1,
-                        physicsClientId=env.cid)
-    eye, R = np.array(ls[4]), C.quat_to_mat(ls[5])
-    view = p.computeViewMatrix(list(eye), list(eye + 0.1 * R[:, 2]), list(R[:, 0]),
-                               physicsClientId=env.cid)
+    eye, target, up = env.wrist_view()
+    view = p.computeViewMatrix(list(eye), list(target), list(up), physicsClientId=env.cid)
     proj = p.computeProjectionMatrixFOV(C.CAMERA_FOV_DEG, 1.0, NEAR_M, FAR_M, physicsClientId=env.cid)
     img = p.getCameraImage(size, size, view, proj, renderer=p.ER_TINY_RENDERER, shadow=0,
                            physicsClientId=env.cid, **env._light)

@@ -151,7 +151,7 @@ def supervised_probe(policy, ds, train_eps, val_eps, holes, steps, batch=32, lr=
     g = np.random.default_rng(seed)
     yt = torch.tensor((y_tr - y_mu) / y_sd, dtype=torch.float32)
     # bf16 autocast only where the CPU has bf16 hardware (03_train's rule): without AMX
-    # or AVX-512 BF16 torch emulates it, about 20 times slower than fp32 (an AVX2 EPYC)
+    # or AVX-512 BF16 torch emulates it, many times slower than fp32
     fast_bf16 = _stage("03_train").cpu_has_fast_bf16()
     for _ in range(int(steps)):
         b = g.integers(0, len(i_tr), batch)
