@@ -56,6 +56,11 @@ Choices the paper leaves open (each documented where it is made):
     Policy), and unnormalising returns its training constant (`Normalizer`);
   * only successful episodes are used unless --keep-failed; episodes shorter than
     T_h + 2 steps have no pair and are skipped.
+
+Options that go beyond the paper (off by default, recorded in the dataset's layout):
+  * --pad-after K: also the last K windows of each episode (`episode_windows`);
+  * --force-extra cop: two more F/T columns, the centre of pressure on the tool face
+    (`FORCE_EXTRA_NAMES`); d_force becomes 11, and 03_train and 04_rollout follow it.
 """
 import argparse
 import glob
@@ -96,20 +101,53 @@ POSE_NAMES = ("dpos_x_m", "dpos_y_m", "dpos_z_m") + tuple("drot_" + s for s in _
 ACTION_NAMES = ("dtarget_x_m", "dtarget_y_m", "dtarget_z_m") + tuple(
     "dtarget_rot_" + s for s in _ROT6D) + ("gripper_cmd",)
 
-FEATURE_LAYOUT = {
-    "schema": "sota-features-v1",
-    "names": {"force": list(FORCE_NAMES), "pose": list(POSE_NAMES), "action": list(ACTION_NAMES)},
-    "d_force": len(FORCE_NAMES),
-    "d_pose": len(POSE_NAMES),
-    "d_action": len(ACTION_NAMES),
-    "T_w": T_W,
-    "T_h": T_H,
-    "direction_floor": {"force_n": FORCE_FLOOR_N, "torque_nm": TORQUE_FLOOR_NM},
-    "frames": {"wrench": "tcp", "translation_increment": "world",
-               "rotation_increment": "world (left): dR_k = R_k R_{k-1}^T",
-               "rot6d": "first two columns of dR (Zhou et al. 2019), Gram-Schmidt back"},
-    "quat_order": "xyzw",
-}
+# Optional F/T features beyond the paper's split (`--force-extra`, default none). Each
+# is a name -> the feature columns it appends after FORCE_NAMES.
+#   cop: the centre of pressure on the tool face, r = (-tau_y, tau_x) / f_z (m, TCP frame).
+#        The wrench's moments are about the TCP, the tool's face centre, so a support force
+#        F at r = (r_x, r_y) on the face reads f_z = F, tau_x = F r_y, tau_y = -F r_x. A
+#        touch search that walks away from the wall it rests on (the connector's expert)
+#        reads exactly this ratio, which a network would otherwise have to form from the
+#        magnitude and direction of f and tau, each min-max scaled. Not in the paper.
+#        Divided by max(f_z, COP_FZ_FLOOR_N): in free air (f_z of a few mN) the ratio of
+#        two noise readings is meaningless, and the floor keeps it near 0 instead.
+COP_FZ_FLOOR_N = 0.5
+FORCE_EXTRA_NAMES = {"cop": ("cop_x_m", "cop_y_m")}
+
+
+def feature_layout(force_extra=()):
+    """The feature layout of a dataset built with these extra F/T features (default: the
+    paper's, FEATURE_LAYOUT). Datasets and checkpoints store it; training and rollout
+    compare it field by field (lib.checkpoint.layout_mismatch)."""
+    force_extra = tuple(force_extra or ())
+    unknown = [e for e in force_extra if e not in FORCE_EXTRA_NAMES]
+    if unknown:
+        raise PreprocessError(f"--force-extra {unknown[0]!r}: unknown feature "
+                              f"(known: {', '.join(FORCE_EXTRA_NAMES)})")
+    force = list(FORCE_NAMES) + [n for e in force_extra for n in FORCE_EXTRA_NAMES[e]]
+    layout = {
+        "schema": "sota-features-v1",
+        "names": {"force": force, "pose": list(POSE_NAMES), "action": list(ACTION_NAMES)},
+        "d_force": len(force),
+        "d_pose": len(POSE_NAMES),
+        "d_action": len(ACTION_NAMES),
+        "T_w": T_W,
+        "T_h": T_H,
+        "direction_floor": {"force_n": FORCE_FLOOR_N, "torque_nm": TORQUE_FLOOR_NM},
+        "frames": {"wrench": "tcp", "translation_increment": "world",
+                   "rotation_increment": "world (left): dR_k = R_k R_{k-1}^T",
+                   "rot6d": "first two columns of dR (Zhou et al. 2019), Gram-Schmidt back"},
+        "quat_order": "xyzw",
+    }
+    if force_extra:            # only when set: layouts written before the option stay equal
+        layout["force_extra"] = list(force_extra)
+        layout["cop_fz_floor_n"] = COP_FZ_FLOOR_N
+    return layout
+
+
+def force_extra_of(layout):
+    """The extra F/T features a stored layout (dataset or checkpoint) was built with."""
+    return tuple((layout or {}).get("force_extra", ()))
 
 # The dtypes 01_collect stores the live streams with (01_collect.EPISODE_FORMAT). ObsWindow
 # rounds live observations the same way, so live features equal dataset features bit for bit.
@@ -136,12 +174,16 @@ class PreprocessError(Exception):
     """Bad input: the message names the file, array, step or flag."""
 
 
+FEATURE_LAYOUT = feature_layout()     # the paper's features (no extras)
+
+
 # ---------------------------------------------------------------------------------------
 # Features (Sec. IV "Pipeline", Sec. VII-A)
 # ---------------------------------------------------------------------------------------
-def force_features(wrench, gripper_force):
+def force_features(wrench, gripper_force, force_extra=()):
     """(..., 6) wrench [fx, fy, fz, tx, ty, tz] (N, N m; TCP frame) and (...) gripper force
-    (N) -> (..., 9) float64: |f|, f/|f|, |tau|, tau/|tau|, gripper force.
+    (N) -> (..., 9) float64: |f|, f/|f|, |tau|, tau/|tau|, gripper force; then the columns
+    of each `force_extra` feature (FORCE_EXTRA_NAMES; "cop" adds the centre of pressure).
     The magnitude/direction split keeps the scale out of the direction (Sec. VII-A,
     "scale-stabilised"). The direction is v / max(|v|, floor) (FORCE_FLOOR_N,
     TORQUE_FLOOR_NM): the unit vector for any real contact, fading to 0 for vectors in
@@ -155,6 +197,11 @@ def force_features(wrench, gripper_force):
         n = vector_norm(v)
         out += [n[..., None], v / np.maximum(n, floor)[..., None]]
     out.append(g[..., None])
+    for e in force_extra:
+        if e != "cop":
+            raise ValueError(f"force_features: unknown extra feature {e!r}")
+        fz = np.maximum(w[..., 2], COP_FZ_FLOOR_N)[..., None]
+        out.append(np.stack([-w[..., 4], w[..., 3]], axis=-1) / fz)
     return np.concatenate(out, axis=-1)
 
 
@@ -414,9 +461,10 @@ class ObsWindow:
     like the dataset's, so they are bit-identical to `load_dataset(...)` windows of the
     same episode."""
 
-    def __init__(self, T_w=T_W, image_size=None):
+    def __init__(self, T_w=T_W, image_size=None, force_extra=()):
         self.T_w = int(T_w)
         self.image_size = image_size
+        self.force_extra = tuple(force_extra)
         self.reset()
 
     def reset(self):
@@ -456,7 +504,7 @@ class ObsWindow:
         rows, _, _ = self._rows()
         w = np.stack([r["wrench"] for r in rows])
         g = np.array([r["gripper_force"] for r in rows])
-        return force_features(w, g).astype(np.float32)
+        return force_features(w, g, self.force_extra).astype(np.float32)
 
     def pose(self):
         rows, steps, first = self._rows()
@@ -579,7 +627,8 @@ def _write_npy_header(f, shape, dtype):
             "shape": tuple(int(s) for s in shape)})
 
 
-def _read_all(files, frames_path, image_size, T_w, T_h, keep_failed, progress, pad_after=0):
+def _read_all(files, frames_path, image_size, T_w, T_h, keep_failed, progress, pad_after=0,
+              force_extra=()):
     """One pass over the episodes: check them, compute per-step features and window
     indices, and stream the frames into a .npy file (never all frames in memory)."""
     try:
@@ -615,7 +664,8 @@ def _read_all(files, frames_path, image_size, T_w, T_h, keep_failed, progress, p
                 skipped.append((name, f"{L} steps < T_h + 2 = {T_h + 2}"))
                 continue
             e = len(kept)
-            cols["force"].append(force_features(arrays["wrench"], arrays["gripper_force"]))
+            cols["force"].append(force_features(arrays["wrench"], arrays["gripper_force"],
+                                                force_extra))
             cols["pose"].append(pose_features(arrays["tcp_pos"], arrays["tcp_quat"], arrays["gripper_pos"]))
             cols["action"].append(action_features(arrays["action_pos"], arrays["action_quat"],
                                                   arrays["action_gripper"],
@@ -647,7 +697,8 @@ def _read_all(files, frames_path, image_size, T_w, T_h, keep_failed, progress, p
     return cols, pairs, kept, skipped, task, src_size, S_out, n
 
 
-def _build_params(files, image_size, val_frac, seed, T_w, T_h, keep_failed, pad_after=0):
+def _build_params(files, image_size, val_frac, seed, T_w, T_h, keep_failed, pad_after=0,
+                  force_extra=()):
     """What a dataset depends on, to tell whether a rebuild is needed."""
     params = {"episode_files": [os.path.basename(f) for f in files],
               "image_size": None if image_size is None else int(image_size),
@@ -655,11 +706,13 @@ def _build_params(files, image_size, val_frac, seed, T_w, T_h, keep_failed, pad_
               "keep_failed": bool(keep_failed), "schema_version": SCHEMA_VERSION}
     if pad_after:              # only when set: datasets built before the option stay valid
         params["pad_after"] = int(pad_after)
+    if force_extra:
+        params["force_extra"] = list(force_extra)
     return params
 
 
 def dataset_up_to_date(out_path, raw_dir, image_size=None, val_frac=0.1, seed=0, T_w=T_W,
-                       T_h=T_H, keep_failed=False, pad_after=0):
+                       T_h=T_H, keep_failed=False, pad_after=0, force_extra=()):
     """True if out_path loads and was built from the same episode files (none newer than
     it) with the same settings: rerunning the stage then skips the work."""
     try:
@@ -667,7 +720,8 @@ def dataset_up_to_date(out_path, raw_dir, image_size=None, val_frac=0.1, seed=0,
         ds = load_dataset(out_path)
     except PreprocessError:
         return False
-    want = _build_params(files, image_size, val_frac, seed, T_w, T_h, keep_failed, pad_after)
+    want = _build_params(files, image_size, val_frac, seed, T_w, T_h, keep_failed, pad_after,
+                         force_extra)
     if ds.meta.get("build_params") != want:
         return False
     t_out = os.path.getmtime(out_path)
@@ -675,7 +729,7 @@ def dataset_up_to_date(out_path, raw_dir, image_size=None, val_frac=0.1, seed=0,
 
 
 def build_dataset(raw_dir, out_path, image_size=None, val_frac=0.1, seed=0, T_w=T_W, T_h=T_H,
-                  keep_failed=False, progress=True, pad_after=0):
+                  keep_failed=False, progress=True, pad_after=0, force_extra=()):
     """Episodes of raw_dir (episode_*.npz) -> out_path (.npz) + frames .npy + stats.json.
     image_size None keeps the episodes' size. Failed episodes (meta success false) are
     skipped unless keep_failed, and so are episodes too short for one pair (L < T_h + 2).
@@ -685,12 +739,15 @@ def build_dataset(raw_dir, out_path, image_size=None, val_frac=0.1, seed=0, T_w=
         raise PreprocessError(f"--val-frac {val_frac}: must be in [0, 1)")
     if image_size is not None and int(image_size) < 1:
         raise PreprocessError(f"--image-size {image_size}: must be positive")
+    layout = feature_layout(force_extra)          # checks the names first
+    force_extra = force_extra_of(layout)
     files = episode_files(raw_dir)
-    params = _build_params(files, image_size, val_frac, seed, T_w, T_h, keep_failed, pad_after)
+    params = _build_params(files, image_size, val_frac, seed, T_w, T_h, keep_failed, pad_after,
+                           force_extra)
     fr_path = frames_path_for(out_path)
     os.makedirs(os.path.dirname(os.path.abspath(out_path)), exist_ok=True)
     cols, pairs, kept, skipped, task, src_size, S_out, n = _read_all(
-        files, fr_path, image_size, T_w, T_h, keep_failed, progress, pad_after)
+        files, fr_path, image_size, T_w, T_h, keep_failed, progress, pad_after, force_extra)
     step = {k: np.concatenate(v).astype(STEP_ARRAYS[k][1]) for k, v in cols.items()}
     pairs = {k: np.concatenate(v).astype(PAIR_ARRAYS[k][1]) for k, v in pairs.items()}
     # split by episode, seeded
@@ -715,7 +772,7 @@ def build_dataset(raw_dir, out_path, image_size=None, val_frac=0.1, seed=0, T_w=
         "schema": SCHEMA, "schema_version": SCHEMA_VERSION,
         "source": raw_dir, "task": task, "T_w": int(T_w), "T_h": int(T_h),
         "image_size": int(S_out), "source_image_size": list(src_size),
-        "feature_layout": dict(FEATURE_LAYOUT, T_w=int(T_w), T_h=int(T_h)),
+        "feature_layout": dict(layout, T_w=int(T_w), T_h=int(T_h)),
         "episode_files": names,
         "train_episodes": [os.path.join(raw_dir, names[e]) for e in range(E) if e not in set(val_eps.tolist())],
         "val_episodes": [os.path.join(raw_dir, names[e]) for e in val_eps],
@@ -830,6 +887,11 @@ def main(argv=None):
                     help="also use the last K windows of each episode, their action chunks "
                     "padded with the terminal action (0 = the paper's L - T_h - 1 windows; "
                     "at most T_h - 1; erase needs it to see its retreat)")
+    ap.add_argument("--force-extra", nargs="*", default=[], metavar="NAME",
+                    choices=sorted(FORCE_EXTRA_NAMES),
+                    help="extra F/T features after the paper's nine, not in the paper: "
+                    "'cop' = the centre of pressure on the tool face (-tau_y, tau_x) / f_z, "
+                    "in m (default: none)")
     ap.add_argument("--keep-failed", action="store_true",
                     help="also use episodes whose meta says success=false")
     ap.add_argument("--size-report", action="store_true",
@@ -848,7 +910,7 @@ def main(argv=None):
         raise SystemExit(f"error: --T-w {args.T_w} / --T-h {args.T_h}: must be positive")
     if not args.force and dataset_up_to_date(args.out, args.raw, args.image_size, args.val_frac,
                                              args.seed, args.T_w, args.T_h, args.keep_failed,
-                                             args.pad_after):
+                                             args.pad_after, args.force_extra):
         ds = load_dataset(args.out)
         print(f"{args.out} is up to date ({len(ds.meta['episode_files'])} episodes, "
               f"{len(ds.force)} steps, {len(ds)} pairs); --force rebuilds it")
@@ -856,7 +918,8 @@ def main(argv=None):
     try:
         s = build_dataset(args.raw, args.out, args.image_size, args.val_frac, args.seed,
                           args.T_w, args.T_h, keep_failed=args.keep_failed,
-                          progress=not args.quiet, pad_after=args.pad_after)
+                          progress=not args.quiet, pad_after=args.pad_after,
+                          force_extra=args.force_extra)
     except PreprocessError as e:
         raise SystemExit(f"error: {e}")
     print(f"episodes {s['episodes']} (skipped {s['skipped']}), steps {s['steps']}, pairs "

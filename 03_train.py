@@ -492,7 +492,11 @@ def check_dataset(ds, cfg, data_path):
     layout = meta.get("feature_layout")
     if not isinstance(layout, dict):
         raise TrainError(f"{data_path}: dataset meta has no feature_layout")
-    diff = layout_mismatch(layout, pre.FEATURE_LAYOUT)
+    try:
+        ours = pre.feature_layout(pre.force_extra_of(layout))
+    except pre.PreprocessError as e:
+        raise TrainError(f"{data_path}: dataset feature_layout: {e}")
+    diff = layout_mismatch(layout, ours)
     if diff:
         raise TrainError(f"{data_path}: dataset feature_layout field {diff[0]!r} is "
                          f"{diff[1]!r} but 02_preprocess.FEATURE_LAYOUT has {diff[2]!r}; "
@@ -788,6 +792,9 @@ def _setup(data, out, fusion, mask, preset, cfg, tcfg, device, resume, steps, th
     ds = _load_dataset(data)
     if size_from_data:
         cfg = dataclasses.replace(cfg, image_size=int(ds.meta["image_size"]))
+    if pre.force_extra_of(ds.meta.get("feature_layout")):   # 02_preprocess --force-extra
+        cfg = dataclasses.replace(cfg, d_force=int(ds.meta["feature_layout"]["d_force"]),
+                                  force_extra=pre.force_extra_of(ds.meta["feature_layout"]))
     check_dataset(ds, cfg, data)
     maker = BatchMaker(ds, ds.normalizer, in_ram=in_ram)
     weights = keyframe_weights(ds, tcfg.keyframe_weight) if tcfg.keyframe_weight != 1 else None

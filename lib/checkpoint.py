@@ -82,10 +82,18 @@ def load_policy(path, device="cpu", use_ema=True):
     """
     pre = import_stage("02_preprocess")
     ckpt, path = read_checkpoint(path)
-    diff = layout_mismatch(ckpt["feature_layout"], pre.FEATURE_LAYOUT)
+    try:
+        ours = pre.feature_layout(pre.force_extra_of(ckpt["feature_layout"]))
+    except pre.PreprocessError as e:
+        raise CheckpointError(f"{path}: checkpoint feature_layout: {e}")
+    diff = layout_mismatch(ckpt["feature_layout"], ours)
     if diff:
         raise CheckpointError(f"{path}: checkpoint feature_layout field {diff[0]!r} is "
                               f"{diff[1]!r} but 02_preprocess.FEATURE_LAYOUT has {diff[2]!r}")
+    if list(pre.force_extra_of(ckpt["feature_layout"])) != list(ckpt["config"].get("force_extra", ())):
+        raise CheckpointError(f"{path}: checkpoint feature_layout force_extra "
+                              f"{list(pre.force_extra_of(ckpt['feature_layout']))} differs from "
+                              f"its model config's {list(ckpt['config'].get('force_extra', ()))}")
     for key in ("T_w", "T_h", "d_force", "d_pose", "d_action"):
         if ckpt["feature_layout"].get(key) != ckpt["config"].get(key):
             raise CheckpointError(f"{path}: checkpoint feature_layout {key}="

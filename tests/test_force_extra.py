@@ -1,0 +1,130 @@
+"""Tests of the optional centre-of-pressure F/T feature (02_preprocess --force-extra cop):
+the closed form, a physics check on the connector's wall top, the dataset / live parity,
+and a training -> checkpoint -> rollout round trip. About 20 s on a 2-core CPU."""
+import importlib
+import os
+
+import numpy as np
+import pytest
+
+from lib import checkpoint as ck
+from lib.rotations import quat_to_matrix
+from tools.synthetic import save_synthetic_episode, synthetic_episode
+
+pre = importlib.import_module("02_preprocess")
+tr = importlib.import_module("03_train")
+R = importlib.import_module("04_rollout")
+C = importlib.import_module("01_collect")
+sota = importlib.import_module("sota")
+
+
+def test_cop_is_the_point_of_a_support_force():
+    """A force F = (fx, fy, fz) applied at r = (rx, ry, 0) on the tool face has the moment
+    r x F about the TCP; the feature must return (rx, ry) whatever the side force, and
+    the first nine columns must be the paper's features unchanged."""
+    rng = np.random.default_rng(0)
+    r = np.c_[rng.uniform(-0.006, 0.006, 50), rng.uniform(-0.003, 0.003, 50), np.zeros(50)]
+    F = np.c_[rng.uniform(-1, 1, 50), rng.uniform(-1, 1, 50), rng.uniform(0.6, 5.0, 50)]
+    wrench = np.c_[F, np.cross(r, F)]
+    g = rng.uniform(0, 40, 50)
+    out = pre.force_features(wrench, g, ("cop",))
+    assert out.shape == (50, 11)
+    np.testing.assert_allclose(out[:, 9:], r[:, :2], rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(out[:, :9], pre.force_features(wrench, g))
+    # free air: a few mN and uN m of noise give well under 0.1 mm, a pull gives no blow-up
+    air = pre.force_features(np.array([[0.002, -0.001, 0.003, 2e-5, -1e-5, 0.0],
+                                       [0.0, 0.0, -2.0, 0.001, 0.001, 0.0]]), np.zeros(2), ("cop",))
+    assert np.all(np.abs(air[0, 9:]) < 1e-4)
+    np.testing.assert_allclose(air[1, 9:], [-0.001 / pre.COP_FZ_FLOOR_N, 0.001 / pre.COP_FZ_FLOOR_N])
+    with pytest.raises(pre.PreprocessError, match="--force-extra 'tilt'"):
+        pre.feature_layout(("tilt",))
+
+
+def test_cop_points_at_the_wall_the_plug_rests_on():
+    """Physics: the connector's expert lands the plug on the wall top off the opening's
+    centre, and the plug's edge over a wall bears the load, so the centre of pressure,
+    mapped to the world, points from the plug's centre toward the side it overhangs. The
+    plug rocks on the wall top and the reading is noisy (measured on seeds 1-10: 79% of
+    the steps with the side force released point that way, 50% would be no signal), so
+    the check is on the fraction over seeds 1-4."""
+    agree = []
+    for seed in (1, 2, 3, 4):
+        env = C.make_env("connector", seed, 32)
+        env.render_enabled = False
+        obs = env.reset()
+        expert = env.expert()
+        try:
+            for _ in range(600):
+                pos, quat, grip, _ = expert.act(obs)
+                w = obs["wrench"]
+                off = obs["tcp_pos"][:2] - env.task.socket_xy
+                # searching, pressed, side load released, and past the 0.4 mm clearance
+                if (expert.stage == "search" and w[2] > 1.0 and np.linalg.norm(w[:2]) < 0.15
+                        and np.linalg.norm(off) > 0.0006):
+                    cop = pre.force_features(w[None], np.zeros(1), ("cop",))[0, 9:]
+                    r_world = (quat_to_matrix(obs["tcp_quat"]) @ np.r_[cop, 0.0])[:2]
+                    assert np.all(np.abs(cop) < 0.0075)      # on the 12 x 6 mm face (+ margin)
+                    agree.append(r_world @ off > 0)
+                if env.status != "running" or expert.stage in ("insert", "seat"):
+                    break
+                obs = env.step(pos, quat, grip)
+        finally:
+            env.close()
+    assert len(agree) >= 40 and np.mean(agree) > 0.65, (len(agree), np.mean(agree))
+
+
+@pytest.fixture(scope="module")
+def cop_data(tmp_path_factory):
+    d = tmp_path_factory.mktemp("cop_raw")
+    for i, (seed, T) in enumerate(((0, 40), (1, 36), (2, 44), (3, 38))):
+        a, m = synthetic_episode(seed, T, 32)
+        save_synthetic_episode(str(d / f"episode_{i:05d}.npz"), a, m)
+    out = str(d / "dataset.npz")
+    pre.build_dataset(str(d), out, val_frac=0.25, seed=0, progress=False, force_extra=["cop"])
+    return str(d), out
+
+
+def test_cop_dataset_layout_and_live_parity(cop_data):
+    raw, out = cop_data
+    ds = pre.load_dataset(out)
+    lay = ds.meta["feature_layout"]
+    assert lay["d_force"] == 11 and lay["names"]["force"][-2:] == ["cop_x_m", "cop_y_m"]
+    assert pre.force_extra_of(lay) == ("cop",) and ds.force.shape[1] == 11
+    assert pre.dataset_up_to_date(out, raw, val_frac=0.25, force_extra=["cop"])
+    assert not pre.dataset_up_to_date(out, raw, val_frac=0.25)
+    # the paper's layout has no force_extra key, so datasets built before stay valid
+    assert "force_extra" not in pre.FEATURE_LAYOUT
+    a, _ = pre.read_episode(os.path.join(raw, ds.meta["episode_files"][0]))
+    w = pre.ObsWindow(8, force_extra=("cop",))
+    pairs = np.flatnonzero(ds.pair_episode == 0)
+    for k in range(12):
+        w.push({key: a[key][k] for key in a})
+        if k >= 1:
+            np.testing.assert_array_equal(w.force(), ds.force[ds.obs_idx[pairs[k - 1]]])
+
+
+def test_cop_policy_trains_loads_and_acts(cop_data, tmp_path):
+    raw, data = cop_data
+    cfg = sota.Config.from_dict({**sota.dataclasses.asdict(sota.Config()), "image_size": 32,
+                                 "resnet_width": 16, "d_model": 32, "d_att": 16,
+                                 "unet_dims": [32, 64], "d_step": 16, "n_heads": 2, "N_infer": 2})
+    tcfg = tr.TrainConfig(epochs=1, samples_per_epoch=64, batch_size=8, run_len=8, lr=1e-3,
+                          warmup_steps=1, log_every=2, ckpt_every=1000, val_pairs_max=8)
+    out = str(tmp_path / "run")
+    tr.train(data, out, cfg=cfg, tcfg=tcfg, steps=2, threads=1, progress=False)
+    policy, normalizer, ckpt = ck.load_policy(out)
+    assert policy.cfg.d_force == 11 and tuple(policy.cfg.force_extra) == ("cop",)
+    runner = R.PolicyRunner(policy, normalizer, n_infer=2)
+    assert runner.window.force_extra == ("cop",)
+    a, _ = synthetic_episode(0, 40, 32)
+    for k in range(3):
+        runner.push({key: a[key][k] for key in ("rgb", "wrench", "gripper_force", "tcp_pos",
+                                                "tcp_quat", "gripper_pos")})
+    act, _ = runner.decide(R.decision_noise(policy.cfg, 0, 2))
+    assert act.shape == (cfg.T_h, 10) and np.all(np.isfinite(act))
+    # a checkpoint whose config forgot the extra feature is refused with one line
+    bad = dict(ckpt, config=dict(ckpt["config"], force_extra=[]))
+    import torch
+    torch.save(bad, str(tmp_path / "bad.pt"))
+    with pytest.raises(ck.CheckpointError, match="force_extra"):
+        ck.load_policy(str(tmp_path / "bad.pt"))
