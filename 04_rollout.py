@@ -98,6 +98,13 @@ MAX_STEP_ROTATION_RAD = math.radians(1.0)  # per control step, i.e. 10 deg/s
 # pipeline made force-aware, as force-limited impedance controllers on real arms do.
 # Off with --max-z-lead 0.
 MAX_Z_LEAD_M = 0.005
+# The same idea sideways, for tasks that set Task.max_xy_lead_m (default off): while the
+# wrist feels contact (|f| > CONTACT_FORCE_N), the target is kept within max_xy_lead_m
+# of the measured TCP in x and y. A blocked TCP turns a lateral lead into a side force
+# (K_xy = 1,500 N/m: 0.6 mm is 0.9 N), and a policy that never saw a side load in the
+# demonstrations has nothing that pulls an accumulated lead back. Our choice, not the
+# paper's. Off with --max-xy-lead 0.
+CONTACT_FORCE_N = 1.0
 # The workspace box is the task's (01_collect: env.workspace, world frame, m).
 GRIPPER_RANGE_M = (0.0, 0.08)   # Panda finger opening command (two fingers of 0-0.04 m)
 
@@ -268,6 +275,12 @@ def decision_noise(cfg, seed, decision, attempt=0):
     return torch.randn((1, int(cfg.T_h), int(cfg.d_action)), generator=g)
 
 
+def task_max_xy_lead_m(task):
+    """The lateral-lead clamp in contact for `task`: its Task.max_xy_lead_m, else 0 (off)."""
+    lead = getattr(C.task_class(task), "max_xy_lead_m", None)
+    return 0.0 if lead is None else float(lead)
+
+
 def task_max_z_lead_m(task):
     """The z-lead clamp for `task`: its Task.max_z_lead_m where it sets one (a task that
     must press harder than the peg, e.g. erase), else MAX_Z_LEAD_M."""
@@ -285,8 +298,9 @@ class Clamp:
 
     def __init__(self, box_lo, box_hi, max_step_m=MAX_STEP_TRANSLATION_M,
                  max_step_rad=MAX_STEP_ROTATION_RAD, gripper_lo=0.0, gripper_hi=0.08,
-                 max_z_lead_m=MAX_Z_LEAD_M):
+                 max_z_lead_m=MAX_Z_LEAD_M, max_xy_lead_m=0.0):
         self.max_z_lead_m = float(max_z_lead_m)
+        self.max_xy_lead_m = float(max_xy_lead_m)
         self.box_lo = np.asarray(box_lo, float)
         self.box_hi = np.asarray(box_hi, float)
         self.max_step_m = float(max_step_m)
@@ -295,20 +309,23 @@ class Clamp:
         self.n_clamped = 0  # how many targets were changed (logged per episode)
 
     @classmethod
-    def from_env(cls, env, max_z_lead_m=None):
+    def from_env(cls, env, max_z_lead_m=None, max_xy_lead_m=None):
         """The task's workspace box (01_collect Env.workspace) and the default step limits;
-        max_z_lead_m None: the task's (task_max_z_lead_m)."""
+        max_z_lead_m / max_xy_lead_m None: the task's (task_max_z_lead_m, task_max_xy_lead_m)."""
         lo, hi = env.workspace
         if max_z_lead_m is None:
             max_z_lead_m = task_max_z_lead_m(env.task_name)
+        if max_xy_lead_m is None:
+            max_xy_lead_m = task_max_xy_lead_m(env.task_name)
         return cls(lo, hi, gripper_lo=GRIPPER_RANGE_M[0], gripper_hi=GRIPPER_RANGE_M[1],
-                   max_z_lead_m=max_z_lead_m)
+                   max_z_lead_m=max_z_lead_m, max_xy_lead_m=max_xy_lead_m)
 
     def __call__(self, pos, quat, gripper, prev_pos, prev_quat, prev_gripper=None,
-                 tcp_pos=None):
+                 tcp_pos=None, wrench=None):
         """-> (pos (3,), quat (4,), gripper float) within the limits. A non-finite part
         of the request holds the previous target's. tcp_pos (the measured TCP, world):
-        with it, the target's z is kept at most max_z_lead_m below it (MAX_Z_LEAD_M)."""
+        with it, the target's z is kept at most max_z_lead_m below it (MAX_Z_LEAD_M), and
+        with the measured wrench too, in contact, its xy within max_xy_lead_m of it."""
         pos = np.asarray(pos, float)
         prev_pos = np.asarray(prev_pos, float)
         if not np.all(np.isfinite(pos)):
@@ -322,6 +339,12 @@ class Clamp:
         new_pos = np.clip(prev_pos + d, self.box_lo, self.box_hi)
         if tcp_pos is not None and self.max_z_lead_m > 0:
             new_pos[2] = max(new_pos[2], float(tcp_pos[2]) - self.max_z_lead_m)
+        if (tcp_pos is not None and wrench is not None and self.max_xy_lead_m > 0
+                and np.linalg.norm(np.asarray(wrench, float)[:3]) > CONTACT_FORCE_N):
+            lead = new_pos[:2] - np.asarray(tcp_pos, float)[:2]
+            n_lead = float(np.linalg.norm(lead))
+            if n_lead > self.max_xy_lead_m:
+                new_pos[:2] = np.asarray(tcp_pos, float)[:2] + lead * (self.max_xy_lead_m / n_lead)
 
         quat = np.asarray(quat, float)
         prev_quat = np.asarray(prev_quat, float) / np.linalg.norm(prev_quat)
@@ -354,7 +377,7 @@ class Clamp:
 def rollout_episode(policy, normalizer, ckpt, seed, n_infer, n_action, timeout_s,
                     perturb=(), record=False, *, task=None, use_cache=True,
                     force_limit_n=None, attempt=0, clamp=None, env=None,
-                    video_size=(320, 240), max_z_lead_m=None):
+                    video_size=(320, 240), max_z_lead_m=None, max_xy_lead_m=None):
     """Run the policy in closed loop from the initial scene of `seed` until success, the
     force abort or the timeout. Returns dict(seed, success, reason, time_s, max_force_n,
     steps, decisions, decision_ms, clamped, final_tcp_pos[, frames]). With record=True,
@@ -373,7 +396,7 @@ def rollout_episode(policy, normalizer, ckpt, seed, n_infer, n_action, timeout_s
     if own_env:
         env = C.make_env(task=task, seed=int(seed), image_size=int(ckpt.get("image_size") or
                          policy.cfg.image_size), perturb=tuple(perturb), **kw)
-    clamp = clamp or Clamp.from_env(env, max_z_lead_m)
+    clamp = clamp or Clamp.from_env(env, max_z_lead_m, max_xy_lead_m)
     runner = PolicyRunner(policy, normalizer, n_infer, use_cache)
     frames = []
     try:
@@ -404,7 +427,8 @@ def rollout_episode(policy, normalizer, ckpt, seed, n_infer, n_action, timeout_s
                 pos, quat, grip = pre.integrate_actions(act[j:j + 1], np.asarray(prev_pos),
                                                            np.asarray(prev_quat))
                 pos, quat, grip = clamp(pos[0], quat[0], float(np.ravel(grip)[0]),
-                                        prev_pos, prev_quat, prev_grip, obs["tcp_pos"])
+                                        prev_pos, prev_quat, prev_grip, obs["tcp_pos"],
+                                        obs["wrench"])
                 obs = env.step(pos, quat, grip)
                 steps += 1
                 runner.push(obs)
@@ -481,7 +505,7 @@ def _worker_run(seed):
     s = _W["settings"]
     record = seed in s["video_seeds"]
     kw = dict(task=s["task"], use_cache=s["use_cache"], force_limit_n=s["force_limit_n"],
-              max_z_lead_m=s["max_z_lead_m"])
+              max_z_lead_m=s["max_z_lead_m"], max_xy_lead_m=s.get("max_xy_lead_m", 0.0))
     if s["cutoff_s"] is not None:
         # the episode's timeout is the wrapper's total budget (100 s in the paper)
         r = rollout_with_cutoff(_W["policy"], _W["normalizer"], _W["ckpt"], seed,
@@ -511,6 +535,8 @@ def evaluate(settings, seeds, workers=1, progress=True):
     fixed = {k: settings[k] for k in ("ckpt", "task", "n_infer", "n_action", "timeout_s",
                                       "force_limit_n", "perturb", "mask", "use_cache",
                                       "cutoff_s", "ckpt_step", "fusion", "max_z_lead_m")}
+    if settings.get("max_xy_lead_m"):     # only when on: older result folders stay resumable
+        fixed["max_xy_lead_m"] = settings["max_xy_lead_m"]
     if os.path.exists(cfg_path):
         old = json.load(open(cfg_path))
         diff = sorted(k for k in fixed if _jsonable(old.get(k)) != _jsonable(fixed[k]))
@@ -899,6 +925,10 @@ def build_parser():
                     help="m: keep each target at most this far below the measured TCP in "
                          "z (bounds the static press at K_z x this; 0 = off; default the "
                          f"task's, {MAX_Z_LEAD_M} for the peg)")
+    ap.add_argument("--max-xy-lead", type=float, default=None,
+                    help="m: in contact (|f| > 1 N), keep each target within this of the "
+                         "measured TCP in x and y (bounds the side push at K_xy x this; "
+                         "0 = off; default the task's, off for peg and erase)")
     ap.add_argument("--no-cache", action="store_true",
                     help="re-encode all T_w frames at every decision (for checks; same actions)")
     ap.add_argument("--video", type=int, nargs="?", const=1, default=0,
@@ -997,6 +1027,10 @@ def run(args):
         args.max_z_lead = task_max_z_lead_m(args.task or ckpt["task"])
     if not args.max_z_lead >= 0:
         raise RolloutError(f"--max-z-lead {args.max_z_lead}: must be >= 0 m")
+    if args.max_xy_lead is None:
+        args.max_xy_lead = task_max_xy_lead_m(args.task or ckpt["task"])
+    if not args.max_xy_lead >= 0:
+        raise RolloutError(f"--max-xy-lead {args.max_xy_lead}: must be >= 0 m")
     if args.force_limit is not None and not args.force_limit > 0:
         raise RolloutError(f"--force-limit {args.force_limit}: must be > 0 N")
     if not 1 <= args.n_action <= int(policy.cfg.T_h):
@@ -1013,6 +1047,7 @@ def run(args):
         "use_cache": not args.no_cache, "cutoff_s": cutoff_s, "out": args.out,
         "video_seeds": seeds[:args.video] if cutoff_s is None else [],
         "fusion": ckpt.get("fusion"), "max_z_lead_m": float(args.max_z_lead),
+        "max_xy_lead_m": float(args.max_xy_lead),
     }
     del policy  # the workers load their own copy
     records = evaluate(settings, seeds, args.workers, progress=not args.quiet)

@@ -726,3 +726,25 @@ def test_clamp_keeps_the_target_within_its_z_lead_of_the_measured_tcp():
     deep = prev + np.array([0.0, 0.0, -0.003])
     np.testing.assert_allclose(off(deep, q, 0.02, prev, q, 0.02, tcp)[0], deep, atol=1e-12)
     assert R.MAX_Z_LEAD_M * R.C.K_Z_N_PER_M <= 0.5 * R.C.FORCE_LIMIT_N + 1e-9   # 2.5 N
+
+
+def test_clamp_bounds_the_lateral_lead_only_in_contact():
+    """The lateral-lead clamp: in contact (|f| > CONTACT_FORCE_N) a target more than
+    max_xy_lead_m from the measured TCP in xy is pulled back along the lead to that
+    distance, z untouched; in free air, without a wrench, or with the clamp off, it
+    passes unchanged."""
+    lo, hi = np.array([0.3, -0.3, 0.0]), np.array([0.8, 0.3, 0.4])
+    tcp = np.array([0.55, 0.0, 0.035])
+    q = np.array([1.0, 0.0, 0.0, 0.0])
+    prev = tcp + np.array([0.0004, 0.0, -0.002])
+    want = prev + np.array([0.0016, 0.0012, -0.001])          # lead (2.0, 1.2) mm
+    pressed = np.array([0.2, -0.1, 2.0, 0.0, 0.0, 0.0])
+    cl = R.Clamp(lo, hi, max_z_lead_m=0.005, max_xy_lead_m=0.0006)
+    pos, _, _ = cl(want, q, 0.02, prev, q, 0.02, tcp, pressed)
+    lead = np.array([0.002, 0.0012])
+    np.testing.assert_allclose(pos[:2], tcp[:2] + lead / np.linalg.norm(lead) * 0.0006, atol=1e-12)
+    assert pos[2] == want[2] and cl.n_clamped == 1
+    air = np.array([0.01, 0.0, 0.3, 0.0, 0.0, 0.0])
+    for w, c in ((air, cl), (None, cl), (pressed, R.Clamp(lo, hi, max_z_lead_m=0.005))):
+        np.testing.assert_allclose(c(want, q, 0.02, prev, q, 0.02, tcp, w)[0], want, atol=1e-12)
+    assert R.task_max_xy_lead_m("peg") == 0.0 and R.task_max_xy_lead_m("erase") == 0.0
