@@ -129,6 +129,11 @@ class ConnectorTask(C.Task):
     # K_z = 500 N/m; 9.9 mm (4.95 N static) passes the expert's largest lead (9.18 mm
     # over 200 demonstrations: it succeeds at about 4.6 N) and stays under the 5 N abort.
     max_z_lead_m = 0.0099
+    # 04_rollout's lateral-lead clamp in contact: the target stays within 0.6 mm of the
+    # plug sideways (0.9 N at K_xy = 1500 N/m, the expert walk's own bound), so a policy
+    # pressing the seated plug cannot push it into a wall past the 5 N limit with an xy
+    # target that has drifted (RESULTS.md: 0/16 seated without, 7/20 with, same policy).
+    max_xy_lead_m = 0.0006
 
     def tool_xml(self):
         """The plug link: origin = the plug's bottom face centre (the TCP), axes the

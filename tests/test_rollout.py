@@ -748,3 +748,4 @@ def test_clamp_bounds_the_lateral_lead_only_in_contact():
     for w, c in ((air, cl), (None, cl), (pressed, R.Clamp(lo, hi, max_z_lead_m=0.005))):
         np.testing.assert_allclose(c(want, q, 0.02, prev, q, 0.02, tcp, w)[0], want, atol=1e-12)
     assert R.task_max_xy_lead_m("peg") == 0.0 and R.task_max_xy_lead_m("erase") == 0.0
+    assert R.task_max_xy_lead_m("connector") == 0.0006
