@@ -132,7 +132,7 @@ class ConnectorTask(C.Task):
     # 04_rollout's lateral-lead clamp in contact: the target stays within 0.6 mm of the
     # plug sideways (0.9 N at K_xy = 1500 N/m, the expert walk's own bound), so a policy
     # pressing the seated plug cannot push it into a wall past the 5 N limit with an xy
-    # target that has drifted (RESULTS.md: 0/16 seated without, 7/20 with, same policy).
+    # target that has drifted (RESULTS.md: 0/20 seated without, 7/20 with, same policy).
     max_xy_lead_m = 0.0006
 
     def tool_xml(self):
