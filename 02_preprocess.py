@@ -112,7 +112,15 @@ ACTION_NAMES = ("dtarget_x_m", "dtarget_y_m", "dtarget_z_m") + tuple(
 #        Divided by max(f_z, COP_FZ_FLOOR_N): in free air (f_z of a few mN) the ratio of
 #        two noise readings is meaningless, and the floor keeps it near 0 instead.
 COP_FZ_FLOOR_N = 0.5
-FORCE_EXTRA_NAMES = {"cop": ("cop_x_m", "cop_y_m")}
+
+
+def _cop(w):
+    """(..., 6) wrench -> (..., 2) centre of pressure (m, TCP frame)."""
+    return np.stack([-w[..., 4], w[..., 3]], axis=-1) / np.maximum(w[..., 2], COP_FZ_FLOOR_N)[..., None]
+
+
+FORCE_EXTRAS = {"cop": (("cop_x_m", "cop_y_m"), _cop)}    # name -> (column names, wrench -> columns)
+FORCE_EXTRA_NAMES = {name: cols for name, (cols, _) in FORCE_EXTRAS.items()}
 
 
 def feature_layout(force_extra=()):
@@ -148,6 +156,12 @@ def feature_layout(force_extra=()):
 def force_extra_of(layout):
     """The extra F/T features a stored layout (dataset or checkpoint) was built with."""
     return tuple((layout or {}).get("force_extra", ()))
+
+
+def layout_for(stored):
+    """The layout this code computes for a stored one's extra features: what a dataset or
+    checkpoint must equal field by field (PreprocessError for an unknown feature)."""
+    return feature_layout(force_extra_of(stored))
 
 # The dtypes 01_collect stores the live streams with (01_collect.EPISODE_FORMAT). ObsWindow
 # rounds live observations the same way, so live features equal dataset features bit for bit.
@@ -198,10 +212,9 @@ def force_features(wrench, gripper_force, force_extra=()):
         out += [n[..., None], v / np.maximum(n, floor)[..., None]]
     out.append(g[..., None])
     for e in force_extra:
-        if e != "cop":
+        if e not in FORCE_EXTRAS:
             raise ValueError(f"force_features: unknown extra feature {e!r}")
-        fz = np.maximum(w[..., 2], COP_FZ_FLOOR_N)[..., None]
-        out.append(np.stack([-w[..., 4], w[..., 3]], axis=-1) / fz)
+        out.append(FORCE_EXTRAS[e][1](w))
     return np.concatenate(out, axis=-1)
 
 

@@ -493,7 +493,7 @@ def check_dataset(ds, cfg, data_path):
     if not isinstance(layout, dict):
         raise TrainError(f"{data_path}: dataset meta has no feature_layout")
     try:
-        ours = pre.feature_layout(pre.force_extra_of(layout))
+        ours = pre.layout_for(layout)
     except pre.PreprocessError as e:
         raise TrainError(f"{data_path}: dataset feature_layout: {e}")
     diff = layout_mismatch(layout, ours)

@@ -275,17 +275,20 @@ def decision_noise(cfg, seed, decision, attempt=0):
     return torch.randn((1, int(cfg.T_h), int(cfg.d_action)), generator=g)
 
 
+def _task_lead_m(task, name, default):
+    lead = getattr(C.task_class(task), name, None)
+    return default if lead is None else float(lead)
+
+
 def task_max_xy_lead_m(task):
     """The lateral-lead clamp in contact for `task`: its Task.max_xy_lead_m, else 0 (off)."""
-    lead = getattr(C.task_class(task), "max_xy_lead_m", None)
-    return 0.0 if lead is None else float(lead)
+    return _task_lead_m(task, "max_xy_lead_m", 0.0)
 
 
 def task_max_z_lead_m(task):
     """The z-lead clamp for `task`: its Task.max_z_lead_m where it sets one (a task that
     must press harder than the peg, e.g. erase), else MAX_Z_LEAD_M."""
-    lead = getattr(C.task_class(task), "max_z_lead_m", None)
-    return MAX_Z_LEAD_M if lead is None else float(lead)
+    return _task_lead_m(task, "max_z_lead_m", MAX_Z_LEAD_M)
 
 
 # ---------------------------------------------------------------------------------------
@@ -505,7 +508,7 @@ def _worker_run(seed):
     s = _W["settings"]
     record = seed in s["video_seeds"]
     kw = dict(task=s["task"], use_cache=s["use_cache"], force_limit_n=s["force_limit_n"],
-              max_z_lead_m=s["max_z_lead_m"], max_xy_lead_m=s.get("max_xy_lead_m", 0.0))
+              max_z_lead_m=s["max_z_lead_m"], max_xy_lead_m=s["max_xy_lead_m"])
     if s["cutoff_s"] is not None:
         # the episode's timeout is the wrapper's total budget (100 s in the paper)
         r = rollout_with_cutoff(_W["policy"], _W["normalizer"], _W["ckpt"], seed,

@@ -83,7 +83,7 @@ def load_policy(path, device="cpu", use_ema=True):
     pre = import_stage("02_preprocess")
     ckpt, path = read_checkpoint(path)
     try:
-        ours = pre.feature_layout(pre.force_extra_of(ckpt["feature_layout"]))
+        ours = pre.layout_for(ckpt["feature_layout"])
     except pre.PreprocessError as e:
         raise CheckpointError(f"{path}: checkpoint feature_layout: {e}")
     diff = layout_mismatch(ckpt["feature_layout"], ours)
