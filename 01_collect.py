@@ -1078,12 +1078,25 @@ def _collect_one(job):
                 seconds=time.time() - t0, search_steps=0, max_force_n=float("nan"))
 
 
-def existing_episode_ok(path):
+def existing_episode_meta(path):
+    """The metadata of a readable episode file at path, or None (missing or broken)."""
     try:
-        load_episode(path)
-        return True
+        return load_episode(path)[1]
     except EpisodeError:
-        return False
+        return None
+
+
+def resume_mismatch(meta, task, image_size, perturb, recovery_noise_m, search_noise_m):
+    """(setting, on disk, requested) for the first setting in which an episode already on
+    disk differs from this collection's, or None. A resumed collection must not mix, say,
+    clean demonstrations with kicked ones: the dataset would silently be neither."""
+    want = dict(task=task, image_size=int(image_size), perturb=list(perturb),
+                recovery_noise_m=float(recovery_noise_m), search_noise_m=float(search_noise_m))
+    for key, v in want.items():
+        have = meta.get(key, 0.0 if key.endswith("_noise_m") else None)   # noise: absent = 0
+        if have != v:
+            return key, have, v
+    return None
 
 
 def collect(task, episodes, out, seed=0, workers=2, image_size=IMAGE_SIZE_PX, perturb=(),
@@ -1099,7 +1112,16 @@ def collect(task, episodes, out, seed=0, workers=2, image_size=IMAGE_SIZE_PX, pe
         os.remove(probe)
     except OSError as e:
         raise SystemExit(f"error: output folder {out!r} is not writable ({e.strerror})")
-    todo = [i for i in range(episodes) if not existing_episode_ok(episode_path(out, i))]
+    todo = []
+    for i in range(episodes):
+        meta = existing_episode_meta(episode_path(out, i))
+        if meta is None:
+            todo.append(i)
+            continue
+        bad = resume_mismatch(meta, task, image_size, perturb, recovery_noise_m, search_noise_m)
+        if bad:
+            raise SystemExit(f"error: {episode_path(out, i)} was collected with {bad[0]}={bad[1]!r}, "
+                             f"this run asks for {bad[2]!r}: use another --out folder")
     t0 = time.time()
     jobs = [(i, seed, task, image_size, tuple(perturb), out, keep_failures, max_attempts, timeout_s,
              clearance_m, recovery_noise_m, search_noise_m) for i in todo]

@@ -3,7 +3,8 @@
 #   01 collect expert demonstrations -> 02 preprocess -> 03 train SO-TA (quick preset)
 #   -> 04 evaluate on held-out seeds -> 05 explain one held-out episode,
 # then a final report with each stage's share of the wall time. The task is peg unless
-# TASK says otherwise (TASK=connector or TASK=erase: the same stages, unchanged).
+# TASK says otherwise (TASK=connector or TASK=erase: the same stages, with the task's
+# recipe flags below; the connector adds one stage, its encoder pretraining).
 #
 #   bash reproduce.sh              # the quick reproduction (SO-TA only)
 #   TASK=connector bash reproduce.sh cutoff
@@ -20,7 +21,8 @@
 # Every stage is resumable: rerunning the script skips what is already on disk.
 # Knobs (environment variables): TASK (a name in 01_collect.TASKS: peg, connector, erase), EPISODES (demonstrations), EVAL_EPISODES (rollouts),
 # EVAL_SEED (first held-out seed), IMAGE_SIZE, DATA, RUNS, STEPS (training steps; empty
-# keeps the preset's), PY (python interpreter); for experiments also EXPLAIN_EPISODES,
+# keeps the preset's), ENCODER_STEPS (the connector's encoder pretraining), PY (python
+# interpreter); for experiments also EXPLAIN_EPISODES,
 # VIDEOS=0, TIMEOUT, N_INFER, TRAIN_THREADS (tools/experiments.py --help).
 set -euo pipefail
 cd "$(dirname "$0")"
@@ -34,6 +36,7 @@ TASK=${TASK:-peg}
 DATA=${DATA:-data/$TASK}
 RUNS=${RUNS:-runs}
 STEPS=${STEPS:-}
+ENCODER_STEPS=${ENCODER_STEPS:-1500}
 WORKERS=${WORKERS:-2}
 MODE=${1:-quick}
 case "$MODE" in quick|baselines|experiments|cutoff) ;; *) echo "error: unknown mode '$MODE' (use: quick, baselines, experiments, cutoff)" >&2; exit 2;; esac
@@ -51,17 +54,39 @@ stage() {  # stage NAME COMMAND... : run, time, and record the stage
 }
 steps_flag=(); [ -n "$STEPS" ] && steps_flag=(--steps "$STEPS")
 
+# ---- the task's recipe: what each stage needs beyond the peg's quick preset ----------
+# Each flag is a lever measured in RESULTS.md; a new task starts with none and adds the
+# ones its measurements call for (README "Adding a task").
+COLLECT_FLAGS=(); PRE_FLAGS=(); TRAIN_FLAGS=(); ENCODER=""
+case "$TASK" in
+  connector)
+    # DART recovery kicks (2 mm in the approach, 0.5 mm in the touch search), so that
+    # after a kick only the image says where the socket is
+    COLLECT_FLAGS=(--recovery-noise-mm 2 --search-noise-mm 0.5)
+    # the last 15 windows of each demonstration, so that some window observes the seat press
+    PRE_FLAGS=(--pad-after 15)
+    # an encoder pretrained on the socket's offset (privileged labels of the training
+    # episodes; a step the paper does not have), frozen while the policy trains
+    ENCODER="$RUNS/${TASK}_encoder/encoder.pt"
+    TRAIN_FLAGS=(--start-weight 4 --init-encoder "$ENCODER" --freeze-encoder);;
+esac
+
 train_and_eval() {  # train_and_eval FUSION
   local f=$1
   stage "train_$f" "$PY" 03_train.py --data "$DATA/dataset.npz" --fusion "$f" --preset quick \
-        --out "$RUNS/${TASK}_$f" "${steps_flag[@]}" --resume
+        --out "$RUNS/${TASK}_$f" "${steps_flag[@]}" "${TRAIN_FLAGS[@]}" --resume
   stage "eval_$f" "$PY" 04_rollout.py --ckpt "$RUNS/${TASK}_$f/ckpt.pt" --episodes "$EVAL_EPISODES" \
         --seed "$EVAL_SEED" --workers "$WORKERS" --out "$RUNS/${TASK}_$f/eval"
 }
 
 stage collect "$PY" 01_collect.py --task "$TASK" --episodes "$EPISODES" --out "$DATA" --seed 0 \
-      --workers "$WORKERS" --image-size "$IMAGE_SIZE"
-stage preprocess "$PY" 02_preprocess.py --raw "$DATA" --out "$DATA/dataset.npz" --image-size "$IMAGE_SIZE"
+      --workers "$WORKERS" --image-size "$IMAGE_SIZE" "${COLLECT_FLAGS[@]}"
+stage preprocess "$PY" 02_preprocess.py --raw "$DATA" --out "$DATA/dataset.npz" --image-size "$IMAGE_SIZE" \
+      "${PRE_FLAGS[@]}"
+if [ -n "$ENCODER" ] && [ ! -f "$ENCODER" ]; then
+  stage pretrain_encoder "$PY" tools/vision_probe.py --data "$DATA/dataset.npz" --init --supervised "$ENCODER_STEPS" \
+        --readout mean --train-episodes 170 --save-encoder "$ENCODER"
+fi
 train_and_eval sota
 # Explain a validation episode (never trained on): the dataset records the split.
 EXPLAIN_EP=$("$PY" -c "import importlib,sys; d=importlib.import_module('02_preprocess').load_dataset(sys.argv[1]); print(d.meta['val_episodes'][0])" "$DATA/dataset.npz")

@@ -6,6 +6,7 @@ import importlib
 import json
 import math
 import os
+import re
 
 import numpy as np
 import pytest
@@ -411,6 +412,13 @@ def test_collect_resumes_after_a_kill(tmp_path):
         assert np.array_equal(z["tcp_pos"], np.load(__import__("io").BytesIO(good1))["tcp_pos"])
     assert sorted(f for f in os.listdir(out) if f.endswith(".npz")) == \
         ["episode_00000.npz", "episode_00001.npz", "episode_00002.npz"]
+    # resuming with other settings would mix two kinds of demonstration: refused, by name
+    for kw, name in ((dict(image_size=24), "image_size=16"),
+                     (dict(image_size=16, recovery_noise_m=0.002), "recovery_noise_m=0.0"),
+                     (dict(image_size=16, perturb=("light",)), "perturb=[]")):
+        with pytest.raises(SystemExit, match=re.escape(f"episode_00000.npz was collected with {name}")):
+            C.collect("peg", 4, out, seed=0, workers=1, progress=False, **kw)
+    assert os.stat(p0).st_mtime_ns == mtime0 and not os.path.exists(C.episode_path(out, 3))
 
 
 def test_failed_attempts_counted_not_saved_unless_asked(tmp_path):
