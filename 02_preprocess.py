@@ -59,8 +59,9 @@ Choices the paper leaves open (each documented where it is made):
 
 Options that go beyond the paper (off by default, recorded in the dataset's layout):
   * --pad-after K: also the last K windows of each episode (`episode_windows`);
-  * --force-extra cop: two more F/T columns, the centre of pressure on the tool face
-    (`FORCE_EXTRA_NAMES`); d_force becomes 11, and 03_train and 04_rollout follow it.
+  * --extra NAME ...: more input columns (`EXTRAS`): `cop`, two F/T columns, the centre
+    of pressure on the tool face (d_force 11); `height`, one pose column, the TCP's
+    height (d_pose 11). 03_train, 04_rollout and 05_explain follow the layout.
 """
 import argparse
 import glob
@@ -101,8 +102,9 @@ POSE_NAMES = ("dpos_x_m", "dpos_y_m", "dpos_z_m") + tuple("drot_" + s for s in _
 ACTION_NAMES = ("dtarget_x_m", "dtarget_y_m", "dtarget_z_m") + tuple(
     "dtarget_rot_" + s for s in _ROT6D) + ("gripper_cmd",)
 
-# Optional F/T features beyond the paper's split (`--force-extra`, default none). Each
-# is a name -> the feature columns it appends after FORCE_NAMES.
+# Optional input features beyond the paper's (`--extra`, default none). Each is a name
+# -> the modality it joins, the columns it appends after that modality's own, and the
+# function of the recorded streams that computes them.
 #   cop: the centre of pressure on the tool face, r = (-tau_y, tau_x) / f_z (m, TCP frame).
 #        The wrench's moments are about the TCP, the tool's face centre, so a support force
 #        F at r = (r_x, r_y) on the face reads f_z = F, tau_x = F r_y, tau_y = -F r_x. A
@@ -112,6 +114,14 @@ ACTION_NAMES = ("dtarget_x_m", "dtarget_y_m", "dtarget_z_m") + tuple(
 #        Divided by max(f_z, COP_FZ_FLOOR_N): in free air (f_z of a few mN) the ratio of
 #        two noise readings is meaningless, and the floor keeps it near 0 instead.
 COP_FZ_FLOOR_N = 0.5
+#   height: the TCP's height, z of the world frame (m; the board and table sit at fixed
+#        heights, so it is the height above them). The paper's pose features are
+#        increments only, so no window tells how high the hand is. The connector's wrist
+#        camera sits 8 cm off the tool axis: a socket offset along that axis and a change
+#        of height move the socket alike in the image (parallax), and from the exact
+#        projection of the socket's centre a regression recovers its x offset with R^2
+#        0.27 from the image coordinates alone, 0.96 with the height (RESULTS.md). A
+#        robot knows this height from its kinematics. Not in the paper.
 
 
 def _cop(w):
@@ -119,25 +129,39 @@ def _cop(w):
     return np.stack([-w[..., 4], w[..., 3]], axis=-1) / np.maximum(w[..., 2], COP_FZ_FLOOR_N)[..., None]
 
 
-FORCE_EXTRAS = {"cop": (("cop_x_m", "cop_y_m"), _cop)}    # name -> (column names, wrench -> columns)
-FORCE_EXTRA_NAMES = {name: cols for name, (cols, _) in FORCE_EXTRAS.items()}
+def _height(tcp_pos):
+    """(..., 3) world TCP position -> (..., 1) its height (m)."""
+    return np.asarray(tcp_pos, np.float64)[..., 2:3]
 
 
-def feature_layout(force_extra=()):
-    """The feature layout of a dataset built with these extra F/T features (default: the
+# name -> (modality, column names, function: force extras of the wrench, pose extras of
+# the TCP position)
+EXTRAS = {"cop": ("force", ("cop_x_m", "cop_y_m"), _cop),
+          "height": ("pose", ("tcp_z_m",), _height)}
+EXTRA_NAMES = {name: cols for name, (_, cols, _) in EXTRAS.items()}
+
+
+def extras_of(extra, modality):
+    """The names among `extra` that add columns to `modality` ("force" or "pose")."""
+    return [e for e in extra if EXTRAS[e][0] == modality]
+
+
+def feature_layout(extra=()):
+    """The feature layout of a dataset built with these extra features (default: the
     paper's, FEATURE_LAYOUT). Datasets and checkpoints store it; training and rollout
     compare it field by field (lib.checkpoint.layout_mismatch)."""
-    force_extra = tuple(force_extra or ())
-    unknown = [e for e in force_extra if e not in FORCE_EXTRA_NAMES]
+    extra = tuple(extra or ())
+    unknown = [e for e in extra if e not in EXTRA_NAMES]
     if unknown:
-        raise PreprocessError(f"--force-extra {unknown[0]!r}: unknown feature "
-                              f"(known: {', '.join(FORCE_EXTRA_NAMES)})")
-    force = list(FORCE_NAMES) + [n for e in force_extra for n in FORCE_EXTRA_NAMES[e]]
+        raise PreprocessError(f"--extra {unknown[0]!r}: unknown feature "
+                              f"(known: {', '.join(EXTRA_NAMES)})")
+    force = list(FORCE_NAMES) + [n for e in extras_of(extra, "force") for n in EXTRA_NAMES[e]]
+    pose = list(POSE_NAMES) + [n for e in extras_of(extra, "pose") for n in EXTRA_NAMES[e]]
     layout = {
         "schema": "sota-features-v1",
-        "names": {"force": force, "pose": list(POSE_NAMES), "action": list(ACTION_NAMES)},
+        "names": {"force": force, "pose": pose, "action": list(ACTION_NAMES)},
         "d_force": len(force),
-        "d_pose": len(POSE_NAMES),
+        "d_pose": len(pose),
         "d_action": len(ACTION_NAMES),
         "T_w": T_W,
         "T_h": T_H,
@@ -147,21 +171,22 @@ def feature_layout(force_extra=()):
                    "rot6d": "first two columns of dR (Zhou et al. 2019), Gram-Schmidt back"},
         "quat_order": "xyzw",
     }
-    if force_extra:            # only when set: layouts written before the option stay equal
-        layout["force_extra"] = list(force_extra)
-        layout["cop_fz_floor_n"] = COP_FZ_FLOOR_N
+    if extra:            # only when set: layouts written before the option stay equal
+        layout["extra"] = list(extra)
+        if "cop" in extra:
+            layout["cop_fz_floor_n"] = COP_FZ_FLOOR_N
     return layout
 
 
-def force_extra_of(layout):
-    """The extra F/T features a stored layout (dataset or checkpoint) was built with."""
-    return tuple((layout or {}).get("force_extra", ()))
+def extra_of(layout):
+    """The extra features a stored layout (dataset or checkpoint) was built with."""
+    return tuple((layout or {}).get("extra", ()))
 
 
 def layout_for(stored):
     """The layout this code computes for a stored one's extra features: what a dataset or
     checkpoint must equal field by field (PreprocessError for an unknown feature)."""
-    return feature_layout(force_extra_of(stored))
+    return feature_layout(extra_of(stored))
 
 # The dtypes 01_collect stores the live streams with (01_collect.EPISODE_FORMAT). ObsWindow
 # rounds live observations the same way, so live features equal dataset features bit for bit.
@@ -194,10 +219,10 @@ FEATURE_LAYOUT = feature_layout()     # the paper's features (no extras)
 # ---------------------------------------------------------------------------------------
 # Features (Sec. IV "Pipeline", Sec. VII-A)
 # ---------------------------------------------------------------------------------------
-def force_features(wrench, gripper_force, force_extra=()):
+def force_features(wrench, gripper_force, extra=()):
     """(..., 6) wrench [fx, fy, fz, tx, ty, tz] (N, N m; TCP frame) and (...) gripper force
     (N) -> (..., 9) float64: |f|, f/|f|, |tau|, tau/|tau|, gripper force; then the columns
-    of each `force_extra` feature (FORCE_EXTRA_NAMES; "cop" adds the centre of pressure).
+    of each `extra` feature (EXTRA_NAMES; "cop" adds the centre of pressure).
     The magnitude/direction split keeps the scale out of the direction (Sec. VII-A,
     "scale-stabilised"). The direction is v / max(|v|, floor) (FORCE_FLOOR_N,
     TORQUE_FLOOR_NM): the unit vector for any real contact, fading to 0 for vectors in
@@ -211,10 +236,11 @@ def force_features(wrench, gripper_force, force_extra=()):
         n = vector_norm(v)
         out += [n[..., None], v / np.maximum(n, floor)[..., None]]
     out.append(g[..., None])
-    for e in force_extra:
-        if e not in FORCE_EXTRAS:
+    for e in extra:
+        if e not in EXTRAS:
             raise ValueError(f"force_features: unknown extra feature {e!r}")
-        out.append(FORCE_EXTRAS[e][1](w))
+        if EXTRAS[e][0] == "force":
+            out.append(EXTRAS[e][2](w))
     return np.concatenate(out, axis=-1)
 
 
@@ -235,13 +261,20 @@ def _increments(pos, quat, grip):
     return out
 
 
-def pose_features(tcp_pos, tcp_quat, gripper_pos):
+def pose_features(tcp_pos, tcp_quat, gripper_pos, extra=()):
     """(T,3) world TCP positions (m), (T,4) quaternions (x,y,z,w), (T,) gripper position
     -> (T, 10) float64. Row k is the increment from step k-1 to k: translation (world
-    frame, m), 6D of dR_k = R_k R_{k-1}^T, then the gripper position (absolute).
+    frame, m), 6D of dR_k = R_k R_{k-1}^T, then the gripper position (absolute); then the
+    columns of each pose feature in `extra` (EXTRAS; "height" adds the TCP's z, absolute).
     Row 0 has no predecessor: it is the zero increment (0, 6D(I), gripper_pos_0); no
     window uses it (see `episode_windows`), ObsWindow uses it only before step 1."""
-    return _increments(tcp_pos, tcp_quat, gripper_pos)
+    out = [_increments(tcp_pos, tcp_quat, gripper_pos)]
+    for e in extra:
+        if e not in EXTRAS:
+            raise ValueError(f"pose_features: unknown extra feature {e!r}")
+        if EXTRAS[e][0] == "pose":
+            out.append(EXTRAS[e][2](tcp_pos))
+    return np.concatenate(out, axis=-1)
 
 
 def action_features(action_pos, action_quat, action_gripper, start_pos=None, start_quat=None,
@@ -474,10 +507,10 @@ class ObsWindow:
     like the dataset's, so they are bit-identical to `load_dataset(...)` windows of the
     same episode."""
 
-    def __init__(self, T_w=T_W, image_size=None, force_extra=()):
+    def __init__(self, T_w=T_W, image_size=None, extra=()):
         self.T_w = int(T_w)
         self.image_size = image_size
-        self.force_extra = tuple(force_extra)
+        self.extra = tuple(extra)
         self.reset()
 
     def reset(self):
@@ -517,13 +550,13 @@ class ObsWindow:
         rows, _, _ = self._rows()
         w = np.stack([r["wrench"] for r in rows])
         g = np.array([r["gripper_force"] for r in rows])
-        return force_features(w, g, self.force_extra).astype(np.float32)
+        return force_features(w, g, self.extra).astype(np.float32)
 
     def pose(self):
         rows, steps, first = self._rows()
         h = self._hist
         P = pose_features(np.stack([r["tcp_pos"] for r in h]), np.stack([r["tcp_quat"] for r in h]),
-                          np.array([r["gripper_pos"] for r in h]))
+                          np.array([r["gripper_pos"] for r in h]), self.extra)
         return P[steps - first].astype(np.float32)
 
     def frames(self):
@@ -641,7 +674,7 @@ def _write_npy_header(f, shape, dtype):
 
 
 def _read_all(files, frames_path, image_size, T_w, T_h, keep_failed, progress, pad_after=0,
-              force_extra=()):
+              extra=()):
     """One pass over the episodes: check them, compute per-step features and window
     indices, and stream the frames into a .npy file (never all frames in memory)."""
     try:
@@ -678,8 +711,9 @@ def _read_all(files, frames_path, image_size, T_w, T_h, keep_failed, progress, p
                 continue
             e = len(kept)
             cols["force"].append(force_features(arrays["wrench"], arrays["gripper_force"],
-                                                force_extra))
-            cols["pose"].append(pose_features(arrays["tcp_pos"], arrays["tcp_quat"], arrays["gripper_pos"]))
+                                                extra))
+            cols["pose"].append(pose_features(arrays["tcp_pos"], arrays["tcp_quat"], arrays["gripper_pos"],
+                                              extra))
             cols["action"].append(action_features(arrays["action_pos"], arrays["action_quat"],
                                                   arrays["action_gripper"],
                                                   exec_pos=arrays.get("exec_pos")))
@@ -711,7 +745,7 @@ def _read_all(files, frames_path, image_size, T_w, T_h, keep_failed, progress, p
 
 
 def _build_params(files, image_size, val_frac, seed, T_w, T_h, keep_failed, pad_after=0,
-                  force_extra=()):
+                  extra=()):
     """What a dataset depends on, to tell whether a rebuild is needed."""
     params = {"episode_files": [os.path.basename(f) for f in files],
               "image_size": None if image_size is None else int(image_size),
@@ -719,13 +753,13 @@ def _build_params(files, image_size, val_frac, seed, T_w, T_h, keep_failed, pad_
               "keep_failed": bool(keep_failed), "schema_version": SCHEMA_VERSION}
     if pad_after:              # only when set: datasets built before the option stay valid
         params["pad_after"] = int(pad_after)
-    if force_extra:
-        params["force_extra"] = list(force_extra)
+    if extra:
+        params["extra"] = list(extra)
     return params
 
 
 def dataset_up_to_date(out_path, raw_dir, image_size=None, val_frac=0.1, seed=0, T_w=T_W,
-                       T_h=T_H, keep_failed=False, pad_after=0, force_extra=()):
+                       T_h=T_H, keep_failed=False, pad_after=0, extra=()):
     """True if out_path loads and was built from the same episode files (none newer than
     it) with the same settings: rerunning the stage then skips the work."""
     try:
@@ -734,7 +768,7 @@ def dataset_up_to_date(out_path, raw_dir, image_size=None, val_frac=0.1, seed=0,
     except PreprocessError:
         return False
     want = _build_params(files, image_size, val_frac, seed, T_w, T_h, keep_failed, pad_after,
-                         force_extra)
+                         extra)
     if ds.meta.get("build_params") != want:
         return False
     t_out = os.path.getmtime(out_path)
@@ -742,7 +776,7 @@ def dataset_up_to_date(out_path, raw_dir, image_size=None, val_frac=0.1, seed=0,
 
 
 def build_dataset(raw_dir, out_path, image_size=None, val_frac=0.1, seed=0, T_w=T_W, T_h=T_H,
-                  keep_failed=False, progress=True, pad_after=0, force_extra=()):
+                  keep_failed=False, progress=True, pad_after=0, extra=()):
     """Episodes of raw_dir (episode_*.npz) -> out_path (.npz) + frames .npy + stats.json.
     image_size None keeps the episodes' size. Failed episodes (meta success false) are
     skipped unless keep_failed, and so are episodes too short for one pair (L < T_h + 2).
@@ -752,15 +786,15 @@ def build_dataset(raw_dir, out_path, image_size=None, val_frac=0.1, seed=0, T_w=
         raise PreprocessError(f"--val-frac {val_frac}: must be in [0, 1)")
     if image_size is not None and int(image_size) < 1:
         raise PreprocessError(f"--image-size {image_size}: must be positive")
-    layout = feature_layout(force_extra)          # checks the names first
-    force_extra = force_extra_of(layout)
+    layout = feature_layout(extra)          # checks the names first
+    extra = extra_of(layout)
     files = episode_files(raw_dir)
     params = _build_params(files, image_size, val_frac, seed, T_w, T_h, keep_failed, pad_after,
-                           force_extra)
+                           extra)
     fr_path = frames_path_for(out_path)
     os.makedirs(os.path.dirname(os.path.abspath(out_path)), exist_ok=True)
     cols, pairs, kept, skipped, task, src_size, S_out, n = _read_all(
-        files, fr_path, image_size, T_w, T_h, keep_failed, progress, pad_after, force_extra)
+        files, fr_path, image_size, T_w, T_h, keep_failed, progress, pad_after, extra)
     step = {k: np.concatenate(v).astype(STEP_ARRAYS[k][1]) for k, v in cols.items()}
     pairs = {k: np.concatenate(v).astype(PAIR_ARRAYS[k][1]) for k, v in pairs.items()}
     # split by episode, seeded
@@ -900,11 +934,12 @@ def main(argv=None):
                     help="also use the last K windows of each episode, their action chunks "
                     "padded with the terminal action (0 = the paper's L - T_h - 1 windows; "
                     "at most T_h - 1; erase needs it to see its retreat)")
-    ap.add_argument("--force-extra", nargs="*", default=[], metavar="NAME",
-                    choices=sorted(FORCE_EXTRA_NAMES),
-                    help="extra F/T features after the paper's nine, not in the paper: "
-                    "'cop' = the centre of pressure on the tool face (-tau_y, tau_x) / f_z, "
-                    "in m (default: none)")
+    ap.add_argument("--extra", nargs="*", default=[], metavar="NAME",
+                    choices=sorted(EXTRA_NAMES),
+                    help="extra input features, not in the paper (default: none): 'cop' = "
+                    "two F/T columns, the centre of pressure on the tool face "
+                    "(-tau_y, tau_x) / f_z in m; 'height' = one pose column, the TCP's "
+                    "height (world z, m), which the increments alone do not give")
     ap.add_argument("--keep-failed", action="store_true",
                     help="also use episodes whose meta says success=false")
     ap.add_argument("--size-report", action="store_true",
@@ -923,7 +958,7 @@ def main(argv=None):
         raise SystemExit(f"error: --T-w {args.T_w} / --T-h {args.T_h}: must be positive")
     if not args.force and dataset_up_to_date(args.out, args.raw, args.image_size, args.val_frac,
                                              args.seed, args.T_w, args.T_h, args.keep_failed,
-                                             args.pad_after, args.force_extra):
+                                             args.pad_after, args.extra):
         ds = load_dataset(args.out)
         print(f"{args.out} is up to date ({len(ds.meta['episode_files'])} episodes, "
               f"{len(ds.force)} steps, {len(ds)} pairs); --force rebuilds it")
@@ -932,7 +967,7 @@ def main(argv=None):
         s = build_dataset(args.raw, args.out, args.image_size, args.val_frac, args.seed,
                           args.T_w, args.T_h, keep_failed=args.keep_failed,
                           progress=not args.quiet, pad_after=args.pad_after,
-                          force_extra=args.force_extra)
+                          extra=args.extra)
     except PreprocessError as e:
         raise SystemExit(f"error: {e}")
     print(f"episodes {s['episodes']} (skipped {s['skipped']}), steps {s['steps']}, pairs "

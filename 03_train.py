@@ -792,9 +792,10 @@ def _setup(data, out, fusion, mask, preset, cfg, tcfg, device, resume, steps, th
     ds = _load_dataset(data)
     if size_from_data:
         cfg = dataclasses.replace(cfg, image_size=int(ds.meta["image_size"]))
-    if pre.force_extra_of(ds.meta.get("feature_layout")):   # 02_preprocess --force-extra
-        cfg = dataclasses.replace(cfg, d_force=int(ds.meta["feature_layout"]["d_force"]),
-                                  force_extra=pre.force_extra_of(ds.meta["feature_layout"]))
+    if pre.extra_of(ds.meta.get("feature_layout")):   # 02_preprocess --extra
+        lay = ds.meta["feature_layout"]
+        cfg = dataclasses.replace(cfg, d_force=int(lay["d_force"]), d_pose=int(lay["d_pose"]),
+                                  extra=pre.extra_of(lay))
     check_dataset(ds, cfg, data)
     maker = BatchMaker(ds, ds.normalizer, in_ram=in_ram)
     weights = keyframe_weights(ds, tcfg.keyframe_weight) if tcfg.keyframe_weight != 1 else None

@@ -234,7 +234,7 @@ class PolicyRunner:
         self.image_size = int(self.cfg.image_size)
         # ObsWindow centre-crops / resizes to the model's input size (02_preprocess)
         self.window = pre.ObsWindow(self.T_w, image_size=self.image_size,
-                                    force_extra=tuple(self.cfg.force_extra))
+                                    extra=tuple(self.cfg.extra))
         self.use_cache = use_cache
         self.cache = FrameCache(policy, capacity=2 * self.T_w + 2)
 

@@ -286,10 +286,10 @@ def write_outputs(expl: Explanation, out_dir, info=None, video=True, fps=None,
 
 
 # ---- replay: the policy's signals for every step of an episode ---------------------
-def episode_inputs(arrays, image_size, T_w, force_extra=()):
+def episode_inputs(arrays, image_size, T_w, extra=()):
     """Per-step inputs exactly as training builds them (02_preprocess is their one home):
     frames (T, S, S, 3) uint8 (centre crop + resize), raw force (T, 9) and pose (T, 10)
-    features as float32 (the dataset's dtype), and obs_idx (T, T_w): the steps observed
+    features as float32 (the dataset's dtype; wider with extras), and obs_idx (T, T_w): the steps observed
     by the window ending at each step (02_preprocess.window_steps: steps before 1 repeat
     step 1; at step 0 no increment exists yet and the window repeats step 0, a window no
     training pair contains; its row is explained all the same)."""
@@ -301,9 +301,9 @@ def episode_inputs(arrays, image_size, T_w, force_extra=()):
         raise ExplainError("episode has no steps")
     frames = np.stack([pre.preprocess_image(np.asarray(f), int(image_size)) for f in arrays["rgb"]])
     force = pre.force_features(arrays["wrench"], arrays["gripper_force"],
-                               tuple(force_extra)).astype(np.float32)
-    pose = pre.pose_features(arrays["tcp_pos"], arrays["tcp_quat"],
-                             arrays["gripper_pos"]).astype(np.float32)
+                               tuple(extra)).astype(np.float32)
+    pose = pre.pose_features(arrays["tcp_pos"], arrays["tcp_quat"], arrays["gripper_pos"],
+                             tuple(extra)).astype(np.float32)
     obs_idx = np.stack([pre.window_steps(k, int(T_w)) for k in range(T)]).astype(np.int64)
     return frames, force, pose, obs_idx
 
@@ -391,7 +391,7 @@ def explain_episode(policy, normalizer, arrays, image_size=None, batch_size=64, 
     policy -> Explanation."""
     image_size = int(image_size or policy.cfg.image_size)
     frames, force, pose, obs_idx = episode_inputs(arrays, image_size, policy.cfg.T_w,
-                                                  policy.cfg.force_extra)
+                                                  policy.cfg.extra)
     sig = explain_steps(policy, normalizer, frames, force, pose, obs_idx, batch_size, progress)
     T = len(frames)
     phase = np.asarray(arrays["phase"], np.int64) if "phase" in arrays else np.zeros(T, np.int64)

@@ -121,7 +121,7 @@ class Config:
     T_w: int = _LAYOUT["T_w"]
     T_h: int = _LAYOUT["T_h"]
     d_force: int = _LAYOUT["d_force"]
-    force_extra: tuple = ()        # 02_preprocess --force-extra: F/T features past the nine
+    extra: tuple = ()              # 02_preprocess --extra: input columns past the paper's
     d_pose: int = _LAYOUT["d_pose"]
     d_action: int = _LAYOUT["d_action"]
     # diffusion

@@ -90,10 +90,10 @@ def load_policy(path, device="cpu", use_ema=True):
     if diff:
         raise CheckpointError(f"{path}: checkpoint feature_layout field {diff[0]!r} is "
                               f"{diff[1]!r} but 02_preprocess.FEATURE_LAYOUT has {diff[2]!r}")
-    if list(pre.force_extra_of(ckpt["feature_layout"])) != list(ckpt["config"].get("force_extra", ())):
-        raise CheckpointError(f"{path}: checkpoint feature_layout force_extra "
-                              f"{list(pre.force_extra_of(ckpt['feature_layout']))} differs from "
-                              f"its model config's {list(ckpt['config'].get('force_extra', ()))}")
+    if list(pre.extra_of(ckpt["feature_layout"])) != list(ckpt["config"].get("extra", ())):
+        raise CheckpointError(f"{path}: checkpoint feature_layout extra "
+                              f"{list(pre.extra_of(ckpt['feature_layout']))} differs from "
+                              f"its model config's {list(ckpt['config'].get('extra', ()))}")
     for key in ("T_w", "T_h", "d_force", "d_pose", "d_action"):
         if ckpt["feature_layout"].get(key) != ckpt["config"].get(key):
             raise CheckpointError(f"{path}: checkpoint feature_layout {key}="

@@ -1,6 +1,8 @@
-"""Tests of the optional centre-of-pressure F/T feature (02_preprocess --force-extra cop):
-the closed form, a physics check on the connector's wall top, the dataset / live parity,
-and a training -> checkpoint -> rollout round trip. About 20 s on a 2-core CPU."""
+"""Tests of the optional input features (02_preprocess --extra): the centre of pressure
+on the tool face (cop, F/T) in closed form and by a physics check on the connector's wall
+top, the TCP's height (height, pose) in closed form, then for both together the dataset /
+live parity and a training -> checkpoint -> rollout round trip. About 20 s on a 2-core
+CPU."""
 import importlib
 import os
 
@@ -36,7 +38,7 @@ def test_cop_is_the_point_of_a_support_force():
                                        [0.0, 0.0, -2.0, 0.001, 0.001, 0.0]]), np.zeros(2), ("cop",))
     assert np.all(np.abs(air[0, 9:]) < 1e-4)
     np.testing.assert_allclose(air[1, 9:], [-0.001 / pre.COP_FZ_FLOOR_N, 0.001 / pre.COP_FZ_FLOOR_N])
-    with pytest.raises(pre.PreprocessError, match="--force-extra 'tilt'"):
+    with pytest.raises(pre.PreprocessError, match="--extra 'tilt'"):
         pre.feature_layout(("tilt",))
 
 
@@ -73,38 +75,60 @@ def test_cop_points_at_the_wall_the_plug_rests_on():
     assert len(agree) >= 40 and np.mean(agree) > 0.65, (len(agree), np.mean(agree))
 
 
+def test_height_is_the_tcp_z_after_the_increments():
+    rng = np.random.default_rng(1)
+    T = 20
+    pos = np.cumsum(rng.normal(0, 0.002, (T, 3)), axis=0) + [0.5, 0.0, 0.04]
+    q = rng.normal(size=(T, 4))
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    g = rng.uniform(0, 0.04, T)
+    out = pre.pose_features(pos, q, g, ("height",))
+    assert out.shape == (T, 11)
+    np.testing.assert_array_equal(out[:, :10], pre.pose_features(pos, q, g))
+    np.testing.assert_array_equal(out[:, 10], pos[:, 2])
+    # a force extra adds no pose column, a pose extra no force column
+    assert pre.pose_features(pos, q, g, ("cop",)).shape == (T, 10)
+    assert pre.force_features(np.ones((3, 6)), np.zeros(3), ("height",)).shape == (3, 9)
+    lay = pre.feature_layout(("height",))
+    assert lay["d_pose"] == 11 and lay["d_force"] == 9 and lay["names"]["pose"][-1] == "tcp_z_m"
+    assert "cop_fz_floor_n" not in lay
+
+
 @pytest.fixture(scope="module")
-def cop_data(tmp_path_factory):
+def extra_data(tmp_path_factory):
     d = tmp_path_factory.mktemp("cop_raw")
     for i, (seed, T) in enumerate(((0, 40), (1, 36), (2, 44), (3, 38))):
         a, m = synthetic_episode(seed, T, 32)
         save_synthetic_episode(str(d / f"episode_{i:05d}.npz"), a, m)
     out = str(d / "dataset.npz")
-    pre.build_dataset(str(d), out, val_frac=0.25, seed=0, progress=False, force_extra=["cop"])
+    pre.build_dataset(str(d), out, val_frac=0.25, seed=0, progress=False, extra=["cop", "height"])
     return str(d), out
 
 
-def test_cop_dataset_layout_and_live_parity(cop_data):
-    raw, out = cop_data
+def test_extra_dataset_layout_and_live_parity(extra_data):
+    raw, out = extra_data
     ds = pre.load_dataset(out)
     lay = ds.meta["feature_layout"]
     assert lay["d_force"] == 11 and lay["names"]["force"][-2:] == ["cop_x_m", "cop_y_m"]
-    assert pre.force_extra_of(lay) == ("cop",) and ds.force.shape[1] == 11
-    assert pre.dataset_up_to_date(out, raw, val_frac=0.25, force_extra=["cop"])
+    assert lay["d_pose"] == 11 and lay["names"]["pose"][-1] == "tcp_z_m" and ds.pose.shape[1] == 11
+    assert pre.extra_of(lay) == ("cop", "height") and ds.force.shape[1] == 11
+    assert pre.dataset_up_to_date(out, raw, val_frac=0.25, extra=["cop", "height"])
+    assert not pre.dataset_up_to_date(out, raw, val_frac=0.25, extra=["cop"])
     assert not pre.dataset_up_to_date(out, raw, val_frac=0.25)
-    # the paper's layout has no force_extra key, so datasets built before stay valid
-    assert "force_extra" not in pre.FEATURE_LAYOUT
+    # the paper's layout has no extra key, so datasets built before stay valid
+    assert "extra" not in pre.FEATURE_LAYOUT
     a, _ = pre.read_episode(os.path.join(raw, ds.meta["episode_files"][0]))
-    w = pre.ObsWindow(8, force_extra=("cop",))
+    w = pre.ObsWindow(8, extra=("cop", "height"))
     pairs = np.flatnonzero(ds.pair_episode == 0)
     for k in range(12):
         w.push({key: a[key][k] for key in a})
         if k >= 1:
             np.testing.assert_array_equal(w.force(), ds.force[ds.obs_idx[pairs[k - 1]]])
+            np.testing.assert_array_equal(w.pose(), ds.pose[ds.obs_idx[pairs[k - 1]]])
 
 
-def test_cop_policy_trains_loads_and_acts(cop_data, tmp_path):
-    raw, data = cop_data
+def test_cop_policy_trains_loads_and_acts(extra_data, tmp_path):
+    raw, data = extra_data
     cfg = sota.Config.from_dict({**sota.dataclasses.asdict(sota.Config()), "image_size": 32,
                                  "resnet_width": 16, "d_model": 32, "d_att": 16,
                                  "unet_dims": [32, 64], "d_step": 16, "n_heads": 2, "N_infer": 2})
@@ -113,9 +137,10 @@ def test_cop_policy_trains_loads_and_acts(cop_data, tmp_path):
     out = str(tmp_path / "run")
     tr.train(data, out, cfg=cfg, tcfg=tcfg, steps=2, threads=1, progress=False)
     policy, normalizer, ckpt = ck.load_policy(out)
-    assert policy.cfg.d_force == 11 and tuple(policy.cfg.force_extra) == ("cop",)
+    assert policy.cfg.d_force == 11 and policy.cfg.d_pose == 11
+    assert tuple(policy.cfg.extra) == ("cop", "height")
     runner = R.PolicyRunner(policy, normalizer, n_infer=2)
-    assert runner.window.force_extra == ("cop",)
+    assert runner.window.extra == ("cop", "height")
     a, _ = synthetic_episode(0, 40, 32)
     for k in range(3):
         runner.push({key: a[key][k] for key in ("rgb", "wrench", "gripper_force", "tcp_pos",
@@ -123,8 +148,8 @@ def test_cop_policy_trains_loads_and_acts(cop_data, tmp_path):
     act, _ = runner.decide(R.decision_noise(policy.cfg, 0, 2))
     assert act.shape == (cfg.T_h, 10) and np.all(np.isfinite(act))
     # a checkpoint whose config forgot the extra feature is refused with one line
-    bad = dict(ckpt, config=dict(ckpt["config"], force_extra=[]))
+    bad = dict(ckpt, config=dict(ckpt["config"], extra=[]))
     import torch
     torch.save(bad, str(tmp_path / "bad.pt"))
-    with pytest.raises(ck.CheckpointError, match="force_extra"):
+    with pytest.raises(ck.CheckpointError, match="extra"):
         ck.load_policy(str(tmp_path / "bad.pt"))
