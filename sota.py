@@ -95,6 +95,10 @@ IMAGENET_STD = (0.229, 0.224, 0.225)
 
 
 # ----------------------------------------------------------------------------- config
+# Config fields renamed since checkpoints were first written: old name -> new name.
+CONFIG_RENAMED = {"force_extra": "extra"}     # 02_preprocess --force-extra became --extra
+
+
 @dataclass
 class Config:
     """All sizes of the policy. Defaults are the quick preset (see PRESETS)."""
@@ -158,7 +162,9 @@ class Config:
 
     @classmethod
     def from_dict(cls, d: dict) -> "Config":
-        """Inverse of dataclasses.asdict; an unknown key is an error (typos)."""
+        """Inverse of dataclasses.asdict; an unknown key is an error (typos). A field
+        renamed since a checkpoint was written is read under its new name."""
+        d = {CONFIG_RENAMED.get(k, k): v for k, v in d.items()}
         names = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(d) - names)
         if unknown:

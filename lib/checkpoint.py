@@ -82,6 +82,8 @@ def load_policy(path, device="cpu", use_ema=True):
     """
     pre = import_stage("02_preprocess")
     ckpt, path = read_checkpoint(path)
+    # config fields renamed since the checkpoint was written are read under their new name
+    ckpt["config"] = {sota.CONFIG_RENAMED.get(k, k): v for k, v in ckpt["config"].items()}
     try:
         ours = pre.layout_for(ckpt["feature_layout"])
     except pre.PreprocessError as e:

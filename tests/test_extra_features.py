@@ -153,3 +153,8 @@ def test_cop_policy_trains_loads_and_acts(extra_data, tmp_path):
     torch.save(bad, str(tmp_path / "bad.pt"))
     with pytest.raises(ck.CheckpointError, match="extra"):
         ck.load_policy(str(tmp_path / "bad.pt"))
+    # a checkpoint written before the field's rename (force_extra) still loads
+    old = dict(ckpt, config={("force_extra" if k == "extra" else k): v
+                             for k, v in ckpt["config"].items()})
+    torch.save(old, str(tmp_path / "old.pt"))
+    assert tuple(ck.load_policy(str(tmp_path / "old.pt"))[0].cfg.extra) == ("cop", "height")
