@@ -247,3 +247,37 @@ def test_perturbations_are_visible_and_visual_only():
         clean = env.reset()["rgb"].astype(int)
         env.close()
         assert np.abs(rgb - clean).mean() > 0.3, kind      # measured 0.57-1.35 (seeds 3, 7, 11)
+
+
+def test_wrist_camera_parallax_confounds_x_with_height_not_y():
+    """tools/parallax's camera model is Env.wrist_view's (to 1e-6 m), and its geometry is
+    the one RESULTS.md states: with the camera 8 cm off the tool axis along x, raising the
+    hand moves a point below the tool in the image's x-related coordinate (v) about as much
+    as an x offset of 8 cm times the height change over the depth, and leaves the
+    y-related coordinate (u) alone."""
+    from tools import parallax as PX
+    for task in ("connector", "peg"):
+        eye_err, axis_err = PX.check_camera(task, 3)
+        assert eye_err < 1e-6 and axis_err < 1e-6, (task, eye_err, axis_err)
+    env = C.make_env("connector", 3, 8)
+    try:
+        env.reset()
+        tp, tq = env.robot.tcp_pose()[:2]
+        tip = env.task.tool_tip_in_hand_m
+    finally:
+        env.close()
+    target = np.r_[tp[:2], tp[2] - 0.02]             # 2 cm straight below the TCP
+
+    def uv(tcp, point):
+        eye, Rc = PX.camera_pose(tcp, tq, tip)
+        d = Rc.T @ (point - eye)
+        return np.array([d[1] / d[2], d[0] / d[2]]), d[2]
+
+    (u0, v0), depth = uv(tp, target)
+    (u_h, v_h), _ = uv(tp + [0, 0, 0.015], target)               # the hand 15 mm higher
+    (u_x, v_x), _ = uv(tp, target + [0.010, 0, 0])                # the point 10 mm along x
+    assert abs(u_h - u0) < 0.02 * abs(v_h - v0)                   # no y parallax
+    # a 15 mm rise looks like an x offset of about 1 cm (10.9 mm here): the two are
+    # of one size, so one image cannot separate them
+    dx_equiv = 0.010 * (v_h - v0) / (v_x - v0)
+    assert 0.008 < abs(dx_equiv) < 0.014, dx_equiv

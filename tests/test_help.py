@@ -25,6 +25,7 @@ ENTRY_POINTS = [
     ("tools/experiments.py", "--help"),
     ("tools/lead_trace.py", "--help"),
     ("tools/learning_curve.py", "--help"),
+    ("tools/parallax.py", "--data"),
     ("tools/parity.py", "--help"),
     ("tools/perturb_sheet.py", "--help"),
     ("tools/task_report.py", "--help"),
