@@ -146,6 +146,15 @@ def extras_of(extra, modality):
     return [e for e in extra if EXTRAS[e][0] == modality]
 
 
+def extra_columns(extra, modality, stream):
+    """The columns that the features of `extra` joining `modality` compute from that
+    modality's recorded stream (the wrench for "force", the TCP position for "pose")."""
+    unknown = [e for e in extra if e not in EXTRAS]
+    if unknown:
+        raise ValueError(f"{modality} features: unknown extra feature {unknown[0]!r}")
+    return [EXTRAS[e][2](stream) for e in extras_of(extra, modality)]
+
+
 def feature_layout(extra=()):
     """The feature layout of a dataset built with these extra features (default: the
     paper's, FEATURE_LAYOUT). Datasets and checkpoints store it; training and rollout
@@ -236,12 +245,7 @@ def force_features(wrench, gripper_force, extra=()):
         n = vector_norm(v)
         out += [n[..., None], v / np.maximum(n, floor)[..., None]]
     out.append(g[..., None])
-    for e in extra:
-        if e not in EXTRAS:
-            raise ValueError(f"force_features: unknown extra feature {e!r}")
-        if EXTRAS[e][0] == "force":
-            out.append(EXTRAS[e][2](w))
-    return np.concatenate(out, axis=-1)
+    return np.concatenate(out + extra_columns(extra, "force", w), axis=-1)
 
 
 def _increments(pos, quat, grip):
@@ -268,13 +272,8 @@ def pose_features(tcp_pos, tcp_quat, gripper_pos, extra=()):
     columns of each pose feature in `extra` (EXTRAS; "height" adds the TCP's z, absolute).
     Row 0 has no predecessor: it is the zero increment (0, 6D(I), gripper_pos_0); no
     window uses it (see `episode_windows`), ObsWindow uses it only before step 1."""
-    out = [_increments(tcp_pos, tcp_quat, gripper_pos)]
-    for e in extra:
-        if e not in EXTRAS:
-            raise ValueError(f"pose_features: unknown extra feature {e!r}")
-        if EXTRAS[e][0] == "pose":
-            out.append(EXTRAS[e][2](tcp_pos))
-    return np.concatenate(out, axis=-1)
+    return np.concatenate([_increments(tcp_pos, tcp_quat, gripper_pos)]
+                          + extra_columns(extra, "pose", tcp_pos), axis=-1)
 
 
 def action_features(action_pos, action_quat, action_gripper, start_pos=None, start_quat=None,
