@@ -63,8 +63,10 @@ case "$TASK" in
     # DART recovery kicks (2 mm in the approach, 0.5 mm in the touch search), so that
     # after a kick only the image says where the socket is
     COLLECT_FLAGS=(--recovery-noise-mm 2 --search-noise-mm 0.5)
-    # the last 15 windows of each demonstration, so that some window observes the seat press
-    PRE_FLAGS=(--pad-after 15)
+    # the last 15 windows of each demonstration, so that some window observes the seat
+    # press; and the TCP's height as a pose input: from the off-axis wrist camera the
+    # socket's x and the hand's height look alike (tools/parallax.py)
+    PRE_FLAGS=(--pad-after 15 --extra height)
     # an encoder pretrained on the socket's offset (privileged labels of the training
     # episodes; a step the paper does not have), frozen while the policy trains
     ENCODER="$RUNS/${TASK}_encoder/encoder.pt"
