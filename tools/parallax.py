@@ -27,8 +27,10 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 from lib import import_stage  # noqa: E402
+from lib.rotations import quat_from_axis_angle, quat_to_matrix  # noqa: E402
 
 C = import_stage("01_collect")
+pre = import_stage("02_preprocess")
 
 
 def camera_pose(tcp_pos, tcp_quat, tool_tip_in_hand_m):
@@ -36,9 +38,8 @@ def camera_pose(tcp_pos, tcp_quat, tool_tip_in_hand_m):
     image right, optical axis), from the fixed hand -> camera joint of 01_collect."""
     R = C.quat_to_mat(tcp_quat)
     hand = np.asarray(tcp_pos) - R[:, 2] * tool_tip_in_hand_m
-    a = C.CAMERA_IN_HAND["pitch_rad"]
-    Ry = np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
-    return hand + R @ np.array(C.CAMERA_IN_HAND["xyz"]), R @ Ry
+    pitch = quat_to_matrix(quat_from_axis_angle([0.0, 1.0, 0.0], C.CAMERA_IN_HAND["pitch_rad"]))
+    return hand + R @ np.array(C.CAMERA_IN_HAND["xyz"]), R @ pitch
 
 
 def target_xyz(env):
@@ -66,12 +67,13 @@ def check_camera(task, seed):
 
 def approach_rows(raw):
     """[(episode, u, v, tcp height m, target dx m, dy m)] over every 2nd approach frame."""
-    files = sorted(f for f in os.listdir(raw) if f.startswith("episode_") and f.endswith(".npz"))
-    if not files:
-        raise SystemExit(f"error: --data {raw}: no episode_*.npz files")
+    try:
+        files = pre.episode_files(raw)
+    except pre.PreprocessError as e:
+        raise SystemExit(f"error: {str(e).replace('--raw', '--data', 1)}")
     rows, task = [], None
-    for i, name in enumerate(files):
-        a, meta = C.load_episode(os.path.join(raw, name))
+    for i, path in enumerate(files):
+        a, meta = C.load_episode(path)
         task = meta["task"]
         env = C.make_env(task, int(meta["seed"]), 8)
         env.render_enabled = False
