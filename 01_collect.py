@@ -378,6 +378,13 @@ class Task(abc.ABC):
         sign of whether a policy looks at the image."""
         return None
 
+    def target_xyz(self):
+        """Analysis only (never observed): the world point (m) where the tool must go,
+        the centre of the target's opening at the top of its fixture, or None where a
+        task has no single target (erase wipes a region). The camera-geometry and vision
+        probes (tools/parallax.py, tools/vision_probe.py) regress on it."""
+        return None
+
     # helpers shared by tasks
     def visual_box(self, half_extents, pos, quat, rgba):
         p, cid = self.p, self.cid
@@ -472,6 +479,9 @@ class PegTask(Task):
 
     def target_offset_m(self):
         return self.tip_in_hole_frame()[:2]
+
+    def target_xyz(self):
+        return np.r_[self.hole_xy, self.top_z]
 
     def view_target(self):
         return np.r_[self.hole_xy, 0.05]

@@ -270,6 +270,9 @@ class ConnectorTask(C.Task):
     def target_offset_m(self):
         return self.plug_in_socket_frame()[:2]
 
+    def target_xyz(self):
+        return np.r_[self.socket_xy, self.top_z]
+
     def view_target(self):
         return np.r_[self.socket_xy, 0.05]
 

@@ -281,3 +281,31 @@ def test_wrist_camera_parallax_confounds_x_with_height_not_y():
     # of one size, so one image cannot separate them
     dx_equiv = 0.010 * (v_h - v0) / (v_x - v0)
     assert 0.008 < abs(dx_equiv) < 0.014, dx_equiv
+
+
+def test_target_xyz_is_the_opening_each_task_records():
+    """Task.target_xyz (what tools/parallax and tools/vision_probe regress on) is the
+    privileged record's target at the top of its fixture, for the two insertion tasks,
+    and the seated expert ends inside the opening below it; erase has no single target."""
+    for task, key in (("connector", "socket_xy"), ("peg", "hole_xy")):
+        env = C.make_env(task, 4, 8)
+        env.render_enabled = False
+        try:
+            env.reset()
+            priv = env.privileged()
+            s = env.task.target_xyz()
+            np.testing.assert_allclose(s, np.r_[priv[key], priv["top_z"]], atol=1e-12)
+            if task == "connector":
+                run_expert(env)
+                assert env.status == "success"
+                x = env.robot.tcp_pose()[0]
+                # seated: the plug's bottom below the socket's top, within the opening
+                assert x[2] < s[2] and np.linalg.norm(x[:2] - s[:2]) < 1.5e-3, (x, s)
+        finally:
+            env.close()
+    env = C.make_env("erase", 4, 8)
+    try:
+        env.reset()
+        assert env.task.target_xyz() is None
+    finally:
+        env.close()

@@ -43,13 +43,12 @@ def camera_pose(tcp_pos, tcp_quat, tool_tip_in_hand_m):
 
 
 def target_xyz(env):
-    """The target's centre (world, m): where the tool must go, at the top of the fixture."""
-    priv = env.privileged()
-    if "socket_xy" not in priv and "hole_xy" not in priv:
+    """The target's centre (world, m): Task.target_xyz, or an error for a task without one."""
+    s = env.task.target_xyz()
+    if s is None:
         raise SystemExit(f"error: task {env.task_name!r} has no single target to project "
-                         f"(peg and connector have)")
-    xy = priv["socket_xy"] if "socket_xy" in priv else priv["hole_xy"]
-    return np.r_[xy, priv.get("top_z", 0.0)]
+                         f"(its Task.target_xyz is None)")
+    return np.asarray(s, float)
 
 
 def check_camera(task, seed):

@@ -44,8 +44,8 @@ RIDGE_LAMBDAS = (1e-1, 1e0, 1e1, 1e2, 1e3)   # chosen on a split of the training
 FRAME_STRIDE = 2                             # every 2nd approach frame (neighbours are near copies)
 
 
-def hole_positions(ds, episodes):
-    """{dataset episode index: hole xy (world, m)} from each episode file's seed."""
+def target_positions(ds, episodes):
+    """{dataset episode index: target xy (world, m), Task.target_xyz} from each episode file's seed."""
     c = _stage("01_collect")
     files = ds.meta["episode_files"]
     raw = ds.meta["source"]
@@ -55,8 +55,11 @@ def hole_positions(ds, episodes):
         env = c.make_env(meta["task"], int(meta["seed"]), 8)
         env.render_enabled = False
         env.reset()
-        priv = env.privileged()          # the peg's hole, or the connector's socket
-        out[e] = np.asarray(priv["hole_xy"] if "hole_xy" in priv else priv["socket_xy"], float)
+        s = env.task.target_xyz()        # the peg's hole, or the connector's socket
+        if s is None:
+            raise SystemExit(f"error: task {meta['task']!r} of {files[e]} has no single "
+                             f"target to probe for (its Task.target_xyz is None)")
+        out[e] = np.asarray(s[:2], float)
         env.close()
     return out
 
@@ -212,7 +215,7 @@ def main(argv=None):
             os.makedirs(os.path.dirname(os.path.abspath(args.save_encoder)), exist_ok=True)
         except OSError as e:
             raise SystemExit(f"error: --save-encoder {args.save_encoder}: {e.strerror}")
-    holes = hole_positions(ds, np.r_[train_eps, val_eps])
+    holes = target_positions(ds, np.r_[train_eps, val_eps])
     jobs = []
     if args.init:
         ckpt0 = read_checkpoint(args.ckpt[0])[0] if args.ckpt else None
