@@ -156,7 +156,9 @@ def supervised_probe(policy, ds, train_eps, val_eps, holes, steps, batch=32, lr=
     # bf16 autocast only where the CPU has bf16 hardware (03_train's rule): without AMX
     # or AVX-512 BF16 torch emulates it, many times slower than fp32
     fast_bf16 = _stage("03_train").cpu_has_fast_bf16()
-    for _ in range(int(steps)):
+    from tqdm import tqdm
+    bar = tqdm(range(int(steps)), desc="supervised encoder", unit="step", mininterval=2.0)
+    for k in bar:
         b = g.integers(0, len(i_tr), batch)
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=fast_bf16):
             z = readout(enc.encode_frames(sota.frames_to_tensor(ds.frames[i_tr[b]])), how)
@@ -164,6 +166,9 @@ def supervised_probe(policy, ds, train_eps, val_eps, holes, steps, batch=32, lr=
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
+        if k % 50 == 0:
+            bar.set_postfix(loss=f"{loss.item():.3f}")     # the normalised offset's MSE
+    bar.close()
     enc.eval()
     if save:
         save_encoder(enc, save)
