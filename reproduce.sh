@@ -50,6 +50,9 @@ stage() {  # stage NAME COMMAND... : run, time, and record the stage
   local t0=$SECONDS
   "$@"
   echo -e "$name\t$((SECONDS - t0))" >> "$TIMES_FILE.new"
+  # and in an append-only log that survives an interrupted run: the stages of a run
+  # resumed over several sittings add up there (the report shows only the last sitting)
+  echo -e "$(date -u +%FT%TZ)\t$TASK\t$MODE\t$name\t$((SECONDS - t0))" >> "$RUNS/reproduce_times.log"
   echo "=== [$name] done in $((SECONDS - t0)) s"
 }
 steps_flag=(); [ -n "$STEPS" ] && steps_flag=(--steps "$STEPS")
