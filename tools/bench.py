@@ -521,7 +521,7 @@ def print_model_timings(presets, threads, reps, reps_paper):
     torch.set_num_threads(threads)
     torch.manual_seed(0)
     print(f"torch {torch.__version__}, {os.cpu_count()} CPUs, load average "
-          f"{os.getloadavg()[0]:.1f} (timings on a shared machine: trust the minima)")
+          f"{os.getloadavg()[0]:.1f} (other jobs raise the medians: trust the minima)")
     print(f"\nTimings of one decision, SO-TA, batch 1, {threads} thread(s), ms as min / median")
     for name in presets:
         cfg = sota.PRESETS[name]
@@ -541,7 +541,7 @@ def print_model_timings(presets, threads, reps, reps_paper):
 # ----------------------------------------------------------------------------- 04_rollout
 def time_components(policy, ds, n_reps=10, seed=0):
     """The parts of one decision, each the minimum over n_reps runs (robust to other
-    jobs on a shared machine): encoding the newest frame, encoding all T_w frames, the
+    jobs running): encoding the newest frame, encoding all T_w frames, the
     fusion, and the sampler at N_infer = 1 and 10. A decision with the frame cache then
     costs about encode_frame + fuse + sample_1 + (N_infer - 1) * ddim_step."""
     import torch

@@ -39,6 +39,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import sota  # noqa: E402
 from lib import import_stage as _stage  # noqa: E402
 from lib.checkpoint import load_policy, read_checkpoint  # noqa: E402
+from tools.parallax import target_xyz  # noqa: E402
 
 RIDGE_LAMBDAS = (1e-1, 1e0, 1e1, 1e2, 1e3)   # chosen on a split of the training episodes
 FRAME_STRIDE = 2                             # every 2nd approach frame (neighbours are near copies)
@@ -55,12 +56,10 @@ def target_positions(ds, episodes):
         env = c.make_env(meta["task"], int(meta["seed"]), 8)
         env.render_enabled = False
         env.reset()
-        s = env.task.target_xyz()        # the peg's hole, or the connector's socket
-        if s is None:
-            raise SystemExit(f"error: task {meta['task']!r} of {files[e]} has no single "
-                             f"target to probe for (its Task.target_xyz is None)")
-        out[e] = np.asarray(s[:2], float)
-        env.close()
+        try:
+            out[e] = target_xyz(env)[:2]     # the peg's hole, or the connector's socket
+        finally:
+            env.close()
     return out
 
 
