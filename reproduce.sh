@@ -74,6 +74,11 @@ case "$TASK" in
     # episodes; a step the paper does not have), frozen while the policy trains
     ENCODER="$RUNS/${TASK}_encoder/encoder.pt"
     TRAIN_FLAGS=(--start-weight 4 --init-encoder "$ENCODER" --freeze-encoder);;
+  erase)
+    # the last 15 windows of each demonstration: the expert lifts within 10 steps of the
+    # last mark, so without them no window observes a clean surface and the moment to
+    # lift (RESULTS "Erase: the retreat was never in the training windows")
+    PRE_FLAGS=(--pad-after 15);;
 esac
 
 train_and_eval() {  # train_and_eval FUSION
