@@ -60,6 +60,9 @@ def read_checkpoint(path):
     missing = [k for k in REQUIRED_KEYS if k not in ckpt]
     if missing:
         raise CheckpointError(f"{path}: checkpoint lacks field {missing[0]!r}")
+    # config fields renamed since the checkpoint was written are read under their new
+    # name, so that loading and `03_train --resume` both accept an older checkpoint
+    ckpt["config"] = {sota.CONFIG_RENAMED.get(k, k): v for k, v in ckpt["config"].items()}
     return ckpt, path
 
 
@@ -82,8 +85,6 @@ def load_policy(path, device="cpu", use_ema=True):
     """
     pre = import_stage("02_preprocess")
     ckpt, path = read_checkpoint(path)
-    # config fields renamed since the checkpoint was written are read under their new name
-    ckpt["config"] = {sota.CONFIG_RENAMED.get(k, k): v for k, v in ckpt["config"].items()}
     try:
         ours = pre.layout_for(ckpt["feature_layout"])
     except pre.PreprocessError as e:

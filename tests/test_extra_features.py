@@ -158,3 +158,12 @@ def test_cop_policy_trains_loads_and_acts(extra_data, tmp_path):
                              for k, v in ckpt["config"].items()})
     torch.save(old, str(tmp_path / "old.pt"))
     assert tuple(ck.load_policy(str(tmp_path / "old.pt"))[0].cfg.extra) == ("cop", "height")
+    # ... and such a run resumes: 03_train --resume compares the configs under the new name
+    full = torch.load(os.path.join(out, "ckpt.pt"), map_location="cpu", weights_only=True)
+    os.makedirs(tmp_path / "old_run")
+    torch.save(dict(full, config={("force_extra" if k == "extra" else k): v
+                                  for k, v in full["config"].items()}),
+               str(tmp_path / "old_run" / "ckpt.pt"))
+    tr.train(data, str(tmp_path / "old_run"), cfg=cfg, tcfg=tcfg, steps=3, threads=1,
+             progress=False, resume=True)
+    assert ck.read_checkpoint(str(tmp_path / "old_run"))[0]["step"] == 3
