@@ -132,6 +132,12 @@ def test_plan_folder_names_match_reproduce_sh_and_cover_the_issue():
     vision_only = next(c for c in plan["ablation"] if c.key == "concat_vision_only")
     assert vision_only.training.mask == vision_only.eval_mask == ("force", "pose")
     assert names["ablation"]["concat_vision_only"] == ("peg_concat_mask_force_pose", "eval")
+    # the paper's success rates are the peg's: another task's report shows none
+    assert next(c for c in plan["fusion"] if c.key == "ca").paper_pct == 93.0
+    other = ex.build_plan("erase")
+    assert [c.key for c in other["fusion"]] == [c.key for c in plan["fusion"]]
+    assert all(c.paper_pct is None and c.paper_k is None
+               for conds in other.values() for c in conds)
     perturbs = {c.perturb for c in plan["perturbation"]}
     assert perturbs == {(), ("light",), ("distractor",), ("occlusion",),
                         ("light", "distractor", "occlusion")}

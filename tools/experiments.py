@@ -112,9 +112,11 @@ class Condition:
 SOTA, CA, CONCAT = Training("sota"), Training("ca"), Training("concat")
 
 
-def build_plan():
+def build_plan(task="peg"):
     """{experiment: [Condition]}. The order of each list is the order of the tables and
-    bars, and the video of an outcome comes from the first condition that has one."""
+    bars, and the video of an outcome comes from the first condition that has one. The
+    paper reports these success rates for the peg only (Sec. VII-B), so on another task
+    its conditions carry no paper number."""
     perturbations = tuple(_stage("01_collect").PERTURBATIONS)
     full = ("force", "image", "pose")
     plan = {
@@ -152,6 +154,9 @@ def build_plan():
     }
     for conds in plan.values():
         assert len({c.key for c in conds}) == len(conds)
+    if task != "peg":
+        plan = {exp: [dataclasses.replace(c, paper_pct=None, paper_k=None, paper_n=None)
+                      for c in conds] for exp, conds in plan.items()}
     return plan
 
 
@@ -770,7 +775,7 @@ def run(args):
         if v < lo:
             raise ExperimentError(f"{flag} {v}: must be >= {lo}")
     runner = Runner(args)
-    plan = build_plan()
+    plan = build_plan(runner.task)
     saved = {name: os.path.join(runner.out, name + ".json")
              for name in ("videos", "interpretability", "perturbation_sheet")}
     videos, interp, sheet = (_read_json(p) if os.path.exists(p) else None for p in saved.values())
