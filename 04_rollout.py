@@ -528,6 +528,15 @@ def _worker_run(seed):
     return r
 
 
+def _same_setting(key, a, b):
+    """Does a result folder's stored setting equal this run's? The checkpoint is compared
+    as a file, so that the same one reached through another checkout or a linked runs/
+    folder resumes the evaluation."""
+    if key == "ckpt" and isinstance(a, str) and isinstance(b, str):
+        return os.path.realpath(a) == os.path.realpath(b)
+    return _jsonable(a) == _jsonable(b)
+
+
 def evaluate(settings, seeds, workers=1, progress=True):
     """Run the seeds not yet in OUT/results.jsonl, appending each as it finishes.
     Returns all records (old and new) in seed order."""
@@ -542,7 +551,7 @@ def evaluate(settings, seeds, workers=1, progress=True):
         fixed["max_xy_lead_m"] = settings["max_xy_lead_m"]
     if os.path.exists(cfg_path):
         old = json.load(open(cfg_path))
-        diff = sorted(k for k in fixed if _jsonable(old.get(k)) != _jsonable(fixed[k]))
+        diff = sorted(k for k in fixed if not _same_setting(k, old.get(k), fixed[k]))
         if diff:
             raise RolloutError(f"{out}: holds results for other settings (differs in {diff}); "
                                f"use another --out or delete it")

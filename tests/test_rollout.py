@@ -561,6 +561,11 @@ def test_evaluation_appends_resumes_and_matches_across_workers(ckpt_path, tmp_pa
     monkeypatch.setattr(R, "_worker_run", lambda seed: calls.append(seed))
     R.main(base + ["--episodes", "4", "--workers", "1"])
     assert calls == []
+    # ... nor does one that reaches the same checkpoint through a linked folder
+    os.symlink(os.path.dirname(os.path.abspath(ckpt_path)), str(tmp_path / "linked"))
+    linked = ["--ckpt", str(tmp_path / "linked" / os.path.basename(ckpt_path))] + base[2:]
+    R.main(linked + ["--episodes", "4", "--workers", "1"])
+    assert calls == []
     monkeypatch.undo()
     # seed 1002 ran in a spawned worker; in this process it gives the same record
     R.main(["--ckpt", ckpt_path, "--out", str(tmp_path / "again"), "--seed", "1002",
