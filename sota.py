@@ -95,7 +95,8 @@ IMAGENET_STD = (0.229, 0.224, 0.225)
 
 
 # ----------------------------------------------------------------------------- config
-# Config fields renamed since checkpoints were first written: old name -> new name.
+# Config fields renamed since checkpoints were first written: old name -> new name,
+# applied to every checkpoint read (lib/checkpoint.read_checkpoint).
 CONFIG_RENAMED = {"force_extra": "extra"}     # 02_preprocess --force-extra became --extra
 
 
@@ -162,9 +163,8 @@ class Config:
 
     @classmethod
     def from_dict(cls, d: dict) -> "Config":
-        """Inverse of dataclasses.asdict; an unknown key is an error (typos). A field
-        renamed since a checkpoint was written is read under its new name."""
-        d = {CONFIG_RENAMED.get(k, k): v for k, v in d.items()}
+        """Inverse of dataclasses.asdict; an unknown key is an error (typos). A stored
+        checkpoint's renamed fields are mapped by lib/checkpoint.read_checkpoint."""
         names = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(d) - names)
         if unknown:
