@@ -22,16 +22,36 @@ Default n_action = 4 (DEFAULT_N_ACTION says why); measure another with `--n-acti
 the same seeds.
 
 The simulation is synchronous: physics waits while the policy thinks, so the success
-rates do not depend on this CPU's speed. `--latency` measures whether the decision would
-fit the 100 ms deadline of a real 10 Hz loop (Table III); README "Benchmarks" has the
-measured table at both presets.
+rates do not depend on this CPU's speed. That also lets an evaluation worker step K
+episodes in lockstep (--envs-per-worker K, default 16; rollout_batch) and make ONE policy
+call per decision round for all of them: at batch 1 a decision is mostly per-call
+overhead (93 ms at the quick preset), at batch 16 it costs 15 ms an episode, and the new
+frames of all K are encoded in one batch (2.2 ms a frame instead of 4). Each decision
+keeps its own seeded noise, so an episode does what it does alone, up to float32
+rounding: the batched UNet's epsilon differs by about 1e-6, which DDIM's first step from
+pure noise multiplies by 1/sqrt(alpha_bar_99) = 2,000 before the clip to [-1, 1]; measured
+up to 9e-4 in the normalised actions of a (30-step) 80 px quick checkpoint at batch 16,
+7e-7 with the untrained test policy, whose x0 clips (tests/test_rollout.py). On 40 seeds
+of 12 s with that checkpoint, K = 16 and K = 1 gave the same reason and steps on every
+seed and final TCP positions within 4 um. K = 1 is the reference
+path, one episode and one decision at a time (rollout_episode; videos, --cutoff and
+05_explain use it).
+
+`--latency` measures whether the batch-1 decision would fit the 100 ms deadline of a
+real 10 Hz loop (Table III); README "Benchmarks" has the measured table at both presets.
 
 Commands (expected times on the shared 2-core CPU, quick preset, 80 px):
     # evaluation: results.jsonl, summary.json, eval.png (success bar + time KDE),
-    # cutoff.json + cutoff.png. About 0.5 s of wall time per simulated second and worker
-    # (N_infer = 10, n_action = 4): 200 episodes on 2 workers take 10-30 min.
+    # cutoff.json + cutoff.png. About 0.2 s of wall time per simulated second and worker
+    # (N_infer = 10, n_action = 4, 16 episodes per worker in lockstep): 200 episodes of
+    # 12 s on 2 workers took 241 s (100 env steps/s); each episode that times out
+    # (100 s) adds about 10 s. The env steps are now 2/3 of the time (10-13 ms each: the
+    # impedance loop's 24 physics steps 7 ms, the wrist render 3 ms), the policy 6 ms.
     python 04_rollout.py --ckpt runs/peg_sota/ckpt.pt --episodes 200 --seed 1000 \\
         --workers 2 --out runs/peg_sota/eval
+    # the same one episode at a time per worker (the reference path): 2.5x slower,
+    # 0.5 s per simulated second and worker (40 env steps/s on 2 workers)
+    python 04_rollout.py --ckpt ... --envs-per-worker 1 --out runs/peg_sota/eval_k1
     # visual perturbations, modality zero-masking at evaluation time
     python 04_rollout.py --ckpt ... --perturb light,distractor,occlusion --out ...
     python 04_rollout.py --ckpt ... --mask force --out runs/peg_sota/eval_mask_force
@@ -50,8 +70,8 @@ Commands (expected times on the shared 2-core CPU, quick preset, 80 px):
     python 04_rollout.py --analyze --out runs/peg_sota/eval
 
 Outputs in --out: results.jsonl (one line per finished episode; a rerun skips the seeds
-already there), eval_config.json (the settings; a rerun with other settings is refused),
-summary.json, eval.png, cutoff.json, cutoff.png, videos/seed_XXXXX.webm (VP9; .mp4 where
+already there), eval_config.json (the settings; a rerun with other settings is refused;
+envs_per_worker is recorded, not matched), summary.json, eval.png, cutoff.json, cutoff.png, videos/seed_XXXXX.webm (VP9; .mp4 where
 opencv lacks VP9), latency.json, latency.md, compare.png. The figures, tables and videos
 are drawn by tools/report.py and tools/video.py.
 """
@@ -62,6 +82,8 @@ import json
 import math
 import multiprocessing as mp
 import os
+import pickle
+import queue
 import time
 
 import numpy as np
@@ -83,6 +105,9 @@ pre = import_stage("02_preprocess")   # ObsWindow, features, integrate_actions, 
 DEFAULT_N_ACTION = 4
 DEFAULT_EPISODES = 200          # paper protocol: about 200 rollouts per condition
 DEFAULT_SEED = 1000             # first held-out seed (01_collect demonstrations use 0..)
+# Episodes per worker stepped in lockstep, one batched policy call per decision round
+# (rollout_batch); 1 = one episode at a time (rollout_episode, the reference path).
+DEFAULT_ENVS_PER_WORKER = 16
 # Clamp on each commanded target, relative to the previous commanded target. The expert
 # moves at most 3 cm/s and never rotates after the start (01_collect PegExpert). Measured
 # with a wild policy (random chunks, all clamped) in free air: 1 cm + 5 deg per step made
@@ -202,6 +227,20 @@ class FrameCache:
     def key(frame):
         return hashlib.blake2b(np.ascontiguousarray(frame).tobytes(), digest_size=16).digest()
 
+    def lacking(self, frames):
+        """[(key, frame)] of the distinct frames not cached yet, in first-seen order."""
+        out = {}
+        for f in frames:
+            k = self.key(f)
+            if k not in self.tokens and k not in out:
+                out[k] = f
+        return list(out.items())
+
+    def put(self, key, tokens):
+        """Store one frame's tokens (N_patch, d_model), encoded by the caller."""
+        self.tokens[key] = tokens
+        self.n_encoded += 1
+
     def get(self, frames):
         """(T_w,H,W,3) uint8 -> (T_w, N_patch, d_model), encoding only unseen frames."""
         keys = [self.key(f) for f in frames]
@@ -223,9 +262,14 @@ class FrameCache:
 
 
 class PolicyRunner:
-    """obs dicts in, unnormalised action chunks (T_h, 10) out."""
+    """obs dicts in, unnormalised action chunks (T_h, 10) out.
 
-    def __init__(self, policy, normalizer, n_infer, use_cache=True):
+    encode_on_push (with the cache): encode each newest frame as it is pushed (batch 1,
+    the one-at-a-time path: the cost is spread over the control steps). False: leave it
+    to the decision, where encode_new_frames encodes the new frames of several runners in
+    one batch (rollout_batch)."""
+
+    def __init__(self, policy, normalizer, n_infer, use_cache=True, encode_on_push=True):
         self.policy = policy
         self.normalizer = normalizer
         self.n_infer = int(n_infer)
@@ -236,11 +280,12 @@ class PolicyRunner:
         self.window = pre.ObsWindow(self.T_w, image_size=self.image_size,
                                     extra=tuple(self.cfg.extra))
         self.use_cache = use_cache
+        self.encode_on_push = bool(encode_on_push)
         self.cache = FrameCache(policy, capacity=2 * self.T_w + 2)
 
     def push(self, obs):
         self.window.push(obs)
-        if self.use_cache:  # encode the newest frame now, once: spreads the cost over steps
+        if self.use_cache and self.encode_on_push:  # the newest frame now, once
             self.cache.get(self.window.frames()[-1:])
 
     def image_tokens(self):
@@ -253,18 +298,55 @@ class PolicyRunner:
 
     def decide(self, noise):
         """One control decision: (T_h, 10) unnormalised actions, plus the fuse aux."""
-        with torch.no_grad():
-            Z_img = self.image_tokens()
-            o_force = self._norm("force", self.window.force())
-            o_pose = self._norm("pose", self.window.pose())
-            Z_fused, aux = self.policy.fuse(Z_img, o_force, o_pose)
-            a = self.policy.sample(Z_fused, self.n_infer, noise=noise)
-        act = self.normalizer.unnormalize("action", a[0].cpu().numpy().astype(np.float64))
-        return np.asarray(act, np.float64), aux
+        acts, aux = decide_batch([self], [noise])
+        return acts[0], aux
 
     def _norm(self, name, x):
         x = self.normalizer.normalize(name, np.asarray(x, np.float64))
         return torch.as_tensor(np.asarray(x), dtype=torch.float32)[None]
+
+
+# Frames per encoder call in encode_new_frames (16 envs x n_action = 4 new frames are 64
+# per decision round): measured on the 2-core EPYC at 80 px, one thread, the ResNet
+# costs 4.0 ms a frame at batch 1, 2.2 ms at 8-32 and 2.4 ms at 64.
+ENCODE_BATCH_MAX = 32
+
+
+def encode_new_frames(runners):
+    """Encode the frames that the runners' windows hold and their caches lack, all runners
+    together, in batches of at most ENCODE_BATCH_MAX; each frame's tokens go to its own
+    runner's cache. With encode_on_push these are none (push encoded them)."""
+    todo = [(r, k, f) for r in runners if r.use_cache for k, f in r.cache.lacking(r.window.frames())]
+    if not todo:
+        return
+    policy = runners[0].policy
+    with torch.no_grad():
+        for i in range(0, len(todo), ENCODE_BATCH_MAX):
+            part = todo[i:i + ENCODE_BATCH_MAX]
+            z = policy.encode_frames(sota.frames_to_tensor(np.stack([f for _, _, f in part])))
+            for (r, k, _), zk in zip(part, z):
+                r.cache.put(k, zk)
+
+
+def decide_batch(runners, noises):
+    """One policy call for B episodes (B = len(runners)): the frames their caches lack are
+    encoded in one batch, their windows stacked on the batch axis, fused, and each
+    sampled by N_infer DDIM steps from its own initial noise (1, T_h, d_action), so an
+    episode's actions do not depend on its batch mates (up to float32 rounding: a
+    batched matmul or convolution may sum in another order than at batch 1).
+    -> ([(T_h, 10) unnormalised actions per runner], aux of the batch)."""
+    lead = runners[0]
+    with torch.no_grad():
+        encode_new_frames([r for r in runners if not r.encode_on_push])
+        Z_img = torch.cat([r.image_tokens() for r in runners])      # (B, T_w, N_patch, d)
+        o_force = torch.cat([r._norm("force", r.window.force()) for r in runners])
+        o_pose = torch.cat([r._norm("pose", r.window.pose()) for r in runners])
+        Z_fused, aux = lead.policy.fuse(Z_img, o_force, o_pose)
+        a = lead.policy.sample(Z_fused, lead.n_infer, noise=torch.cat(list(noises)))
+    a = a.cpu().numpy().astype(np.float64)
+    acts = [np.asarray(r.normalizer.unnormalize("action", a[i]), np.float64)
+            for i, r in enumerate(runners)]
+    return acts, aux
 
 
 def decision_noise(cfg, seed, decision, attempt=0):
@@ -377,6 +459,111 @@ class Clamp:
 # ---------------------------------------------------------------------------------------
 # One episode
 # ---------------------------------------------------------------------------------------
+class Episode:
+    """One closed-loop episode in the 01_collect world: its env, observation window and
+    frame cache (PolicyRunner), clamp and counters. The per-step logic lives here once,
+    for both drivers: rollout_episode (one episode, one decision at a time) and
+    rollout_batch (K episodes in lockstep, one batched policy call per decision round).
+    The arguments are rollout_episode's; encode_on_push as in PolicyRunner."""
+
+    def __init__(self, policy, normalizer, ckpt, seed, n_infer, n_action, timeout_s,
+                 perturb=(), record=False, *, task=None, use_cache=True,
+                 force_limit_n=None, attempt=0, clamp=None, env=None,
+                 video_size=(320, 240), max_z_lead_m=None, max_xy_lead_m=None,
+                 encode_on_push=True):
+        task = task or ckpt["task"]
+        self.n_action = int(n_action)
+        T_h = int(policy.cfg.T_h)
+        if not 1 <= self.n_action <= T_h:
+            raise RolloutError(f"--n-action {self.n_action}: must be in 1..T_h={T_h}")
+        kw = {"timeout_s": float(timeout_s)}
+        if force_limit_n is not None:
+            kw["force_limit_n"] = float(force_limit_n)
+        self.own_env = env is None
+        if self.own_env:
+            env = C.make_env(task=task, seed=int(seed), image_size=int(ckpt.get("image_size") or
+                             policy.cfg.image_size), perturb=tuple(perturb), **kw)
+        self.env = env
+        self.clamp = clamp or Clamp.from_env(env, max_z_lead_m, max_xy_lead_m)
+        self.runner = PolicyRunner(policy, normalizer, n_infer, use_cache, encode_on_push)
+        self.cfg, self.seed, self.attempt = policy.cfg, int(seed), int(attempt)
+        self.record, self.video_size, self.frames = record, video_size, []
+        self.steps = self.decisions = 0
+        self.think_s = 0.0      # s spent deciding (rollout_batch: this episode's share)
+        self.obs = self.start_offset = None
+
+    @property
+    def running(self):
+        return self.env.status == "running"
+
+    def start(self):
+        """Reset the scene of the seed and take the first observation."""
+        obs = self.env.reset()
+        self.start_offset = self.env.task.target_offset_m()
+        self._observe(obs)
+        if not self.runner.window.ready:
+            # Step 0 has no pose increment yet and no training pair ends there
+            # (02_preprocess.episode_windows): hold the initial target for one step.
+            self._step(*self.env.commanded())
+
+    def noise(self):
+        """The initial DDIM noise of the next decision (decision_noise)."""
+        return decision_noise(self.cfg, self.seed, self.decisions, self.attempt)
+
+    def act(self, act, think_s):
+        """Execute the first n_action targets of a decided chunk act (T_h, 10), fewer if the
+        episode ends; think_s: the time the decision took (s)."""
+        self.think_s += think_s
+        self.decisions += 1
+        env = self.env
+        for j in range(self.n_action):
+            # Chain from the target actually in force, so a clamped step is not
+            # compounded by the next increment.
+            prev_pos, prev_quat, prev_grip = env.commanded()
+            pos, quat, grip = pre.integrate_actions(act[j:j + 1], np.asarray(prev_pos),
+                                                       np.asarray(prev_quat))
+            pos, quat, grip = self.clamp(pos[0], quat[0], float(np.ravel(grip)[0]),
+                                         prev_pos, prev_quat, prev_grip, self.obs["tcp_pos"],
+                                         self.obs["wrench"])
+            self._step(pos, quat, grip)
+            if not self.running:
+                break
+
+    def _step(self, pos, quat, grip):
+        self.steps += 1
+        self._observe(self.env.step(pos, quat, grip))
+
+    def _observe(self, obs):
+        self.obs = obs
+        self.runner.push(obs)
+        if self.record:
+            self.frames.append((obs["rgb"].copy(), self.env.render_third_person(*self.video_size)))
+
+    def result(self):
+        """The episode's record (rollout_episode's fields, without frames)."""
+        env, obs = self.env, self.obs
+        out = {
+            "seed": self.seed, "success": env.status == "success", "reason": env.status,
+            "time_s": round(float(env.t), 4), "max_force_n": round(float(env.max_force_n), 4),
+            "steps": self.steps, "decisions": self.decisions,
+            "decision_ms": round(1000.0 * self.think_s / max(self.decisions, 1), 2),
+            "clamped": self.clamp.n_clamped, "attempt": self.attempt,
+            "final_tcp_pos": [round(float(v), 6) for v in obs["tcp_pos"]],
+        }
+        final_offset = env.task.target_offset_m()
+        if final_offset is not None:          # analysis only: the policy never sees it
+            out["start_offset_mm"] = round(1000 * float(np.linalg.norm(self.start_offset)), 3)
+            out["final_offset_mm"] = round(1000 * float(np.linalg.norm(final_offset)), 3)
+        # task-specific figures (erase: the fraction of marks erased); none for the peg
+        out.update({k: round(v, 4) if isinstance(v, float) else v
+                    for k, v in env.task.episode_metrics().items()})
+        return out
+
+    def close(self):
+        if self.own_env:
+            self.env.close()
+
+
 def rollout_episode(policy, normalizer, ckpt, seed, n_infer, n_action, timeout_s,
                     perturb=(), record=False, *, task=None, use_cache=True,
                     force_limit_n=None, attempt=0, clamp=None, env=None,
@@ -386,80 +573,84 @@ def rollout_episode(policy, normalizer, ckpt, seed, n_infer, n_action, timeout_s
     steps, decisions, decision_ms, clamped, final_tcp_pos[, frames]). With record=True,
     frames is a list of (wrist rgb, third-person rgb) per control step.
     env: an already made 01_collect Env (e.g. 05_explain's recording wrapper); its own
-    timeout and force limit then apply, and the caller closes it."""
-    task = task or ckpt["task"]
-    n_action = int(n_action)
-    T_h = int(policy.cfg.T_h)
-    if not 1 <= n_action <= T_h:
-        raise RolloutError(f"--n-action {n_action}: must be in 1..T_h={T_h}")
-    kw = {"timeout_s": float(timeout_s)}
-    if force_limit_n is not None:
-        kw["force_limit_n"] = float(force_limit_n)
-    own_env = env is None
-    if own_env:
-        env = C.make_env(task=task, seed=int(seed), image_size=int(ckpt.get("image_size") or
-                         policy.cfg.image_size), perturb=tuple(perturb), **kw)
-    clamp = clamp or Clamp.from_env(env, max_z_lead_m, max_xy_lead_m)
-    runner = PolicyRunner(policy, normalizer, n_infer, use_cache)
-    frames = []
+    timeout and force limit then apply, and the caller closes it.
+    The reference path (batch 1): rollout_batch runs several episodes at once."""
+    ep = Episode(policy, normalizer, ckpt, seed, n_infer, n_action, timeout_s, perturb,
+                 record, task=task, use_cache=use_cache, force_limit_n=force_limit_n,
+                 attempt=attempt, clamp=clamp, env=env, video_size=video_size,
+                 max_z_lead_m=max_z_lead_m, max_xy_lead_m=max_xy_lead_m)
     try:
-        obs = env.reset()
-        start_offset = env.task.target_offset_m()
-        runner.push(obs)
-        if record:
-            frames.append((obs["rgb"].copy(), env.render_third_person(*video_size)))
-        steps = decisions = 0
-        think_s = 0.0
-        if not runner.window.ready:
-            # Step 0 has no pose increment yet and no training pair ends there
-            # (02_preprocess.episode_windows): hold the initial target for one step.
-            obs = env.step(*env.commanded())
-            steps += 1
-            runner.push(obs)
-            if record:
-                frames.append((obs["rgb"].copy(), env.render_third_person(*video_size)))
-        while env.status == "running":
+        ep.start()
+        while ep.running:
             t0 = time.perf_counter()
-            act, _ = runner.decide(decision_noise(policy.cfg, seed, decisions, attempt))
-            think_s += time.perf_counter() - t0
-            decisions += 1
-            for j in range(n_action):
-                # Chain from the target actually in force, so a clamped step is not
-                # compounded by the next increment.
-                prev_pos, prev_quat, prev_grip = env.commanded()
-                pos, quat, grip = pre.integrate_actions(act[j:j + 1], np.asarray(prev_pos),
-                                                           np.asarray(prev_quat))
-                pos, quat, grip = clamp(pos[0], quat[0], float(np.ravel(grip)[0]),
-                                        prev_pos, prev_quat, prev_grip, obs["tcp_pos"],
-                                        obs["wrench"])
-                obs = env.step(pos, quat, grip)
-                steps += 1
-                runner.push(obs)
-                if record:
-                    frames.append((obs["rgb"].copy(), env.render_third_person(*video_size)))
-                if env.status != "running":
-                    break
-        out = {
-            "seed": int(seed), "success": env.status == "success", "reason": env.status,
-            "time_s": round(float(env.t), 4), "max_force_n": round(float(env.max_force_n), 4),
-            "steps": steps, "decisions": decisions,
-            "decision_ms": round(1000.0 * think_s / max(decisions, 1), 2),
-            "clamped": clamp.n_clamped, "attempt": int(attempt),
-            "final_tcp_pos": [round(float(v), 6) for v in obs["tcp_pos"]],
-        }
-        final_offset = env.task.target_offset_m()
-        if final_offset is not None:          # analysis only: the policy never sees it
-            out["start_offset_mm"] = round(1000 * float(np.linalg.norm(start_offset)), 3)
-            out["final_offset_mm"] = round(1000 * float(np.linalg.norm(final_offset)), 3)
-        # task-specific figures (erase: the fraction of marks erased); none for the peg
-        out.update({k: round(v, 4) if isinstance(v, float) else v
-                    for k, v in env.task.episode_metrics().items()})
+            act, _ = ep.runner.decide(ep.noise())
+            ep.act(act, time.perf_counter() - t0)
+        out = ep.result()
     finally:
-        if own_env:
-            env.close()
+        ep.close()
     if record:
-        out["frames"] = frames
+        out["frames"] = ep.frames
     return out
+
+
+def rollout_batch(policy, normalizer, ckpt, seeds, n_infer, n_action, timeout_s,
+                  perturb=(), *, envs=None, task=None, use_cache=True, force_limit_n=None,
+                  max_z_lead_m=None, max_xy_lead_m=None):
+    """rollout_episode for many seeds, `envs` (K) episodes at a time, in lockstep: a
+    generator of the records (rollout_episode's fields) in the order the episodes end.
+
+    Each decision round makes ONE policy call for every running episode (decide_batch:
+    the frames new since the last round encoded in one batch, then fuse and N_infer DDIM
+    steps at batch B <= K), then each episode executes its n_action targets. At batch 1 a
+    decision is mostly per-call overhead; at 16 it costs about a fifth as much per
+    episode (2-core EPYC, quick preset: 93 ms at B = 1, 15 ms an episode at B = 16).
+    The K slots are filled in seed order; a slot whose episode ends takes the next seed at
+    once, and its first decision joins the next round, so the batch stays full until the
+    seeds run out. Rounds, not simulated time, are in lockstep: episodes that started at
+    different steps decide together, which changes nothing for either (the worlds do not
+    interact). Each decision keeps its own decision_noise(seed, decision), so an episode
+    does what rollout_episode does with the same seed, up to float32 rounding of the
+    batched calls (tests/test_rollout.py measures how close). decision_ms is the round's
+    time (encoding, fusion, DDIM) divided among its B episodes."""
+    k = DEFAULT_ENVS_PER_WORKER if envs is None else int(envs)
+    if k < 1:
+        raise RolloutError(f"--envs-per-worker {k}: must be >= 1")
+    pending = collections.deque(int(s) for s in seeds)
+    slots = [None] * k
+    kw = dict(task=task, use_cache=use_cache, force_limit_n=force_limit_n,
+              max_z_lead_m=max_z_lead_m, max_xy_lead_m=max_xy_lead_m, encode_on_push=False)
+
+    def finish(i):
+        ep, slots[i] = slots[i], None
+        try:
+            return ep.result()
+        finally:
+            ep.close()
+
+    try:
+        while True:
+            for i in range(k):
+                while slots[i] is None and pending:
+                    slots[i] = Episode(policy, normalizer, ckpt, pending.popleft(), n_infer,
+                                       n_action, timeout_s, perturb, **kw)
+                    slots[i].start()
+                    if not slots[i].running:   # ended in its first (held) step
+                        yield finish(i)
+            live = [ep for ep in slots if ep is not None]
+            if not live:
+                return
+            t0 = time.perf_counter()
+            acts, _ = decide_batch([ep.runner for ep in live], [ep.noise() for ep in live])
+            share = (time.perf_counter() - t0) / len(live)
+            for ep, act in zip(live, acts):
+                ep.act(act, share)
+            for i in range(k):
+                if slots[i] is not None and not slots[i].running:
+                    yield finish(i)
+    finally:
+        for ep in slots:
+            if ep is not None:
+                ep.close()
 
 
 def rollout_with_cutoff(policy, normalizer, ckpt, seed, n_infer, n_action, cutoff_s,
@@ -537,9 +728,13 @@ def _same_setting(key, a, b):
     return _jsonable(a) == _jsonable(b)
 
 
-def evaluate(settings, seeds, workers=1, progress=True):
+def evaluate(settings, seeds, workers=1, progress=True, envs_per_worker=1):
     """Run the seeds not yet in OUT/results.jsonl, appending each as it finishes.
-    Returns all records (old and new) in seed order."""
+    Returns all records (old and new) in seed order.
+    envs_per_worker K = 1: one episode at a time per worker (rollout_episode), the seeds
+    handed out as workers free up. K > 1 (single attempts; the cutoff wrapper always runs
+    one at a time): worker w of W takes the seeds w, w + W, w + 2W, ... of the list to
+    run, K at a time (rollout_batch), so the same command forms the same batches."""
     out = settings["out"]
     os.makedirs(out, exist_ok=True)
     res_path = os.path.join(out, "results.jsonl")
@@ -555,11 +750,19 @@ def evaluate(settings, seeds, workers=1, progress=True):
         if diff:
             raise RolloutError(f"{out}: holds results for other settings (differs in {diff}); "
                                f"use another --out or delete it")
-    atomic_write_json(cfg_path, fixed, sort_keys=True)
+    envs = int(envs_per_worker) if settings["cutoff_s"] is None else 1
+    # envs_per_worker is recorded, not matched on resume: it changes the batches, and
+    # with them only the float32 rounding of the decisions (rollout_batch).
+    atomic_write_json(cfg_path, {**fixed, "envs_per_worker": envs}, sort_keys=True)
     done = {r["seed"] for r in read_results(res_path)}
     todo = [s for s in seeds if s not in done]
     bar = _tqdm(len(todo), progress)
-    if todo:
+    if todo and envs > 1:
+        for r in _evaluate_batched(settings, todo, workers, envs):
+            append_result(res_path, r)
+            bar.update(1)
+            bar.set_postfix_str(f"seed {r['seed']} {r['reason']} {r['time_s']:.1f}s")
+    elif todo:
         if workers <= 1:
             _worker_init(settings)
             it = map(_worker_run, todo)
@@ -581,6 +784,75 @@ def evaluate(settings, seeds, workers=1, progress=True):
     wanted = set(seeds)
     return sorted((r for r in read_results(res_path) if r["seed"] in wanted),
                   key=lambda r: r["seed"])
+
+
+def _evaluate_batched(settings, todo, workers, envs):
+    """The records of the seeds `todo`, as they finish: in this process (workers 1) or in
+    W spawned workers, worker w running todo[w::W] K = envs at a time (_batch_worker)."""
+    n = min(workers, len(todo))
+    if n <= 1:
+        _worker_init(settings)
+        yield from _worker_run_batch(todo, envs)
+        return
+    ctx = mp.get_context("spawn")
+    q = ctx.Queue()
+    procs = [ctx.Process(target=_batch_worker, args=(settings, todo[w::n], envs, q),
+                         daemon=True) for w in range(n)]
+    for p in procs:
+        p.start()
+    try:
+        running = n
+        while running:
+            try:
+                kind, payload = q.get(timeout=2.0)
+            except queue.Empty:
+                dead = [p.exitcode for p in procs if p.exitcode not in (None, 0)]
+                if dead:
+                    raise RolloutError(f"an evaluation worker died (exit code {dead[0]}) "
+                                       f"without a message; rerun to resume")
+                continue
+            if kind == "record":
+                yield payload
+            elif kind == "done":
+                running -= 1
+            else:
+                raise payload
+    finally:
+        for p in procs:
+            if p.is_alive():
+                p.terminate()
+            p.join()
+
+
+def _batch_worker(settings, seeds, envs, q):
+    """A spawned worker of _evaluate_batched: ("record", r) per finished episode, then
+    ("done", None); or ("error", exception), re-raised in the main process."""
+    try:
+        _worker_init(settings)
+        for r in _worker_run_batch(seeds, envs):
+            q.put(("record", r))
+        q.put(("done", None))
+    except BaseException as e:      # also KeyboardInterrupt: the main process decides
+        try:
+            pickle.dumps(e)
+        except Exception:
+            e = RolloutError(f"evaluation worker: {type(e).__name__}: {e}")
+        q.put(("error", e))
+
+
+def _worker_run_batch(seeds, envs):
+    """One worker's seeds: those with a video one at a time (_worker_run: the recording
+    path), the others K = envs at a time (rollout_batch)."""
+    s = _W["settings"]
+    video = [x for x in seeds if x in s["video_seeds"]]
+    for seed in video:
+        yield _worker_run(seed)
+    yield from rollout_batch(_W["policy"], _W["normalizer"], _W["ckpt"],
+                             [x for x in seeds if x not in video], s["n_infer"],
+                             s["n_action"], s["timeout_s"], s["perturb"], envs=envs,
+                             task=s["task"], use_cache=s["use_cache"],
+                             force_limit_n=s["force_limit_n"], max_z_lead_m=s["max_z_lead_m"],
+                             max_xy_lead_m=s["max_xy_lead_m"])
 
 
 def _tqdm(total, enabled):
@@ -918,6 +1190,14 @@ def build_parser():
                     help="first rollout seed (seed s gives the same scene for every checkpoint)")
     ap.add_argument("--workers", type=int, default=2,
                     help="worker processes (each uses one torch thread)")
+    ap.add_argument("--envs-per-worker", type=int, default=DEFAULT_ENVS_PER_WORKER,
+                    metavar="K",
+                    help="episodes each worker steps in lockstep, with one batched policy "
+                         "call per decision for all of them (same per-seed noise; outcomes "
+                         "as one at a time up to float32 rounding; decision_ms is the batch's "
+                         "time divided among its episodes). 1 = one episode at a time, the "
+                         "reference path; --video episodes and --cutoff always run one at a "
+                         f"time (default {DEFAULT_ENVS_PER_WORKER})")
     ap.add_argument("--task", default=None,
                     help="world to evaluate in (default: the checkpoint's task; a different one is an error)")
     ap.add_argument("--perturb", default="",
@@ -1028,6 +1308,8 @@ def run(args):
         raise RolloutError(f"--episodes {args.episodes}: must be >= 1")
     if args.workers < 1:
         raise RolloutError(f"--workers {args.workers}: must be >= 1")
+    if args.envs_per_worker < 1:
+        raise RolloutError(f"--envs-per-worker {args.envs_per_worker}: must be >= 1")
     # Load once here: bad checkpoints fail fast with one line, before any worker starts.
     policy, normalizer, ckpt, mask = load_checkpoint(args.ckpt, args.task, extra_mask)
     n_infer = int(policy.cfg.N_infer) if args.n_infer is None else args.n_infer
@@ -1062,7 +1344,8 @@ def run(args):
         "max_xy_lead_m": float(args.max_xy_lead),
     }
     del policy  # the workers load their own copy
-    records = evaluate(settings, seeds, args.workers, progress=not args.quiet)
+    records = evaluate(settings, seeds, args.workers, progress=not args.quiet,
+                       envs_per_worker=args.envs_per_worker)
     s = analyze(args.out, records, title=f"{ckpt.get('fusion')} {settings['task']} "
                 f"mask={','.join(mask) or '-'} perturb={','.join(perturb) or '-'}",
                 n_sim=args.n_sim)

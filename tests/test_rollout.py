@@ -480,6 +480,84 @@ def test_same_seed_same_outcome(tiny):
     assert a["steps"] == 20 and a["decisions"] == 5  # hold at step 0, then 19 policy steps
 
 
+class NoiseKeyedSpy:
+    """The tiny policy, keeping each decision's normalised actions (T_h, 10) under the
+    bytes of its initial noise: decision_noise(seed, decision) names the decision, in
+    whatever batch and row it was made. Also the batch size of each call."""
+
+    def __init__(self, policy):
+        self.inner, self.cfg = policy, policy.cfg
+        self.actions, self.batches = {}, []
+
+    def encode_frames(self, img):
+        return self.inner.encode_frames(img)
+
+    def fuse(self, *a):
+        return self.inner.fuse(*a)
+
+    def sample(self, Z_fused, n_infer, noise=None, generator=None):
+        a = self.inner.sample(Z_fused, n_infer, noise=noise)
+        self.batches.append(len(a))
+        for n, x in zip(noise, a):
+            self.actions[n.numpy().tobytes()] = x.numpy().copy()
+        return a
+
+
+def test_batched_rollouts_match_one_at_a_time(tiny):
+    """rollout_batch (3 slots, 6 seeds: slots refill at different steps) against
+    rollout_episode seed by seed. A 1 N force limit makes the untrained policy abort at
+    steps 15-19 or time out at 20, so the episodes end at different rounds.
+    Same outcome per seed; the decisions agree to float32 rounding, not bit for bit:
+    the batched calls (convolutions and matmuls at batch 3, the new frames of all slots
+    encoded together) sum in another order than at batch 1. Measured here: max |diff|
+    of the normalised actions 7e-7 at the first decisions (same observations), 9e-6 over
+    all decisions (the states differ by that rounding too); bounds 10x and 100x that.
+    A trained policy shows more (9e-4 with an 80 px quick checkpoint at batch 16): the
+    first DDIM step divides epsilon's 1e-6 by sqrt(alpha_bar_99) = 5e-4, and this
+    untrained one's x0 mostly clips to [-1, 1] there."""
+    policy, normalizer, _ = tiny
+    seeds = list(range(1000, 1006))
+    kw = dict(n_infer=3, n_action=4, timeout_s=2.0, force_limit_n=1.0)
+    one, bat = NoiseKeyedSpy(policy), NoiseKeyedSpy(policy)
+    ref = {s: R.rollout_episode(one, normalizer, CKPT_STUB, s, **kw) for s in seeds}
+    got = list(R.rollout_batch(bat, normalizer, CKPT_STUB, seeds, envs=3, **kw))
+    assert sorted(r["seed"] for r in got) == seeds
+    for r in got:
+        a = ref[r["seed"]]
+        for key in ("success", "reason", "steps", "decisions", "time_s", "clamped", "attempt"):
+            assert r[key] == a[key], (r["seed"], key)
+        np.testing.assert_allclose(r["final_tcp_pos"], a["final_tcp_pos"], rtol=0, atol=1e-5)
+    assert len({r["steps"] for r in got}) >= 3                  # episodes of several lengths
+    assert max(bat.batches) == 3 and set(one.batches) == {1}
+    assert sum(bat.batches) == sum(r["decisions"] for r in got) and len(bat.batches) < len(one.batches)
+    # every decision of every seed was made in both, from its own noise
+    assert set(bat.actions) == set(one.actions) and len(one.actions) == sum(r["decisions"] for r in got)
+    first = [R.decision_noise(policy.cfg, s, 0)[0].numpy().tobytes() for s in seeds]
+    d_first = max(np.abs(bat.actions[k] - one.actions[k]).max() for k in first)
+    d_all = max(np.abs(bat.actions[k] - one.actions[k]).max() for k in one.actions)
+    assert d_first <= 1e-5 and d_all <= 1e-4
+    # ... and the decisions differ from one another (a mix-up of rows would show)
+    assert min(np.abs(one.actions[a] - one.actions[b]).max() for a, b in zip(first, first[1:])) > 1e-2
+
+
+def test_batched_evaluation_in_workers_matches_one_at_a_time(ckpt_path, tmp_path):
+    """The CLI with --envs-per-worker 2 on 2 spawned workers (seeds split 1000, 1002 /
+    1001, 1003) against --envs-per-worker 1 in this process: the same records, but for
+    the time each decision took and the last digit of the rounded final TCP."""
+    base = ["--ckpt", ckpt_path, "--seed", "1000", "--episodes", "4", "--timeout", "0.8",
+            "--n-infer", "2", "--quiet", "--n-sim", "200", "--force-limit", "1.0"]
+    R.main(base + ["--out", str(tmp_path / "one"), "--workers", "1", "--envs-per-worker", "1"])
+    R.main(base + ["--out", str(tmp_path / "bat"), "--workers", "2", "--envs-per-worker", "2"])
+    one, bat = (sorted(R.read_results(str(tmp_path / d / "results.jsonl")), key=lambda r: r["seed"])
+                for d in ("one", "bat"))
+    assert [r["seed"] for r in bat] == [1000, 1001, 1002, 1003]
+    assert json.load(open(tmp_path / "bat" / "eval_config.json"))["envs_per_worker"] == 2
+    for a, b in zip(one, bat):
+        np.testing.assert_allclose(b.pop("final_tcp_pos"), a.pop("final_tcp_pos"), atol=1e-5)
+        assert {k: v for k, v in a.items() if k != "decision_ms"} == \
+            {k: v for k, v in b.items() if k != "decision_ms"}
+
+
 # ---------------------------------------------------------------------------------------
 # Checkpoints, the evaluation CLI, resume, bad input
 # ---------------------------------------------------------------------------------------
