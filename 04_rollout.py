@@ -71,8 +71,9 @@ Commands (expected times on the shared 2-core CPU, quick preset, 80 px):
 
 Outputs in --out: results.jsonl (one line per finished episode; a rerun skips the seeds
 already there), eval_config.json (the settings; a rerun with other settings is refused;
-envs_per_worker is recorded, not matched), summary.json, eval.png, cutoff.json, cutoff.png, videos/seed_XXXXX.webm (VP9; .mp4 where
-opencv lacks VP9), latency.json, latency.md, compare.png. The figures, tables and videos
+envs_per_worker is recorded, not matched), summary.json, eval.png, cutoff.json,
+cutoff.png, videos/seed_XXXXX.webm (VP9; .mp4 where opencv lacks VP9), latency.json,
+latency.md, compare.png. The figures, tables and videos
 are drawn by tools/report.py and tools/video.py.
 """
 import argparse
