@@ -270,7 +270,7 @@ class Robot:
         p, cid = self.p, self.cid
         p.setJointMotorControlArray(self.id, self.arm, p.TORQUE_CONTROL, forces=list(tau),
                                     physicsClientId=cid)
-        half = float(np.clip(finger_width_m / 2, 0.0, 0.04))
+        half = float(min(max(finger_width_m / 2, 0.0), 0.04))
         if half != self._finger_cmd:          # a position motor keeps its target
             p.setJointMotorControlArray(self.id, self.fingers, p.POSITION_CONTROL,
                                         targetPositions=[half, half], forces=[FINGER_FORCE_N] * 2,
@@ -802,9 +802,11 @@ class Env:
             self._n_phys += 1
             raw = self.robot.raw_wrench_tcp() - self._tare
             self._ft += self._alpha * (raw - self._ft)
-            fmag = float(np.linalg.norm(self._ft[:3]))
+            # |f| as sqrt(f.f): what np.linalg.norm computes, without its per-call overhead
+            f = self._ft[:3]
+            fmag = math.sqrt(f.dot(f))
             step_max = max(step_max, fmag)
-            step_raw = max(step_raw, float(np.linalg.norm(raw[:3])))
+            step_raw = max(step_raw, math.sqrt(raw[:3].dot(raw[:3])))
             self.max_force_n = max(self.max_force_n, fmag)
             if fmag > self.force_limit_n:
                 self.status = "force"

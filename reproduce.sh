@@ -55,6 +55,11 @@ stage() {  # stage NAME COMMAND... : run, time, and record the stage
   echo -e "$(date -u +%FT%TZ)\t$TASK\t$MODE\t$name\t$((SECONDS - t0))" >> "$RUNS/reproduce_times.log"
   echo "=== [$name] done in $((SECONDS - t0)) s"
 }
+# The peg's training length: 4,800 steps (154k windows) instead of the quick preset's
+# 6,400. On the 40 tuning seeds 5000-5039 the learning curve (RESULTS "Learning curve")
+# reached 40/40 at 4,800 steps; on a 2-core AVX2 CPU in fp32 the 1,600 steps saved are
+# about 10 minutes. The other tasks keep the preset's length (their curves are unmeasured).
+[ -z "$STEPS" ] && [ "$TASK" = peg ] && STEPS=4800
 steps_flag=(); [ -n "$STEPS" ] && steps_flag=(--steps "$STEPS")
 
 # ---- the task's recipe: what each stage needs beyond the peg's quick preset ----------
@@ -162,7 +167,14 @@ for name in (f"{task}_sota/eval", f"{task}_ca/eval", f"{task}_concat/eval",
               f"{s['start_offset_mm_median']:.2f} mm -> end {s['final_offset_mm_median']:.2f} mm")
 rows = [l.rstrip("\n").split("\t") for l in open(times_file) if l.strip()]
 total = sum(int(r[1]) for r in rows) or 1
-print(f"\nwall time {total / 60:.1f} min; share by stage:")
+cpu = next((l.split(":", 1)[1].strip() for l in open("/proc/cpuinfo") if l.startswith("model name")),
+           "unknown CPU") if os.path.exists("/proc/cpuinfo") else "unknown CPU"
+flags = next((l.split() for l in open("/proc/cpuinfo") if l.startswith("flags")), []) \
+    if os.path.exists("/proc/cpuinfo") else []
+isa = "AMX bf16" if "amx_bf16" in flags else ("AVX-512" if "avx512f" in flags else
+                                              ("AVX2" if "avx2" in flags else "no AVX2"))
+print(f"\nmachine: {cpu}, {os.cpu_count()} cores, {isa}")
+print(f"wall time {total / 60:.1f} min; share by stage:")
 for name, sec in rows:
     print(f"  {name:22s} {int(sec):6d} s  {100 * int(sec) / total:5.1f}%")
 print(f"\nlearning curve (success and vision probe vs training samples; RESULTS.md has the "

@@ -47,6 +47,8 @@ def quat_to_matrix(q, normalize=True):
     R = np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
                   [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
                   [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+    if q.ndim == 1:      # already (3, 3); the control loop calls this 50 times a step
+        return R
     return np.ascontiguousarray(np.moveaxis(R, (0, 1), (-2, -1)))
 
 
@@ -105,7 +107,7 @@ def quat_from_axis_angle(axis, angle):
 
 def rotvec_from_matrix(R):
     """Log map SO(3) -> rotation vector (rad) of one (3, 3) matrix, robust near 0 and pi."""
-    c = np.clip((np.trace(R) - 1) / 2, -1.0, 1.0)
+    c = min(max((R[0, 0] + R[1, 1] + R[2, 2] - 1) / 2, -1.0), 1.0)
     angle = math.acos(c)
     v = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
     if angle < 1e-6:
@@ -126,7 +128,7 @@ def slerp(q0, q1, s):
         q1, d = -q1, -d
     if d > 0.9995:
         q = q0 + s * (q1 - q0)
-        return q / np.linalg.norm(q)
+        return q / math.sqrt(q.dot(q))
     th = math.acos(d)
     return (math.sin((1 - s) * th) * q0 + math.sin(s * th) * q1) / math.sin(th)
 
