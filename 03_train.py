@@ -374,7 +374,12 @@ class PolicyLoss(nn.Module):
 
     def forward(self, img, inv, force, pose, actions, n_draws: int = 1):
         Z = self.policy.encode_frames(img)            # (U, N_patch, d_model) or (U, d)
-        Z_img = Z[inv]                                # (B, T_w, N_patch, d_model)
+        # Gather each window's frames: (B, T_w, N_patch, d_model). index_select, not
+        # Z[inv]: the backward of advanced indexing (index_put_ with accumulate) adds the
+        # gradients of a frame shared by several windows in a thread-dependent order on
+        # the CPU, so two 2-thread runs with one seed drifted apart in the last bits;
+        # index_select's backward (index_add_) adds them in a fixed order.
+        Z_img = Z.index_select(0, inv.reshape(-1)).view(*inv.shape, *Z.shape[1:])
         Z_fused, _ = self.policy.fuse(Z_img, force, pose)   # (B, T_w, d)
         return self.policy.loss(Z_fused, actions, n_draws=n_draws)
 

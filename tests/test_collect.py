@@ -240,6 +240,7 @@ def test_insertion_depth_is_geometric_truth():
     env.close()
 
 
+@pytest.mark.slow
 def test_same_seed_same_episode():
     a1, m1 = C.run_episode("peg", seed=4, image_size=16)
     a2, m2 = C.run_episode("peg", seed=4, image_size=16)
@@ -249,6 +250,7 @@ def test_same_seed_same_episode():
     assert not np.array_equal(a1["tcp_pos"][0], a3["tcp_pos"][0])
 
 
+@pytest.mark.slow
 def test_recovery_noise_kicks_the_executed_approach_target(tmp_path):
     """--recovery-noise-mm: the executed target differs from the expert's label on the
     kicked steps only (always the first move, then approach steps without contact), the
@@ -278,6 +280,7 @@ def test_recovery_noise_kicks_the_executed_approach_target(tmp_path):
     np.testing.assert_array_equal(b["exec_pos"], a["exec_pos"])
 
 
+@pytest.mark.slow
 def test_search_noise_kicks_only_the_touch_search():
     """--search-noise-mm alone: kicks on search steps only (the task and the expert both
     in phase 1), never on the first move; the episode before the first contact is the
@@ -330,6 +333,7 @@ def test_workspace_clamps_targets():
     env.close()
 
 
+@pytest.mark.slow
 def test_perturbations_are_seeded_and_visible():
     def first_frame(perturb, seed=11):
         env = C.make_env("peg", seed=seed, image_size=32, perturb=perturb)
@@ -390,6 +394,7 @@ def test_episode_io_roundtrip_and_errors(tmp_path):
         C.load_episode(str(tmp_path / "nowrench.npz"))
 
 
+@pytest.mark.slow
 def test_collect_resumes_after_a_kill(tmp_path):
     out = str(tmp_path / "d")
     s1 = C.collect("peg", 2, out, seed=0, workers=1, image_size=16, progress=False)
@@ -438,6 +443,7 @@ def test_failed_attempts_counted_not_saved_unless_asked(tmp_path):
     assert not m["success"] and m["status"] == "timeout" and m["seed"] == C.RETRY_SEED_STRIDE
 
 
+@pytest.mark.slow
 def test_parallel_workers_write_the_same_episodes(tmp_path):
     out = str(tmp_path / "par")
     s = C.collect("peg", 2, out, seed=20, workers=2, image_size=16, progress=False)
@@ -449,6 +455,7 @@ def test_parallel_workers_write_the_same_episodes(tmp_path):
         assert np.array_equal(a[k], ref[k]), k
 
 
+@pytest.mark.slow
 def test_cli_killed_mid_run_leaves_only_whole_episodes_and_resumes(tmp_path):
     import signal
     import subprocess

@@ -64,6 +64,7 @@ def floor_contacts(env):
     return np.array([c[6] for c in cps]).reshape(-1, 3), np.array([c[9] for c in cps])
 
 
+@pytest.mark.slow
 def test_success_needs_the_plug_on_the_floor_pressed_in_band_for_0_3_s():
     """Seated (the solver's contact points lie on the socket floor) but pressed at 3 N:
     never a success. Pressed to 4.7 N: success exactly on the 4th consecutive step that
@@ -110,6 +111,7 @@ def test_success_needs_the_plug_on_the_floor_pressed_in_band_for_0_3_s():
     env.close()
 
 
+@pytest.mark.slow
 def test_a_plug_pressed_on_clutter_in_the_socket_does_not_count():
     """A 0.3 mm clutter shim on the socket floor: the plug sits within the 0.5 mm depth
     tolerance and the wrist reads the 4.75 N press, but the load is on the shim, not on
@@ -172,6 +174,7 @@ def test_decoys_are_visual_only_and_look_like_the_socket():
     env.close()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("seed", [1, 5])
 def test_expert_seats_the_plug_on_fixed_seeds(seed):
     """Success with phases 0 -> 3 never decreasing, the filtered force under the 5 N
@@ -195,6 +198,7 @@ def test_expert_seats_the_plug_on_fixed_seeds(seed):
     env.close()
 
 
+@pytest.mark.slow
 def test_spiral_search_geometry_and_expert():
     """connector_spiral: the offsets lie on r = b theta with the set pitch, the arc
     length between successive steps is the set speed times 0.1 s (to 3%, the small-angle
@@ -233,6 +237,7 @@ def test_the_rollout_clamp_defaults_to_the_tasks_z_lead():
     assert lead * C.K_Z_N_PER_M < C.FORCE_LIMIT_N
 
 
+@pytest.mark.slow
 def test_perturbations_are_visible_and_visual_only():
     """Distractors (loose plugs, a third decoy) and the occluding plate change the wrist
     image from the first frame on and leave the physics bit for bit as it was."""

@@ -13,6 +13,7 @@ import subprocess
 import sys
 
 import numpy as np
+import pytest
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # no image_size: 03_train takes the dataset's (32 px here, not the quick preset's 80)
@@ -30,6 +31,7 @@ def run_stage(*args, timeout=300):
     return proc.stdout
 
 
+@pytest.mark.slow
 def test_five_stages_join(tmp_path):
     data, run = tmp_path / "data", tmp_path / "run"
 

@@ -116,6 +116,7 @@ def slide_forces(absolute_damping, seed=2):
     return np.array(forces)
 
 
+@pytest.mark.slow
 def test_feedforward_law_keeps_the_sliding_force_steady():
     f_ff, f_abs = slide_forces(False), slide_forces(True)
     assert f_ff.min() > E.ERASE_FORCE_N
@@ -125,6 +126,7 @@ def test_feedforward_law_keeps_the_sliding_force_steady():
 
 
 # ----------------------------------------------------------------------------- expert
+@pytest.mark.slow
 @pytest.mark.parametrize("seed", [0, 1])
 def test_expert_erases_everything_and_retreats(seed):
     env = C.make_env("erase", seed, 8)
@@ -159,6 +161,7 @@ def lift_clearance_m(task_name, seed):
     return float(np.min(np.abs(marks_s - s_pad))), meta["success"]
 
 
+@pytest.mark.slow
 def test_lineend_expert_lifts_at_a_turn_with_the_pad_off_the_blob():
     """erase_lineend: the lift starts where the pad (10 mm half length along the arc)
     no longer covers any mark, on every seed; the plain expert lifts mid-blob on some."""
@@ -186,6 +189,7 @@ def run_expert(seed, open_loop, timeout_s=20.0):
     return erased
 
 
+@pytest.mark.slow
 def test_touch_is_needed_open_loop_erases_fewer_marks():
     """The same expert without its F/T loop presses to the depth its surface estimate
     gives (+-4 mm in height): too light to erase, or over the 5 N limit."""
@@ -196,6 +200,7 @@ def test_touch_is_needed_open_loop_erases_fewer_marks():
     assert np.mean(blind) < 0.8                         # measured 0.52 on seeds 0-4
 
 
+@pytest.mark.slow
 def test_expert_actions_pass_the_rollout_clamp_unchanged():
     """What the policy imitates must be executable: 04_rollout's clamp (5 mm and 1 deg a
     step, the task's z lead) leaves every one of the expert's targets as it is."""

@@ -3,6 +3,7 @@ origin looking down -z, and one replay of the erase expert (about 10 s)."""
 import math
 
 import numpy as np
+import pytest
 
 import tools.erase_visibility as V
 
@@ -26,6 +27,7 @@ def test_marks_seen_by_hand():
     np.testing.assert_array_equal(V.marks_seen(pts, depth, view, proj), [1, 0, 1, 0, 0])
 
 
+@pytest.mark.slow
 def test_replay_counts_the_ink_and_finds_the_lift():
     r = V.replay("erase", 0, 32)
     assert r["status"] == "success" and r["lift"] is not None

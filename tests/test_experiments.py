@@ -168,6 +168,7 @@ def test_phase_aggregation_by_hand():
 # ---------------------------------------------------------------------------------------
 # End to end, tiny
 # ---------------------------------------------------------------------------------------
+@pytest.mark.slow
 def test_experiments_command_end_to_end_and_resume(tmp_path):
     data, runs = tmp_path / "data", tmp_path / "runs"
     run_stage("01_collect.py", "--task", "peg", "--episodes", "3", "--out", str(data),

@@ -245,6 +245,7 @@ def _read_csv(path):
         return list(csv.DictReader(f))
 
 
+@pytest.mark.slow
 def test_cli_writes_all_outputs(tmp_path, episode, normalizer, capsys):
     ckpt = save_ckpt(str(tmp_path / "ckpt.pt"), make_policy("sota"), normalizer)
     ep_path = str(tmp_path / "episode_00000.npz")

@@ -42,6 +42,7 @@ def test_cop_is_the_point_of_a_support_force():
         pre.feature_layout(("tilt",))
 
 
+@pytest.mark.slow
 def test_cop_points_at_the_wall_the_plug_rests_on():
     """Physics: the connector's expert lands the plug on the wall top off the opening's
     centre, and the plug's edge over a wall bears the load, so the centre of pressure,
@@ -127,6 +128,7 @@ def test_extra_dataset_layout_and_live_parity(extra_data):
             np.testing.assert_array_equal(w.pose(), ds.pose[ds.obs_idx[pairs[k - 1]]])
 
 
+@pytest.mark.slow
 def test_cop_policy_trains_loads_and_acts(extra_data, tmp_path):
     raw, data = extra_data
     cfg = sota.Config.from_dict({**sota.dataclasses.asdict(sota.Config()), "image_size": 32,

@@ -33,6 +33,7 @@ ENTRY_POINTS = [
 ]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("script,flag", ENTRY_POINTS)
 def test_help_exits_zero(script, flag):
     r = subprocess.run([sys.executable, os.path.join(ROOT, script), "--help"],

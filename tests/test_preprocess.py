@@ -624,6 +624,7 @@ def test_cli_builds_and_reports(tmp_path):
     assert pp.load_dataset(str(tmp_path / "ds.npz")).frames.shape == (70, 8, 8, 3)
 
 
+@pytest.mark.slow
 def test_cli_skips_an_up_to_date_dataset(tmp_path):
     write_episodes(str(tmp_path), [(0, 30)])
     args = ("--raw", str(tmp_path), "--out", str(tmp_path / "ds.npz"), "--val-frac", "0", "--quiet")

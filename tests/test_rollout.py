@@ -386,6 +386,7 @@ class SpyEnv:
         return self.env.step(pos, quat, grip)
 
 
+@pytest.mark.slow
 def test_replayed_expert_actions_succeed_through_the_rollout_path():
     """Expert episode -> action_features -> integrate_actions + clamp -> env.step, from the
     same seed: the episode succeeds as the expert's did (checks the action encoding end
@@ -503,6 +504,7 @@ class NoiseKeyedSpy:
         return a
 
 
+@pytest.mark.slow
 def test_batched_rollouts_match_one_at_a_time(tiny):
     """rollout_batch (3 slots, 6 seeds: slots refill at different steps) against
     rollout_episode seed by seed. A 1 N force limit makes the untrained policy abort at
@@ -540,6 +542,7 @@ def test_batched_rollouts_match_one_at_a_time(tiny):
     assert min(np.abs(one.actions[a] - one.actions[b]).max() for a, b in zip(first, first[1:])) > 1e-2
 
 
+@pytest.mark.slow
 def test_batched_evaluation_in_workers_matches_one_at_a_time(ckpt_path, tmp_path):
     """The CLI with --envs-per-worker 2 on 2 spawned workers (seeds split 1000, 1002 /
     1001, 1003) against --envs-per-worker 1 in this process: the same records, but for
@@ -619,6 +622,7 @@ def test_bad_flags_give_one_line_errors(ckpt_path, tmp_path, capsys):
         R.main(["--ckpt", ckpt_path, "--out", out, "--episode", "3"])
 
 
+@pytest.mark.slow
 def test_evaluation_appends_resumes_and_matches_across_workers(ckpt_path, tmp_path, monkeypatch):
     """Two seeds in-process, then two more seeds with 2 spawned workers: only the new
     seeds run, and a seed re-run in a worker process gives the same record."""
@@ -661,6 +665,7 @@ def test_evaluation_appends_resumes_and_matches_across_workers(ckpt_path, tmp_pa
 # ---------------------------------------------------------------------------------------
 # Latency (Table III), video, the live cutoff wrapper
 # ---------------------------------------------------------------------------------------
+@pytest.mark.slow
 def test_latency_on_validation_windows(tiny, ckpt_path, tmp_path):
     """The table's z MAE is the first-step z error of the cached decision; recomputed here
     through sota's own un-deduplicated path (Policy.encode_obs) with the same noise."""

@@ -66,6 +66,7 @@ def read_metrics(run):
 
 
 # --------------------------------------------------------------------------- training
+@pytest.mark.slow
 def test_loss_falls(trained):
     run, res = trained
     rows = read_metrics(run)
@@ -106,6 +107,7 @@ def _state(run):
     return torch.load(os.path.join(run, ck.CKPT_NAME), map_location="cpu", weights_only=True)
 
 
+@pytest.mark.slow
 def test_resume_is_exact(data, tmp_path):
     kw = dict(fusion="ca", mask=("pose",), cfg=tiny_cfg(), tcfg=tiny_tcfg(log_every=2),
               steps=8, threads=1, progress=False)
@@ -161,6 +163,7 @@ print(ckpt["step"], ckpt["fusion"])
 """
 
 
+@pytest.mark.slow
 def test_checkpoint_reloads_in_fresh_process(data, trained, tmp_path):
     run, res = trained
     torch.set_num_threads(1)
@@ -189,6 +192,7 @@ def test_checkpoint_reloads_in_fresh_process(data, trained, tmp_path):
     assert ckpt["image_size"] == 32 and ckpt["task"] == "peg"
 
 
+@pytest.mark.slow
 def test_ddp_two_gloo_processes(data, tmp_path):
     out = str(tmp_path / "ddp")
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node",
@@ -338,6 +342,7 @@ def test_bad_checkpoints(trained, tmp_path):
         ck.load_policy(str(tmp_path / "cut.pt"))
 
 
+@pytest.mark.slow
 def test_bench_counts_what_a_training_step_does(data, capsys):
     """tools/bench.py train describes the step 03_train runs: the distinct frames per batch
     are those of the sampler's runs for the timed steps, the parameters those of the model
@@ -456,3 +461,34 @@ def test_keyframe_weights_mark_changing_actions_and_the_sampler_favours_them(dat
     np.testing.assert_allclose(one.p_run, 1.0 / len(one.p_run))
     np.testing.assert_array_equal(u.batch(3, 16), tr.RunSampler(
         ds.train_pairs, ds.obs_idx, ds.episode, 4, seed=1).batch(3, 16))
+
+
+def test_two_thread_backward_is_bit_exact():
+    """The same batch backpropagated four times on 2 threads gives the same gradients bit
+    for bit. The frames of a batch are shared by overlapping windows, so the gradient of
+    a frame's tokens is a sum over the windows that gather it; with Z[inv] that sum ran
+    in a thread-dependent order (62 of the quick model's 273 gradients differed in the
+    last bits, all of them in the ResNet), with index_select it does not. Quick-preset
+    sizes: the tiny model's tensors are too small for the parallel path."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        torch.manual_seed(0)
+        policy = sota.Policy(sota.Config(), "sota")
+        loss_fn = tr.PolicyLoss(policy)
+        U, B = 40, 16
+        img = torch.rand(U, 3, 80, 80)
+        inv = torch.randint(0, U, (B, 8))
+        force, pose, act = torch.rand(B, 8, 9), torch.rand(B, 8, 10), torch.rand(B, 16, 10)
+
+        def grads():
+            policy.zero_grad(set_to_none=True)
+            torch.manual_seed(1)
+            loss_fn(img, inv, force, pose, act).backward()
+            return [p.grad.clone() for p in policy.parameters()]
+
+        ref = grads()
+        for _ in range(3):
+            assert all(torch.equal(a, b) for a, b in zip(ref, grads()))
+    finally:
+        torch.set_num_threads(threads)
