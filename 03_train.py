@@ -56,8 +56,9 @@ Run
     .venv/bin/python 03_train.py --data data/peg/dataset.npz --fusion sota \
         --preset quick --out runs/peg_sota [--steps N] [--resume]
 shows a progress bar and ends with "step 6400/6400  loss ...  val_loss ...  ->
-runs/peg_sota/ckpt.pt". Expected (quick preset, 80 px): about 27 minutes on a 2-core CPU
-with bf16 (TRAIN_PRESETS); the eps-prediction loss falls from about 1 to below 0.05.
+runs/peg_sota/ckpt.pt". Expected (quick preset, 80 px, 2-core CPU): 0.35-0.4 s a step in
+fp32 on an AVX2 CPU (the peg's main job trains 4,800 steps: 32 min), about 0.22 s with
+bf16 on AMX (TRAIN_PRESETS); the eps-prediction loss falls from about 1 to below 0.05.
 
 Tests: tests/test_train.py (loss falls, EMA formula, exact resume, fresh-process reload,
 DDP on 2 gloo processes, sampler, augmentation, schedule, bad input).
