@@ -696,11 +696,16 @@ def _worker_init(settings):
     _W.update(settings=settings, policy=policy, normalizer=normalizer, ckpt=ckpt)
 
 
+def _episode_kw(s):
+    """The settings every episode of an evaluation takes (rollout_episode / rollout_batch)."""
+    return dict(task=s["task"], use_cache=s["use_cache"], force_limit_n=s["force_limit_n"],
+                max_z_lead_m=s["max_z_lead_m"], max_xy_lead_m=s["max_xy_lead_m"])
+
+
 def _worker_run(seed):
     s = _W["settings"]
     record = seed in s["video_seeds"]
-    kw = dict(task=s["task"], use_cache=s["use_cache"], force_limit_n=s["force_limit_n"],
-              max_z_lead_m=s["max_z_lead_m"], max_xy_lead_m=s["max_xy_lead_m"])
+    kw = _episode_kw(s)
     if s["cutoff_s"] is not None:
         # the episode's timeout is the wrapper's total budget (100 s in the paper)
         r = rollout_with_cutoff(_W["policy"], _W["normalizer"], _W["ckpt"], seed,
@@ -851,9 +856,7 @@ def _worker_run_batch(seeds, envs):
     yield from rollout_batch(_W["policy"], _W["normalizer"], _W["ckpt"],
                              [x for x in seeds if x not in video], s["n_infer"],
                              s["n_action"], s["timeout_s"], s["perturb"], envs=envs,
-                             task=s["task"], use_cache=s["use_cache"],
-                             force_limit_n=s["force_limit_n"], max_z_lead_m=s["max_z_lead_m"],
-                             max_xy_lead_m=s["max_xy_lead_m"])
+                             **_episode_kw(s))
 
 
 def _tqdm(total, enabled):

@@ -55,18 +55,17 @@ stage() {  # stage NAME COMMAND... : run, time, and record the stage
   echo -e "$(date -u +%FT%TZ)\t$TASK\t$MODE\t$name\t$((SECONDS - t0))" >> "$RUNS/reproduce_times.log"
   echo "=== [$name] done in $((SECONDS - t0)) s"
 }
-# The peg's training length: 4,800 steps (154k windows) instead of the quick preset's
-# 6,400. On the 40 tuning seeds 5000-5039 the learning curve (RESULTS "Learning curve")
-# reached 40/40 at 4,800 steps; on a 2-core AVX2 CPU in fp32 the 1,600 steps saved are
-# about 10 minutes. The other tasks keep the preset's length (their curves are unmeasured).
-[ -z "$STEPS" ] && [ "$TASK" = peg ] && STEPS=4800
-steps_flag=(); [ -n "$STEPS" ] && steps_flag=(--steps "$STEPS")
-
 # ---- the task's recipe: what each stage needs beyond the peg's quick preset ----------
 # Each flag is a lever measured in RESULTS.md; a new task starts with none and adds the
 # ones its measurements call for (README "Adding a task").
 COLLECT_FLAGS=(); PRE_FLAGS=(); TRAIN_FLAGS=(); ENCODER=""
 case "$TASK" in
+  peg)
+    # 4,800 training steps (154k windows) instead of the quick preset's 6,400: on the 40
+    # tuning seeds 5000-5039 the learning curve (RESULTS "Learning curve") reached 40/40
+    # there; on a 2-core AVX2 CPU in fp32 that saves about 10 minutes. STEPS overrides it;
+    # the other tasks keep the preset's length (their curves are unmeasured).
+    STEPS=${STEPS:-4800};;
   connector)
     # DART recovery kicks (2 mm in the approach, 0.5 mm in the touch search), so that
     # after a kick only the image says where the socket is
@@ -85,6 +84,7 @@ case "$TASK" in
     # lift (RESULTS "Erase: the retreat was never in the training windows")
     PRE_FLAGS=(--pad-after 15);;
 esac
+steps_flag=(); [ -n "$STEPS" ] && steps_flag=(--steps "$STEPS")
 
 train_and_eval() {  # train_and_eval FUSION
   local f=$1
