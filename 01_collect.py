@@ -416,8 +416,16 @@ class PegTask(Task):
     hole_nominal_xy = np.array([0.55, 0.0])
     hole_range_m = 0.012                # hole centre +-12 mm on x and y
     hole_yaw_range_rad = math.radians(10)
-    start_range_m = 0.006               # TCP start +-6 mm (x and y) around the hole
-    start_height_m = (0.03, 0.05)       # TCP start above the block top
+    # TCP start: 20-40 mm from the hole (radius uniform, direction uniform). Touch alone
+    # finds the opening only while the peg still overlaps it (the centre of pressure then
+    # points to it): 19/20 at 8 mm, 4/20 at 22 mm, 0/20 at 26 mm (the expert without its
+    # visual approach, 40 s). So at 20-40 mm the image is what says where to go.
+    start_offset_m = (0.020, 0.040)
+    # TCP start height above the block top: high enough that the peg never hides most of
+    # the hole from the off-axis wrist camera (at 3-5 cm, 8 of 200 starts showed under
+    # half of the opening and its rim; at 5-7 cm every start shows at least 53%:
+    # tools/bench.py collect, hole_visibility)
+    start_height_m = (0.05, 0.07)
     start_yaw_range_rad = math.radians(10)
     # The expert's eye sees the hole (as the wrist image does) and servos on it until the
     # measured error is below vision_deadband_m: "close enough to feel for it". The rest
@@ -451,7 +459,8 @@ class PegTask(Task):
                                          physicsClientId=cid)
         p.changeDynamics(self.hole_id, -1, lateralFriction=0.5, restitution=0.0,
                          physicsClientId=cid)
-        start_xy = self.hole_xy + rng.uniform(-self.start_range_m, self.start_range_m, 2)
+        r, ang = rng.uniform(*self.start_offset_m), rng.uniform(0.0, 2 * math.pi)
+        start_xy = self.hole_xy + r * np.array([math.cos(ang), math.sin(ang)])
         start_z = self.top_z + rng.uniform(*self.start_height_m)
         start_yaw = rng.uniform(-self.start_yaw_range_rad, self.start_yaw_range_rad)
         self._phase = 0

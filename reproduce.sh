@@ -58,13 +58,19 @@ stage() {  # stage NAME COMMAND... : run, time, and record the stage
 # ---- the task's recipe: what each stage needs beyond the peg's quick preset ----------
 # Each flag is a lever measured in RESULTS.md; a new task starts with none and adds the
 # ones its measurements call for (README "Adding a task").
-COLLECT_FLAGS=(); PRE_FLAGS=(); TRAIN_FLAGS=(); ENCODER=""
+COLLECT_FLAGS=(); PRE_FLAGS=(); TRAIN_FLAGS=(); ENCODER=""; ENCODER_FLAGS=()
 case "$TASK" in
   peg)
-    # 4,800 training steps (154k windows) instead of the quick preset's 6,400: on the 40
-    # tuning seeds 5000-5039 the learning curve (RESULTS "Learning curve") reached 40/40
-    # there; on a 2-core AVX2 CPU in fp32 that saves about 10 minutes. STEPS overrides it;
-    # the other tasks keep the preset's length (their curves are unmeasured).
+    # The peg starts 20-40 mm from the hole, where touch alone no longer finds it: the
+    # policy has to see where the hole is. DART recovery kicks in the approach (2 mm; the
+    # first move is always kicked), so that the pose history never says where to go.
+    COLLECT_FLAGS=(--recovery-noise-mm 2)
+    # an encoder pretrained to regress, from one frame, the demonstration's own future
+    # displacement (its last TCP xy minus the current one: recorded poses only, no scene
+    # state), frozen while the policy trains
+    ENCODER="$RUNS/${TASK}_encoder/encoder.pt"
+    ENCODER_FLAGS=(--labels demo-end)
+    TRAIN_FLAGS=(--init-encoder "$ENCODER" --freeze-encoder)
     STEPS=${STEPS:-4800};;
   connector)
     # DART recovery kicks (2 mm in the approach, 0.5 mm in the touch search), so that
@@ -77,6 +83,7 @@ case "$TASK" in
     # an encoder pretrained on the socket's offset (privileged labels of the training
     # episodes; a step the paper does not have), frozen while the policy trains
     ENCODER="$RUNS/${TASK}_encoder/encoder.pt"
+    ENCODER_FLAGS=(--labels scene)
     TRAIN_FLAGS=(--start-weight 4 --init-encoder "$ENCODER" --freeze-encoder);;
   erase)
     # the last 15 windows of each demonstration: the expert lifts within 10 steps of the
@@ -100,7 +107,7 @@ stage preprocess "$PY" 02_preprocess.py --raw "$DATA" --out "$DATA/dataset.npz" 
       "${PRE_FLAGS[@]}"
 if [ -n "$ENCODER" ] && [ ! -f "$ENCODER" ]; then
   stage pretrain_encoder "$PY" tools/vision_probe.py --data "$DATA/dataset.npz" --init --supervised "$ENCODER_STEPS" \
-        --readout mean --train-episodes 170 --save-encoder "$ENCODER"
+        --readout mean --train-episodes 170 --save-encoder "$ENCODER" "${ENCODER_FLAGS[@]}"
 fi
 train_and_eval sota
 # Explain a validation episode (never trained on): the dataset records the split.

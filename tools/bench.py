@@ -274,14 +274,17 @@ def bench_collect(task="peg", n_seeds=100, workers=2, seed=0, clearance_m=None, 
                 a, m = C.run_episode(task, seed + 20_000 + i, size, clearance_m=clearance_m)
                 C.save_episode(os.path.join(d, f"e{i}.npz"), a, m)
             res[f"episodes_per_min_per_core_{size}px"] = 60 * speed_episodes / (time.time() - t1)
+    if task in NO_VISION_TIMEOUT_S:
+        n_blind = n_seeds if task == "peg" else min(n_seeds, 50)
+        sight = _map(_bench_no_vision, jobs[:n_blind], workers, "no vision")
+        res.update(no_vision_success_rate=float(np.mean(sight)), no_vision_seeds=len(sight))
     if task == "peg":
+        res["hole_visibility"] = measure_hole_visibility(seeds=range(seed, seed + n_seeds))
         res["capture_range"] = measure_capture_range(task, clearance_m)
         # (filtered, raw) peak |f| in N when touching the block top at each approach speed
         res["impact_peak_n"] = {f"{v * 1e3:.0f}mm_s": measure_impact(task, v)
                                 for v in (C.PegExpert.approach_speed_mps, 0.01, 0.02, 0.05)}
     elif task == "connector":
-        sight = _map(_bench_connector_no_vision, jobs[:min(n_seeds, 50)], workers, "no vision")
-        res.update(no_vision_success_rate=float(np.mean(sight)), no_vision_seeds=len(sight))
         res["socket_visibility"] = measure_socket_visibility(seeds=range(seed, seed + 20))
         res["floor_impact_peak_n"] = {f"{v * 1e3:.0f}mm_s": measure_floor_impact(v, seed)
                                       for v in (0.002, 0.005, 0.02)}
@@ -337,12 +340,19 @@ def measure_socket_visibility(seeds=range(20), size=C.IMAGE_SIZE_PX):
                 socket_vs_ring_grey=q(local) if local else None)
 
 
-def _bench_connector_no_vision(job):
-    """The connector expert blind: it takes the socket to be right under its start
-    (aim_xy = the start xy, no visual servo), then searches by touch as usual, for 40 s.
-    Succeeds only where touch alone recovers the start offset."""
+# Episode timeout of the no-vision ablation: the peg's is the paper's 100 s (the touch
+# walk then has all the time a policy would have); the connector's search is bounded by
+# its own 40 s budget.
+NO_VISION_TIMEOUT_S = {"peg": C.TIMEOUT_S, "connector": 40.0}
+
+
+def _bench_no_vision(job):
+    """The expert blind: it takes the target to be right under its start (aim_xy = the
+    start xy, no visual servo), descends, then searches by touch as usual. Succeeds only
+    where touch alone recovers the start offset."""
     task, seed, clearance_m = job
-    env = C.make_env(task, seed, 8, clearance_m=clearance_m, timeout_s=40.0)
+    env = C.make_env(task, seed, 8, clearance_m=clearance_m,
+                     timeout_s=NO_VISION_TIMEOUT_S.get(task, C.TIMEOUT_S))
     env.render_enabled = False
     obs = env.reset()
     ex = env.expert()
@@ -351,6 +361,42 @@ def _bench_connector_no_vision(job):
     ok = _run_to_end(env, ex, obs) == "success"
     env.close()
     return ok
+
+
+def measure_hole_visibility(seeds=range(20), grid=7, half_m=0.015):
+    """The peg's hole in the wrist camera at the start pose: a grid x grid lattice of
+    points over the opening and its rim band (+-half_m in the hole frame, 0.1 mm above
+    the block top) is projected through the camera model (tools/parallax.camera_pose);
+    a point counts as seen when it lies inside the 60 deg field of view and a ray from
+    the camera reaches it without hitting the robot (the peg is what can hide it).
+    -> the seen share per seed: min, 5th percentile, median, and the seeds below 50%."""
+    from tools.parallax import camera_pose
+    lim = math.tan(math.radians(C.CAMERA_FOV_DEG / 2))
+    g = np.linspace(-half_m, half_m, grid)
+    shares = []
+    for s in seeds:
+        env = C.make_env("peg", s, 8)
+        env.render_enabled = False
+        env.reset()
+        t, p = env.task, env.p
+        tp, tq = env.robot.tcp_pose()[:2]
+        eye, Rc = camera_pose(tp, tq, t.tool_tip_in_hand_m)
+        c, sn = math.cos(t.hole_yaw), math.sin(t.hole_yaw)
+        seen = 0
+        for a in g:
+            for b in g:
+                w = np.array([t.hole_xy[0] + c * a - sn * b, t.hole_xy[1] + sn * a + c * b,
+                              t.top_z + 1e-4])
+                d = Rc.T @ (w - eye)                 # camera frame: (up, right, depth)
+                if d[2] <= 0 or abs(d[0] / d[2]) > lim or abs(d[1] / d[2]) > lim:
+                    continue
+                seen += p.rayTest(list(eye), list(w), physicsClientId=env.cid)[0][0] != env.robot.id
+        shares.append(seen / grid ** 2)
+        env.close()
+    sh = np.array(shares)
+    return dict(seeds=[min(seeds), max(seeds)], seen_share_min=float(sh.min()),
+                seen_share_p5=float(np.percentile(sh, 5)), seen_share_median=float(np.median(sh)),
+                seeds_below_half=[int(s) for s, v in zip(seeds, sh) if v < 0.5])
 
 
 def measure_floor_impact(speed_mps, seed=0):

@@ -25,6 +25,12 @@ a shift would move the target in the image without changing the label), then sco
 the validation episodes. A high R^2 here and a low one in the linear probe means the
 diffusion loss did not ask for the target; a low one here means the frames do not show
 it to this encoder. About 1 min per 200 steps on one core.
+
+With --labels demo-end the offset is no longer the scene's: each frame is labelled with
+the demonstration's own future displacement, the TCP's xy at the demonstration's last
+step (the tool seated in the target) minus its xy at that frame. That needs only the
+recorded poses, as a real robot would log them, and is how the peg recipe pretrains its
+encoder (reproduce.sh); the connector's recipe uses the scene labels.
 """
 import argparse
 import dataclasses
@@ -61,6 +67,16 @@ def target_positions(ds, episodes):
         finally:
             env.close()
     return out
+
+
+def demo_end_positions(ds, episodes):
+    """{dataset episode index: the TCP's xy (world, m) at the demonstration's last step}.
+    A successful demonstration ends with the tool in the target (the peg's tip in the hole
+    to within the 0.05 mm half clearance), so this is the target's position as the robot's
+    own pose log records it: no scene state, only what a real robot writes down. The
+    offset label of a frame is then the demonstration's own future displacement."""
+    return {e: np.asarray(ds.tcp_pos[np.flatnonzero(ds.episode == e)[-1], :2], float)
+            for e in episodes}
 
 
 def probe_frames(ds, episodes, holes):
@@ -195,6 +211,11 @@ def main(argv=None):
     p.add_argument("--readout", choices=("flat", "mean"), default="flat",
                    help="with --supervised: the head sees every patch token (flat) or their "
                         "mean (what uniform OT weights pass on to the policy)")
+    p.add_argument("--labels", choices=("scene", "demo-end"), default="scene",
+                   help="the offset each frame is labelled (and scored) with: 'scene' the target's "
+                        "true position, rebuilt from the episode's seed (privileged); 'demo-end' the "
+                        "TCP's xy at the demonstration's last step minus its xy now (the "
+                        "demonstration's own future displacement, from recorded poses only)")
     p.add_argument("--save-encoder", metavar="FILE",
                    help="with --supervised and one encoder: write the trained image pathway "
                         "there (03_train.py --init-encoder FILE)")
@@ -219,7 +240,8 @@ def main(argv=None):
             os.makedirs(os.path.dirname(os.path.abspath(args.save_encoder)), exist_ok=True)
         except OSError as e:
             raise SystemExit(f"error: --save-encoder {args.save_encoder}: {e.strerror}")
-    holes = target_positions(ds, np.r_[train_eps, val_eps])
+    eps = np.r_[train_eps, val_eps]
+    holes = target_positions(ds, eps) if args.labels == "scene" else demo_end_positions(ds, eps)
     jobs = []
     if args.init:
         ckpt0 = read_checkpoint(args.ckpt[0])[0] if args.ckpt else None
@@ -233,7 +255,8 @@ def main(argv=None):
         fit = (supervised_probe(policy, ds, train_eps, val_eps, holes, args.supervised,
                                 save=args.save_encoder, how=args.readout)
                if args.supervised else probe(policy, ds, train_eps, val_eps, holes))
-        res = dict(ckpt=name, step=step, readout=args.readout if args.supervised else "flat", **fit)
+        res = dict(ckpt=name, step=step, readout=args.readout if args.supervised else "flat",
+                   labels=args.labels, **fit)
         print(f"{name}: step {step}  R2 x {res['r2_x']:.3f} y {res['r2_y']:.3f}  RMSE "
               f"{res['rmse_x_mm']:.2f} / {res['rmse_y_mm']:.2f} mm (target std "
               f"{res['target_std_mm']:.2f} mm, {res['n_val']} val frames)", flush=True)
