@@ -32,6 +32,12 @@ behind them; README "Benchmarks" the measured figures, from `tools/bench.py coll
   hull margin), because yaw is not observable from pose increments and an 80 px image.
 - Clearance 0.1 mm (total): the tightest at which the task, not the contact model's own
   penetration, decides whether the expert gets in.
+- Start: the TCP 20-40 mm from the hole in a random direction, 5-7 cm above the block.
+  Touch alone finds the opening only while the peg still overlaps it (the centre of
+  pressure then points the way), up to about 20 mm: the expert with its visual approach
+  switched off succeeds on 7% of 200 seeds, the full expert on 100%, and the peg hides
+  at most half of the hole and its rim from the wrist camera at any start
+  (`tools/bench.py collect`). So the policy has to look.
 - Passive capture: the peg slides in by itself from offsets up to about 1.2 mm (Bullet
   rounds the cylinder's rim, which then guides it over the wall's edge). The expert's
   approach stops 2.5-3 mm off (its visual dead band), so almost every demonstration

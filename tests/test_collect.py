@@ -204,6 +204,28 @@ def test_expert_servos_on_the_hole_down_to_its_dead_band():
     env.close()
 
 
+def test_peg_starts_beyond_touch_range_with_the_hole_in_view():
+    """The start is 20-40 mm from the hole and 5-7 cm above the block (PegTask): beyond
+    the ~20 mm within which the centre of pressure still points to the opening, so
+    only the image says where to go. The camera model projects the hole into the
+    wrist image, and a ray test shows the peg never hides most of it."""
+    import tools.bench as bench
+    t = C.PegTask
+    for seed in range(6):
+        env = C.make_env("peg", seed=seed, image_size=8)
+        env.render_enabled = False
+        env.reset()
+        x = env.robot.tcp_pose()[0]
+        d = np.linalg.norm(x[:2] - env.task.hole_xy)
+        # the controller settles the start to well under a millimetre
+        assert t.start_offset_m[0] - 1e-3 < d < t.start_offset_m[1] + 1e-3
+        h = x[2] - env.task.top_z
+        assert t.start_height_m[0] - 1e-3 < h < t.start_height_m[1] + 1e-3
+        env.close()
+    vis = bench.measure_hole_visibility(seeds=range(6))
+    assert vis["seen_share_min"] >= 0.5 and not vis["seeds_below_half"]
+
+
 def test_expert_walk_step_is_a_function_of_the_wrench():
     """Pressing on one rim, the walk moves a constant step away from the centre of
     pressure r = (-ty / fz, tx / fz) (TCP frame), and not at all with no CoP offset."""
