@@ -61,7 +61,7 @@ import time
 
 import numpy as np
 
-from lib.files import atomic_savez, atomic_write, atomic_write_json
+from lib.files import atomic_savez, atomic_write, atomic_write_json, format_problem
 from lib.rotations import (quat_from_axis_angle, quat_multiply, quat_to_matrix,
                            rotvec_from_matrix, slerp)
 
@@ -940,7 +940,9 @@ def load_episode(path):
             arrays = {k: z[k] for k in z.files if k != "meta"}
             meta_raw = z["meta"] if "meta" in z.files else None
     except Exception as e:                       # zipfile/pickle/truncation errors
-        raise EpisodeError(f"{path}: unreadable episode file ({type(e).__name__}: {e})") from None
+        # np.load calls any file that is not a zip or .npy "pickled data": say what it is
+        problem = format_problem(path, "npz") or f"{type(e).__name__}: {e}"
+        raise EpisodeError(f"{path}: unreadable episode file ({problem})") from None
     if meta_raw is None:
         raise EpisodeError(f"{path}: missing field 'meta'")
     try:

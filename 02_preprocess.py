@@ -38,6 +38,14 @@ Output (all loadable with plain numpy, no need for this script):
                          cannot memory-map a member of an .npz)
     stats.json           the normaliser (a copy; the one inside the dataset is used)
 
+The two files cannot be paired wrongly: the npz's meta records the frames file's
+fingerprint (`frames_fingerprint`: its size, a blake2b digest of all frame bytes taken
+while they stream out, and one of sampled blocks: evenly spaced ones and every episode's
+middle frame). `load_dataset` checks the size and the sampled blocks (about 1 MB read for
+200 episodes); the up-to-date check rehashes every byte. So a rebuild killed after the
+new frames replaced the old ones, but before the new npz did, is refused on load and
+rebuilt by the next run, even when the frame counts match.
+
 Frames of the features (why):
   * wrench: the TCP frame, as 01_collect logs it (a wrist sensor measures in its own
     frame, and contact directions relative to the tool are what matter for search);
@@ -72,7 +80,8 @@ import sys
 import numpy as np
 
 from lib import import_stage
-from lib.files import atomic_open, atomic_savez, atomic_write_json
+from lib.files import (atomic_open, atomic_savez, atomic_write_json, format_problem,
+                       json_default, new_digest, out_dir_problem)
 from lib.rotations import (ID6, matmul3, matrix_from_rot6d, matrix_to_quat, quat_normalize,
                            quat_to_matrix, rot6d_from_matrix, transpose3, vector_norm)
 
@@ -86,6 +95,16 @@ T_H = 16                   # action chunk length T_h (Table I)
 SCHEMA = "sota-dataset"
 SCHEMA_VERSION = 1         # bump when the dataset layout or the features change
 RANGE_EPS = 1e-4           # min-max: dims whose range is below this are not scaled
+# Fingerprints (lib.files.new_digest): of the frames file (meta "frames_fingerprint")
+# and of a whole dataset (`dataset_fingerprint`, stored in 03_train's checkpoints). The
+# loader's cheap check of the frames reads blocks of FRAME_SAMPLE_BYTES: FRAME_SAMPLES
+# evenly spaced from the .npy header to the end, and one at each episode's middle frame,
+# about 1 MB of a 580 MB file (200 episodes at 80 px). A frames file of another build
+# (other episodes, another order, another size, one episode collected anew) differs in
+# them; the full digest, checked by the up-to-date check, covers every byte.
+FRAME_SAMPLES = 64
+FRAME_SAMPLE_BYTES = 4096
+HASH_CHUNK_BYTES = 1 << 22  # 4 MB reads when rehashing the whole frames file
 # Direction floors: direction = v / max(|v|, floor). Above the floor it is the unit vector;
 # below it shrinks smoothly to 0, so a sub-noise vector (free air) gives ~0 instead of a
 # random unit vector, and a zero vector gives zeros (never NaN). Measured on 01_collect
@@ -675,7 +694,8 @@ def _write_npy_header(f, shape, dtype):
 def _read_all(files, frames_path, image_size, T_w, T_h, keep_failed, progress, pad_after=0,
               extra=()):
     """One pass over the episodes: check them, compute per-step features and window
-    indices, and stream the frames into a .npy file (never all frames in memory)."""
+    indices, and stream the frames into a .npy file (never all frames in memory),
+    hashing their bytes on the way (the frames fingerprint, returned last)."""
     try:
         from tqdm import tqdm
         it = tqdm(files, desc="episodes", disable=not progress, file=sys.stderr)
@@ -686,6 +706,8 @@ def _read_all(files, frames_path, image_size, T_w, T_h, keep_failed, progress, p
     kept, skipped = [], []
     task = src_size = S_out = None
     n = 0
+    digest = new_digest()                     # of the frame bytes, in order
+    middles = []                              # row of each kept episode's middle frame
     with atomic_open(frames_path) as ff:      # renamed into place when all frames are in
         for path in it:
             arrays, meta = read_episode(path)
@@ -727,7 +749,10 @@ def _read_all(files, frames_path, image_size, T_w, T_h, keep_failed, progress, p
             pairs["pair_episode"].append(np.full(len(o), e))
             pairs["pair_step"].append(a[:, 0])  # i: last observed step = first action step
             for k in range(L):
-                ff.write(np.ascontiguousarray(preprocess_image(arrays["rgb"][k], S_out)).tobytes())
+                frame = np.ascontiguousarray(preprocess_image(arrays["rgb"][k], S_out)).tobytes()
+                digest.update(frame)
+                ff.write(frame)
+            middles.append(n + L // 2)
             n += L
             kept.append(path)
         if not kept:
@@ -740,7 +765,12 @@ def _read_all(files, frames_path, image_size, T_w, T_h, keep_failed, progress, p
         if ff.tell() != data_pos:
             raise PreprocessError("internal: .npy header length changed")
         ff.seek(end)
-    return cols, pairs, kept, skipped, task, src_size, S_out, n
+        ff.flush()                            # the sampled blocks are read back from disk
+        fingerprint = {"bytes": int(end), "header_bytes": int(data_pos),
+                       "blake2b": digest.hexdigest(),
+                       "sampled_blake2b": frames_sample_digest(ff.name, data_pos,
+                                                               S_out * S_out * 3, middles)}
+    return cols, pairs, kept, skipped, task, src_size, S_out, n, fingerprint
 
 
 def _build_params(files, image_size, val_frac, seed, T_w, T_h, keep_failed, pad_after=0,
@@ -759,10 +789,15 @@ def _build_params(files, image_size, val_frac, seed, T_w, T_h, keep_failed, pad_
 
 def dataset_up_to_date(out_path, raw_dir, image_size=None, val_frac=0.1, seed=0, T_w=T_W,
                        T_h=T_H, keep_failed=False, pad_after=0, extra=()):
-    """True if out_path loads and was built from the same episode files (none newer than
-    it) with the same settings: rerunning the stage then skips the work."""
+    """True if out_path loads, was built from the same episode files (none newer than it)
+    with the same settings, and its frames file holds, byte for byte, the frames it was
+    built with (the full digest of its frames fingerprint; rehashing reads the whole file,
+    about a second for 580 MB): rerunning the stage then skips the work. A dataset built
+    before the fingerprint existed is not up to date, so a rerun rebuilds it with one."""
     try:
         files = episode_files(raw_dir)
+        if not dataset_meta(out_path).get("frames_fingerprint"):
+            return False
         ds = load_dataset(out_path)
     except PreprocessError:
         return False
@@ -771,7 +806,10 @@ def dataset_up_to_date(out_path, raw_dir, image_size=None, val_frac=0.1, seed=0,
     if ds.meta.get("build_params") != want:
         return False
     t_out = os.path.getmtime(out_path)
-    return all(os.path.getmtime(f) <= t_out for f in files)
+    if not all(os.path.getmtime(f) <= t_out for f in files):
+        return False
+    return frames_mismatch(frames_file_of(out_path, ds.meta), ds.meta["frames_fingerprint"],
+                           ds.episode, ds.meta["image_size"] ** 2 * 3, full=True) is None
 
 
 def build_dataset(raw_dir, out_path, image_size=None, val_frac=0.1, seed=0, T_w=T_W, T_h=T_H,
@@ -785,6 +823,12 @@ def build_dataset(raw_dir, out_path, image_size=None, val_frac=0.1, seed=0, T_w=
         raise PreprocessError(f"--val-frac {val_frac}: must be in [0, 1)")
     if image_size is not None and int(image_size) < 1:
         raise PreprocessError(f"--image-size {image_size}: must be positive")
+    if os.path.isdir(out_path):
+        raise PreprocessError(f"--out {out_path}: is a folder; give the dataset file, e.g. "
+                              f"{os.path.join(out_path, 'dataset.npz')}")
+    problem = out_dir_problem(os.path.dirname(os.path.abspath(out_path)))
+    if problem:
+        raise PreprocessError(f"--out {out_path}: {problem}")
     layout = feature_layout(extra)          # checks the names first
     extra = extra_of(layout)
     files = episode_files(raw_dir)
@@ -792,7 +836,7 @@ def build_dataset(raw_dir, out_path, image_size=None, val_frac=0.1, seed=0, T_w=
                            extra)
     fr_path = frames_path_for(out_path)
     os.makedirs(os.path.dirname(os.path.abspath(out_path)), exist_ok=True)
-    cols, pairs, kept, skipped, task, src_size, S_out, n = _read_all(
+    cols, pairs, kept, skipped, task, src_size, S_out, n, frames_fp = _read_all(
         files, fr_path, image_size, T_w, T_h, keep_failed, progress, pad_after, extra)
     step = {k: np.concatenate(v).astype(STEP_ARRAYS[k][1]) for k, v in cols.items()}
     pairs = {k: np.concatenate(v).astype(PAIR_ARRAYS[k][1]) for k, v in pairs.items()}
@@ -825,6 +869,7 @@ def build_dataset(raw_dir, out_path, image_size=None, val_frac=0.1, seed=0, T_w=
         "skipped": [list(s) for s in skipped],
         "val_frac": float(val_frac), "seed": int(seed),
         "frames_file": os.path.basename(fr_path),
+        "frames_fingerprint": frames_fp,
         "n_steps": int(n), "n_pairs": int(len(pairs["obs_idx"])),
         "window_rule": ("pair i = 1..L-T_h-1: obs steps max(1, i-T_w+1..i), actions i..i+T_h-1"
                         if not pad_after else
@@ -870,6 +915,12 @@ class Dataset:
                 "action": self.action[a]}
 
 
+def _load_problem(path, e, kind="npz"):
+    """Why np.load failed on `path`, in a few words: np.load calls any file that is not a
+    zip or .npy "pickled (object) data", so a file of another kind is named as such."""
+    return format_problem(path, kind) or f"{type(e).__name__}: {e}"
+
+
 def dataset_meta(path):
     """The `meta` dict of a dataset file, without loading its arrays (PreprocessError if
     the file is missing or not a dataset)."""
@@ -877,18 +928,111 @@ def dataset_meta(path):
         with np.load(path, allow_pickle=False) as z:
             return json.loads(str(z["meta"][()]))
     except Exception as e:
-        raise PreprocessError(f"{path}: cannot read the dataset meta ({type(e).__name__}: {e})")
+        raise PreprocessError(f"{path}: cannot read the dataset meta ({_load_problem(path, e)})")
+
+
+def frames_file_of(path, meta):
+    """The frames file of the dataset `path` (meta "frames_file", beside it)."""
+    return os.path.join(os.path.dirname(os.path.abspath(path)), meta["frames_file"])
+
+
+def frames_sample_digest(path, header_bytes, frame_bytes, rows):
+    """blake2b of the file size and of blocks of FRAME_SAMPLE_BYTES: FRAME_SAMPLES evenly
+    spaced from the first (the .npy header) to the last, and one at the start of each
+    frame row in `rows` (the episodes' middle frames): the cheap check of a frames file."""
+    h = new_digest()
+    with open(path, "rb") as f:
+        size = os.fstat(f.fileno()).st_size
+        h.update(str(size).encode())
+        last = max(size - FRAME_SAMPLE_BYTES, 0)
+        even = np.linspace(0, last, FRAME_SAMPLES).round().astype(np.int64)
+        at_rows = np.minimum(header_bytes + np.asarray(rows, np.int64) * frame_bytes, last)
+        for off in sorted(set(even.tolist()) | set(at_rows.tolist())):
+            f.seek(off)
+            h.update(f.read(FRAME_SAMPLE_BYTES))
+    return h.hexdigest()
+
+
+def _episode_middles(episode):
+    """Row of each episode's middle frame, from the per-step episode ids (as _read_all
+    records them: rows n_e + L_e // 2)."""
+    _, first, count = np.unique(np.asarray(episode), return_index=True, return_counts=True)
+    return first + count // 2
+
+
+def frames_mismatch(fr, fp, episode, frame_bytes, full=False):
+    """How the frames file `fr` differs from the fingerprint `fp` (meta
+    "frames_fingerprint") of a dataset with per-step episode ids `episode` and frames of
+    `frame_bytes`, or None if it matches: its size, then its sampled blocks, and with
+    full=True the digest of every frame byte (reads the whole file)."""
+    size = os.path.getsize(fr)
+    if size != fp["bytes"]:
+        return f"{size} bytes, the dataset recorded {fp['bytes']}"
+    if frames_sample_digest(fr, fp["header_bytes"], frame_bytes,
+                            _episode_middles(episode)) != fp["sampled_blake2b"]:
+        return "its sampled blocks differ from the recorded fingerprint"
+    if full:
+        h = new_digest()
+        with open(fr, "rb") as f:
+            f.seek(fp["header_bytes"])
+            for chunk in iter(lambda: f.read(HASH_CHUNK_BYTES), b""):
+                h.update(chunk)
+        if h.hexdigest() != fp["blake2b"]:
+            return "its frame bytes differ from the recorded digest"
+    return None
+
+
+def json_digest(obj):
+    """blake2b of `obj` as canonical JSON (sorted keys, numpy values as lists): the
+    fingerprint of a feature layout or of normaliser statistics, equal for equal values
+    whether they come from a dataset or from a checkpoint."""
+    text = json.dumps(obj, sort_keys=True, separators=(",", ":"), default=json_default)
+    return new_digest(text.encode()).hexdigest()
+
+
+# The fields of `dataset_fingerprint`, with what each one identifies (for messages).
+FINGERPRINT_FIELDS = {"task": "task", "feature_layout": "feature layout",
+                      "stats": "normaliser statistics",
+                      "arrays": "features, windows and train/val split",
+                      "frames": "frames (dataset.frames.npy content)"}
+
+
+def dataset_fingerprint(ds):
+    """What identifies a loaded dataset for a training run: the task, and digests of the
+    feature layout, the normaliser statistics, the per-step and per-pair arrays (features,
+    windows, split) and the frames (the full digest of its frames fingerprint; None for a
+    dataset built before that was recorded). 03_train stores it in the checkpoint, and
+    --resume refuses a dataset whose fingerprint differs in any field (FINGERPRINT_FIELDS).
+    Hashing the arrays takes about 20 ms for 30,000 steps; the frames are not reread."""
+    h = new_digest()
+    for k in ("train_pairs", "val_pairs", *STEP_ARRAYS, *PAIR_ARRAYS):
+        a = np.ascontiguousarray(getattr(ds, k))
+        h.update(f"{k} {a.dtype.str} {a.shape};".encode())
+        h.update(a.tobytes())
+    return {"task": ds.meta.get("task"),
+            "feature_layout": json_digest(ds.meta.get("feature_layout")),
+            "stats": json_digest(ds.normalizer.to_dict()),
+            "arrays": h.hexdigest(),
+            "frames": (ds.meta.get("frames_fingerprint") or {}).get("blake2b")}
+
+
+_NOTED = set()      # datasets without a frames fingerprint already noted in this process
 
 
 def load_dataset(path, mmap=True):
-    """Open a dataset written by build_dataset. Frames are memory-mapped (mmap=True)."""
+    """Open a dataset written by build_dataset. Frames are memory-mapped (mmap=True).
+    The frames file must match the npz's record of it (size and sampled blocks of its
+    frames fingerprint): a PreprocessError otherwise, e.g. after a rebuild killed between
+    writing the two files. A dataset built before the fingerprint was recorded still loads,
+    with a note on stderr (once per file) that its frames are unchecked; rerunning
+    02_preprocess rebuilds it with one (`dataset_up_to_date`)."""
     if not os.path.isfile(path):
         raise PreprocessError(f"{path}: no such dataset file")
     try:
         with np.load(path, allow_pickle=False) as z:
             arrays = {k: z[k] for k in z.files}
     except Exception as e:
-        raise PreprocessError(f"{path}: cannot read dataset ({type(e).__name__}: {e})")
+        raise PreprocessError(f"{path}: cannot read dataset ({_load_problem(path, e)})")
     for k in ("meta", "stats", "train_pairs", "val_pairs", *STEP_ARRAYS, *PAIR_ARRAYS):
         if k not in arrays:
             raise PreprocessError(f"{path}: missing array '{k}'")
@@ -897,17 +1041,29 @@ def load_dataset(path, mmap=True):
         raise PreprocessError(f"{path}: schema {meta.get('schema')} v{meta.get('schema_version')}, "
                               f"this code reads {SCHEMA} v{SCHEMA_VERSION}; rebuild the dataset")
     normalizer = Normalizer.from_dict(json.loads(str(arrays.pop("stats")[()])))
-    fr = os.path.join(os.path.dirname(os.path.abspath(path)), meta["frames_file"])
+    fr = frames_file_of(path, meta)
     if not os.path.isfile(fr):
         raise PreprocessError(f"{path}: frames file {fr} is missing")
     try:
         frames = np.load(fr, mmap_mode="r" if mmap else None, allow_pickle=False)
     except Exception as e:
-        raise PreprocessError(f"{fr}: cannot read frames ({type(e).__name__}: {e})")
+        raise PreprocessError(f"{fr}: cannot read frames ({_load_problem(fr, e, 'npy')})")
     N = len(arrays["force"])
     S = meta["image_size"]
     if frames.shape != (N, S, S, 3):
         raise PreprocessError(f"{fr}: frames {frames.shape}, expected {(N, S, S, 3)}")
+    fp = meta.get("frames_fingerprint")
+    if fp:
+        problem = frames_mismatch(fr, fp, arrays["episode"], S * S * 3)
+        if problem:
+            raise PreprocessError(f"{fr}: not the frames {os.path.basename(path)} was built "
+                                  f"with ({problem}; e.g. a rebuild killed between the two "
+                                  f"files); rebuild the dataset with 02_preprocess.py --force")
+    elif os.path.abspath(path) not in _NOTED:
+        _NOTED.add(os.path.abspath(path))
+        print(f"note: {path} records no frames fingerprint (built before 02_preprocess "
+              f"recorded one), so {os.path.basename(fr)} is not checked against it; rerun "
+              f"02_preprocess.py to rebuild it", file=sys.stderr)
     return Dataset(arrays, frames, normalizer, meta)
 
 

@@ -12,8 +12,9 @@ What it does
 
     Output, in RUN (= --out):
         ckpt.pt        model + EMA weights, optimiser, step, full config, normalisation
-                       statistics, feature layout, schema version (written atomically at
-                       intervals and at the end; `--resume` continues from it)
+                       statistics, feature layout, schema version, the dataset's
+                       fingerprint (written atomically at intervals and at the end;
+                       `--resume` continues from it, with the same dataset only)
         meta.json      the human-readable summary of the same (no weights)
         metrics.jsonl  one line per log interval: step, loss, lr, val_loss, samples_per_s
         loss.png       the loss curves, drawn at the end (tools/report.py)
@@ -45,7 +46,10 @@ Randomness and resume
     Every random choice of step s (which windows, the image shifts, the diffusion noise
     and timesteps, dropout) is drawn from generators seeded by (seed, rank, s). So a run
     killed after step k and resumed from its checkpoint (weights, EMA, optimiser, step)
-    reaches bit-identical weights at step 2k, without storing generator states.
+    reaches bit-identical weights at step 2k, without storing generator states. Resume
+    needs the same dataset: the checkpoint records its fingerprint (task, feature layout,
+    normaliser statistics, arrays, frames; 02_preprocess.dataset_fingerprint), and
+    --resume with a dataset that differs in any of them is refused (`dataset_mismatch`).
 
 Multi-GPU
     `torchrun --nproc_per_node N 03_train.py ...` trains with DistributedDataParallel
@@ -84,7 +88,7 @@ import sota                                   # the model (Policy, Config, PRESE
 from lib import import_stage
 from lib.checkpoint import (CKPT_NAME, META_NAME, SCHEMA_VERSION, CheckpointError,
                             layout_mismatch, plain, read_checkpoint)
-from lib.files import atomic_torch_save, atomic_write
+from lib.files import atomic_torch_save, atomic_write, out_dir_problem
 
 pre = import_stage("02_preprocess")           # dataset, Normalizer, FEATURE_LAYOUT
 
@@ -596,6 +600,7 @@ class Run:
     amp: object                  # autocast context factory
     scaler: object               # GradScaler for fp16 on CUDA, else None
     info: dict                   # run facts stored in the checkpoint and meta.json
+    dataset_fp: dict = None      # 02_preprocess.dataset_fingerprint of ds, in the checkpoint
     loss_fn: nn.Module = None    # PolicyLoss, DDP-wrapped with several ranks
     start_step: int = 0
     last_loss: float = None
@@ -736,14 +741,14 @@ def save_checkpoint(run, step, last_loss, last_val):
         task=run.ds.meta.get("task"), image_size=int(cfg.image_size),
         model=run.policy.state_dict(), ema=run.ema.model.state_dict(), ema_step=run.ema.step,
         optimizer=run.opt.state_dict(), scaler=run.scaler.state_dict() if run.scaler else None,
-        loss=last_loss, val_loss=last_val, info=plain(run.info))
+        loss=last_loss, val_loss=last_val, info=plain(run.info), dataset=run.dataset_fp)
     atomic_torch_save(ckpt, os.path.join(run.out, CKPT_NAME))
     if tcfg.keep_every and step % tcfg.keep_every == 0:
         atomic_torch_save(ckpt, os.path.join(run.out, f"ckpt_{step:06d}.pt"))
     meta = dict(schema_version=SCHEMA_VERSION, step=step, task=run.ds.meta.get("task"),
                 image_size=int(cfg.image_size), loss=last_loss, val_loss=last_val,
                 config=ckpt["config"], train_config=ckpt["train_config"],
-                feature_layout=ckpt["feature_layout"], info=ckpt["info"],
+                feature_layout=ckpt["feature_layout"], info=ckpt["info"], dataset=run.dataset_fp,
                 dataset_meta={k: v for k, v in plain(run.ds.meta).items()
                               if k not in ("episodes", "episode_files")},
                 written_utc=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()))
@@ -778,6 +783,9 @@ def _setup(data, out, fusion, mask, preset, cfg, tcfg, device, resume, steps, th
     mask = parse_mask(",".join(mask)) if not isinstance(mask, str) else parse_mask(mask)
     if preset not in TRAIN_PRESETS:
         raise TrainError(f"--preset: unknown preset {preset!r}")
+    problem = out_dir_problem(out)       # before anything is computed or written
+    if problem:
+        raise TrainError(f"--out {out}: {problem}")
     size_from_data = cfg is None
     cfg = copy.deepcopy(cfg if cfg is not None else sota.PRESETS[preset])
     tcfg = copy.deepcopy(tcfg if tcfg is not None else TRAIN_PRESETS[preset])
@@ -836,7 +844,7 @@ def _setup(data, out, fusion, mask, preset, cfg, tcfg, device, resume, steps, th
                 freeze_encoder=bool(freeze_encoder))
     run = Run(data, out, fusion, mask, cfg, tcfg, total_steps, rank, world, device,
               tcfg.batch_size // world, ds, maker, sampler, val_pairs, policy, opt, ema,
-              amp, scaler, info)
+              amp, scaler, info, dataset_fp=pre.dataset_fingerprint(ds))
     _resume_or_start(run, resume)
     run.loss_fn = PolicyLoss(policy)
     if world > 1:
@@ -858,10 +866,32 @@ def _load_dataset(data):
         raise TrainError(f"--data {data}: cannot load the dataset ({type(e).__name__}: {e})")
 
 
+def dataset_mismatch(ckpt, fp):
+    """Where the dataset a checkpoint was trained on differs from the one of fingerprint
+    `fp` (02_preprocess.dataset_fingerprint) -> ((field, the checkpoint's value, fp's) or
+    None, [fields that could not be compared]). A checkpoint written before it recorded
+    the fingerprint is compared on what it always stored: the task, the feature layout and
+    the normaliser statistics. A field is skipped (listed) where either side lacks it,
+    e.g. the frames of a dataset built before 02_preprocess recorded their digest."""
+    have = ckpt.get("dataset")
+    if not isinstance(have, dict):
+        have = {"task": ckpt.get("task"), "feature_layout": pre.json_digest(ckpt["feature_layout"]),
+                "stats": pre.json_digest(ckpt["stats"])}
+    unchecked = []
+    for key in pre.FINGERPRINT_FIELDS:
+        a, b = have.get(key), fp.get(key)
+        if a is None or b is None:
+            unchecked.append(key)
+        elif a != b:
+            return (key, a, b), unchecked
+    return None, unchecked
+
+
 def _resume_or_start(run, resume):
-    """Continue from RUN/ckpt.pt (weights, EMA, optimiser, scaler, step; same fusion, mask
-    and model config required) when resume is set; a fresh run refuses to overwrite one.
-    Metrics lines of steps not covered by the checkpoint are dropped."""
+    """Continue from RUN/ckpt.pt (weights, EMA, optimiser, scaler, step; the same dataset,
+    fusion, mask and model config required) when resume is set; a fresh run refuses to
+    overwrite one. Metrics lines of steps not covered by the checkpoint are dropped.
+    Every check comes before anything in RUN is written."""
     ckpt_path = os.path.join(run.out, CKPT_NAME)
     if run.is_main:
         os.makedirs(run.out, exist_ok=True)
@@ -876,6 +906,19 @@ def _resume_or_start(run, resume):
         raise TrainError(f"{ckpt_path} exists: pass --resume to continue that run, "
                          f"or choose another --out")
     ckpt, _ = read_checkpoint(ckpt_path)
+    diff, unchecked = dataset_mismatch(ckpt, run.dataset_fp)
+    if diff:
+        key, a, b = diff
+        show = repr if key == "task" else (lambda v: f"digest {v[:12]}")
+        raise TrainError(f"--resume: {ckpt_path} was trained on another dataset than --data "
+                         f"{run.data}: {pre.FINGERPRINT_FIELDS[key]} {show(a)} there, "
+                         f"{show(b)} here; to train on this dataset, start a new run with "
+                         f"another --out")
+    if unchecked and run.is_main:
+        print(f"note: --resume: {ckpt_path} and --data {run.data} agree on "
+              f"{', '.join(pre.FINGERPRINT_FIELDS[k] for k in pre.FINGERPRINT_FIELDS if k not in unchecked)}; "
+              f"the {', '.join(pre.FINGERPRINT_FIELDS[k] for k in unchecked)} cannot be compared "
+              f"(not recorded by the older checkpoint or dataset)", file=sys.stderr)
     for key, want in (("fusion", run.fusion), ("mask", list(run.mask)),
                       ("config", plain(dataclasses.asdict(run.cfg)))):
         if plain(ckpt[key]) != plain(want):
@@ -961,8 +1004,11 @@ def _model_overrides(args):
     if args.model_json:
         text = args.model_json
         if os.path.exists(text):
-            with open(text) as f:
-                text = f.read()
+            try:
+                with open(text) as f:
+                    text = f.read()
+            except OSError as e:
+                raise TrainError(f"--model-json {args.model_json}: cannot read it ({e.strerror})")
         try:
             over = json.loads(text)
             assert isinstance(over, dict)
@@ -982,7 +1028,11 @@ def _model_overrides(args):
 
 def configs_from_args(args):
     """(sota.Config, TrainConfig): the preset's, with the flags' overrides."""
-    cfg = dataclasses.replace(copy.deepcopy(sota.PRESETS[args.preset]), **_model_overrides(args))
+    try:        # sota.Config checks the fields' types and ranges (ValueError, one line)
+        cfg = dataclasses.replace(copy.deepcopy(sota.PRESETS[args.preset]),
+                                  **_model_overrides(args))
+    except ValueError as e:
+        raise TrainError(f"--model-json: {str(e).removeprefix('error: ')}")
     tcfg = copy.deepcopy(TRAIN_PRESETS[args.preset])
     for field, _, least, _ in TRAIN_FLAGS:
         v = getattr(args, field)

@@ -70,8 +70,9 @@ Commands (expected times on the shared 2-core CPU, quick preset, 80 px):
     python 04_rollout.py --analyze --out runs/peg_sota/eval
 
 Outputs in --out: results.jsonl (one line per finished episode; a rerun skips the seeds
-already there), eval_config.json (the settings; a rerun with other settings is refused;
-envs_per_worker is recorded, not matched), summary.json, eval.png, cutoff.json,
+already there), eval_config.json (the settings; a rerun with other settings, or with
+another checkpoint under the same path, is refused: it records the digest of the weights
+evaluated; envs_per_worker is recorded, not matched), summary.json, eval.png, cutoff.json,
 cutoff.png, videos/seed_XXXXX.webm (VP9; .mp4 where opencv lacks VP9), latency.json,
 latency.md, compare.png. The figures, tables and videos
 are drawn by tools/report.py and tools/video.py.
@@ -91,9 +92,9 @@ import numpy as np
 import torch
 
 import sota
-from lib import import_stage, run_command
-from lib.checkpoint import CheckpointError, load_policy
-from lib.files import atomic_write, atomic_write_json, json_default
+from lib import brief, import_stage, run_command
+from lib.checkpoint import CheckpointError, load_policy, weights_digest
+from lib.files import atomic_write, atomic_write_json, json_default, out_dir_problem
 from lib.rotations import quat_conjugate, quat_multiply
 
 C = import_stage("01_collect")        # the world: make_env, TASKS, limits, CONTROL_HZ
@@ -179,8 +180,7 @@ def load_checkpoint(path, task=None, extra_mask=()):
     except CheckpointError as e:  # missing, corrupt, schema, layout: already one line
         raise RolloutError(str(e))
     except Exception as e:
-        raise RolloutError(f"--ckpt {path}: cannot load checkpoint ({type(e).__name__}: "
-                           f"{str(e).splitlines()[0][:160] if str(e) else ''})")
+        raise RolloutError(f"--ckpt {path}: cannot load checkpoint ({brief(e, 160)})")
     check_compatible(ckpt, path, task)
     mask = tuple(sorted(set(ckpt.get("mask") or ()) | set(extra_mask)))
     set_mask(policy, mask)
@@ -693,7 +693,19 @@ def _worker_init(settings):
     torch.set_num_threads(1)
     policy, normalizer, ckpt, _ = load_checkpoint(settings["ckpt"], settings["task"],
                                                   settings["extra_mask"])
-    _W.update(settings=settings, policy=policy, normalizer=normalizer, ckpt=ckpt)
+    # A worker loads the checkpoint again: a run still training into the same path may
+    # have replaced it since run() recorded its weights. Reported by the first episode
+    # (_check_weights), not here: a Pool restarts a failing initializer forever.
+    changed = (settings.get("ckpt_weights") and
+               weights_digest(ckpt) != settings["ckpt_weights"])
+    _W.update(settings=settings, policy=policy, normalizer=normalizer, ckpt=ckpt,
+              weights_changed=bool(changed))
+
+
+def _check_weights():
+    if _W.get("weights_changed"):
+        raise RolloutError(f"--ckpt {_W['settings']['ckpt']}: replaced while the evaluation "
+                           f"started (a worker read other weights); rerun once nothing writes it")
 
 
 def _episode_kw(s):
@@ -703,6 +715,7 @@ def _episode_kw(s):
 
 
 def _worker_run(seed):
+    _check_weights()
     s = _W["settings"]
     record = seed in s["video_seeds"]
     kw = _episode_kw(s)
@@ -750,9 +763,17 @@ def evaluate(settings, seeds, workers=1, progress=True, envs_per_worker=1):
                                       "cutoff_s", "ckpt_step", "fusion", "max_z_lead_m")}
     if settings.get("max_xy_lead_m"):     # only when on: older result folders stay resumable
         fixed["max_xy_lead_m"] = settings["max_xy_lead_m"]
+    if settings.get("ckpt_weights"):      # the weights: another checkpoint under one path
+        fixed["ckpt_weights"] = settings["ckpt_weights"]
     if os.path.exists(cfg_path):
         old = json.load(open(cfg_path))
-        diff = sorted(k for k in fixed if not _same_setting(k, old.get(k), fixed[k]))
+        # a folder written before the weights were recorded is resumed (and records them)
+        diff = sorted(k for k in fixed if not (k == "ckpt_weights" and k not in old)
+                      and not _same_setting(k, old.get(k), fixed[k]))
+        if diff == ["ckpt_weights"]:
+            raise RolloutError(f"{out}: holds results of other weights saved under --ckpt "
+                               f"{settings['ckpt']} (ckpt_weights differ: the checkpoint was "
+                               f"replaced); use another --out or delete it")
         if diff:
             raise RolloutError(f"{out}: holds results for other settings (differs in {diff}); "
                                f"use another --out or delete it")
@@ -849,6 +870,7 @@ def _batch_worker(settings, seeds, envs, q):
 def _worker_run_batch(seeds, envs):
     """One worker's seeds: those with a video one at a time (_worker_run: the recording
     path), the others K = envs at a time (rollout_batch)."""
+    _check_weights()
     s = _W["settings"]
     video = [x for x in seeds if x in s["video_seeds"]]
     for seed in video:
@@ -1290,6 +1312,9 @@ def resolve_cutoff(args):
 def run(args):
     if not args.out:
         raise RolloutError("--out is required")
+    problem = out_dir_problem(args.out)   # before any episode runs
+    if problem:
+        raise RolloutError(f"--out {args.out}: {problem}")
     if args.compare:
         table = compare(args.compare, args.out)
         for label, s in table.items():
@@ -1345,7 +1370,7 @@ def run(args):
         "use_cache": not args.no_cache, "cutoff_s": cutoff_s, "out": args.out,
         "video_seeds": seeds[:args.video] if cutoff_s is None else [],
         "fusion": ckpt.get("fusion"), "max_z_lead_m": float(args.max_z_lead),
-        "max_xy_lead_m": float(args.max_xy_lead),
+        "max_xy_lead_m": float(args.max_xy_lead), "ckpt_weights": weights_digest(ckpt),
     }
     del policy  # the workers load their own copy
     records = evaluate(settings, seeds, args.workers, progress=not args.quiet,

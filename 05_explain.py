@@ -79,7 +79,7 @@ import torch
 import sota
 from lib import import_stage, run_command
 from lib.checkpoint import CheckpointError, load_policy
-from lib.files import atomic_savez, atomic_write, save_figure
+from lib.files import atomic_savez, atomic_write, out_dir_problem, save_figure
 
 C = import_stage("01_collect")        # PHASES, CONTROL_HZ, the world for --live
 pre = import_stage("02_preprocess")   # the features, windows and images of training
@@ -512,6 +512,9 @@ def run(args):
         raise ExplainError("give exactly one of --episode PATH or --live")
     if args.batch_size < 1:
         raise ExplainError(f"--batch-size {args.batch_size}: must be >= 1")
+    problem = out_dir_problem(args.out)   # before the explanation runs, not after it
+    if problem:
+        raise ExplainError(f"--out {args.out}: {problem}")
     if args.threads:
         torch.set_num_threads(int(args.threads))
     try:

@@ -39,7 +39,9 @@ STEPS=${STEPS:-}
 ENCODER_STEPS=${ENCODER_STEPS:-1500}
 WORKERS=${WORKERS:-2}
 MODE=${1:-quick}
+# MODE and TASK are checked before anything under $RUNS or $DATA is touched
 case "$MODE" in quick|baselines|experiments|cutoff) ;; *) echo "error: unknown mode '$MODE' (use: quick, baselines, experiments, cutoff)" >&2; exit 2;; esac
+"$PY" -c "import importlib, sys; T = importlib.import_module('01_collect').TASKS; sys.argv[1] in T or sys.exit(f\"error: unknown TASK '{sys.argv[1]}' (01_collect.TASKS: {', '.join(T)})\")" "$TASK" || exit 2
 
 TIMES_FILE="$RUNS/reproduce_times.tsv"
 mkdir -p "$RUNS"

@@ -73,6 +73,7 @@ import argparse
 import copy
 import dataclasses
 import math
+import numbers
 from dataclasses import dataclass
 
 import numpy as np
@@ -98,6 +99,14 @@ IMAGENET_STD = (0.229, 0.224, 0.225)
 # Config fields renamed since checkpoints were first written: old name -> new name,
 # applied to every checkpoint read (lib/checkpoint.read_checkpoint).
 CONFIG_RENAMED = {"force_extra": "extra"}     # 02_preprocess --force-extra became --extra
+# What each Config field may hold (checked first in Config.__post_init__, so that a bad
+# --model-json value is one clear error, not a TypeError deep inside the model): the type
+# is the field's annotation; every int field is >= 1 except CONFIG_INT_MIN's; the float
+# fields lie in CONFIG_FLOAT_RANGE's intervals, (low, high, low included).
+CONFIG_INT_MIN = {"d_forcefeat": 0, "d_cond": 0}      # 0 = off
+CONFIG_FLOAT_RANGE = {"eps_ot": (0.0, math.inf, False), "cosine_s": (0.0, math.inf, True),
+                      "max_beta": (0.0, 1.0, False), "ema_power": (0.0, math.inf, False),
+                      "ema_max": (0.0, 1.0, True)}
 
 
 @dataclass
@@ -144,6 +153,7 @@ class Config:
     ema_max: float = 0.9999
 
     def __post_init__(self):
+        self._check_fields()
         self.unet_dims = tuple(int(d) for d in self.unet_dims)
         if self.d_model % self.n_heads or self.d_att % self.n_heads:
             raise ValueError(f"error: d_model={self.d_model} and d_att={self.d_att} "
@@ -160,6 +170,34 @@ class Config:
                              f"2^(len(unet_dims)-1)={2 ** (len(self.unet_dims) - 1)} (UNet levels)")
         if self.grid[0] < 1:
             raise ValueError(f"error: image_size={self.image_size} is too small for the ResNet")
+
+    def _check_fields(self):
+        """Types and ranges of the fields (CONFIG_INT_MIN, CONFIG_FLOAT_RANGE); ValueError
+        naming the first bad field. A bool is not taken for an int (JSON true is no size)."""
+        def is_int(v):
+            return isinstance(v, numbers.Integral) and not isinstance(v, bool)
+        for f in dataclasses.fields(self):
+            v, name = getattr(self, f.name), f.name
+            if f.type == "bool" and not isinstance(v, bool):
+                raise ValueError(f"error: {name}={v!r} must be true or false")
+            if f.type == "int":
+                least = CONFIG_INT_MIN.get(name, 1)
+                if not is_int(v) or v < least:
+                    raise ValueError(f"error: {name}={v!r} must be an integer >= {least}")
+            if f.type == "float":
+                lo, hi, closed = CONFIG_FLOAT_RANGE.get(name, (-math.inf, math.inf, True))
+                ok = (isinstance(v, numbers.Real) and not isinstance(v, bool)
+                      and (lo <= v if closed else lo < v) and v <= hi)
+                if not ok:
+                    rng = (f"{'>=' if closed else '>'} {lo:g}" if hi == math.inf else
+                           f"in {'[' if closed else '('}{lo:g}, {hi:g}]")
+                    raise ValueError(f"error: {name}={v!r} must be a number {rng}")
+            if name == "unet_dims" and (isinstance(v, (str, bytes)) or not hasattr(v, "__len__")
+                                        or not len(v) or not all(is_int(d) and d >= 1 for d in v)):
+                raise ValueError(f"error: unet_dims={v!r} must be a non-empty list of integers >= 1")
+            if name == "extra" and (isinstance(v, (str, bytes)) or not hasattr(v, "__iter__")
+                                    or not all(isinstance(e, str) for e in v)):
+                raise ValueError(f"error: extra={v!r} must be a list of feature names")
 
     @classmethod
     def from_dict(cls, d: dict) -> "Config":

@@ -1,16 +1,19 @@
 """Helpers that several chapters share, each with one home (README, "Files").
 
-    lib.files       atomic writes of text, JSON, npz, torch and figure files
+    lib.files       atomic writes of text, JSON, npz, torch and figure files; the checks
+                    of an --out folder and of a file's format; the fingerprint hash
     lib.rotations   quaternions (x, y, z, w), rotation matrices and the 6D rotation,
                     element by element (bit-identical for one row or a whole episode)
     lib.checkpoint  the checkpoint schema and `load_policy`: what 03_train writes and
                     04_rollout / 05_explain read, without importing the trainer
     import_stage    (here) import a chapter whose file name starts with a digit
     run_command     (here) the main() of a command: one-line errors, exit status 2
+    brief           (here) an exception as a short line for such an error
 
 The chapters keep the method; this package keeps the plumbing they would otherwise copy.
 """
 import importlib
+import re
 import sys
 
 
@@ -19,6 +22,18 @@ def import_stage(name):
     with a digit cannot be imported with an import statement; importlib caches the
     module, so every caller shares one copy. Importing a chapter only defines things."""
     return importlib.import_module(name)
+
+
+def brief(e, limit=120):
+    """An exception as one short line for an error message: "Type: the first sentence of
+    its first line". A longer sentence is cut at a word boundary, within `limit`
+    characters, and marked with "...", never mid-word (torch's messages run on for several
+    sentences of advice)."""
+    text = next((" ".join(line.split()) for line in str(e).splitlines() if line.strip()), "")
+    first = re.split(r"(?<=[.!?])\s", text, maxsplit=1)[0].rstrip(".")
+    if len(first) > limit:
+        first = first[:limit].rsplit(" ", 1)[0].rstrip(",;:") + "..."
+    return f"{type(e).__name__}: {first}" if first else type(e).__name__
 
 
 def run_command(build_parser, run, errors, argv=None):

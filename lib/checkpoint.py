@@ -3,17 +3,22 @@
 RUN/ckpt.pt is a plain dict (torch.load(weights_only=True) opens it): model and EMA
 weights, optimiser state, step, the model config (sota.Config as a dict) and the
 training config, fusion, mask, the normalisation statistics (02_preprocess.Normalizer),
-the dataset's feature layout, the task, the image size and SCHEMA_VERSION. RUN/meta.json
-beside it is the human-readable summary (no weights). `load_policy` rebuilds the policy
-from the stored config alone, so 04_rollout and 05_explain never import the trainer.
+the dataset's feature layout, the task, the image size and SCHEMA_VERSION, and `dataset`,
+the fingerprint of the dataset it was trained on (02_preprocess.dataset_fingerprint;
+`03_train --resume` refuses another dataset; checkpoints written before it existed lack
+it). RUN/meta.json beside it is the human-readable summary (no weights). `load_policy`
+rebuilds the policy from the stored config alone, so 04_rollout and 05_explain never
+import the trainer; `weights_digest` identifies the weights an evaluation runs.
 """
 import os
+import warnings
 
 import numpy as np
 import torch
 
 import sota
-from lib import import_stage
+from lib import brief, import_stage
+from lib.files import format_problem, new_digest
 
 SCHEMA_VERSION = 1            # of ckpt.pt / meta.json; load_policy refuses any other
 CKPT_NAME = "ckpt.pt"
@@ -46,11 +51,17 @@ def read_checkpoint(path):
         path = os.path.join(path, CKPT_NAME)
     if not os.path.exists(path):
         raise CheckpointError(f"{path}: no such checkpoint")
-    try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as e:  # truncated, not a zip, pickled foreign objects, ...
-        raise CheckpointError(f"{path}: not a readable checkpoint "
-                              f"({type(e).__name__}: {str(e).splitlines()[0][:120]})")
+    # torch warns about what it reads in a damaged file (e.g. a "pickle protocol 70"):
+    # those warnings are dropped when the load fails, so the error stays one line
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        try:
+            ckpt = torch.load(path, map_location="cpu", weights_only=True)
+        except Exception as e:  # not a zip, truncated, pickled foreign objects, ...
+            problem = format_problem(path, "torch") or f"truncated or damaged: {brief(e)}"
+            raise CheckpointError(f"{path}: not a readable checkpoint ({problem})") from None
+    for w in caught:
+        warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
     if not isinstance(ckpt, dict) or "schema_version" not in ckpt:
         raise CheckpointError(f"{path}: not an 03_train checkpoint (no schema_version)")
     if ckpt["schema_version"] != SCHEMA_VERSION:
@@ -73,6 +84,20 @@ def layout_mismatch(a, b, ignore=("T_w", "T_h")):
         if plain(a.get(k)) != plain(b.get(k)):
             return k, a.get(k), b.get(k)
     return None
+
+
+def weights_digest(ckpt, use_ema=True):
+    """blake2b of the weights `load_policy` takes from a checkpoint dict (the EMA weights
+    when there are any and use_ema), tensor by tensor in name order: the same for the
+    same weights whatever else the file holds. 04_rollout records it, so an evaluation
+    folder never mixes the episodes of two checkpoints saved under one path."""
+    weights = ckpt["ema"] if use_ema and ckpt.get("ema") is not None else ckpt["model"]
+    h = new_digest()
+    for name in sorted(weights):
+        t = weights[name].detach().cpu().contiguous()
+        h.update(f"{name} {t.dtype} {tuple(t.shape)};".encode())
+        h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes())
+    return h.hexdigest()
 
 
 def load_policy(path, device="cpu", use_ema=True):
@@ -108,8 +133,7 @@ def load_policy(path, device="cpu", use_ema=True):
         key = "ema" if use_ema and ckpt.get("ema") is not None else "model"
         policy.load_state_dict(ckpt[key])
     except (TypeError, ValueError, KeyError, RuntimeError) as e:
-        raise CheckpointError(f"{path}: checkpoint does not match sota.Policy "
-                              f"({type(e).__name__}: {str(e).splitlines()[0][:160]})")
+        raise CheckpointError(f"{path}: checkpoint does not match sota.Policy ({brief(e, 160)})")
     normalizer = pre.Normalizer.from_dict(ckpt["stats"])
     policy.to(device).eval()
     for key in ("optimizer", "scaler"):      # training state: not needed to act

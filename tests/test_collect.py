@@ -498,3 +498,18 @@ def test_renders_have_the_right_shape_and_show_the_scene():
     orange = ((img[..., 0] > 150) & (img[..., 1] > 80) & (img[..., 2] < 90)).mean()
     assert blue > 0.03 and orange > 0.05, (blue, orange)
     env.close()
+
+
+def test_random_bytes_episode_is_named_as_not_an_npz_file(tmp_path):
+    """Issue 30, case 5: np.load calls random bytes "pickled (object) data", which
+    misleads: the error now says the file is not an .npz file."""
+    path = tmp_path / "episode_00000.npz"
+    path.write_bytes(np.random.default_rng(0).bytes(3000))
+    with pytest.raises(C.EpisodeError) as e:
+        C.load_episode(str(path))
+    assert str(e.value) == (f"{path}: unreadable episode file (not an .npz file: its first "
+                            f"bytes are not those of a zip archive)")
+    (tmp_path / "empty.npz").write_bytes(b"")
+    with pytest.raises(C.EpisodeError, match=r"empty\.npz: unreadable episode file \(an empty "
+                       r"file, not an \.npz file\)"):
+        C.load_episode(str(tmp_path / "empty.npz"))

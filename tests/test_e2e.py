@@ -86,3 +86,20 @@ def test_five_stages_join(tmp_path):
     np.testing.assert_allclose(shares.sum(-1), 1.0, atol=1e-4)
     assert (out / "explain.png").exists()
     assert json.loads((out / "phases.json").read_text())["info"]["episode_split"] == "val"
+
+
+def test_reproduce_checks_task_before_touching_runs(tmp_path):
+    """Issue 30, case 5: `TASK=bogus bash reproduce.sh` truncated an earlier run's
+    runs/reproduce_times.tsv.new before it failed; now it fails first, on one line."""
+    runs = tmp_path / "runs"
+    os.makedirs(runs)
+    (runs / "reproduce_times.tsv.new").write_text("collect\t100\n")
+    env = dict(os.environ, TASK="bogus", RUNS=str(runs), DATA=str(tmp_path / "data"),
+               PY=sys.executable)
+    proc = subprocess.run(["bash", os.path.join(ROOT, "reproduce.sh")], env=env, cwd=ROOT,
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2
+    assert proc.stderr.startswith("error: unknown TASK 'bogus' (01_collect.TASKS: peg, ")
+    assert proc.stderr.count("\n") == 1
+    assert (runs / "reproduce_times.tsv.new").read_text() == "collect\t100\n"
+    assert os.listdir(runs) == ["reproduce_times.tsv.new"] and not (tmp_path / "data").exists()

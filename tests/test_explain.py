@@ -365,3 +365,20 @@ def test_phase_names_and_paper_shares_are_the_tasks():
     assert ex.paper_pct("erase")["retreat"] == {"force": None, "pose": 46.0, "vision": 17.0}
     stats = ex.phase_stats(np.full((4, 3), 1 / 3), np.array([0, 1, 1, 2]), task="erase")
     assert list(stats) == ["approach", "erase", "retreat"]
+
+
+def test_out_under_a_file_fails_first_and_writes_nothing(tmp_path, episode, normalizer,
+                                                        capsys, monkeypatch):
+    """Issue 30, case 3: --out some_file/explain was a NotADirectoryError after the whole
+    explanation had run; now one line naming --out, before the policy is even loaded."""
+    ckpt = save_ckpt(str(tmp_path / "ckpt.pt"), make_policy("sota"), normalizer)
+    ep = str(tmp_path / "episode_00000.npz")
+    save_synthetic_episode(ep, *episode)
+    blocker = tmp_path / "a_file"
+    blocker.write_bytes(b"keep me")
+    monkeypatch.setattr(ex, "explain_episode", lambda *a, **k: pytest.fail("explained"))
+    out = str(blocker / "explain")
+    assert ex.main(["--ckpt", ckpt, "--episode", ep, "--out", out, "--no-progress"]) == 2
+    assert capsys.readouterr().err == f"error: --out {out}: {blocker} is a file, not a folder\n"
+    assert blocker.read_bytes() == b"keep me"
+    assert sorted(os.listdir(tmp_path)) == ["a_file", "ckpt.pt", "episode_00000.npz"]

@@ -1,5 +1,6 @@
 """Tests of 02_preprocess: rotations, features, windows, normaliser, images, the dataset
 file, live/dataset parity, bad input and the CLI. About 10 s on a 2-core CPU."""
+import hashlib
 import importlib
 import json
 import os
@@ -648,3 +649,135 @@ def test_cli_errors_and_help(tmp_path):
     assert r.returncode == 0 and "--image-size" in r.stdout and "--val-frac" in r.stdout
     r = _cli("--size-report")
     assert r.returncode == 0 and "224 px" in r.stdout and "96 px" in r.stdout
+
+
+# ---------------------------------------------------------------- the frames and the index
+def _file_bytes(*paths):
+    return {str(p): open(p, "rb").read() for p in paths}
+
+
+def test_frames_fingerprint_is_recorded_and_a_copied_dataset_loads(built, tmp_path):
+    meta = built["ds"].meta
+    fr = os.path.join(built["dir"], meta["frames_file"])
+    fp = meta["frames_fingerprint"]
+    raw = open(fr, "rb").read()
+    assert fp["bytes"] == len(raw) and fp["header_bytes"] == built["ds"].frames.offset
+    assert fp["blake2b"] == hashlib.blake2b(raw[fp["header_bytes"]:], digest_size=16).hexdigest()
+    # copied elsewhere (new times, new folder): still the same dataset, it loads as is
+    for p in (built["out"], fr):
+        (tmp_path / os.path.basename(p)).write_bytes(open(p, "rb").read())
+    ds = pp.load_dataset(str(tmp_path / "dataset.npz"))
+    np.testing.assert_array_equal(ds.frames, built["ds"].frames)
+
+
+def test_frames_of_another_build_are_refused(tmp_path):
+    """One byte changed in the frames file: the loader refuses it naming the file, the
+    up-to-date check (every byte rehashed) says rebuild; the npz is left as it was."""
+    write_episodes(str(tmp_path), [(0, 25), (1, 25)])
+    out = str(tmp_path / "ds.npz")
+    pp.build_dataset(str(tmp_path), out, val_frac=0, progress=False)
+    fr = pp.frames_path_for(out)
+    assert pp.dataset_up_to_date(out, str(tmp_path), val_frac=0)
+    raw = bytearray(open(fr, "rb").read())
+    raw[len(raw) // 2] ^= 0xFF
+    open(fr, "wb").write(bytes(raw))
+    before = _file_bytes(out, fr)
+    with pytest.raises(pp.PreprocessError, match=r"ds\.frames\.npy: not the frames ds\.npz "
+                       r"was built with .*rebuild the dataset with 02_preprocess\.py --force"):
+        pp.load_dataset(out)
+    assert not pp.dataset_up_to_date(out, str(tmp_path), val_frac=0)
+    assert _file_bytes(out, fr) == before
+
+
+def test_an_episode_collected_anew_is_caught_by_its_middle_frame(tmp_path, monkeypatch):
+    """The cheap check reads each episode's middle frame besides the evenly spaced
+    blocks: with only 2 of those (the file's first and last 4 kB), new frames for the
+    middle episode alone are still refused."""
+    monkeypatch.setattr(pp, "FRAME_SAMPLES", 2)
+    paths = write_episodes(str(tmp_path), [(0, 25), (1, 25), (2, 25)])
+    out = str(tmp_path / "ds.npz")
+    pp.build_dataset(str(tmp_path), out, val_frac=0, progress=False)
+    old_npz = open(out, "rb").read()
+    save_synthetic_episode(paths[1], *synthetic_episode(7, 25, S_IMG))   # collected anew
+    pp.build_dataset(str(tmp_path), out, val_frac=0, progress=False)
+    open(out, "wb").write(old_npz)         # killed before the new npz replaced the old one
+    with pytest.raises(pp.PreprocessError, match="sampled blocks differ"):
+        pp.load_dataset(out)
+
+
+def test_killed_rebuild_never_pairs_the_old_index_with_new_frames(tmp_path, capsys):
+    """Issue 30, case 2: a rebuild over an existing dataset, killed right after the new
+    frames replaced the old ones, the same episodes in another order (the frame count
+    matches). The old npz must not load with the new frames, and a rerun without
+    --force must rebuild (not say "up to date")."""
+    raw = tmp_path / "raw"
+    os.makedirs(raw)
+    paths = write_episodes(str(raw), [(0, 25), (1, 25), (2, 25)])
+    out = str(tmp_path / "ds.npz")
+    args = ["--raw", str(raw), "--out", out, "--val-frac", "0", "--quiet"]
+    assert pp.main(args) == 0
+    old_npz = open(out, "rb").read()
+    # the same episodes in another order, with their old times (e.g. copied with cp -p)
+    a, b = open(paths[0], "rb").read(), open(paths[1], "rb").read()
+    open(paths[0], "wb").write(b)
+    open(paths[1], "wb").write(a)
+    t_old = os.path.getmtime(out) - 100
+    for p in paths:
+        os.utime(p, (t_old, t_old))
+    assert pp.main(args + ["--force"]) == 0
+    with open(out, "wb") as f:             # killed before the new npz replaced the old one
+        f.write(old_npz)
+    capsys.readouterr()
+    with pytest.raises(pp.PreprocessError, match=r"ds\.frames\.npy: not the frames ds\.npz "
+                       r"was built with .*--force"):
+        pp.load_dataset(out)
+    assert not pp.dataset_up_to_date(out, str(raw), val_frac=0)
+    assert pp.main(args) == 0              # no --force: rebuilt, not "up to date"
+    assert "up to date" not in capsys.readouterr().out
+    ds = pp.load_dataset(out)
+    for e, p in enumerate(paths):          # each episode's frames are its own again
+        np.testing.assert_array_equal(ds.frames[ds.episode == e], C.load_episode(p)[0]["rgb"])
+    assert pp.main(args) == 0 and "up to date" in capsys.readouterr().out
+
+
+def test_a_dataset_without_frames_fingerprint_loads_with_a_note_and_is_rebuilt(tmp_path, capsys):
+    write_episodes(str(tmp_path), [(0, 25)])
+    out = str(tmp_path / "ds.npz")
+    pp.build_dataset(str(tmp_path), out, val_frac=0, progress=False)
+    with np.load(out) as z:                # as 02_preprocess wrote it before issue 30
+        arrays = {k: z[k] for k in z.files}
+    meta = json.loads(str(arrays["meta"]))
+    del meta["frames_fingerprint"]
+    arrays["meta"] = np.array(json.dumps(meta))
+    with open(out, "wb") as f:
+        np.savez(f, **arrays)
+    capsys.readouterr()
+    assert len(pp.load_dataset(out)) == 25 - 17
+    assert "records no frames fingerprint" in capsys.readouterr().err
+    assert not pp.dataset_up_to_date(out, str(tmp_path), val_frac=0)
+
+
+def test_random_bytes_dataset_is_not_called_pickled_data(tmp_path):
+    (tmp_path / "ds.npz").write_bytes(np.random.default_rng(0).bytes(3000))
+    with pytest.raises(pp.PreprocessError) as e:
+        pp.load_dataset(str(tmp_path / "ds.npz"))
+    assert "not an .npz file" in str(e.value) and "pickled" not in str(e.value)
+
+
+def test_out_that_cannot_be_a_dataset_file_is_one_line_and_writes_nothing(tmp_path):
+    """Issue 30, case 3: --out under a file (and --out an existing folder) is one error
+    line naming --out, before any episode is read; nothing is written."""
+    raw = tmp_path / "raw"
+    os.makedirs(raw)
+    write_episodes(str(raw), [(0, 25)])
+    blocker = tmp_path / "a_file"
+    blocker.write_bytes(b"keep me")
+    before = sorted(os.listdir(tmp_path)), sorted(os.listdir(raw))
+    for out, says in ((blocker / "out" / "ds.npz", f"{blocker} is a file, not a folder"),
+                      (raw, "is a folder; give the dataset file")):
+        with pytest.raises(SystemExit) as e:
+            pp.main(["--raw", str(raw), "--out", str(out), "--quiet"])
+        assert e.value.code.startswith(f"error: --out {out}: ")
+        assert says in e.value.code and "\n" not in e.value.code
+    assert blocker.read_bytes() == b"keep me"
+    assert (sorted(os.listdir(tmp_path)), sorted(os.listdir(raw))) == before

@@ -837,3 +837,67 @@ def test_clamp_bounds_the_lateral_lead_only_in_contact():
         np.testing.assert_allclose(c(want, q, 0.02, prev, q, 0.02, tcp, w)[0], want, atol=1e-12)
     assert R.task_max_xy_lead_m("peg") == 0.0 and R.task_max_xy_lead_m("erase") == 0.0
     assert R.task_max_xy_lead_m("connector") == 0.0006
+
+
+# ---------------------------------------------------------------------------------------
+# Issue 30: --out under a file; an evaluation folder never mixes two checkpoints
+# ---------------------------------------------------------------------------------------
+def test_out_under_a_file_is_one_line_and_writes_nothing(ckpt_path, tmp_path, capsys):
+    """--out some_file/eval was a NotADirectoryError after the checkpoint loaded; now one
+    line naming --out, for an evaluation, --compare and --latency alike."""
+    blocker = tmp_path / "a_file"
+    blocker.write_bytes(b"keep me")
+    out = str(blocker / "eval")
+    for extra in (["--ckpt", ckpt_path], ["--compare", str(tmp_path)],
+                  ["--latency", "--ckpt", ckpt_path, "--data", str(tmp_path / "d.npz")]):
+        err = _main_error(extra + ["--out", out], capsys)
+        assert err == f"error: --out {out}: {blocker} is a file, not a folder"
+    assert blocker.read_bytes() == b"keep me" and os.listdir(tmp_path) == ["a_file"]
+
+
+@pytest.mark.slow
+def test_evaluation_folder_refuses_another_checkpoint_under_the_same_path(tiny, tmp_path,
+                                                                          monkeypatch, capsys):
+    """A checkpoint replaced under the same path (same step, other weights) must not add
+    its episodes to the first one's results; a folder written before the weights were
+    recorded still resumes."""
+    policy, normalizer, _ = tiny
+    run = tmp_path / "run"
+    os.makedirs(run)
+    ckpt = save_tiny_checkpoint(str(run / "ckpt.pt"), policy, normalizer)
+    out = str(tmp_path / "eval")
+    monkeypatch.setattr(R, "_worker_run", lambda seed: _rec(seed))   # no simulation
+    argv = ["--ckpt", ckpt, "--out", out, "--episodes", "2", "--workers", "1", "--quiet",
+            "--n-sim", "200"]
+    R.main(argv)
+    before = {f: open(os.path.join(out, f), "rb").read() for f in os.listdir(out)}
+    torch.manual_seed(1)
+    other = sota.Policy(policy.cfg, fusion="sota").eval()
+    save_tiny_checkpoint(ckpt, other, normalizer)                     # retrained, same step
+    err = _main_error(argv[:5] + ["4"] + argv[6:], capsys)
+    assert err == (f"error: {out}: holds results of other weights saved under --ckpt "
+                   f"{os.path.abspath(ckpt)} (ckpt_weights differ: the checkpoint was "
+                   f"replaced); use another --out or delete it")
+    assert {f: open(os.path.join(out, f), "rb").read() for f in os.listdir(out)} == before
+    cfg = json.load(open(os.path.join(out, "eval_config.json")))
+    assert cfg["ckpt_weights"] == ck.weights_digest({"model": policy.state_dict(), "ema": None})
+    # a folder from before the weights were recorded: resumed, and recorded from now on
+    del cfg["ckpt_weights"]
+    with open(os.path.join(out, "eval_config.json"), "w") as f:
+        json.dump(cfg, f)
+    R.main(argv[:5] + ["3"] + argv[6:])
+    assert len(R.read_results(os.path.join(out, "results.jsonl"))) == 3
+    assert json.load(open(os.path.join(out, "eval_config.json")))["ckpt_weights"] == \
+        ck.weights_digest(torch.load(ckpt, weights_only=True))
+
+
+def test_a_worker_that_reads_other_weights_refuses_to_run(ckpt_path, monkeypatch):
+    """A checkpoint replaced between run()'s check and a worker's own load (a run still
+    training into the same path) must not add that worker's episodes to the folder."""
+    settings = {"ckpt": ckpt_path, "task": "peg", "extra_mask": [], "ckpt_weights": "0" * 32}
+    monkeypatch.setattr(R, "_W", {})
+    R._worker_init(settings)
+    with pytest.raises(R.RolloutError, match="replaced while the evaluation started"):
+        R._worker_run(1000)
+    with pytest.raises(R.RolloutError, match="replaced while the evaluation started"):
+        next(R._worker_run_batch([1000], 1))

@@ -5,6 +5,7 @@ Run: .venv/bin/python -m pytest -q tests/test_sota.py
 """
 import dataclasses
 import math
+import re
 
 import pytest
 import torch
@@ -402,6 +403,16 @@ def test_config_round_trip_and_errors():
         sota.Config(T_h=10)
     with pytest.raises(ValueError, match="unet_groups"):
         sota.Config(unet_dims=(60, 120, 240))
+    # types and ranges, checked before any arithmetic (a str or a 0 once crashed deep inside)
+    for bad, says in (({"d_model": "big"}, "d_model='big' must be an integer >= 1"),
+                      ({"n_heads": 0}, "n_heads=0 must be an integer >= 1"),
+                      ({"image_size": True}, "image_size=True must be an integer"),
+                      ({"d_cond": -1}, "d_cond=-1 must be an integer >= 0"),
+                      ({"ema_max": 1.5}, "ema_max=1.5 must be a number in [0, 1]"),
+                      ({"channels_last": 1}, "channels_last=1 must be true or false"),
+                      ({"unet_dims": [32, 0]}, "unet_dims=[32, 0] must be a non-empty list")):
+        with pytest.raises(ValueError, match=re.escape(says)):
+            sota.Config.from_dict(bad)
     with pytest.raises(ValueError):
         sota.Policy(TINY, "film")
     pc = sota.Policy(TINY, "concat")

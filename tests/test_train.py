@@ -492,3 +492,123 @@ def test_two_thread_backward_is_bit_exact():
             assert all(torch.equal(a, b) for a, b in zip(ref, grads()))
     finally:
         torch.set_num_threads(threads)
+
+
+# --------------------------------------------------------------------------- issue 30
+def _tree_bytes(folder):
+    """Every file under `folder` -> its bytes (to show that nothing was changed)."""
+    out = {}
+    for root, _, files in os.walk(folder):
+        for f in files:
+            p = os.path.join(root, f)
+            out[os.path.relpath(p, folder)] = open(p, "rb").read()
+    return out
+
+
+def _dataset(root, task="peg", seeds=range(4)):
+    from tools.synthetic import save_synthetic_episode, synthetic_episode
+    raw = os.path.join(str(root), "raw")
+    os.makedirs(raw)
+    for i, s in enumerate(seeds):
+        a, m = synthetic_episode(seed=s, T=40, image_size=32, task=task)
+        save_synthetic_episode(os.path.join(raw, f"episode_{i:05d}.npz"), a, m)
+    out = os.path.join(str(root), "dataset.npz")
+    pre.build_dataset(raw, out, image_size=32, val_frac=0.25, progress=False)
+    return out
+
+
+@pytest.mark.slow
+def test_resume_refuses_another_dataset_and_accepts_a_copy(data, tmp_path, capsys):
+    """Issue 30, case 1: a peg run resumed with a connector dataset (same layout, same
+    sizes) or with other peg episodes is refused, naming the field, and nothing in the
+    run changes; the run's own dataset copied elsewhere resumes; a checkpoint written
+    before the fingerprint existed is still checked on task, layout and statistics."""
+    run = str(tmp_path / "run")
+    kw = dict(cfg=tiny_cfg(), tcfg=tiny_tcfg(), steps=4, threads=1, progress=False)
+    tr.train(data, run, stop_after=2, **kw)
+    before = _tree_bytes(run)
+    connector = _dataset(tmp_path / "connector", task="connector")
+    other_peg = _dataset(tmp_path / "other_peg", seeds=range(10, 14))
+    argv = ["--out", run, "--resume", "--model-json", json.dumps(TINY), "--steps", "4",
+            "--batch-size", "16", "--threads", "1", "--no-progress"]
+    code = _main_error(["--data", connector] + argv)
+    assert code == (f"error: --resume: {os.path.join(run, 'ckpt.pt')} was trained on another "
+                    f"dataset than --data {connector}: task 'peg' there, 'connector' here; to "
+                    f"train on this dataset, start a new run with another --out")
+    code = _main_error(["--data", other_peg] + argv)
+    assert "another dataset" in code and "normaliser statistics digest" in code
+    assert _tree_bytes(run) == before
+    assert _state(run)["dataset"] == pre.dataset_fingerprint(pre.load_dataset(data))
+    # an older checkpoint (no fingerprint): refused on its task all the same
+    state = _state(run)
+    del state["dataset"]
+    torch.save(state, os.path.join(run, ck.CKPT_NAME))
+    assert "task 'peg' there, 'connector' here" in _main_error(["--data", connector] + argv)
+    # ... and resumed with its own dataset, copied into another folder, with a note
+    copy_dir = tmp_path / "copy"
+    os.makedirs(copy_dir)
+    for name in ("dataset.npz", "dataset.frames.npy"):
+        (copy_dir / name).write_bytes(open(os.path.join(os.path.dirname(data), name), "rb").read())
+    capsys.readouterr()
+    res = tr.train(str(copy_dir / "dataset.npz"), run, resume=True, **kw)
+    assert res["step"] == 4 and "cannot be compared" in capsys.readouterr().err
+    assert _state(run)["dataset"] == pre.dataset_fingerprint(pre.load_dataset(data))
+
+
+def test_model_json_of_wrong_type_or_range_is_one_line(data, tmp_path):
+    """Issue 30, case 4: {"d_model": "big"} was a TypeError, {"n_heads": 0} a
+    ZeroDivisionError; each is now one line naming --model-json and the field."""
+    base = ["--data", data, "--out", str(tmp_path / "r"), "--threads", "1", "--steps", "1"]
+    for over, says in (({"d_model": "big"}, "d_model='big' must be an integer >= 1"),
+                       ({"n_heads": 0}, "n_heads=0 must be an integer >= 1"),
+                       ({"eps_ot": -1}, "eps_ot=-1 must be a number > 0"),
+                       ({"max_pool": "yes"}, "max_pool='yes' must be true or false"),
+                       ({"unet_dims": "64"}, "unet_dims='64' must be a non-empty list"),
+                       ({"n_heads": 3}, "divisible by n_heads=3")):
+        code = _main_error(base + ["--model-json", json.dumps({**TINY, **over})])
+        assert code.startswith("error: --model-json: ") and says in code and "\n" not in code
+    assert not os.path.exists(tmp_path / "r")
+
+
+def test_out_under_a_file_is_one_line_and_writes_nothing(data, tmp_path):
+    """Issue 30, case 3 (03_train): --out some_file/run was a NotADirectoryError."""
+    blocker = tmp_path / "a_file"
+    blocker.write_bytes(b"keep me")
+    code = _main_error(["--data", data, "--out", str(blocker / "run"), "--threads", "1",
+                        "--model-json", json.dumps(TINY), "--steps", "1"])
+    assert code == f"error: --out {blocker / 'run'}: {blocker} is a file, not a folder"
+    assert blocker.read_bytes() == b"keep me" and os.listdir(tmp_path) == ["a_file"]
+
+
+def test_truncated_or_foreign_checkpoint_message_is_whole(tmp_path):
+    """Issue 30, case 5: torch's message was cut at 120 characters, mid-word; random
+    bytes are named as not a torch.save file."""
+    path = str(tmp_path / "ckpt.pt")
+    torch.save({"schema_version": ck.SCHEMA_VERSION, "x": torch.zeros(3000)}, path)
+    raw = open(path, "rb").read()
+    (tmp_path / "cut.pt").write_bytes(raw[:100])
+    with pytest.raises(ck.CheckpointError) as e:
+        ck.read_checkpoint(str(tmp_path / "cut.pt"))
+    assert str(e.value) == (f"{tmp_path / 'cut.pt'}: not a readable checkpoint (truncated or "
+                            f"damaged: RuntimeError: PytorchStreamReader failed reading zip "
+                            f"archive: failed finding central directory)")
+    (tmp_path / "noise.pt").write_bytes(np.random.default_rng(0).bytes(2000))
+    with pytest.raises(ck.CheckpointError, match=r"noise\.pt: not a readable checkpoint \(not "
+                       r"a torch\.save file: its first bytes are not those of a zip archive\)$"):
+        ck.read_checkpoint(str(tmp_path / "noise.pt"))
+
+
+def test_a_killed_checkpoint_write_leaves_no_tmp_file_for_long(tmp_path):
+    """Issue 30, case 5: a write killed before its os.replace leaves ckpt.pt.PID.tmp; the
+    next write of ckpt.pt removes it (its process is gone), never a live writer's."""
+    from lib.files import atomic_torch_save
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    stale = tmp_path / f"{ck.CKPT_NAME}.{dead.pid}.tmp"
+    live = tmp_path / f"{ck.CKPT_NAME}.{os.getppid()}.tmp"
+    other = tmp_path / f"meta.json.{dead.pid}.tmp"
+    for p in (stale, live, other):
+        p.write_bytes(b"half a checkpoint")
+    atomic_torch_save({"step": 1}, str(tmp_path / ck.CKPT_NAME))
+    assert not stale.exists() and live.exists() and other.exists()
+    assert torch.load(str(tmp_path / ck.CKPT_NAME), weights_only=True) == {"step": 1}
