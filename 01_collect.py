@@ -443,6 +443,12 @@ class PegTask(Task):
     est_yaw_noise_rad = math.radians(1.0)   # the expert's hole yaw (walk axes): +-1 deg
     workspace_lo = np.array([0.45, -0.10, 0.0])
     workspace_hi = np.array([0.65, 0.10, 0.20])
+    # 04_rollout's lateral-lead clamp in contact: the target stays within 0.6 mm of the TCP
+    # sideways (0.9 N at K_xy; the walk's own 0.4 mm steps pass). In the hole a policy's
+    # xy target drifted 1-2.6 mm and pushed the peg into a wall past 5 N; the expert
+    # follows the peg sideways there. Measured on tuning seeds 5000-5099, one checkpoint:
+    # 93/100 without (7 force aborts), 100/100 with (RESULTS.md).
+    max_xy_lead_m = 0.0006
 
     def build(self, rng):
         p, cid = self.p, self.cid

@@ -689,7 +689,18 @@ def rollout_with_cutoff(policy, normalizer, ckpt, seed, n_infer, n_action, cutof
 _W = {}  # per-worker state: the loaded policy and the settings
 
 
+def _exit_with_parent(parent_pid, poll_s=1.0):
+    """A worker's watchdog thread: end the process once its parent is gone. A killed
+    evaluation (SIGTERM, SIGKILL) runs no clean-up, and its spawned workers would go on
+    simulating for nobody, on the cores the next job needs."""
+    while os.getppid() == parent_pid:
+        time.sleep(poll_s)
+    os._exit(1)
+
+
 def _worker_init(settings):
+    import threading
+    threading.Thread(target=_exit_with_parent, args=(os.getppid(),), daemon=True).start()
     torch.set_num_threads(1)
     policy, normalizer, ckpt, _ = load_checkpoint(settings["ckpt"], settings["task"],
                                                   settings["extra_mask"])

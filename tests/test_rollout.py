@@ -835,7 +835,7 @@ def test_clamp_bounds_the_lateral_lead_only_in_contact():
     air = np.array([0.01, 0.0, 0.3, 0.0, 0.0, 0.0])
     for w, c in ((air, cl), (None, cl), (pressed, R.Clamp(lo, hi, max_z_lead_m=0.005))):
         np.testing.assert_allclose(c(want, q, 0.02, prev, q, 0.02, tcp, w)[0], want, atol=1e-12)
-    assert R.task_max_xy_lead_m("peg") == 0.0 and R.task_max_xy_lead_m("erase") == 0.0
+    assert R.task_max_xy_lead_m("peg") == 0.0006 and R.task_max_xy_lead_m("erase") == 0.0
     assert R.task_max_xy_lead_m("connector") == 0.0006
 
 
@@ -901,3 +901,54 @@ def test_a_worker_that_reads_other_weights_refuses_to_run(ckpt_path, monkeypatch
         R._worker_run(1000)
     with pytest.raises(R.RolloutError, match="replaced while the evaluation started"):
         next(R._worker_run_batch([1000], 1))
+
+
+@pytest.mark.slow
+def test_an_evaluation_worker_ends_when_its_parent_is_killed(tmp_path):
+    """_exit_with_parent: a spawned worker whose main process is SIGKILLed (no clean-up
+    runs) ends by itself instead of simulating on for nobody."""
+    import signal
+    import subprocess
+    import sys
+    import time
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    pid_file = tmp_path / "child.pid"
+    # the parent: spawns a child that runs the watchdog and then sleeps for a minute
+    code = (
+        "import importlib, multiprocessing as mp, os, sys, time\n"
+        f"sys.path.insert(0, {root!r})\n"
+        "def child(path):\n"
+        "    import threading\n"
+        "    R = importlib.import_module('04_rollout')\n"
+        "    threading.Thread(target=R._exit_with_parent, args=(os.getppid(), 0.05), daemon=True).start()\n"
+        "    open(path, 'w').write(str(os.getpid()))\n"
+        "    time.sleep(60)\n"
+        "if __name__ == '__main__':\n"
+        f"    p = mp.get_context('spawn').Process(target=child, args=({str(pid_file)!r},))\n"
+        "    p.start()\n"
+        "    time.sleep(60)\n")
+    script = tmp_path / "parent.py"       # a file: spawn re-imports the child function from it
+    script.write_text(code)
+    parent = subprocess.Popen([sys.executable, str(script)], cwd=root)
+    try:
+        t0 = time.time()
+        while not (pid_file.exists() and pid_file.read_text()) and time.time() - t0 < 60:
+            assert parent.poll() is None, "the parent process failed to start its worker"
+            time.sleep(0.05)
+        child = int(pid_file.read_text())
+        os.kill(parent.pid, signal.SIGKILL)
+        parent.wait()
+        t0 = time.time()
+        alive = True
+        while alive and time.time() - t0 < 10:
+            try:
+                os.kill(child, 0)
+                # a zombie has ended; only the reaper is missing
+                alive = "zombie" not in open(f"/proc/{child}/status").read()
+            except (ProcessLookupError, FileNotFoundError):
+                alive = False
+            time.sleep(0.05)
+        assert not alive, "the worker outlived its killed parent by 10 s"
+    finally:
+        if parent.poll() is None:
+            parent.kill()
