@@ -24,6 +24,7 @@ ENTRY_POINTS = [
     ("tools/erase_visibility.py", "--seeds"),
     ("tools/experiments.py", "--help"),
     ("tools/lead_trace.py", "--help"),
+    ("tools/ot_focus.py", "--ckpt"),
     ("tools/learning_curve.py", "--help"),
     ("tools/parallax.py", "--data"),
     ("tools/parity.py", "--help"),
