@@ -507,8 +507,9 @@ class NoiseKeyedSpy:
 @pytest.mark.slow
 def test_batched_rollouts_match_one_at_a_time(tiny):
     """rollout_batch (3 slots, 6 seeds: slots refill at different steps) against
-    rollout_episode seed by seed. A 1 N force limit makes the untrained policy abort at
-    steps 15-19 or time out at 20, so the episodes end at different rounds.
+    rollout_episode seed by seed. A 0.5 N force limit makes the untrained policy's own
+    accelerations abort it at steps 3-5 (the peg starts 5-7 cm above the block, out of
+    reach in the 2 s), so the episodes end at different rounds.
     Same outcome per seed; the decisions agree to float32 rounding, not bit for bit:
     the batched calls (convolutions and matmuls at batch 3, the new frames of all slots
     encoded together) sum in another order than at batch 1. Measured here: max |diff|
@@ -519,7 +520,7 @@ def test_batched_rollouts_match_one_at_a_time(tiny):
     untrained one's x0 mostly clips to [-1, 1] there."""
     policy, normalizer, _ = tiny
     seeds = list(range(1000, 1006))
-    kw = dict(n_infer=3, n_action=4, timeout_s=2.0, force_limit_n=1.0)
+    kw = dict(n_infer=3, n_action=4, timeout_s=2.0, force_limit_n=0.5)
     one, bat = NoiseKeyedSpy(policy), NoiseKeyedSpy(policy)
     ref = {s: R.rollout_episode(one, normalizer, CKPT_STUB, s, **kw) for s in seeds}
     got = list(R.rollout_batch(bat, normalizer, CKPT_STUB, seeds, envs=3, **kw))
@@ -529,7 +530,7 @@ def test_batched_rollouts_match_one_at_a_time(tiny):
         for key in ("success", "reason", "steps", "decisions", "time_s", "clamped", "attempt"):
             assert r[key] == a[key], (r["seed"], key)
         np.testing.assert_allclose(r["final_tcp_pos"], a["final_tcp_pos"], rtol=0, atol=1e-5)
-    assert len({r["steps"] for r in got}) >= 3                  # episodes of several lengths
+    assert len({r["steps"] for r in got}) >= 3, [(r["steps"], r["reason"]) for r in got]
     assert max(bat.batches) == 3 and set(one.batches) == {1}
     assert sum(bat.batches) == sum(r["decisions"] for r in got) and len(bat.batches) < len(one.batches)
     # every decision of every seed was made in both, from its own noise

@@ -50,6 +50,11 @@ X = import_stage("05_explain")
 
 FOOTPRINT_HALF_M = 0.015      # the opening (10.05 mm half width) and its 5 mm rim band
 FOOTPRINT_GRID = 13           # points per side of the projected lattice
+# The first move's frames: the xy servo closes the 20-40 mm in about 2 s, then the peg
+# descends over the hole for 10-14 s. So most approach frames show the hole under the peg;
+# the frames of steps 1..EARLY_STEPS are those where it is still off to one side and the
+# image says which way to go. They are reported apart, and drawn.
+EARLY_STEPS = 10
 
 
 def hole_pixels(tcp_pos, tcp_quat, task, size):
@@ -89,7 +94,7 @@ def episode_focus(policy, normalizer, path, grid_hw):
     try:
         expl = X.explain_episode(policy, normalizer, arrays, task=meta["task"])
         S = int(policy.cfg.image_size)
-        focus, contrast, share, patches = [], [], [], []
+        focus, contrast, share, patches, early = [], [], [], [], []
         for k in np.flatnonzero(expl.phase == 0):
             px = hole_pixels(arrays["tcp_pos"][k], arrays["tcp_quat"][k], task, S)
             if not len(px):
@@ -100,15 +105,16 @@ def episode_focus(policy, normalizer, path, grid_hw):
             focus.append(z[P].sum() / (len(P) / z.size))
             contrast.append(z.max() / max(z.min(), 1e-12))
             patches.append((k, P))
+            early.append(1 <= k <= EARLY_STEPS)
     finally:
         env.close()
     return dict(expl=expl, focus=np.array(focus), contrast=np.array(contrast),
-                share=np.array(share), patches=patches)
+                share=np.array(share), patches=patches, early=np.array(early, bool))
 
 
 def draw(rows, grid_hw, path):
-    """Up to 8 episodes: the middle approach frame, RGB with its zeta heatmap over it and
-    the hole's patches outlined."""
+    """Up to 8 episodes: an early approach frame (step 2: the hole still off to one side),
+    RGB with its zeta heatmap over it and the hole's patches outlined."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -185,10 +191,12 @@ def main(argv=None):
         if len(r["focus"]):
             per_ep.append(dict(episode=os.path.basename(f), frames=len(r["focus"]),
                                focus_mean=float(r["focus"].mean()),
+                               focus_early_mean=float(r["focus"][r["early"]].mean())
+                               if r["early"].any() else None,
                                share_mean=float(r["share"].mean()),
                                contrast_median=float(np.median(r["contrast"]))))
-            mid = len(r["patches"]) // 2
-            rows.append((name, r["expl"], r["patches"][mid], float(r["focus"][mid])))
+            j = min(2, len(r["patches"]) - 1)           # step 2 where the approach has it
+            rows.append((name, r["expl"], r["patches"][j], float(r["focus"][j])))
     ratios, phases = np.concatenate(ratios), np.concatenate(phases)
     by_phase = {}
     for p in np.unique(phases):
@@ -199,6 +207,9 @@ def main(argv=None):
     res = dict(ckpt=os.path.abspath(args.ckpt), step=int(ckpt["step"]), episodes=len(files),
                approach_frames=int(sum(e["frames"] for e in per_ep)),
                focus_mean=float(fm.mean()), focus_min_episode=float(fm.min()),
+               focus_early_mean=float(np.mean([e["focus_early_mean"] for e in per_ep
+                                               if e["focus_early_mean"] is not None])),
+               early_steps=EARLY_STEPS,
                focus_max_episode=float(fm.max()),
                share_on_hole_mean=float(np.mean([e["share_mean"] for e in per_ep])),
                contrast_median=float(np.median([e["contrast_median"] for e in per_ep])),
@@ -208,7 +219,8 @@ def main(argv=None):
     draw(rows, grid_hw, os.path.join(args.out, "ot_focus.png"))
     print(f"{len(files)} episodes, {res['approach_frames']} approach frames: focus on the hole "
           f"{res['focus_mean']:.2f} (1 = uniform; per episode {res['focus_min_episode']:.2f}-"
-          f"{res['focus_max_episode']:.2f}), zeta share on the hole's patches "
+          f"{res['focus_max_episode']:.2f}; steps 1-{EARLY_STEPS} {res['focus_early_mean']:.2f}), "
+          f"zeta share on the hole's patches "
           f"{res['share_on_hole_mean']:.3f}, zeta max/min median {res['contrast_median']:.2f}")
     for ph, v in by_phase.items():
         print(f"  {ph:10s} force {v['force']:.3f}  pose {v['pose']:.3f}  vision {v['vision']:.3f}  "
