@@ -4,7 +4,7 @@
 #   -> 04 evaluate on held-out seeds -> 05 explain one held-out episode,
 # then a final report with each stage's share of the wall time. The task is peg unless
 # TASK says otherwise (TASK=connector or TASK=erase: the same stages, with the task's
-# recipe flags below; the connector adds one stage, its encoder pretraining).
+# recipe flags below; the peg and the connector add one stage, their encoder pretraining).
 #
 #   bash reproduce.sh              # the quick reproduction (SO-TA only)
 #   TASK=connector bash reproduce.sh cutoff
@@ -21,7 +21,7 @@
 # Every stage is resumable: rerunning the script skips what is already on disk.
 # Knobs (environment variables): TASK (a name in 01_collect.TASKS: peg, connector, erase), EPISODES (demonstrations), EVAL_EPISODES (rollouts),
 # EVAL_SEED (first held-out seed), IMAGE_SIZE, DATA, RUNS, STEPS (training steps; empty
-# keeps the preset's), ENCODER_STEPS (the connector's encoder pretraining), PY (python
+# keeps the preset's), ENCODER_STEPS (the peg's and connector's encoder pretraining), PY (python
 # interpreter); for experiments also EXPLAIN_EPISODES,
 # VIDEOS=0, TIMEOUT, N_INFER, TRAIN_THREADS (tools/experiments.py --help).
 set -euo pipefail
