@@ -363,16 +363,15 @@ def _bench_no_vision(job):
     return ok
 
 
-def measure_hole_visibility(seeds=range(20), grid=7, half_m=0.015):
+def measure_hole_visibility(seeds=range(20), grid=7, half_m=None):
     """The peg's hole in the wrist camera at the start pose: a grid x grid lattice of
     points over the opening and its rim band (+-half_m in the hole frame, 0.1 mm above
     the block top) is projected through the camera model (tools/parallax.camera_pose);
     a point counts as seen when it lies inside the 60 deg field of view and a ray from
     the camera reaches it without hitting the robot (the peg is what can hide it).
     -> the seen share per seed: min, 5th percentile, median, and the seeds below 50%."""
-    from tools.parallax import camera_pose
-    lim = math.tan(math.radians(C.CAMERA_FOV_DEG / 2))
-    g = np.linspace(-half_m, half_m, grid)
+    from tools.parallax import HOLE_FOOTPRINT_HALF_M, camera_pose, hole_lattice, in_view, to_camera
+    half_m = HOLE_FOOTPRINT_HALF_M if half_m is None else half_m
     shares = []
     for s in seeds:
         env = C.make_env("peg", s, 8)
@@ -381,16 +380,9 @@ def measure_hole_visibility(seeds=range(20), grid=7, half_m=0.015):
         t, p = env.task, env.p
         tp, tq = env.robot.tcp_pose()[:2]
         eye, Rc = camera_pose(tp, tq, t.tool_tip_in_hand_m)
-        c, sn = math.cos(t.hole_yaw), math.sin(t.hole_yaw)
-        seen = 0
-        for a in g:
-            for b in g:
-                w = np.array([t.hole_xy[0] + c * a - sn * b, t.hole_xy[1] + sn * a + c * b,
-                              t.top_z + 1e-4])
-                d = Rc.T @ (w - eye)                 # camera frame: (up, right, depth)
-                if d[2] <= 0 or abs(d[0] / d[2]) > lim or abs(d[1] / d[2]) > lim:
-                    continue
-                seen += p.rayTest(list(eye), list(w), physicsClientId=env.cid)[0][0] != env.robot.id
+        pts = hole_lattice(t, half_m, grid, dz_m=1e-4)
+        seen = sum(p.rayTest(list(eye), list(w), physicsClientId=env.cid)[0][0] != env.robot.id
+                   for w in pts[in_view(to_camera(pts, eye, Rc))])
         shares.append(seen / grid ** 2)
         env.close()
     sh = np.array(shares)

@@ -42,13 +42,13 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 from lib import import_stage  # noqa: E402
 from lib.checkpoint import CheckpointError, load_policy  # noqa: E402
 from lib.files import atomic_write_json  # noqa: E402
-from tools.parallax import camera_pose  # noqa: E402
+from tools.parallax import (HOLE_FOOTPRINT_HALF_M, camera_pose, hole_lattice,  # noqa: E402
+                            in_view, to_camera)
 
 C = import_stage("01_collect")
 pre = import_stage("02_preprocess")
 X = import_stage("05_explain")
 
-FOOTPRINT_HALF_M = 0.015      # the opening (10.05 mm half width) and its 5 mm rim band
 FOOTPRINT_GRID = 13           # points per side of the projected lattice
 # The first move's frames: the xy servo closes the 20-40 mm in about 2 s, then the peg
 # descends over the hole for 10-14 s. So most approach frames show the hole under the peg;
@@ -62,17 +62,12 @@ def hole_pixels(tcp_pos, tcp_quat, task, size):
     image at this TCP pose; points outside the image are dropped. Image up = camera x,
     right = camera y (Env.wrist_view); the field of view is CAMERA_FOV_DEG on both axes."""
     eye, Rc = camera_pose(tcp_pos, tcp_quat, task.tool_tip_in_hand_m)
+    d = to_camera(hole_lattice(task, HOLE_FOOTPRINT_HALF_M, FOOTPRINT_GRID), eye, Rc)
+    d = d[in_view(d)]
     lim = math.tan(math.radians(C.CAMERA_FOV_DEG / 2))
-    g = np.linspace(-FOOTPRINT_HALF_M, FOOTPRINT_HALF_M, FOOTPRINT_GRID)
-    a, b = np.meshgrid(g, g)
-    c, s = math.cos(task.hole_yaw), math.sin(task.hole_yaw)
-    w = np.stack([task.hole_xy[0] + c * a - s * b, task.hole_xy[1] + s * a + c * b,
-                  np.full_like(a, task.top_z)], -1).reshape(-1, 3)
-    d = (w - eye) @ Rc                                    # camera frame: (up, right, depth)
-    up, right = d[:, 0] / d[:, 2], d[:, 1] / d[:, 2]
-    row = (1.0 - up / lim) / 2.0 * size
-    col = (1.0 + right / lim) / 2.0 * size
-    ok = (d[:, 2] > 0) & (row >= 0) & (row < size) & (col >= 0) & (col < size)
+    row = (1.0 - d[:, 0] / d[:, 2] / lim) / 2.0 * size
+    col = (1.0 + d[:, 1] / d[:, 2] / lim) / 2.0 * size
+    ok = (row < size) & (col < size)          # in view but on the image's far edge
     return np.stack([row[ok], col[ok]], -1)
 
 
@@ -214,7 +209,7 @@ def main(argv=None):
                share_on_hole_mean=float(np.mean([e["share_mean"] for e in per_ep])),
                contrast_median=float(np.median([e["contrast_median"] for e in per_ep])),
                modal_ratios_by_phase=by_phase, per_episode=per_ep,
-               grid=list(grid_hw), footprint_half_m=FOOTPRINT_HALF_M)
+               grid=list(grid_hw), footprint_half_m=HOLE_FOOTPRINT_HALF_M)
     atomic_write_json(os.path.join(args.out, "ot_focus.json"), res)
     draw(rows, grid_hw, os.path.join(args.out, "ot_focus.png"))
     print(f"{len(files)} episodes, {res['approach_frames']} approach frames: focus on the hole "

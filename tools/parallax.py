@@ -42,6 +42,33 @@ def camera_pose(tcp_pos, tcp_quat, tool_tip_in_hand_m):
     return hand + R @ np.array(C.CAMERA_IN_HAND["xyz"]), R @ pitch
 
 
+def to_camera(points, eye, Rc):
+    """World points (n, 3) -> camera-frame coordinates (n, 3): (up, right, depth)."""
+    return (np.asarray(points, float) - eye) @ Rc
+
+
+def in_view(d):
+    """Camera-frame points (n, 3) -> mask of those in front of the camera and inside its
+    CAMERA_FOV_DEG field of view on both image axes."""
+    lim = np.tan(np.radians(C.CAMERA_FOV_DEG / 2))
+    return (d[:, 2] > 0) & (np.abs(d[:, 0]) <= lim * d[:, 2]) & (np.abs(d[:, 1]) <= lim * d[:, 2])
+
+
+# The peg hole as the camera sees it: the opening (10.05 mm half width) and the 5 mm dark
+# rim band around it (01_collect.PegTask._hole_visual), in the hole frame.
+HOLE_FOOTPRINT_HALF_M = 0.015
+
+
+def hole_lattice(task, half_m, n, dz_m=0.0):
+    """An n x n lattice of world points over +-half_m of the peg hole's frame (centre
+    hole_xy, rotated by hole_yaw), dz_m above the block top. -> (n * n, 3)"""
+    g = np.linspace(-half_m, half_m, n)
+    a, b = np.meshgrid(g, g)
+    c, s = np.cos(task.hole_yaw), np.sin(task.hole_yaw)
+    return np.stack([task.hole_xy[0] + c * a - s * b, task.hole_xy[1] + s * a + c * b,
+                     np.full_like(a, task.top_z + dz_m)], -1).reshape(-1, 3)
+
+
 def target_xyz(env):
     """The target's centre (world, m): Task.target_xyz, or an error for a task without one."""
     s = env.task.target_xyz()
@@ -83,7 +110,7 @@ def approach_rows(raw):
             env.close()
         for k in np.flatnonzero(a["phase"] == 0)[::2]:
             eye, Rc = camera_pose(a["tcp_pos"][k], a["tcp_quat"][k], tip)
-            d = Rc.T @ (s - eye)                          # camera frame: (up, right, depth)
+            d = to_camera(s[None], eye, Rc)[0]            # camera frame: (up, right, depth)
             off = s[:2] - a["tcp_pos"][k][:2]
             rows.append((i, d[1] / d[2], d[0] / d[2], a["tcp_pos"][k][2], off[0], off[1]))
     return np.array(rows), task
