@@ -115,6 +115,8 @@ class TrainConfig:
     n_draws: int = 1           # noise draws per encoded observation window
     micro_batch: int = 0       # >0: accumulate gradients over chunks of this many windows
     aug_shift_px: int = 4      # random shift of +-px per distinct frame (train only)
+    feature_cache: int = 0     # >0 (frozen encoder only): Z_img of every frame computed once
+                               # for this many shifts (FeatureCache); 0 encodes every step
     log_every: int = 100       # steps between metrics lines (and validation)
     ckpt_every: int = 500      # steps between checkpoints
     keep_every: int = 0        # >0: also keep ckpt_STEP.pt every this many steps (curves)
@@ -298,7 +300,8 @@ class RunSampler:
 class Batch:
     """One batch: the distinct frames and gathers into them.
 
-    img (U, 3, H, W) float in [0, 1], channels_last; inv (B, T_w) long: row of img for
+    img (U, 3, H, W) float in [0, 1], channels_last (with a FeatureCache: the frames'
+    tokens Z_img (U, N_patch, d_model) instead); inv (B, T_w) long: row of img for
     each window frame; force (B, T_w, 9), pose (B, T_w, 10), actions (B, T_h, 10),
     all normalised to [-1, 1] by the training normaliser.
     """
@@ -329,8 +332,13 @@ def random_shift(frames, max_px, rng):
     frames (U, H, W, 3) uint8 torch. This equals 'pad max_px with edge replication,
     then a random crop of H x W' (Diffusion Policy / DrQ-style), done as one gather.
     """
+    return shift_frames(frames, rng.integers(-max_px, max_px + 1, size=(frames.shape[0], 2)))
+
+
+def shift_frames(frames, d):
+    """frames (U, H, W, 3) shifted by the integer rows (dy, dx) of d (U, 2), edges replicated."""
     U, H, W, _ = frames.shape
-    d = torch.from_numpy(rng.integers(-max_px, max_px + 1, size=(U, 2)))
+    d = torch.as_tensor(d, dtype=torch.int64)
     rows = (torch.arange(H)[None, :] + d[:, :1]).clamp_(0, H - 1)     # (U, H)
     cols = (torch.arange(W)[None, :] + d[:, 1:]).clamp_(0, W - 1)     # (U, W)
     u = torch.arange(U)[:, None, None]
@@ -353,32 +361,95 @@ class BatchMaker:
         self.action = f32(normalizer.normalize("action", np.asarray(ds.action)))
         self.obs_idx = np.asarray(ds.obs_idx, dtype=np.int64)
         self.act_idx = np.asarray(ds.act_idx, dtype=np.int64)
+        self.cache = None            # a FeatureCache: batches then carry tokens, not images
 
     def make(self, pairs, shift_px=0, rng=None):
         obs = self.obs_idx[pairs]                                  # (B, T_w) step ids
         act = self.act_idx[pairs]                                  # (B, T_h)
         uniq, inv = np.unique(obs, return_inverse=True)
-        frames = torch.from_numpy(np.asarray(self.frames[uniq]))   # (U, H, W, 3) uint8
-        if shift_px > 0:
-            frames = random_shift(frames, shift_px, rng)
-        img = sota.frames_to_tensor(frames)                        # (U, 3, H, W), channels_last
+        if self.cache is not None:   # Z_img (U, N_patch, d_model): one cached shift each
+            img = self.cache.tokens_of(uniq, shift_px > 0, rng)
+        else:
+            frames = torch.from_numpy(np.asarray(self.frames[uniq]))   # (U, H, W, 3) uint8
+            if shift_px > 0:
+                frames = random_shift(frames, shift_px, rng)
+            img = sota.frames_to_tensor(frames)                    # (U, 3, H, W), channels_last
         return Batch(img, torch.from_numpy(inv.reshape(obs.shape)),
                      torch.from_numpy(self.force[obs]), torch.from_numpy(self.pose[obs]),
                      torch.from_numpy(self.action[act]))
+
+
+class FeatureCache:
+    """The frozen encoder's tokens Z_img of every frame, computed once before training.
+
+    With --freeze-encoder nothing in `Policy.encode_frames` learns (the ResNet, the patch
+    projection and the fixed 2D PE), so a frame's tokens are the same at every step: the
+    ResNet forward, most of a frozen-encoder step, can be paid once per frame instead of
+    once per step. The image augmentation is kept in a cheaper form: each frame is
+    encoded at `n_variants` shifts, variant 0 unshifted and the others at a random
+    integer shift in [-shift_px, shift_px] fixed per (frame, variant); a training batch
+    takes one variant per distinct frame at random, validation the unshifted one. So
+    the augmentation draws from n_variants shifts per frame instead of (2 shift_px + 1)^2.
+    Memory: n_variants x frames x N_patch x d_model float32 (374 MB a variant for the
+    peg's 29k frames at the quick preset).
+    """
+
+    def __init__(self, policy, frames, n_variants, shift_px, seed, chunk=256, progress=True):
+        n, K = len(frames), int(n_variants)
+        shifts = np.zeros((K, n, 2), np.int64)         # variant 0: no shift
+        for k in range(1, K):
+            rng = np.random.default_rng(step_seed(seed, 0, k, 3))
+            shifts[k] = rng.integers(-shift_px, shift_px + 1, size=(n, 2))
+        self.tokens = None
+        bar = None
+        if progress:
+            from tqdm import tqdm
+            bar = tqdm(total=K * n, desc="cache Z_img", unit="frame", dynamic_ncols=True,
+                       mininterval=1.0)
+        was_training = policy.training
+        policy.eval()
+        with torch.no_grad():
+            for a in range(0, n, chunk):
+                raw = torch.from_numpy(np.array(frames[a:a + chunk]))     # (c, H, W, 3) copy
+                for k in range(K):
+                    x = shift_frames(raw, shifts[k, a:a + len(raw)]) if k else raw
+                    Z = policy.encode_frames(sota.frames_to_tensor(x)).float()
+                    if self.tokens is None:
+                        self.tokens = torch.empty((K, n) + tuple(Z.shape[1:]))
+                    self.tokens[k, a:a + len(raw)] = Z
+                    if bar is not None:
+                        bar.update(len(raw))
+        policy.train(was_training)
+        if bar is not None:
+            bar.close()
+        self.n_variants = K
+
+    def tokens_of(self, frame_ids, augment, rng):
+        """(U, N_patch, d_model) tokens of these frames: a random variant each when
+        augmenting (training), the unshifted one otherwise (validation)."""
+        k = (rng.integers(0, self.n_variants, size=len(frame_ids)) if augment and self.n_variants > 1
+             else np.zeros(len(frame_ids), np.int64))
+        return self.tokens[torch.from_numpy(k), torch.from_numpy(np.asarray(frame_ids))]
+
+    @property
+    def megabytes(self):
+        return self.tokens.numel() * self.tokens.element_size() / 2 ** 20
 
 
 # ---------------------------------------------------------------------------------------
 # The loss of one batch, as a module (so DDP can wrap it)
 # ---------------------------------------------------------------------------------------
 class PolicyLoss(nn.Module):
-    """eq. (diff_eps) for a Batch: encode distinct frames once, gather, fuse, denoise."""
+    """eq. (diff_eps) for a Batch: encode distinct frames once, gather, fuse, denoise.
+    cached: the batches carry the frames' tokens (FeatureCache) in place of images."""
 
-    def __init__(self, policy):
+    def __init__(self, policy, cached=False):
         super().__init__()
-        self.policy = policy
+        self.policy, self.cached = policy, bool(cached)
 
     def forward(self, img, inv, force, pose, actions, n_draws: int = 1):
-        Z = self.policy.encode_frames(img)            # (U, N_patch, d_model) or (U, d)
+        # (U, N_patch, d_model), or (U, 1, d_vis) for concat
+        Z = img if self.cached else self.policy.encode_frames(img)
         # Gather each window's frames: (B, T_w, N_patch, d_model). index_select, not
         # Z[inv]: the backward of advanced indexing (index_put_ with accumulate) adds the
         # gradients of a frame shared by several windows in a thread-dependent order on
@@ -396,7 +467,7 @@ def validation_loss(policy, maker, pairs, batch_size, n_draws, device, amp):
         return None
     was_training = policy.training
     policy.eval()
-    loss_fn = PolicyLoss(policy)
+    loss_fn = PolicyLoss(policy, cached=maker.cache is not None)
     total, n = 0.0, 0
     devices = [device] if device.type == "cuda" else []
     with torch.random.fork_rng(devices=devices):
@@ -827,6 +898,11 @@ def _setup(data, out, fusion, mask, preset, cfg, tcfg, device, resume, steps, th
     policy = sota.Policy(cfg, fusion=fusion, mask=mask).to(device)  # channels_last inside
     if freeze_encoder and not init_encoder:
         raise TrainError("--freeze-encoder needs --init-encoder FILE (the weights to keep)")
+    if tcfg.feature_cache and not freeze_encoder:
+        raise TrainError("--feature-cache needs --freeze-encoder: a trained encoder's "
+                         "tokens change at every step")
+    if tcfg.feature_cache and "image" in mask:
+        raise TrainError("--feature-cache with --mask image: there is nothing to cache")
     if init_encoder:                             # before the EMA copies the weights
         loaded = load_encoder(policy, init_encoder)
         if freeze_encoder:   # exactly the tensors from the file; AdamW skips grad-less ones
@@ -846,7 +922,11 @@ def _setup(data, out, fusion, mask, preset, cfg, tcfg, device, resume, steps, th
               tcfg.batch_size // world, ds, maker, sampler, val_pairs, policy, opt, ema,
               amp, scaler, info, dataset_fp=pre.dataset_fingerprint(ds))
     _resume_or_start(run, resume)
-    run.loss_fn = PolicyLoss(policy)
+    if tcfg.feature_cache:           # after resume: the tokens of the weights in use
+        maker.cache = FeatureCache(policy, ds.frames, tcfg.feature_cache, tcfg.aug_shift_px,
+                                   tcfg.seed, progress=run.is_main)
+        info["feature_cache_mb"] = round(maker.cache.megabytes, 1)
+    run.loss_fn = PolicyLoss(policy, cached=maker.cache is not None)
     if world > 1:
         # With the image masked the policy skips its ResNet: those weights get no grad.
         run.loss_fn = nn.parallel.DistributedDataParallel(
@@ -953,6 +1033,8 @@ TRAIN_FLAGS = (
      "change of z step) this many times more often than the rest (1 = uniform)"),
     ("start_weight", float, 1, "draw the windows whose history still holds the start (the "
      "first T_w steps of an episode) this many times more often (1 = off)"),
+    ("feature_cache", int, 0, "with --freeze-encoder: encode every frame once, at this many "
+     "augmentation shifts (the first unshifted), instead of at every step (0 = off)"),
     ("keep_every", int, 0, "also keep a copy ckpt_STEP.pt every this many steps (learning curves)"),
     ("seed", int, 0, "seed of weights, batches, noise"),
 )

@@ -776,9 +776,17 @@ class EMA:
         d = self.decay()
         # One multi-tensor kernel per op instead of two small ops per parameter (~100
         # tensors); the same element-wise arithmetic as pe.mul_(d).add_(p, alpha=1-d).
-        ema_p = list(self.model.parameters())
+        # A frozen weight (requires_grad False, e.g. 03_train --freeze-encoder) is copied:
+        # d*p + (1-d)*p is not p in floating point, and the EMA encoder must stay the one
+        # whose tokens 03_train caches.
+        pairs = list(zip(self.model.parameters(), model.parameters()))
+        ema_p = [pe for pe, p in pairs if p.requires_grad]
         torch._foreach_mul_(ema_p, d)
-        torch._foreach_add_(ema_p, [p.detach() for p in model.parameters()], alpha=1 - d)
+        torch._foreach_add_(ema_p, [p.detach() for pe, p in pairs if p.requires_grad],
+                            alpha=1 - d)
+        for pe, p in pairs:
+            if not p.requires_grad:
+                pe.copy_(p)
         for be, b in zip(self.model.buffers(), model.buffers()):
             be.copy_(b)
         self.step += 1

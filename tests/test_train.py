@@ -396,8 +396,9 @@ def test_cpu_mixed_precision_is_bf16_where_the_cpu_has_it_and_sinkhorn_stays_fp3
 
 def test_freeze_encoder_keeps_the_loaded_weights_and_trains_the_rest(data, tmp_path):
     """--init-encoder FILE --freeze-encoder: after training steps, every tensor from
-    the file is bit-identical to the file's in the weights (in the EMA to rounding: the
-    average d e + (1 - d) w of equal values), while the other parameters have moved;
+    the file is bit-identical to the file's, in the weights and in the EMA (which copies
+    frozen weights: d e + (1 - d) w of equal values is not w in floating point), while
+    the other parameters have moved;
     without --init-encoder the flag is refused."""
     vp = importlib.import_module("tools.vision_probe")
     torch.manual_seed(5)
@@ -410,7 +411,7 @@ def test_freeze_encoder_keeps_the_loaded_weights_and_trains_the_rest(data, tmp_p
     got, ema = res["policy"].state_dict(), res["ema"].model.state_dict()
     for k, v in want.items():
         assert torch.equal(got[k], v), k
-        torch.testing.assert_close(ema[k], v, rtol=1e-6, atol=1e-7)
+        assert torch.equal(ema[k], v), k      # the EMA copies a frozen weight exactly
     fresh = sota.Policy(tiny_cfg(), fusion="sota").state_dict()
     moved = [k for k, v in got.items() if k not in want and v.dtype.is_floating_point
              and not torch.equal(v, fresh[k])]
@@ -419,6 +420,59 @@ def test_freeze_encoder_keeps_the_loaded_weights_and_trains_the_rest(data, tmp_p
     with pytest.raises(tr.TrainError, match="--freeze-encoder needs --init-encoder"):
         tr.train(data, str(tmp_path / "bad"), cfg=tiny_cfg(), tcfg=tiny_tcfg(), steps=1,
                  threads=1, progress=False, freeze_encoder=True)
+
+
+def test_feature_cache_holds_the_frozen_encoders_tokens_and_trains_as_without(data, tmp_path):
+    """--feature-cache K: (1) each cached variant is encode_frames of the frame shifted
+    by its recorded shift, rebuilt here with np.pad(mode="edge") + slicing, variant 0
+    unshifted; (2) without augmentation a cached run follows the uncached run of the same
+    seed (same windows, noise and tokens up to the ResNet's batch-size rounding): losses
+    and weights agree to 1e-4 after 4 steps; (3) it needs --freeze-encoder, and refuses
+    --mask image."""
+    vp = importlib.import_module("tools.vision_probe")
+    torch.manual_seed(5)
+    enc = str(tmp_path / "enc.pt")
+    vp.save_encoder(sota.Policy(tiny_cfg(), fusion="sota"), enc)
+    ds = pre.load_dataset(data)
+    pol = sota.Policy(tiny_cfg(), fusion="sota")
+    tr.load_encoder(pol, enc)
+    frames = np.asarray(ds.frames)
+    cache = tr.FeatureCache(pol, frames, 3, 4, seed=7, chunk=50, progress=False)
+    assert cache.tokens.shape[:2] == (3, len(frames)) and cache.megabytes > 0
+    for k in range(3):
+        rng = np.random.default_rng(tr.step_seed(7, 0, k, 3))
+        d = np.zeros((len(frames), 2), int) if k == 0 else rng.integers(-4, 5, size=(len(frames), 2))
+        if k:
+            assert np.abs(d).max() > 0
+        for u in (0, 17, len(frames) - 1):
+            dy, dx = d[u]
+            H, W = frames.shape[1:3]
+            padded = np.pad(frames[u], ((4, 4), (4, 4), (0, 0)), mode="edge")
+            ref = padded[4 + dy:4 + dy + H, 4 + dx:4 + dx + W]
+            with torch.no_grad():
+                Z = pol.encode_frames(sota.frames_to_tensor(torch.from_numpy(ref[None].copy())))
+            torch.testing.assert_close(cache.tokens[k, u], Z[0], rtol=1e-5, atol=1e-5)
+    runs = {}
+    for name, fc in (("plain", 0), ("cached", 2)):
+        losses = []
+        res = tr.train(data, str(tmp_path / name), cfg=tiny_cfg(), steps=4, threads=1,
+                       tcfg=tiny_tcfg(aug_shift_px=0, feature_cache=fc, log_every=1),
+                       progress=False, init_encoder=enc, freeze_encoder=True)
+        with open(tmp_path / name / tr.METRICS_NAME) as f:
+            losses = [json.loads(line)["loss"] for line in f]
+        runs[name] = (losses, res["policy"].state_dict(), res["val_loss"])
+    assert len(runs["plain"][0]) == 4
+    np.testing.assert_allclose(runs["cached"][0], runs["plain"][0], rtol=1e-4)
+    np.testing.assert_allclose(runs["cached"][2], runs["plain"][2], rtol=1e-4)
+    for k, v in runs["plain"][1].items():
+        torch.testing.assert_close(runs["cached"][1][k], v, rtol=1e-4, atol=1e-5)
+    with pytest.raises(tr.TrainError, match="--feature-cache needs --freeze-encoder"):
+        tr.train(data, str(tmp_path / "bad"), cfg=tiny_cfg(), steps=1, threads=1,
+                 tcfg=tiny_tcfg(feature_cache=1), progress=False)
+    with pytest.raises(tr.TrainError, match="--mask image"):
+        tr.train(data, str(tmp_path / "bad2"), cfg=tiny_cfg(), steps=1, threads=1, mask="image",
+                 tcfg=tiny_tcfg(feature_cache=1), progress=False, init_encoder=enc,
+                 freeze_encoder=True)
 
 
 def test_start_weights_mark_the_windows_whose_history_is_the_start(data):
