@@ -80,6 +80,12 @@ import sys
 import numpy as np
 
 from lib import import_stage
+from lib import layout as _layout
+# The feature layout has its one home in lib/layout.py (so that sota.py needs no
+# simulator); its names are this chapter's too.
+from lib.layout import (ACTION_NAMES, COP_FZ_FLOOR_N, EXTRA_NAMES, FEATURE_LAYOUT,  # noqa: F401
+                        FORCE_FLOOR_N, FORCE_NAMES, POSE_NAMES, T_H, T_W, TORQUE_FLOOR_NM,
+                        extra_of, extras_of)
 from lib.files import (atomic_open, atomic_savez, atomic_write_json, format_problem,
                        json_default, new_digest, out_dir_problem)
 from lib.rotations import (ID6, matmul3, matrix_from_rot6d, matrix_to_quat, quat_normalize,
@@ -90,8 +96,6 @@ C = import_stage("01_collect")        # the episode format and its reader
 # ---------------------------------------------------------------------------------------
 # Config
 # ---------------------------------------------------------------------------------------
-T_W = 8                    # observation window length T_w (Table I)
-T_H = 16                   # action chunk length T_h (Table I)
 SCHEMA = "sota-dataset"
 SCHEMA_VERSION = 1         # bump when the dataset layout or the features change
 RANGE_EPS = 1e-4           # min-max: dims whose range is below this are not scaled
@@ -105,25 +109,15 @@ RANGE_EPS = 1e-4           # min-max: dims whose range is below this are not sca
 FRAME_SAMPLES = 64
 FRAME_SAMPLE_BYTES = 4096
 HASH_CHUNK_BYTES = 1 << 22  # 4 MB reads when rehashing the whole frames file
-# Direction floors: direction = v / max(|v|, floor). Above the floor it is the unit vector;
-# below it shrinks smoothly to 0, so a sub-noise vector (free air) gives ~0 instead of a
-# random unit vector, and a zero vector gives zeros (never NaN). Measured on 01_collect
-# peg episodes: free-air |f| median 1-2 mN (max 0.17 N while moving), contact 0.6-2 N;
-# free-air |tau| ~1e-4 N m, contact 5-17 mN m.
-FORCE_FLOOR_N = 0.05
-TORQUE_FLOOR_NM = 0.002
-
-FORCE_NAMES = ("f_norm_n", "f_dir_x", "f_dir_y", "f_dir_z",
-               "tau_norm_nm", "tau_dir_x", "tau_dir_y", "tau_dir_z", "gripper_force_n")
-_ROT6D = ("r00", "r10", "r20", "r01", "r11", "r21")  # first two columns of dR, column-major
-POSE_NAMES = ("dpos_x_m", "dpos_y_m", "dpos_z_m") + tuple("drot_" + s for s in _ROT6D) + (
-    "gripper_pos",)
-ACTION_NAMES = ("dtarget_x_m", "dtarget_y_m", "dtarget_z_m") + tuple(
-    "dtarget_rot_" + s for s in _ROT6D) + ("gripper_cmd",)
+# Direction floors (lib/layout: FORCE_FLOOR_N, TORQUE_FLOOR_NM): direction = v / max(|v|,
+# floor). Above the floor it is the unit vector; below it shrinks smoothly to 0, so a
+# sub-noise vector (free air) gives ~0 instead of a random unit vector, and a zero vector
+# gives zeros (never NaN). Measured on 01_collect peg episodes: free-air |f| median 1-2 mN
+# (max 0.17 N while moving), contact 0.6-2 N; free-air |tau| ~1e-4 N m, contact 5-17 mN m.
 
 # Optional input features beyond the paper's (`--extra`, default none). Each is a name
-# -> the modality it joins, the columns it appends after that modality's own, and the
-# function of the recorded streams that computes them.
+# -> the modality it joins and the columns it appends after that modality's own (both
+# lib/layout's EXTRA_FEATURES), and the function of the recorded streams that computes them.
 #   cop: the centre of pressure on the tool face, r = (-tau_y, tau_x) / f_z (m, TCP frame).
 #        The wrench's moments are about the TCP, the tool's face centre, so a support force
 #        F at r = (r_x, r_y) on the face reads f_z = F, tau_x = F r_y, tau_y = -F r_x. A
@@ -131,8 +125,8 @@ ACTION_NAMES = ("dtarget_x_m", "dtarget_y_m", "dtarget_z_m") + tuple(
 #        reads exactly this ratio, which a network would otherwise have to form from the
 #        magnitude and direction of f and tau, each min-max scaled. Not in the paper.
 #        Divided by max(f_z, COP_FZ_FLOOR_N): in free air (f_z of a few mN) the ratio of
-#        two noise readings is meaningless, and the floor keeps it near 0 instead.
-COP_FZ_FLOOR_N = 0.5
+#        two noise readings is meaningless, and the floor keeps it near 0 instead
+#        (COP_FZ_FLOOR_N, lib/layout).
 #   height: the TCP's height, z of the world frame (m; the board and table sit at fixed
 #        heights, so it is the height above them). The paper's pose features are
 #        increments only, so no window tells how high the hand is. The connector's wrist
@@ -155,14 +149,9 @@ def _height(tcp_pos):
 
 # name -> (modality, column names, function: force extras of the wrench, pose extras of
 # the TCP position)
-EXTRAS = {"cop": ("force", ("cop_x_m", "cop_y_m"), _cop),
-          "height": ("pose", ("tcp_z_m",), _height)}
-EXTRA_NAMES = {name: cols for name, (_, cols, _) in EXTRAS.items()}
-
-
-def extras_of(extra, modality):
-    """The names among `extra` that add columns to `modality` ("force" or "pose")."""
-    return [e for e in extra if EXTRAS[e][0] == modality]
+_EXTRA_FUNCTIONS = {"cop": _cop, "height": _height}
+EXTRAS = {name: (modality, cols, _EXTRA_FUNCTIONS[name])
+          for name, (modality, cols) in _layout.EXTRA_FEATURES.items()}
 
 
 def extra_columns(extra, modality, stream):
@@ -175,46 +164,20 @@ def extra_columns(extra, modality, stream):
 
 
 def feature_layout(extra=()):
-    """The feature layout of a dataset built with these extra features (default: the
-    paper's, FEATURE_LAYOUT). Datasets and checkpoints store it; training and rollout
-    compare it field by field (lib.checkpoint.layout_mismatch)."""
-    extra = tuple(extra or ())
-    unknown = [e for e in extra if e not in EXTRA_NAMES]
-    if unknown:
-        raise PreprocessError(f"--extra {unknown[0]!r}: unknown feature "
-                              f"(known: {', '.join(EXTRA_NAMES)})")
-    force = list(FORCE_NAMES) + [n for e in extras_of(extra, "force") for n in EXTRA_NAMES[e]]
-    pose = list(POSE_NAMES) + [n for e in extras_of(extra, "pose") for n in EXTRA_NAMES[e]]
-    layout = {
-        "schema": "sota-features-v1",
-        "names": {"force": force, "pose": pose, "action": list(ACTION_NAMES)},
-        "d_force": len(force),
-        "d_pose": len(pose),
-        "d_action": len(ACTION_NAMES),
-        "T_w": T_W,
-        "T_h": T_H,
-        "direction_floor": {"force_n": FORCE_FLOOR_N, "torque_nm": TORQUE_FLOOR_NM},
-        "frames": {"wrench": "tcp", "translation_increment": "world",
-                   "rotation_increment": "world (left): dR_k = R_k R_{k-1}^T",
-                   "rot6d": "first two columns of dR (Zhou et al. 2019), Gram-Schmidt back"},
-        "quat_order": "xyzw",
-    }
-    if extra:            # only when set: layouts written before the option stay equal
-        layout["extra"] = list(extra)
-        if "cop" in extra:
-            layout["cop_fz_floor_n"] = COP_FZ_FLOOR_N
-    return layout
-
-
-def extra_of(layout):
-    """The extra features a stored layout (dataset or checkpoint) was built with."""
-    return tuple((layout or {}).get("extra", ()))
+    """lib.layout.feature_layout, with an unknown feature as this stage's PreprocessError."""
+    try:
+        return _layout.feature_layout(extra)
+    except _layout.LayoutError as e:
+        raise PreprocessError(str(e)) from None
 
 
 def layout_for(stored):
-    """The layout this code computes for a stored one's extra features: what a dataset or
-    checkpoint must equal field by field (PreprocessError for an unknown feature)."""
-    return feature_layout(extra_of(stored))
+    """lib.layout.layout_for, with an unknown feature as this stage's PreprocessError."""
+    try:
+        return _layout.layout_for(stored)
+    except _layout.LayoutError as e:
+        raise PreprocessError(str(e)) from None
+
 
 # The dtypes 01_collect stores the live streams with (01_collect.EPISODE_FORMAT). ObsWindow
 # rounds live observations the same way, so live features equal dataset features bit for bit.
@@ -239,9 +202,6 @@ PAIR_ARRAYS = {"obs_idx": (T_W, np.int32), "act_idx": (T_H, np.int32),
 
 class PreprocessError(Exception):
     """Bad input: the message names the file, array, step or flag."""
-
-
-FEATURE_LAYOUT = feature_layout()     # the paper's features (no extras)
 
 
 # ---------------------------------------------------------------------------------------

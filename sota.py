@@ -81,12 +81,11 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from lib import import_stage
-
-# The input widths and the windows are 02_preprocess's feature layout (its one home), so
-# the model and the features cannot disagree; a checkpoint stores both and load_policy
+# The input widths and the windows are the feature layout that 02_preprocess computes
+# (lib/layout.py, its one home: plain Python, so importing the model loads no simulator),
+# so the model and the features cannot disagree; a checkpoint stores both and load_policy
 # checks them.
-_LAYOUT = import_stage("02_preprocess").FEATURE_LAYOUT
+from lib.layout import FEATURE_LAYOUT as _LAYOUT
 
 FUSIONS = ("sota", "ca", "concat")
 MASKABLE = ("force", "pose", "image")
@@ -131,7 +130,7 @@ class Config:
     eps_ot: float = 0.2
     N_ot: int = 5
     d_forcefeat: int = 0           # concat baseline: force MLP width (0: = d_model)
-    # windows and features (02_preprocess.FEATURE_LAYOUT: 8, 16, 9, 10, 10)
+    # windows and features (lib/layout.FEATURE_LAYOUT: 8, 16, 9, 10, 10)
     T_w: int = _LAYOUT["T_w"]
     T_h: int = _LAYOUT["T_h"]
     d_force: int = _LAYOUT["d_force"]

@@ -18,6 +18,7 @@ import torch
 
 import sota
 from lib import brief, import_stage
+from lib import layout
 from lib.files import format_problem, new_digest
 
 SCHEMA_VERSION = 1            # of ckpt.pt / meta.json; load_policy refuses any other
@@ -106,21 +107,20 @@ def load_policy(path, device="cpu", use_ema=True):
     Returns (policy in eval mode on `device`, 02_preprocess.Normalizer, ckpt dict without
     the optimiser state). Raises CheckpointError with a one-line message for a missing or
     corrupt file, another schema version, or a feature layout that differs from
-    02_preprocess.FEATURE_LAYOUT (the features this code computes).
+    02_preprocess.FEATURE_LAYOUT (the features this code computes; its home is lib/layout).
     """
-    pre = import_stage("02_preprocess")
     ckpt, path = read_checkpoint(path)
     try:
-        ours = pre.layout_for(ckpt["feature_layout"])
-    except pre.PreprocessError as e:
+        ours = layout.layout_for(ckpt["feature_layout"])
+    except layout.LayoutError as e:
         raise CheckpointError(f"{path}: checkpoint feature_layout: {e}")
     diff = layout_mismatch(ckpt["feature_layout"], ours)
     if diff:
         raise CheckpointError(f"{path}: checkpoint feature_layout field {diff[0]!r} is "
                               f"{diff[1]!r} but 02_preprocess.FEATURE_LAYOUT has {diff[2]!r}")
-    if list(pre.extra_of(ckpt["feature_layout"])) != list(ckpt["config"].get("extra", ())):
+    if list(layout.extra_of(ckpt["feature_layout"])) != list(ckpt["config"].get("extra", ())):
         raise CheckpointError(f"{path}: checkpoint feature_layout extra "
-                              f"{list(pre.extra_of(ckpt['feature_layout']))} differs from "
+                              f"{list(layout.extra_of(ckpt['feature_layout']))} differs from "
                               f"its model config's {list(ckpt['config'].get('extra', ()))}")
     for key in ("T_w", "T_h", "d_force", "d_pose", "d_action"):
         if ckpt["feature_layout"].get(key) != ckpt["config"].get(key):
@@ -134,7 +134,9 @@ def load_policy(path, device="cpu", use_ema=True):
         policy.load_state_dict(ckpt[key])
     except (TypeError, ValueError, KeyError, RuntimeError) as e:
         raise CheckpointError(f"{path}: checkpoint does not match sota.Policy ({brief(e, 160)})")
-    normalizer = pre.Normalizer.from_dict(ckpt["stats"])
+    # The normaliser is 02_preprocess's (and so loads the world): only a caller that acts
+    # needs it, so the stage is imported here, not when this module is.
+    normalizer = import_stage("02_preprocess").Normalizer.from_dict(ckpt["stats"])
     policy.to(device).eval()
     for key in ("optimizer", "scaler"):      # training state: not needed to act
         ckpt.pop(key, None)

@@ -5,7 +5,12 @@ Run: .venv/bin/python -m pytest -q tests/test_sota.py
 """
 import dataclasses
 import math
+import os
 import re
+import shutil
+import subprocess
+import sys
+import textwrap
 
 import pytest
 import torch
@@ -453,3 +458,67 @@ def test_bf16_autocast_forward_and_loss_are_finite(fusion):
         assert aux["Pi"].dtype == torch.float32 and aux["zeta"].dtype == torch.float32
         assert torch.allclose(aux["Pi"].sum(-2), torch.full_like(aux["Pi"][..., 0, :], 1 / TINY.N_patch),
                               atol=1e-6)
+
+
+# ----------------------------------------------------------------------------- standing alone
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+# What a reader lifts into another project to use the model: sota.py and the part of lib/
+# it imports (the feature layout; lib/__init__ comes with the package). No simulator.
+STANDALONE = ("sota.py", "lib/__init__.py", "lib/layout.py")
+
+
+def _fresh_python(code, cwd):
+    """Run `code` in a new interpreter in `cwd` with nothing of the repository on its path
+    but what `cwd` holds; its stdout."""
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    env["OMP_NUM_THREADS"] = "1"
+    r = subprocess.run([sys.executable, "-c", textwrap.dedent(code)], cwd=cwd, env=env,
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    return r.stdout
+
+
+@pytest.mark.slow
+def test_import_sota_loads_no_simulator_code():
+    """`import sota` in a fresh process loads neither PyBullet nor a chapter (02_preprocess
+    imports 01_collect, and so PyBullet), and of the repository only STANDALONE."""
+    out = _fresh_python("""
+        import os, sys
+        import sota
+        root = os.path.realpath(os.getcwd())
+        print([m for m in sys.modules if "pybullet" in m or m in ("01_collect", "02_preprocess")])
+        files = {os.path.relpath(os.path.realpath(f), root) for f in
+                 (getattr(m, "__file__", None) for m in list(sys.modules.values()))
+                 if f and os.path.isabs(f)}       # torch._ops and torch._classes have bare names
+        print(sorted(f for f in files if not f.startswith("..")))
+    """, ROOT)
+    loaded, files = out.strip().splitlines()
+    assert loaded == "[]"
+    assert set(eval(files)) <= set(STANDALONE), files
+
+
+@pytest.mark.slow
+def test_sota_runs_copied_alone(tmp_path):
+    """sota.py and STANDALONE, copied into an empty folder, build a Policy and run a
+    forward pass and a sampled chunk there, in a fresh process."""
+    for f in STANDALONE:
+        os.makedirs(tmp_path / os.path.dirname(f), exist_ok=True)
+        shutil.copy(os.path.join(ROOT, f), tmp_path / f)
+    out = _fresh_python("""
+        import os, torch
+        import sota
+        assert os.path.dirname(os.path.abspath(sota.__file__)) == os.getcwd()
+        torch.manual_seed(0)
+        cfg = sota.Config(image_size=32, resnet_width=8, d_model=32, d_att=16, n_heads=2,
+                          unet_dims=(16, 32, 64), d_step=16)
+        pol = sota.Policy(cfg, "sota").eval()
+        frames = torch.rand(2, cfg.T_w, 3, 32, 32)
+        o_force, o_pose = torch.randn(2, cfg.T_w, cfg.d_force), torch.randn(2, cfg.T_w, cfg.d_pose)
+        with torch.no_grad():
+            Z_fused, aux = pol.encode_obs(frames, o_force, o_pose)
+            a = pol.sample(Z_fused, 2, generator=torch.Generator().manual_seed(0))
+        assert a.shape == (2, cfg.T_h, cfg.d_action) and torch.isfinite(a).all()
+        assert aux["zeta"].shape == (2, cfg.T_w, cfg.N_patch)
+        print("ok", cfg.T_w, cfg.d_force, cfg.d_pose, cfg.d_action)
+    """, tmp_path)
+    assert out.split() == ["ok", "8", "9", "10", "10"]
