@@ -388,7 +388,7 @@ class Task(abc.ABC):
         """Analysis only (never observed): the world point (m) where the tool must go,
         the centre of the target's opening at the top of its fixture, or None where a
         task has no single target (erase wipes a region). The camera-geometry and vision
-        probes (tools/parallax.py, tools/vision_probe.py) regress on it."""
+        probes (diagnostics/parallax.py, lib/vision_probe.py) regress on it."""
         return None
 
     # helpers shared by tasks
@@ -1209,7 +1209,7 @@ def collect(task, episodes, out, seed=0, workers=2, image_size=IMAGE_SIZE_PX, pe
                    schema_version=SCHEMA_VERSION)
     atomic_write_json(sp, summary)
     if metas:
-        from tools.report import contact_sheet
+        from lib.report import contact_sheet
         first = min(i for i in range(episodes) if os.path.exists(episode_path(out, i)))
         a, m = load_episode(episode_path(out, first))
         contact_sheet(a, m, os.path.join(out, "contact_sheet.png"))

@@ -17,7 +17,7 @@ What it does
                        `--resume` continues from it, with the same dataset only)
         meta.json      the human-readable summary of the same (no weights)
         metrics.jsonl  one line per log interval: step, loss, lr, val_loss, samples_per_s
-        loss.png       the loss curves, drawn at the end (tools/report.py)
+        loss.png       the loss curves, drawn at the end (lib/report.py)
 
     Later stages read the checkpoint with `lib.checkpoint.load_policy(path)`, which
     rebuilds the policy from the stored config and checks the schema version and the
@@ -609,14 +609,15 @@ def _truncate_metrics(path, step):
     atomic_write(path, "".join(keep))
 
 
-def _n_cores():
+def n_cores():
+    """The CPU cores this process may run on (its affinity mask, not the machine's count)."""
     try:
         return len(os.sched_getaffinity(0))
     except AttributeError:          # not Linux
         return os.cpu_count() or 1
 
 
-def _num_params(module):
+def num_params(module):
     return int(sum(p.numel() for p in module.parameters()))
 
 # ---------------------------------------------------------------------------------------
@@ -792,7 +793,7 @@ def _finish(run, step, last_loss, last_val):
         save_checkpoint(run, step, last_loss, last_val)
         dist.barrier()
     if run.is_main and step >= run.total_steps and os.path.exists(run.metrics_path):
-        from tools.report import loss_curves
+        from lib.report import loss_curves
         loss_curves(run.metrics_path, os.path.join(run.out, CURVE_NAME),
                     title=f"{run.ds.meta.get('task', '')} {run.fusion} "
                           f"mask={'+'.join(run.mask) or 'none'}")
@@ -828,7 +829,7 @@ def save_checkpoint(run, step, last_loss, last_val):
 
 def load_encoder(policy, path):
     """Copy image-pathway weights (the ResNet and the patch projection; written by
-    tools/vision_probe.py --save-encoder) into a new policy. Everything else keeps its
+    lib/vision_probe.py --save-encoder) into a new policy. Everything else keeps its
     seeded initialisation, and training then goes on as usual: the policy's loss is
     unchanged, only where its encoder starts. Returns the names of the tensors copied."""
     if not os.path.exists(path):
@@ -870,11 +871,11 @@ def _setup(data, out, fusion, mask, preset, cfg, tcfg, device, resume, steps, th
         raise TrainError(f"--batch-size {tcfg.batch_size} is not divisible by the "
                          f"{world} ranks")
     if threads is None:
-        threads = max(1, _n_cores() // int(os.environ.get("LOCAL_WORLD_SIZE", world)))
+        threads = max(1, n_cores() // int(os.environ.get("LOCAL_WORLD_SIZE", world)))
     if device.type == "cpu":
         torch.set_num_threads(int(threads))
 
-    ds = _load_dataset(data)
+    ds = load_train_dataset(data)
     if size_from_data:
         cfg = dataclasses.replace(cfg, image_size=int(ds.meta["image_size"]))
     if pre.extra_of(ds.meta.get("feature_layout")):   # 02_preprocess --extra
@@ -915,7 +916,7 @@ def _setup(data, out, fusion, mask, preset, cfg, tcfg, device, resume, steps, th
     info = dict(fusion=fusion, mask=list(mask), preset=preset, data=os.path.abspath(data),
                 world_size=world, device=str(device), threads=int(threads),
                 amp=str(amp_dtype) if amp_dtype else None, total_steps=total_steps,
-                n_params=_num_params(policy), frames_in_ram=maker.frames_in_ram,
+                n_params=num_params(policy), frames_in_ram=maker.frames_in_ram,
                 argv=argv, init_encoder=os.path.abspath(init_encoder) if init_encoder else None,
                 freeze_encoder=bool(freeze_encoder))
     run = Run(data, out, fusion, mask, cfg, tcfg, total_steps, rank, world, device,
@@ -935,7 +936,8 @@ def _setup(data, out, fusion, mask, preset, cfg, tcfg, device, resume, steps, th
     return run
 
 
-def _load_dataset(data):
+def load_train_dataset(data):
+    """02_preprocess.load_dataset of --data, with every failure as one TrainError line."""
     if not os.path.exists(data):
         raise TrainError(f"--data {data}: no such dataset (build it with 02_preprocess.py)")
     try:
@@ -1071,7 +1073,7 @@ def build_parser():
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--init-encoder", metavar="FILE",
                    help="start a new run's image encoder from these weights "
-                        "(tools/vision_probe.py --supervised N --save-encoder FILE)")
+                        "(lib/vision_probe.py --supervised N --save-encoder FILE)")
     p.add_argument("--freeze-encoder", action="store_true",
                    help="with --init-encoder: keep those weights fixed while the rest trains")
     p.add_argument("--fp32", action="store_true",

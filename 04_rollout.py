@@ -75,7 +75,7 @@ another checkpoint under the same path, is refused: it records the digest of the
 evaluated; envs_per_worker is recorded, not matched), summary.json, eval.png, cutoff.json,
 cutoff.png, videos/seed_XXXXX.webm (VP9; .mp4 where opencv lacks VP9), latency.json,
 latency.md, compare.png. The figures, tables and videos
-are drawn by tools/report.py and tools/video.py.
+are drawn by lib/report.py and lib/video.py.
 """
 import argparse
 import collections
@@ -740,7 +740,7 @@ def _worker_run(seed):
                             s["n_action"], s["timeout_s"], s["perturb"], record=record, **kw)
         if record:
             os.makedirs(os.path.join(s["out"], "videos"), exist_ok=True)
-            from tools.video import VideoError, write_rollout_video
+            from lib.video import VideoError, write_rollout_video
             try:
                 write_rollout_video(r.pop("frames"),
                                     os.path.join(s["out"], "videos", f"seed_{seed:05d}.webm"))
@@ -1060,7 +1060,7 @@ def select_cutoff(success, time_s, candidates=None, n_sim=CUTOFF_N_SIM,
 
 
 # ---------------------------------------------------------------------------------------
-# An evaluation folder: summary, cutoff selection, comparison (figures: tools/report.py)
+# An evaluation folder: summary, cutoff selection, comparison (figures: lib/report.py)
 # ---------------------------------------------------------------------------------------
 def _fmt(v, spec=".1f"):
     return "-" if v is None else format(v, spec)
@@ -1088,7 +1088,7 @@ def analyze(out_dir, records=None, title="", n_sim=CUTOFF_N_SIM):
                                "timeout_s", "force_limit_n", "cutoff_s") if k in cfg}
     summary = summarize(records, {"config": cfg, **top})
     atomic_write_json(os.path.join(out_dir, "summary.json"), summary, sort_keys=True)
-    from tools.report import plot_cutoff, plot_eval
+    from lib.report import plot_cutoff, plot_eval
     plot_eval([(title or os.path.basename(os.path.normpath(out_dir)), records)],
               os.path.join(out_dir, "eval.png"), title)
     if cfg.get("cutoff_s") is None and any(r["success"] for r in records):
@@ -1108,11 +1108,11 @@ def analyze(out_dir, records=None, title="", n_sim=CUTOFF_N_SIM):
 
 
 def compare(dirs, out_dir):
-    """compare.png (tools/report.plot_eval of every folder) and compare.json (their
+    """compare.png (lib/report.plot_eval of every folder) and compare.json (their
     summaries), in out_dir."""
     runs = [(_label(d), folder_results(d, "--compare")) for d in dirs]
     os.makedirs(out_dir, exist_ok=True)
-    from tools.report import plot_eval
+    from lib.report import plot_eval
     plot_eval(runs, os.path.join(out_dir, "compare.png"))
     table = {label: summarize(rec) for label, rec in runs}
     atomic_write_json(os.path.join(out_dir, "compare.json"), table, sort_keys=True)
@@ -1419,8 +1419,8 @@ def run_latency(args, extra_mask):
         normalizer = ds.normalizer
     rows, pairs = measure_latency(policy, normalizer, ds, n_windows=args.latency_windows,
                                   repeats=args.latency_repeats, progress=not args.quiet)
-    from tools.bench import time_components
-    from tools.report import machine_description, write_latency
+    from lib.timing import time_components
+    from lib.report import machine_description, write_latency
     components = time_components(policy, ds)
     n_params = sum(p.numel() for p in policy.parameters())
     info = {"machine": machine_description(torch.get_num_threads()), "fusion": fusion,

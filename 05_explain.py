@@ -245,7 +245,7 @@ def write_ratios_csv(path, expl: Explanation):
 
 def write_phases(out_dir, stats, info, task="peg"):
     """phases.json (the per-phase statistics with the paper's numbers) and phases.md."""
-    from tools.report import phases_markdown
+    from lib.report import phases_markdown
     doc = {"info": info, "modalities": list(MODALITIES), "phases": stats,
            f"paper_{task}_pct": paper_pct(task)}
     atomic_write(os.path.join(out_dir, "phases.json"), json.dumps(doc, indent=2) + "\n")
@@ -256,8 +256,8 @@ def write_outputs(expl: Explanation, out_dir, info=None, video=True, fps=None,
                   mode="nearest"):
     """Writes every output of this stage into out_dir; returns {name: path}. fps of the
     video: default CONTROL_HZ (one frame per control step)."""
-    from tools import report
-    from tools.video import VideoError, write_overlay_video
+    from lib import report
+    from lib.video import VideoError, write_overlay_video
     os.makedirs(out_dir, exist_ok=True)
     info = dict(info or {})
     info.setdefault("fusion", expl.fusion)

@@ -80,7 +80,7 @@ case "$TASK" in
     COLLECT_FLAGS=(--recovery-noise-mm 2 --search-noise-mm 0.5)
     # the last 15 windows of each demonstration, so that some window observes the seat
     # press; and the TCP's height as a pose input: from the off-axis wrist camera the
-    # socket's x and the hand's height look alike (tools/parallax.py)
+    # socket's x and the hand's height look alike (diagnostics/parallax.py)
     PRE_FLAGS=(--pad-after 15 --extra height)
     # an encoder pretrained on the socket's offset (privileged labels of the training
     # episodes; a step the paper does not have), frozen while the policy trains
@@ -108,7 +108,7 @@ stage collect "$PY" 01_collect.py --task "$TASK" --episodes "$EPISODES" --out "$
 stage preprocess "$PY" 02_preprocess.py --raw "$DATA" --out "$DATA/dataset.npz" --image-size "$IMAGE_SIZE" \
       "${PRE_FLAGS[@]}"
 if [ -n "$ENCODER" ] && [ ! -f "$ENCODER" ]; then
-  stage pretrain_encoder "$PY" tools/vision_probe.py --data "$DATA/dataset.npz" --init --supervised "$ENCODER_STEPS" \
+  stage pretrain_encoder "$PY" lib/vision_probe.py --data "$DATA/dataset.npz" --init --supervised "$ENCODER_STEPS" \
         --readout mean --train-episodes 170 --save-encoder "$ENCODER" "${ENCODER_FLAGS[@]}"
 fi
 train_and_eval sota
@@ -128,7 +128,7 @@ if [ "$MODE" = baselines ]; then
         "$RUNS/${TASK}_sota/eval_mask_force" "$RUNS/${TASK}_sota/eval_mask_image" --out "$RUNS/compare"
 fi
 if [ "$TASK" != peg ]; then   # the policy beside its expert: rates, time densities, task metrics
-  stage task_report "$PY" tools/task_report.py --data "$DATA" --eval "$RUNS/${TASK}_sota/eval" \
+  stage task_report "$PY" lib/task_report.py --data "$DATA" --eval "$RUNS/${TASK}_sota/eval" \
         --out "$RUNS/${TASK}_sota/report"
 fi
 if [ "$MODE" = cutoff ]; then
@@ -136,7 +136,7 @@ if [ "$MODE" = cutoff ]; then
   stage cutoff "$PY" 04_rollout.py --ckpt "$RUNS/${TASK}_sota/ckpt.pt" --episodes "$EVAL_EPISODES" \
         --seed "$((EVAL_SEED + EVAL_EPISODES))" --workers "$WORKERS" --cutoff auto \
         --cutoff-from "$RUNS/${TASK}_sota/eval" --out "$RUNS/${TASK}_sota/eval_cutoff"
-  stage task_report_cutoff "$PY" tools/task_report.py --data "$DATA" --eval "$RUNS/${TASK}_sota/eval" \
+  stage task_report_cutoff "$PY" lib/task_report.py --data "$DATA" --eval "$RUNS/${TASK}_sota/eval" \
         "$RUNS/${TASK}_sota/eval_cutoff" --out "$RUNS/${TASK}_sota/report"
 fi
 if [ "$MODE" = experiments ]; then
@@ -187,7 +187,7 @@ print(f"wall time {total / 60:.1f} min; share by stage:")
 for name, sec in rows:
     print(f"  {name:22s} {int(sec):6d} s  {100 * int(sec) / total:5.1f}%")
 print(f"\nlearning curve (success and vision probe vs training samples; RESULTS.md has the "
-      f"measured one): .venv/bin/python tools/learning_curve.py --run {runs}/{task}_sota "
+      f"measured one): .venv/bin/python diagnostics/learning_curve.py --run {runs}/{task}_sota "
       f"--data {data}/dataset.npz  (kept checkpoints {runs}/{task}_sota/ckpt_*.pt)")
 print(f"\nfigures: {runs}/{task}_sota/eval (success bar, time KDE), {runs}/{task}_sota/explain "
       f"(heatmaps, ratios), {data} (contact sheet)")

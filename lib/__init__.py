@@ -1,5 +1,9 @@
-"""Helpers that several chapters share, each with one home (README, "Files").
+"""What the chapters share and what they run beside them, each with one home (README,
+"Files").
 
+Plumbing that several chapters would otherwise copy:
+    lib.layout      the feature layout (T_w, T_h, the force / pose / action columns):
+                    02_preprocess computes it, sota.Config takes its widths from it
     lib.files       atomic writes of text, JSON, npz, torch and figure files; the checks
                     of an --out folder and of a file's format; the fingerprint hash
     lib.rotations   quaternions (x, y, z, w), rotation matrices and the 6D rotation,
@@ -10,7 +14,18 @@
     run_command     (here) the main() of a command: one-line errors, exit status 2
     brief           (here) an exception as a short line for such an error
 
-The chapters keep the method; this package keeps the plumbing they would otherwise copy.
+Parts of a stage that a reader of the method can skip:
+    lib.report      the figures and tables the stages write (contact sheet, loss curves,
+                    eval / cutoff plots, latency.md, explain figures, phases.md)
+    lib.video       rollout videos (04 --video) and the explain overlay (05), VP9 WebM
+    lib.timing      the parts of one decision, under 04_rollout --latency's Table III
+    lib.camera      the wrist camera's projection in numpy (benchmarks, probe labels,
+                    diagnostics)
+    lib.vision_probe  the encoder pretraining of the peg and connector recipes
+                    (reproduce.sh's pretrain_encoder stage) and the vision probe
+    lib.task_report   a task's policy beside its expert (reproduce.sh's task_report stage)
+
+The chapters keep the method; this package keeps what they would otherwise copy or carry.
 """
 import importlib
 import re

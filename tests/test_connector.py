@@ -255,12 +255,13 @@ def test_perturbations_are_visible_and_visual_only():
 
 
 def test_wrist_camera_parallax_confounds_x_with_height_not_y():
-    """tools/parallax's camera model is Env.wrist_view's (to 1e-6 m), and its geometry is
+    """lib/camera's camera model is Env.wrist_view's (to 1e-6 m), and its geometry is
     the one RESULTS.md states: with the camera 8 cm off the tool axis along x, raising the
     hand moves a point below the tool in the image's x-related coordinate (v) about as much
     as an x offset of 8 cm times the height change over the depth, and leaves the
     y-related coordinate (u) alone."""
-    from tools import parallax as PX
+    from diagnostics import parallax as PX
+    from lib.camera import camera_pose
     for task in ("connector", "peg"):
         eye_err, axis_err = PX.check_camera(task, 3)
         assert eye_err < 1e-6 and axis_err < 1e-6, (task, eye_err, axis_err)
@@ -274,7 +275,7 @@ def test_wrist_camera_parallax_confounds_x_with_height_not_y():
     target = np.r_[tp[:2], tp[2] - 0.02]             # 2 cm straight below the TCP
 
     def uv(tcp, point):
-        eye, Rc = PX.camera_pose(tcp, tq, tip)
+        eye, Rc = camera_pose(tcp, tq, tip)
         d = Rc.T @ (point - eye)
         return np.array([d[1] / d[2], d[0] / d[2]]), d[2]
 
@@ -289,7 +290,7 @@ def test_wrist_camera_parallax_confounds_x_with_height_not_y():
 
 
 def test_target_xyz_is_the_opening_each_task_records():
-    """Task.target_xyz (what tools/parallax and tools/vision_probe regress on) is the
+    """Task.target_xyz (what diagnostics/parallax and lib/vision_probe regress on) is the
     privileged record's target at the top of its fixture, for the two insertion tasks,
     and the seated expert ends inside the opening below it; erase has no single target."""
     for task, key in (("connector", "socket_xy"), ("peg", "hole_xy")):

@@ -1,4 +1,4 @@
-"""Tests of tools/decisions.py: which windows are decisions (by hand on a small layout),
+"""Tests of diagnostics/decisions.py: which windows are decisions (by hand on a small layout),
 the demonstration's displacement against the actions summed by hand, the scores of an
 oracle and of holding still, and predict() through the normaliser with a stand-in
 policy that returns the demonstration: it must give back the demonstration's own
@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 import torch
 
-from tools.synthetic import synthetic_dataset
+from synthetic import synthetic_dataset
 
-dec = importlib.import_module("tools.decisions")
+dec = importlib.import_module("diagnostics.decisions")
 pre = importlib.import_module("02_preprocess")
 
 

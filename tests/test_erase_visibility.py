@@ -1,11 +1,11 @@
-"""Tests of tools/erase_visibility.py: the depth test by hand on an OpenGL camera at the
+"""Tests of diagnostics/erase_visibility.py: the depth test by hand on an OpenGL camera at the
 origin looking down -z, and one replay of the erase expert (about 10 s)."""
 import math
 
 import numpy as np
 import pytest
 
-import tools.erase_visibility as V
+import diagnostics.erase_visibility as V
 
 
 def gl_projection(fov_deg, near, far):

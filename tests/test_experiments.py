@@ -16,7 +16,7 @@ import pytest
 from test_e2e import TINY_MODEL, run_stage
 
 stats = importlib.import_module("tools.stats")
-video = importlib.import_module("tools.video")
+video = importlib.import_module("lib.video")
 ex = importlib.import_module("tools.experiments")
 R = importlib.import_module("04_rollout")
 

@@ -17,8 +17,8 @@ torch.set_num_threads(1)
 
 from lib import checkpoint as ck
 from lib.files import pyplot
-from tools import report, video
-from tools.synthetic import save_synthetic_episode, synthetic_episode
+from lib import report, video
+from synthetic import save_synthetic_episode, synthetic_episode
 
 sota = importlib.import_module("sota")
 pre = importlib.import_module("02_preprocess")

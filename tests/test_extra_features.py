@@ -11,7 +11,7 @@ import pytest
 
 from lib import checkpoint as ck
 from lib.rotations import quat_to_matrix
-from tools.synthetic import save_synthetic_episode, synthetic_episode
+from synthetic import save_synthetic_episode, synthetic_episode
 
 pre = importlib.import_module("02_preprocess")
 tr = importlib.import_module("03_train")

@@ -1,10 +1,10 @@
-"""tools/ot_focus: the hole's footprint from the camera model lands where the renderer
+"""diagnostics/ot_focus: the hole's footprint from the camera model lands where the renderer
 draws the hole, and pixels map onto the patch grid row-major, as sota.py flattens it."""
 import importlib
 
 import numpy as np
 
-import tools.ot_focus as F
+import diagnostics.ot_focus as F
 
 C = importlib.import_module("01_collect")
 

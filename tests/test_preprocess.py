@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from lib import rotations as rot
-from tools.synthetic import save_synthetic_episode, synthetic_episode
+from synthetic import save_synthetic_episode, synthetic_episode
 
 pp = importlib.import_module("02_preprocess")
 C = importlib.import_module("01_collect")
@@ -640,13 +640,12 @@ def test_cli_skips_an_up_to_date_dataset(tmp_path):
     assert "episodes 2" in _cli(*args, "--image-size", "8", "--force").stdout
 
 
-def test_cli_errors_and_help(tmp_path):
+def test_cli_errors_and_size_report(tmp_path):
+    """(Its --help is checked in tests/test_help.py, with every entry point's.)"""
     r = _cli("--raw", str(tmp_path), "--out", str(tmp_path / "ds.npz"))
     assert r.returncode != 0 and "error:" in r.stderr and "no episode_" in r.stderr
     assert r.stderr.strip().count("\n") == 0  # one line, no traceback
     assert _cli("--bogus").returncode == 2
-    r = _cli("--help")
-    assert r.returncode == 0 and "--image-size" in r.stdout and "--val-frac" in r.stdout
     r = _cli("--size-report")
     assert r.returncode == 0 and "224 px" in r.stdout and "96 px" in r.stdout
 

@@ -16,8 +16,8 @@ import torch
 
 from lib import checkpoint as ck
 from lib import rotations as rot
-from tools import report, video
-from tools.synthetic import save_synthetic_episode, synthetic_episode
+from lib import report, video
+from synthetic import save_synthetic_episode, synthetic_episode
 
 R = importlib.import_module("04_rollout")
 pre = importlib.import_module("02_preprocess")

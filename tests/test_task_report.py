@@ -1,4 +1,4 @@
-"""Tests of tools/task_report.py and tools/lead_trace.py: the density modes against
+"""Tests of lib/task_report.py and diagnostics/lead_trace.py: the density modes against
 samples of a known two-component mixture, the expert and policy rates against counts written into the files
 (Wilson bounds from 04_rollout, tested there), the erase placement bins by hand, and
 clear errors for missing folders (synthetic episodes and hand-written records, no
@@ -10,8 +10,8 @@ import os
 import numpy as np
 import pytest
 
-tr = importlib.import_module("tools.task_report")
-syn = importlib.import_module("tools.synthetic")
+tr = importlib.import_module("lib.task_report")
+syn = importlib.import_module("synthetic")
 R = importlib.import_module("04_rollout")
 
 
@@ -87,7 +87,7 @@ def test_missing_folders_are_one_line_errors(tmp_path, capsys):
 
 
 def test_lead_trace_logs_what_the_env_did():
-    lt = importlib.import_module("tools.lead_trace")
+    lt = importlib.import_module("diagnostics.lead_trace")
     C = importlib.import_module("01_collect")
     env = C.make_env("peg", seed=0, image_size=16)
     try:

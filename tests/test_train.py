@@ -20,7 +20,7 @@ import torch
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 from lib import checkpoint as ck
-from tools.synthetic import synthetic_dataset
+from synthetic import synthetic_dataset
 
 tr = importlib.import_module("03_train")
 pre = importlib.import_module("02_preprocess")
@@ -400,7 +400,7 @@ def test_freeze_encoder_keeps_the_loaded_weights_and_trains_the_rest(data, tmp_p
     frozen weights: d e + (1 - d) w of equal values is not w in floating point), while
     the other parameters have moved;
     without --init-encoder the flag is refused."""
-    vp = importlib.import_module("tools.vision_probe")
+    vp = importlib.import_module("lib.vision_probe")
     torch.manual_seed(5)
     src = sota.Policy(tiny_cfg(), fusion="sota")
     enc = str(tmp_path / "enc.pt")
@@ -429,7 +429,7 @@ def test_feature_cache_holds_the_frozen_encoders_tokens_and_trains_as_without(da
     seed (same windows, noise and tokens up to the ResNet's batch-size rounding): losses
     and weights agree to 1e-4 after 4 steps; (3) it needs --freeze-encoder, and refuses
     --mask image."""
-    vp = importlib.import_module("tools.vision_probe")
+    vp = importlib.import_module("lib.vision_probe")
     torch.manual_seed(5)
     enc = str(tmp_path / "enc.pt")
     vp.save_encoder(sota.Policy(tiny_cfg(), fusion="sota"), enc)
@@ -560,7 +560,7 @@ def _tree_bytes(folder):
 
 
 def _dataset(root, task="peg", seeds=range(4)):
-    from tools.synthetic import save_synthetic_episode, synthetic_episode
+    from synthetic import save_synthetic_episode, synthetic_episode
     raw = os.path.join(str(root), "raw")
     os.makedirs(raw)
     for i, s in enumerate(seeds):

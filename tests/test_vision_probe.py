@@ -1,4 +1,4 @@
-"""Tests of tools/vision_probe.py's arithmetic: R^2 against its definition (1 for a perfect
+"""Tests of lib/vision_probe.py's arithmetic: R^2 against its definition (1 for a perfect
 fit, 0 for predicting the mean), and the dual-form ridge regression against the primal
 closed form (X^T X + lam n I) w = X^T y on standardised features, and the encoder hand-over
 to 03_train (--save-encoder / --init-encoder: the image pathway copied, nothing else). A
@@ -8,7 +8,7 @@ import importlib
 import numpy as np
 import pytest
 
-vp = importlib.import_module("tools.vision_probe")
+vp = importlib.import_module("lib.vision_probe")
 
 
 def test_r2_by_definition():

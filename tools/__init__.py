@@ -1,1 +1,3 @@
-"""Beside the chapters: benchmarks, figures and tables, videos, test fixtures and the experiments (README, "Files")."""
+"""Beside the chapters, measuring them: benchmarks (bench.py), the refactor check
+(parity.py) and the paper's Sec. VII-B experiments (experiments.py, stats.py,
+perturb_sheet.py). README, "Files"."""

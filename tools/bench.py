@@ -23,8 +23,8 @@ Nothing here is needed to run the method; each command measures one chapter:
         step, full sampling with and without the frame cache), ms as min / median
         (about 1 min on an idle 2-core CPU)
 
-`time_components` (the parts of one decision of a trained policy) is also what
-04_rollout --latency prints under its Table III. On a machine shared with other jobs the
+The parts of one decision of a trained policy, which 04_rollout --latency prints under
+its Table III, are lib/timing.time_components. On a machine shared with other jobs the
 minima are the repeatable figures.
 """
 import argparse
@@ -43,18 +43,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from lib import import_stage                                   # noqa: E402
 from lib.files import atomic_write_json                        # noqa: E402
-
-
-def times_ms(fn, reps, warmup=1):
-    """Sorted wall times of `reps` calls of fn() in ms, after `warmup` untimed calls."""
-    for _ in range(warmup):
-        fn()
-    ts = []
-    for _ in range(reps):
-        t0 = time.perf_counter()
-        fn()
-        ts.append(1e3 * (time.perf_counter() - t0))
-    return sorted(ts)
+from lib.timing import times_ms                                # noqa: E402
 
 
 def _map(fn, jobs, workers, desc):
@@ -366,11 +355,11 @@ def _bench_no_vision(job):
 def measure_hole_visibility(seeds=range(20), grid=7, half_m=None):
     """The peg's hole in the wrist camera at the start pose: a grid x grid lattice of
     points over the opening and its rim band (+-half_m in the hole frame, 0.1 mm above
-    the block top) is projected through the camera model (tools/parallax.camera_pose);
+    the block top) is projected through the camera model (lib/camera.camera_pose);
     a point counts as seen when it lies inside the 60 deg field of view and a ray from
     the camera reaches it without hitting the robot (the peg is what can hide it).
     -> the seen share per seed: min, 5th percentile, median, and the seeds below 50%."""
-    from tools.parallax import HOLE_FOOTPRINT_HALF_M, camera_pose, hole_lattice, in_view, to_camera
+    from lib.camera import HOLE_FOOTPRINT_HALF_M, camera_pose, hole_lattice, in_view, to_camera
     half_m = HOLE_FOOTPRINT_HALF_M if half_m is None else half_m
     shares = []
     for s in seeds:
@@ -429,8 +418,8 @@ def bench_train(args, cfg, tcfg):
     import torch
     tr = import_stage("03_train")
     device = tr.resolve_device(args.device)
-    torch.set_num_threads(args.threads or tr._n_cores())
-    ds = tr._load_dataset(args.data)
+    torch.set_num_threads(args.threads or tr.n_cores())
+    ds = tr.load_train_dataset(args.data)
     tr.check_dataset(ds, cfg, args.data)
     precisions = [False]
     if tcfg.mixed_precision and tr.mixed_precision(device)[0] is not None:
@@ -500,7 +489,7 @@ def _bench_train_one(args, cfg, tcfg, ds, device, amp_on, rates):
                matmul_fp32_flop_per_s=rates.get(False, float("nan")),
                matmul_bf16_flop_per_s=rates.get(True, float("nan")),
                fraction_of_bf16_matmul=flops / step_s / rates.get(True, float("nan")),
-               n_params=tr._num_params(policy), peak_rss_mb=tr.peak_rss_mb(),
+               n_params=tr.num_params(policy), peak_rss_mb=tr.peak_rss_mb(),
                frames_in_ram=maker.frames_in_ram)
     print(json.dumps(res))
     return res
@@ -574,38 +563,6 @@ def print_model_timings(presets, threads, reps, reps_paper):
         print(f"  forward pass (all frames + fuse + 1 step)   {f('forward')}")
         print(f"  full sampling, all T_w frames encoded       {f('sample_all')}")
         print(f"  full sampling, frame cache (newest frame)   {f('sample_cached')}")
-
-
-# ----------------------------------------------------------------------------- 04_rollout
-def time_components(policy, ds, n_reps=10, seed=0):
-    """The parts of one decision, each the minimum over n_reps runs (robust to other
-    jobs running): encoding the newest frame, encoding all T_w frames, the
-    fusion, and the sampler at N_infer = 1 and 10. A decision with the frame cache then
-    costs about encode_frame + fuse + sample_1 + (N_infer - 1) * ddim_step."""
-    import torch
-    sota, ro = import_stage("sota"), import_stage("04_rollout")
-    cfg = policy.cfg
-    p = int(np.asarray(ds.val_pairs)[0])
-    frames = ro.window_frames(ds, p, int(cfg.image_size))
-    x_all, x_new = sota.frames_to_tensor(frames), sota.frames_to_tensor(frames[-1:])
-    o_force = torch.zeros(1, int(cfg.T_w), int(cfg.d_force))
-    o_pose = torch.zeros(1, int(cfg.T_w), int(cfg.d_pose))
-    noise = ro.decision_noise(cfg, seed, p)
-
-    def best(fn):
-        return float(times_ms(fn, n_reps, warmup=0)[0])
-
-    with torch.no_grad():
-        Z_img = policy.encode_frames(x_all)[None]
-        Z_fused, _ = policy.fuse(Z_img, o_force, o_pose)
-        out = {"encode_frame_ms": best(lambda: policy.encode_frames(x_new)),
-               "encode_window_ms": best(lambda: policy.encode_frames(x_all)),
-               "fuse_ms": best(lambda: policy.fuse(Z_img, o_force, o_pose)),
-               "sample_1_ms": best(lambda: policy.sample(Z_fused, 1, noise=noise)),
-               "sample_10_ms": best(lambda: policy.sample(Z_fused, 10, noise=noise))}
-    out["ddim_step_ms"] = (out["sample_10_ms"] - out["sample_1_ms"]) / 9.0
-    out["n_reps"] = n_reps
-    return out
 
 
 # ----------------------------------------------------------------------------- CLI

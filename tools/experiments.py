@@ -22,7 +22,7 @@ seed by seed and compared with the exact McNemar test (tools/stats.py).
   5 report         RUNS/experiments/: experiments.md and experiments.json (every rate
                    with its Wilson 95% interval, the paper's number beside it, McNemar of
                    every pair within each experiment), fusion.png, ablation.png,
-                   perturbation.png (tools/report.plot_eval: bars + success-time KDE),
+                   perturbation.png (lib/report.plot_eval: bars + success-time KDE),
                    interpretability.png, perturbation_sheet.png (tools/perturb_sheet.py),
                    videos/ (one success and one failure per experiment where one exists,
                    replayed with 04_rollout's recording path, the one behind --video);
@@ -60,11 +60,11 @@ import numpy as np
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 from lib import import_stage as _stage  # noqa: E402
-from lib import run_command  # noqa: E402
+from lib import report, run_command  # noqa: E402
 from lib.checkpoint import CheckpointError, load_policy  # noqa: E402
 from lib.files import atomic_savez, atomic_write, atomic_write_json, pyplot, save_figure  # noqa: E402
-from tools import perturb_sheet, report, stats  # noqa: E402
-from tools.video import write_rollout_video  # noqa: E402
+from lib.video import write_rollout_video  # noqa: E402
+from tools import perturb_sheet, stats  # noqa: E402
 
 EXPERIMENTS = ("fusion", "ablation", "perturbation", "explain")
 EXPLAIN_EPISODES = 20           # validation demonstrations explained (200 demos x 10% val)
@@ -468,7 +468,7 @@ def plot_phase_shares(agg, per_episode, path, title="", task=None):
 # ---------------------------------------------------------------------------------------
 def replay_video(eval_dir, seed, stem, cache):
     """Rerun one seed of an evaluation with its own settings (eval_config.json) and
-    record it (04_rollout.rollout_episode(record=True) + tools/video.write_rollout_video, what --video does).
+    record it (04_rollout.rollout_episode(record=True) + lib/video.write_rollout_video, what --video does).
     Rollouts are seeded per decision, so the replay should repeat the recorded episode;
     -> (path written, the replay's record)."""
     ro = _stage("04_rollout")

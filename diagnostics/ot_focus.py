@@ -2,13 +2,13 @@
 
 SO-TA's read-out of the image is the effective patch weight of eq. (sota_merge),
 zeta_p = sum_l gamma_l Pi_{l,p}. If the policy uses the image to find the hole, the
-weight should sit on the patches that show it. This tool replays validation
+weight should sit on the patches that show it. This diagnostic replays validation
 demonstrations through a checkpoint (05_explain.explain_steps: the windows exactly as
 in training) and, on every approach frame (phase 0, before the first touch), compares
 zeta with where the hole is in that frame:
 
 - the hole's footprint: the opening and its 5 mm rim band (+-15 mm in the hole frame, on
-  the block top) projected through the wrist camera's model (tools/parallax.camera_pose,
+  the block top) projected through the wrist camera's model (lib/camera.camera_pose,
   checked against Env.wrist_view) into the policy's S x S image, then onto the h x w
   patch grid (patch p covers an (S/h) x (S/w) cell, row-major as sota.py flattens it).
   The hole's pose comes from rebuilding the scene from the episode's seed: privileged, as a
@@ -26,7 +26,7 @@ and a figure: approach frames of several episodes, each with the footprint's pat
 outlined over its zeta heatmap.
 
 Run:
-    .venv/bin/python tools/ot_focus.py --ckpt runs/peg_sota/ckpt.pt \
+    .venv/bin/python diagnostics/ot_focus.py --ckpt runs/peg_sota/ckpt.pt \
         --data data/peg/dataset.npz --episodes 20 --out runs/peg_sota/ot_focus
 writes ot_focus.json and ot_focus.png there. About 1 min for 20 episodes on 2 cores.
 """
@@ -42,8 +42,8 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 from lib import import_stage  # noqa: E402
 from lib.checkpoint import CheckpointError, load_policy  # noqa: E402
 from lib.files import atomic_write_json  # noqa: E402
-from tools.parallax import (HOLE_FOOTPRINT_HALF_M, camera_pose, hole_lattice,  # noqa: E402
-                            in_view, to_camera)
+from lib.camera import (HOLE_FOOTPRINT_HALF_M, camera_pose, hole_lattice,  # noqa: E402
+                        in_view, to_camera)
 
 C = import_stage("01_collect")
 pre = import_stage("02_preprocess")

@@ -9,7 +9,7 @@ Env.step, and prints the last steps of each: the lead (target - TCP, world frame
 the filtered F/T force (TCP frame, N) and the TCP height.
 
 Run:
-    .venv/bin/python tools/lead_trace.py --ckpt runs/peg_concat/ckpt.pt --seeds 1000,1003
+    .venv/bin/python diagnostics/lead_trace.py --ckpt runs/peg_concat/ckpt.pt --seeds 1000,1003
 prints, per seed, the outcome and e.g.
       t  10.58 s  lead x -3.16 y  0.11 z -2.04 mm   f x -5.04 y  0.29 z  0.49 N   z 20.56 mm  force
 and with --out FILE.json also writes every step. About 10 s per seed on one core.

@@ -20,8 +20,8 @@ the lift. A lift that follows several ink-free frames with most marks seen is de
 by what the image shows; a lift with the blob half hidden is not.
 
 Run:
-    .venv/bin/python tools/erase_visibility.py --task erase --seeds 5000-5019
-    .venv/bin/python tools/erase_visibility.py --task erase_lineend --seeds 5000-5019
+    .venv/bin/python diagnostics/erase_visibility.py --task erase --seeds 5000-5019
+    .venv/bin/python diagnostics/erase_visibility.py --task erase_lineend --seeds 5000-5019
 About 8 s per seed on one core.
 """
 import argparse

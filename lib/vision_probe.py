@@ -12,7 +12,7 @@ are linearly informative too, so only the gain over it says that training taught
 encoder to look.
 
 Run:
-    .venv/bin/python tools/vision_probe.py --data data/peg/dataset.npz \
+    .venv/bin/python lib/vision_probe.py --data data/peg/dataset.npz \
         --ckpt runs/peg_sota/ckpt_*.pt [--init]
 prints one line per checkpoint (step, R^2 of x and y, RMSE in mm) and, with --out,
 appends them to a JSON lines file. About 20 s per checkpoint on 2 cores.
@@ -45,7 +45,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import sota  # noqa: E402
 from lib import import_stage as _stage  # noqa: E402
 from lib.checkpoint import load_policy, read_checkpoint  # noqa: E402
-from tools.parallax import target_xyz  # noqa: E402
+from lib.camera import target_xyz  # noqa: E402
 
 RIDGE_LAMBDAS = (1e-1, 1e0, 1e1, 1e2, 1e3)   # chosen on a split of the training episodes
 FRAME_STRIDE = 2                             # every 2nd approach frame (neighbours are near copies)

@@ -3,13 +3,13 @@
 For each checkpoint that 03_train kept (`--keep-every N` writes RUN/ckpt_STEP.pt), this
 evaluates the policy in closed loop with 04_rollout on tuning seeds (5000 onwards by
 default: never the final evaluation seeds, which start at 1000) and runs the linear
-vision probe (tools/vision_probe.py), then draws both against training samples
+vision probe (lib/vision_probe.py), then draws both against training samples
 (steps x batch size) into RUN/curve/curve.png and writes RUN/curve/curve.json. Every
 evaluation is resumable (04_rollout keeps results.jsonl), so rerunning only adds what
 is missing.
 
 Run:
-    .venv/bin/python tools/learning_curve.py --run runs/peg_sota --data data/peg/dataset.npz \
+    .venv/bin/python diagnostics/learning_curve.py --run runs/peg_sota --data data/peg/dataset.npz \
         [--episodes 40 --seed 5000 --workers 2]
 About 1-2 minutes per checkpoint at 40 seeds on 2 cores.
 """
@@ -21,10 +21,8 @@ import re
 import subprocess
 import sys
 
-HERE = os.path.dirname(os.path.abspath(__file__))
-ROOT = os.path.dirname(HERE)
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
-sys.path.insert(0, HERE)
 
 from lib.files import atomic_write_json, pyplot, save_figure  # noqa: E402
 
@@ -99,7 +97,7 @@ def main(argv=None):
     os.makedirs(out_dir, exist_ok=True)
     probes = {}
     if args.data:
-        import vision_probe
+        from lib import vision_probe
         probe_file = os.path.join(out_dir, "probe.jsonl")
         done = set()
         if os.path.exists(probe_file):

@@ -32,7 +32,7 @@ that reads the image has a cosine near 1 on "start"; a copycat has about 0 there
 the copy baseline's cosine on the switches.
 
 Run:
-    .venv/bin/python tools/decisions.py --data data/connector/dataset.npz \
+    .venv/bin/python diagnostics/decisions.py --data data/connector/dataset.npz \
         --ckpt runs/connector_sota/ckpt.pt [more checkpoints]
 About 10 s per checkpoint for 20 validation episodes on one core (a minute with --context).
 """

@@ -5,7 +5,7 @@ Fast (no physics, no rendering) and seeded, so the tests of 02_preprocess, 03_tr
 motion is plausible (approach, contact with a rising push, a small spiral, insertion)
 but it is not the simulated task: learning results on it mean nothing.
 
-    from tools.synthetic import synthetic_episode, save_synthetic_episode
+    from synthetic import synthetic_episode, save_synthetic_episode
     arrays, meta = synthetic_episode(seed=0, T=40, image_size=32)
     save_synthetic_episode("raw/episode_00000.npz", arrays, meta)
     out = synthetic_dataset("tmp/data", n_episodes=4, T=40, image_size=32)  # dataset.npz

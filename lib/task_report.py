@@ -13,13 +13,13 @@ the marks are. This tool draws that for any task from files already on disk:
   attempts or the cutoff-and-reset wrapper (whose times are total times, resets included).
 
 Panels: success with its Wilson 95% interval; the success-only time KDE (Scott's rule,
-tools/report.gaussian_kde) with the density's modes marked (the paper reads 1-, 2- and
+lib/report.gaussian_kde) with the density's modes marked (the paper reads 1-, 2- and
 3-attempt successes off them); the outcome of each rollout by failure reason; and for
 erase, the fraction of marks erased and the outcome against the blob's placement in its
 sampling range (a placement at +-1 lies on the boundary of MARK_CENTRE_RANGE_M).
 
 Run:
-    .venv/bin/python tools/task_report.py --data data/erase --eval runs/erase_sota/eval \
+    .venv/bin/python lib/task_report.py --data data/erase --eval runs/erase_sota/eval \
         --out runs/erase_sota/report
 prints one line per run (success, Wilson interval, time mean / median / p99, modes) and
 for erase the success rate by placement, and writes OUT/task_report.png and
@@ -39,7 +39,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from lib import import_stage                                   # noqa: E402
 from lib.files import atomic_write_json, pyplot, save_figure   # noqa: E402
-from tools.report import gaussian_kde                          # noqa: E402
+from lib.report import gaussian_kde                            # noqa: E402
 
 MODE_MIN_FRAC = 0.15        # a KDE peak counts as a mode above this share of the highest
 PLACEMENT_BINS = (0.0, 0.5, 0.8, 1.0)   # |placement| (fraction of the range): centre..edge

@@ -119,7 +119,7 @@ def write_rollout_video(frames, path, fps=None):
 
 # ----------------------------------------------------------------------------- 05_explain
 def _explain_modules():
-    from tools import report
+    from lib import report
     return import_stage("05_explain"), report
 
 
