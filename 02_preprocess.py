@@ -141,6 +141,16 @@ COP_FZ_FLOOR_N = 0.5
 #        projection of the socket's centre a regression recovers its x offset with R^2
 #        0.27 from the image coordinates alone, 0.96 with the height (RESULTS.md). A
 #        robot knows this height from its kinematics. Not in the paper.
+#   lead_z: an ACTION column, how far the commanded target lies below (-) or above (+)
+#        the TCP measured at the same step, world z (m). Under the impedance law a tool
+#        resting on a surface pushes with K_z times this lead (3 N is 6 mm at K_z = 500
+#        N/m), but the paper's increments carry the lead only as a running sum, which the
+#        observation does not show: a policy that predicts each increment slightly short
+#        presses less and less (erase: 0.30 N where the expert holds 2.84 N). Predicted
+#        directly, the lead is an absolute quantity that sets the force at every step
+#        (DexForce's force-informed targets, Adaptive Compliance Policy's virtual target).
+#        04_rollout then commands z as the measured TCP z plus the predicted lead; x, y
+#        and the rotation still chain the increments. Not in the paper.
 
 
 def _cop(w):
@@ -153,15 +163,23 @@ def _height(tcp_pos):
     return np.asarray(tcp_pos, np.float64)[..., 2:3]
 
 
+def _lead_z(streams):
+    """(action_pos (T, 3), tcp_pos (T, 3)) -> (T, 1): target z minus the measured TCP z (m)."""
+    action_pos, tcp_pos = (np.asarray(x, np.float64) for x in streams)
+    return action_pos[..., 2:3] - tcp_pos[..., 2:3]
+
+
 # name -> (modality, column names, function: force extras of the wrench, pose extras of
-# the TCP position)
+# the TCP position, action extras of (commanded target position, measured TCP position))
+LEAD_Z = "lead_z"         # the action extra that 04_rollout commands against the measured TCP
 EXTRAS = {"cop": ("force", ("cop_x_m", "cop_y_m"), _cop),
-          "height": ("pose", ("tcp_z_m",), _height)}
+          "height": ("pose", ("tcp_z_m",), _height),
+          LEAD_Z: ("action", ("lead_z_m",), _lead_z)}
 EXTRA_NAMES = {name: cols for name, (_, cols, _) in EXTRAS.items()}
 
 
 def extras_of(extra, modality):
-    """The names among `extra` that add columns to `modality` ("force" or "pose")."""
+    """The names among `extra` that add columns to `modality` ("force", "pose", "action")."""
     return [e for e in extra if EXTRAS[e][0] == modality]
 
 
@@ -185,12 +203,13 @@ def feature_layout(extra=()):
                               f"(known: {', '.join(EXTRA_NAMES)})")
     force = list(FORCE_NAMES) + [n for e in extras_of(extra, "force") for n in EXTRA_NAMES[e]]
     pose = list(POSE_NAMES) + [n for e in extras_of(extra, "pose") for n in EXTRA_NAMES[e]]
+    action = list(ACTION_NAMES) + [n for e in extras_of(extra, "action") for n in EXTRA_NAMES[e]]
     layout = {
         "schema": "sota-features-v1",
-        "names": {"force": force, "pose": pose, "action": list(ACTION_NAMES)},
+        "names": {"force": force, "pose": pose, "action": action},
         "d_force": len(force),
         "d_pose": len(pose),
-        "d_action": len(ACTION_NAMES),
+        "d_action": len(action),
         "T_w": T_W,
         "T_h": T_H,
         "direction_floor": {"force_n": FORCE_FLOOR_N, "torque_nm": TORQUE_FLOOR_NM},
@@ -296,14 +315,16 @@ def pose_features(tcp_pos, tcp_quat, gripper_pos, extra=()):
 
 
 def action_features(action_pos, action_quat, action_gripper, start_pos=None, start_quat=None,
-                    exec_pos=None):
-    """(T,3), (T,4), (T,) commanded targets -> (T, 10) float64. Row k is target_k relative
+                    exec_pos=None, tcp_pos=None, extra=()):
+    """(T,3), (T,4), (T,) commanded targets -> (T, 10 + extras) float64. Row k is target_k relative
     to target_{k-1} (world translation, 6D of the world rotation increment), then the
     gripper command (absolute). Row 0 is relative to (start_pos, start_quat), the target in
     force before step 0, when given; otherwise the zero increment (no window uses it).
     exec_pos (T,3), from a collection with recovery noise: the targets actually executed.
     The translation of row k is then target_k - exec_pos_{k-1}, the expert's move from the
-    target in force (a kick the expert did not choose is never in a label)."""
+    target in force (a kick the expert did not choose is never in a label).
+    Then the columns of each action feature in `extra` (EXTRAS; "lead_z" adds target_k's z
+    minus tcp_pos_k's, which needs the measured (T,3) tcp_pos)."""
     f = _increments(action_pos, action_quat, action_gripper)
     if exec_pos is not None:
         e = np.asarray(exec_pos, np.float64)
@@ -315,7 +336,11 @@ def action_features(action_pos, action_quat, action_gripper, start_pos=None, sta
                                       np.asarray(action_quat, np.float64)[0]]),
                             np.zeros(2))
         f[0, :9] = first[1, :9]
-    return f
+    if not extras_of(extra, "action"):
+        return f
+    if tcp_pos is None:
+        raise ValueError("action features: the 'lead_z' extra needs the measured tcp_pos")
+    return np.concatenate([f] + extra_columns(extra, "action", (action_pos, tcp_pos)), axis=-1)
 
 
 def integrate_actions(act, start_pos, start_quat):
@@ -737,7 +762,8 @@ def _read_all(files, frames_path, image_size, T_w, T_h, keep_failed, progress, p
                                               extra))
             cols["action"].append(action_features(arrays["action_pos"], arrays["action_quat"],
                                                   arrays["action_gripper"],
-                                                  exec_pos=arrays.get("exec_pos")))
+                                                  exec_pos=arrays.get("exec_pos"),
+                                                  tcp_pos=arrays["tcp_pos"], extra=extra))
             cols["episode"].append(np.full(L, e))
             cols["step"].append(np.arange(L))
             for k in ("phase", "t", "tcp_pos", "tcp_quat", "action_pos", "action_quat",
@@ -1094,7 +1120,10 @@ def main(argv=None):
                     help="extra input features, not in the paper (default: none): 'cop' = "
                     "two F/T columns, the centre of pressure on the tool face "
                     "(-tau_y, tau_x) / f_z in m; 'height' = one pose column, the TCP's "
-                    "height (world z, m), which the increments alone do not give")
+                    "height (world z, m), which the increments alone do not give; "
+                    "'lead_z' = one action column, the target's z minus the measured "
+                    "TCP's (m), which sets the contact force (04_rollout commands it "
+                    "against the measured TCP)")
     ap.add_argument("--keep-failed", action="store_true",
                     help="also use episodes whose meta says success=false")
     ap.add_argument("--size-report", action="store_true",

@@ -641,7 +641,7 @@ def train(data, out, fusion="sota", mask=(), preset="quick", cfg=None, tcfg=None
     threads_before = torch.get_num_threads()
     try:
         run = _setup(data, out, fusion, mask, preset, cfg, tcfg, device, resume, steps,
-                     threads, in_ram, argv, init_encoder, freeze_encoder)
+                     threads, in_ram, argv, init_encoder, freeze_encoder, progress)
         return _train_loop(run, stop_after, progress, callback)
     finally:
         torch.set_num_threads(threads_before)
@@ -846,7 +846,7 @@ def load_encoder(policy, path):
 
 
 def _setup(data, out, fusion, mask, preset, cfg, tcfg, device, resume, steps, threads,
-           in_ram, argv, init_encoder=None, freeze_encoder=False):
+           in_ram, argv, init_encoder=None, freeze_encoder=False, progress=True):
     """Check the arguments, start the ranks, load the data, build the model, optimiser
     and EMA (seeded), and resume from RUN/ckpt.pt when asked -> Run."""
     if fusion not in FUSIONS:
@@ -880,7 +880,7 @@ def _setup(data, out, fusion, mask, preset, cfg, tcfg, device, resume, steps, th
     if pre.extra_of(ds.meta.get("feature_layout")):   # 02_preprocess --extra
         lay = ds.meta["feature_layout"]
         cfg = dataclasses.replace(cfg, d_force=int(lay["d_force"]), d_pose=int(lay["d_pose"]),
-                                  extra=pre.extra_of(lay))
+                                  d_action=int(lay["d_action"]), extra=pre.extra_of(lay))
     check_dataset(ds, cfg, data)
     maker = BatchMaker(ds, ds.normalizer, in_ram=in_ram)
     weights = keyframe_weights(ds, tcfg.keyframe_weight) if tcfg.keyframe_weight != 1 else None
@@ -924,7 +924,7 @@ def _setup(data, out, fusion, mask, preset, cfg, tcfg, device, resume, steps, th
     _resume_or_start(run, resume)
     if tcfg.feature_cache:           # after resume: the tokens of the weights in use
         maker.cache = FeatureCache(policy, ds.frames, tcfg.feature_cache, tcfg.aug_shift_px,
-                                   tcfg.seed, progress=run.is_main)
+                                   tcfg.seed, progress=progress and run.is_main)
         info["feature_cache_mb"] = round(maker.cache.megabytes, 1)
     run.loss_fn = PolicyLoss(policy, cached=maker.cache is not None)
     if world > 1:

@@ -298,7 +298,7 @@ class PolicyRunner:
             return self.policy.encode_frames(sota.frames_to_tensor(frames))[None]
 
     def decide(self, noise):
-        """One control decision: (T_h, 10) unnormalised actions, plus the fuse aux."""
+        """One control decision: (T_h, d_action) unnormalised actions, plus the fuse aux."""
         acts, aux = decide_batch([self], [noise])
         return acts[0], aux
 
@@ -512,17 +512,22 @@ class Episode:
         return decision_noise(self.cfg, self.seed, self.decisions, self.attempt)
 
     def act(self, act, think_s):
-        """Execute the first n_action targets of a decided chunk act (T_h, 10), fewer if the
-        episode ends; think_s: the time the decision took (s)."""
+        """Execute the first n_action targets of a decided chunk act (T_h, d_action), fewer
+        if the episode ends; think_s: the time the decision took (s). With the 'lead_z'
+        action column (02_preprocess --extra lead_z) a target's z is the measured TCP z
+        plus its predicted lead, not the chained increment."""
         self.think_s += think_s
         self.decisions += 1
         env = self.env
+        lead_z = pre.LEAD_Z in self.cfg.extra
         for j in range(self.n_action):
             # Chain from the target actually in force, so a clamped step is not
             # compounded by the next increment.
             prev_pos, prev_quat, prev_grip = env.commanded()
-            pos, quat, grip = pre.integrate_actions(act[j:j + 1], np.asarray(prev_pos),
+            pos, quat, grip = pre.integrate_actions(act[j:j + 1, :10], np.asarray(prev_pos),
                                                        np.asarray(prev_quat))
+            if lead_z:   # z against the TCP measured now: the lead sets the contact force
+                pos[0, 2] = float(self.obs["tcp_pos"][2]) + float(act[j, 10])
             pos, quat, grip = self.clamp(pos[0], quat[0], float(np.ravel(grip)[0]),
                                          prev_pos, prev_quat, prev_grip, self.obs["tcp_pos"],
                                          self.obs["wrench"])

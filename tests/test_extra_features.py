@@ -169,3 +169,66 @@ def test_cop_policy_trains_loads_and_acts(extra_data, tmp_path):
     tr.train(data, str(tmp_path / "old_run"), cfg=cfg, tcfg=tcfg, steps=3, threads=1,
              progress=False, resume=True)
     assert ck.read_checkpoint(str(tmp_path / "old_run"))[0]["step"] == 3
+
+
+def test_lead_z_is_the_targets_z_minus_the_measured_tcps():
+    """The 'lead_z' action column, in closed form: target_k z - tcp_k z (m), after the
+    paper's ten action columns, which stay as they were; it needs the measured TCP."""
+    rng = np.random.default_rng(3)
+    T = 30
+    tgt = np.cumsum(rng.normal(0, 1e-3, (T, 3)), axis=0)
+    tcp = tgt + rng.normal(0, 2e-3, (T, 3))
+    q = np.tile([1.0, 0.0, 0.0, 0.0], (T, 1))
+    g = np.full(T, 0.02)
+    out = pre.action_features(tgt, q, g, tcp_pos=tcp, extra=("lead_z",))
+    assert out.shape == (T, 11)
+    np.testing.assert_array_equal(out[:, :10], pre.action_features(tgt, q, g))
+    np.testing.assert_allclose(out[:, 10], tgt[:, 2] - tcp[:, 2], rtol=0, atol=1e-15)
+    lay = pre.feature_layout(("lead_z",))
+    assert lay["d_action"] == 11 and lay["names"]["action"][-1] == "lead_z_m"
+    assert lay["d_force"] == 9 and lay["d_pose"] == 10
+    with pytest.raises(ValueError, match="lead_z"):
+        pre.action_features(tgt, q, g, extra=("lead_z",))
+
+
+@pytest.mark.slow
+def test_lead_z_policy_commands_z_against_the_measured_tcp(tmp_path):
+    """A policy trained with --extra lead_z has d_action 11, and 04_rollout's Episode
+    commands each target's z as the TCP z measured at that step plus the chunk's lead,
+    while x and y chain the increments from the target in force (checked step by step
+    in the peg world with a hand-made chunk)."""
+    d = tmp_path / "raw"
+    d.mkdir()
+    for i, (seed, T) in enumerate(((0, 40), (1, 36), (2, 44))):
+        a, m = synthetic_episode(seed, T, 32)
+        save_synthetic_episode(str(d / f"episode_{i:05d}.npz"), a, m)
+    data = str(d / "dataset.npz")
+    pre.build_dataset(str(d), data, val_frac=0.34, seed=0, progress=False, extra=["lead_z"])
+    ds = pre.load_dataset(data)
+    assert ds.action.shape[1] == 11
+    cfg = sota.Config.from_dict({**sota.dataclasses.asdict(sota.Config()), "image_size": 32,
+                                 "resnet_width": 16, "d_model": 32, "d_att": 16,
+                                 "unet_dims": [32, 64], "d_step": 16, "n_heads": 2, "N_infer": 2})
+    tcfg = tr.TrainConfig(epochs=1, samples_per_epoch=64, batch_size=8, run_len=8, lr=1e-3,
+                          warmup_steps=1, log_every=2, ckpt_every=1000, val_pairs_max=8)
+    out = str(tmp_path / "run")
+    tr.train(data, out, cfg=cfg, tcfg=tcfg, steps=2, threads=1, progress=False)
+    policy, normalizer, ckpt = ck.load_policy(out)
+    assert policy.cfg.d_action == 11 and tuple(policy.cfg.extra) == ("lead_z",)
+    ep = R.Episode(policy, normalizer, ckpt, seed=4, n_infer=2, n_action=1, timeout_s=5.0,
+                   task="peg")
+    try:
+        ep.start()
+        act = np.zeros((cfg.T_h, 11))
+        act[:, 3] = act[:, 7] = 1.0           # 6D of the identity: no rotation
+        act[:, 0] = 0.001                     # +1 mm in x a step
+        act[:, 10] = -0.004                   # 4 mm below the measured TCP
+        for _ in range(5):
+            tcp = np.array(ep.obs["tcp_pos"], float)
+            prev = np.array(ep.env.commanded()[0], float)
+            ep.act(act, 0.0)
+            now = np.array(ep.env.commanded()[0], float)
+            assert now[2] == pytest.approx(tcp[2] - 0.004, abs=1e-12)
+            np.testing.assert_allclose(now[:2], prev[:2] + [0.001, 0.0], atol=1e-12)
+    finally:
+        ep.close()

@@ -69,3 +69,19 @@ def test_readout_mean_and_flat():
     Z = torch.arange(24.0).reshape(2, 3, 4)                   # (n, N_patch, d)
     assert vp.readout(Z, "flat").shape == (2, 12)
     torch.testing.assert_close(vp.readout(Z, "mean"), Z.sum(1) / 3)
+
+
+def test_demo_labels_are_the_recorded_end_and_first_contact():
+    """demo-end: the TCP's xy at each episode's last step; demo-contact: at its first step
+    with phase >= 1 (the last step where it never touches), by hand from the arrays."""
+    class DS:
+        episode = np.array([0, 0, 0, 0, 1, 1, 1])
+        phase = np.array([0, 0, 1, 2, 0, 0, 0])
+        tcp_pos = np.arange(21, dtype=float).reshape(7, 3)
+    end = vp.demo_end_positions(DS, [0, 1])
+    touch = vp.demo_contact_positions(DS, [0, 1])
+    np.testing.assert_array_equal(end[0], [9.0, 10.0])
+    np.testing.assert_array_equal(end[1], [18.0, 19.0])
+    np.testing.assert_array_equal(touch[0], [6.0, 7.0])      # step 2, the first in contact
+    np.testing.assert_array_equal(touch[1], [18.0, 19.0])    # never touched: its last step
+    assert set(vp.LABELS) == {"demo-end", "demo-contact"}

@@ -30,7 +30,11 @@ With --labels demo-end the offset is no longer the scene's: each frame is labell
 the demonstration's own future displacement, the TCP's xy at the demonstration's last
 step (the tool seated in the target) minus its xy at that frame. That needs only the
 recorded poses, as a real robot would log them, and is how the peg recipe pretrains its
-encoder (reproduce.sh); the connector's recipe uses the scene labels.
+encoder (reproduce.sh); the connector's recipe uses the scene labels. With --labels
+demo-contact the label is the TCP's xy at the demonstration's first contact step (phase
+1, from the F/T) minus its xy now: where the tool touches down. For erase that is where
+the expert starts to wipe the blob, while its last step is the retreat above the last
+mark, so erase's recipe pretrains on it.
 """
 import argparse
 import dataclasses
@@ -77,6 +81,22 @@ def demo_end_positions(ds, episodes):
     offset label of a frame is then the demonstration's own future displacement."""
     return {e: np.asarray(ds.tcp_pos[np.flatnonzero(ds.episode == e)[-1], :2], float)
             for e in episodes}
+
+
+def demo_contact_positions(ds, episodes):
+    """{dataset episode index: the TCP's xy (world, m) at the demonstration's first step
+    in contact (phase >= 1, which the env sets from the F/T)}: where the tool touched
+    down, from recorded poses and wrenches only. An episode that never touches keeps its
+    last step."""
+    out = {}
+    for e in episodes:
+        steps = np.flatnonzero(ds.episode == e)
+        touch = steps[np.asarray(ds.phase)[steps] >= 1]
+        out[e] = np.asarray(ds.tcp_pos[touch[0] if len(touch) else steps[-1], :2], float)
+    return out
+
+
+LABELS = {"demo-end": demo_end_positions, "demo-contact": demo_contact_positions}
 
 
 def probe_frames(ds, episodes, holes):
@@ -211,11 +231,13 @@ def main(argv=None):
     p.add_argument("--readout", choices=("flat", "mean"), default="flat",
                    help="with --supervised: the head sees every patch token (flat) or their "
                         "mean (what uniform OT weights pass on to the policy)")
-    p.add_argument("--labels", choices=("scene", "demo-end"), default="scene",
+    p.add_argument("--labels", choices=("scene", "demo-end", "demo-contact"), default="scene",
                    help="the offset each frame is labelled (and scored) with: 'scene' the target's "
                         "true position, rebuilt from the episode's seed (privileged); 'demo-end' the "
                         "TCP's xy at the demonstration's last step minus its xy now (the "
-                        "demonstration's own future displacement, from recorded poses only)")
+                        "demonstration's own future displacement, from recorded poses only); "
+                        "'demo-contact' the TCP's xy at the demonstration's first contact step "
+                        "minus its xy now (where it touches down)")
     p.add_argument("--save-encoder", metavar="FILE",
                    help="with --supervised and one encoder: write the trained image pathway "
                         "there (03_train.py --init-encoder FILE)")
@@ -241,7 +263,7 @@ def main(argv=None):
         except OSError as e:
             raise SystemExit(f"error: --save-encoder {args.save_encoder}: {e.strerror}")
     eps = np.r_[train_eps, val_eps]
-    holes = target_positions(ds, eps) if args.labels == "scene" else demo_end_positions(ds, eps)
+    holes = target_positions(ds, eps) if args.labels == "scene" else LABELS[args.labels](ds, eps)
     jobs = []
     if args.init:
         ckpt0 = read_checkpoint(args.ckpt[0])[0] if args.ckpt else None
