@@ -29,6 +29,9 @@ How it is fast on a 2-core CPU (each lever's measured gain is in README "Benchma
       of a run overlap in T_w - 1 frames, so 4 runs of 8 windows hold about 60 distinct
       frames instead of 256. Each distinct frame is encoded once by the ResNet and the
       patch tokens are gathered into (B, T_w, N_patch, d_model) before `fuse`.
+    * With a frozen pretrained encoder (--freeze-encoder, the peg's and the connector's
+      recipes) --feature-cache K encodes every frame once, at K augmentation shifts,
+      before the loop (FeatureCache): a step then runs no ResNet at all.
     * One noise draw per window in the quick preset: `Policy.loss(..., n_draws)` makes
       extra draws cheap (a UNet pass each, no ResNet pass), but at equal CPU time a
       short run gained more from more optimiser steps (see TRAIN_PRESETS).
@@ -845,6 +848,17 @@ def load_encoder(policy, path):
     return set(blob["weights"])
 
 
+def init_image_pathway(policy, path, freeze):
+    """--init-encoder path [--freeze-encoder]: load the image-pathway weights and, with
+    freeze, take exactly those tensors out of training (no gradient; AdamW skips them)."""
+    loaded = load_encoder(policy, path)
+    if freeze:
+        for name, q in policy.named_parameters():
+            if name in loaded:
+                q.requires_grad_(False)
+    return loaded
+
+
 def _setup(data, out, fusion, mask, preset, cfg, tcfg, device, resume, steps, threads,
            in_ram, argv, init_encoder=None, freeze_encoder=False, progress=True):
     """Check the arguments, start the ranks, load the data, build the model, optimiser
@@ -904,11 +918,7 @@ def _setup(data, out, fusion, mask, preset, cfg, tcfg, device, resume, steps, th
     if tcfg.feature_cache and "image" in mask:
         raise TrainError("--feature-cache with --mask image: there is nothing to cache")
     if init_encoder:                             # before the EMA copies the weights
-        loaded = load_encoder(policy, init_encoder)
-        if freeze_encoder:   # exactly the tensors from the file; AdamW skips grad-less ones
-            for name, q in policy.named_parameters():
-                if name in loaded:
-                    q.requires_grad_(False)
+        init_image_pathway(policy, init_encoder, freeze_encoder)
     opt = make_optimizer(policy, tcfg)
     ema = sota.EMA(policy, power=cfg.ema_power, max_decay=cfg.ema_max)
     amp_dtype, amp, scaler = mixed_precision(device, tcfg.mixed_precision)

@@ -343,7 +343,7 @@ def test_bad_checkpoints(trained, tmp_path):
 
 
 @pytest.mark.slow
-def test_bench_counts_what_a_training_step_does(data, capsys):
+def test_bench_counts_what_a_training_step_does(data, capsys, tmp_path):
     """tools/bench.py train describes the step 03_train runs: the distinct frames per batch
     are those of the sampler's runs for the timed steps, the parameters those of the model
     the flags ask for, and the FLOPs of forward + backward lie between 2x and 3x those of
@@ -369,6 +369,20 @@ def test_bench_counts_what_a_training_step_does(data, capsys):
         tr.PolicyLoss(policy)(b.img, b.inv, b.force, b.pose, b.actions)
     forward = fc.get_total_flops()
     assert 2 * forward < res["flops_per_step"] <= 3 * forward, (res["flops_per_step"], forward)
+    # the frozen-encoder recipe with its feature cache: no ResNet in the step, so fewer
+    # FLOPs than the ResNet's forward alone would leave
+    vp = importlib.import_module("tools.vision_probe")
+    enc = str(tmp_path / "enc.pt")
+    vp.save_encoder(policy, enc)
+    bench.main(["train", "--timed", "2", "--data", data, "--batch-size", "16", "--threads", "1",
+                "--fp32", "--model-json", json.dumps(TINY), "--init-encoder", enc,
+                "--freeze-encoder", "--feature-cache", "2"])
+    cached = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    with fc, torch.no_grad():
+        policy.encode_frames(b.img)
+    resnet = fc.get_total_flops()
+    assert cached["feature_cache"] == 2 and cached["feature_cache_build_s"] > 0
+    assert cached["flops_per_step"] <= res["flops_per_step"] - resnet
 
 
 def test_cpu_mixed_precision_is_bf16_where_the_cpu_has_it_and_sinkhorn_stays_fp32():

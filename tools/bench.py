@@ -454,9 +454,19 @@ def _bench_train_one(args, cfg, tcfg, ds, device, amp_on, rates):
     sampler = tr.RunSampler(ds.train_pairs, ds.obs_idx, ds.episode, tcfg.run_len, tcfg.seed)
     torch.manual_seed(tcfg.seed)
     policy = sota.Policy(cfg, fusion=args.fusion, mask=tr.parse_mask(args.mask)).to(device)
+    if args.init_encoder:            # the frozen-encoder recipes: 03_train's own loading
+        tr.init_image_pathway(policy, args.init_encoder, args.freeze_encoder)
+    cache_s = 0.0
+    if tcfg.feature_cache:           # built once before training (03_train.FeatureCache)
+        if not args.freeze_encoder:
+            raise tr.TrainError("--feature-cache needs --freeze-encoder")
+        t0 = time.perf_counter()
+        maker.cache = tr.FeatureCache(policy, ds.frames, tcfg.feature_cache, tcfg.aug_shift_px,
+                                      tcfg.seed, progress=False)
+        cache_s = time.perf_counter() - t0
     opt = tr.make_optimizer(policy, tcfg)
     ema = sota.EMA(policy, power=cfg.ema_power, max_decay=cfg.ema_max)
-    loss_fn = tr.PolicyLoss(policy)
+    loss_fn = tr.PolicyLoss(policy, cached=maker.cache is not None)
     cuda = device.type == "cuda"
     amp_dtype, amp, scaler = tr.mixed_precision(device, amp_on)
     B = tcfg.batch_size
@@ -489,7 +499,8 @@ def _bench_train_one(args, cfg, tcfg, ds, device, amp_on, rates):
     step_s = float(np.median(times))
     mm = rates.get(bool(amp_on), float("nan"))
     res = dict(fusion=args.fusion, preset=args.preset, precision=str(amp_dtype or torch.float32),
-               batch_size=B, run_len=tcfg.run_len,
+               batch_size=B, run_len=tcfg.run_len, freeze_encoder=bool(args.freeze_encoder),
+               feature_cache=int(tcfg.feature_cache), feature_cache_build_s=cache_s,
                n_draws=tcfg.n_draws, micro_batch=micro, threads=torch.get_num_threads(),
                steps=args.timed, step_s_median=step_s, step_s_min=float(np.min(times)),
                data_s_median=float(np.median(datas)), cpu_s_median=float(np.median(cpus)),
