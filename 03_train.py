@@ -29,6 +29,9 @@ How it is fast on a 2-core CPU (each lever's measured gain is in README "Benchma
       of a run overlap in T_w - 1 frames, so 4 runs of 8 windows hold about 60 distinct
       frames instead of 256. Each distinct frame is encoded once by the ResNet and the
       patch tokens are gathered into (B, T_w, N_patch, d_model) before `fuse`.
+    * With a frozen pretrained encoder (--freeze-encoder, the peg's and the connector's
+      recipes) --feature-cache K encodes every frame once, at K augmentation shifts,
+      before the loop (FeatureCache): a step then runs no ResNet at all.
     * One noise draw per window in the quick preset: `Policy.loss(..., n_draws)` makes
       extra draws cheap (a UNet pass each, no ResNet pass), but at equal CPU time a
       short run gained more from more optimiser steps (see TRAIN_PRESETS).
@@ -642,7 +645,7 @@ def train(data, out, fusion="sota", mask=(), preset="quick", cfg=None, tcfg=None
     threads_before = torch.get_num_threads()
     try:
         run = _setup(data, out, fusion, mask, preset, cfg, tcfg, device, resume, steps,
-                     threads, in_ram, argv, init_encoder, freeze_encoder)
+                     threads, in_ram, argv, init_encoder, freeze_encoder, progress)
         return _train_loop(run, stop_after, progress, callback)
     finally:
         torch.set_num_threads(threads_before)
@@ -846,8 +849,19 @@ def load_encoder(policy, path):
     return set(blob["weights"])
 
 
+def init_image_pathway(policy, path, freeze):
+    """--init-encoder path [--freeze-encoder]: load the image-pathway weights and, with
+    freeze, take exactly those tensors out of training (no gradient; AdamW skips them)."""
+    loaded = load_encoder(policy, path)
+    if freeze:
+        for name, q in policy.named_parameters():
+            if name in loaded:
+                q.requires_grad_(False)
+    return loaded
+
+
 def _setup(data, out, fusion, mask, preset, cfg, tcfg, device, resume, steps, threads,
-           in_ram, argv, init_encoder=None, freeze_encoder=False):
+           in_ram, argv, init_encoder=None, freeze_encoder=False, progress=True):
     """Check the arguments, start the ranks, load the data, build the model, optimiser
     and EMA (seeded), and resume from RUN/ckpt.pt when asked -> Run."""
     if fusion not in FUSIONS:
@@ -881,7 +895,7 @@ def _setup(data, out, fusion, mask, preset, cfg, tcfg, device, resume, steps, th
     if pre.extra_of(ds.meta.get("feature_layout")):   # 02_preprocess --extra
         lay = ds.meta["feature_layout"]
         cfg = dataclasses.replace(cfg, d_force=int(lay["d_force"]), d_pose=int(lay["d_pose"]),
-                                  extra=pre.extra_of(lay))
+                                  d_action=int(lay["d_action"]), extra=pre.extra_of(lay))
     check_dataset(ds, cfg, data)
     maker = BatchMaker(ds, ds.normalizer, in_ram=in_ram)
     weights = keyframe_weights(ds, tcfg.keyframe_weight) if tcfg.keyframe_weight != 1 else None
@@ -905,11 +919,7 @@ def _setup(data, out, fusion, mask, preset, cfg, tcfg, device, resume, steps, th
     if tcfg.feature_cache and "image" in mask:
         raise TrainError("--feature-cache with --mask image: there is nothing to cache")
     if init_encoder:                             # before the EMA copies the weights
-        loaded = load_encoder(policy, init_encoder)
-        if freeze_encoder:   # exactly the tensors from the file; AdamW skips grad-less ones
-            for name, q in policy.named_parameters():
-                if name in loaded:
-                    q.requires_grad_(False)
+        init_image_pathway(policy, init_encoder, freeze_encoder)
     opt = make_optimizer(policy, tcfg)
     ema = sota.EMA(policy, power=cfg.ema_power, max_decay=cfg.ema_max)
     amp_dtype, amp, scaler = mixed_precision(device, tcfg.mixed_precision)
@@ -925,7 +935,7 @@ def _setup(data, out, fusion, mask, preset, cfg, tcfg, device, resume, steps, th
     _resume_or_start(run, resume)
     if tcfg.feature_cache:           # after resume: the tokens of the weights in use
         maker.cache = FeatureCache(policy, ds.frames, tcfg.feature_cache, tcfg.aug_shift_px,
-                                   tcfg.seed, progress=run.is_main)
+                                   tcfg.seed, progress=progress and run.is_main)
         info["feature_cache_mb"] = round(maker.cache.megabytes, 1)
     run.loss_fn = PolicyLoss(policy, cached=maker.cache is not None)
     if world > 1:

@@ -29,11 +29,13 @@ POSE_NAMES = ("dpos_x_m", "dpos_y_m", "dpos_z_m") + tuple("drot_" + s for s in _
 ACTION_NAMES = ("dtarget_x_m", "dtarget_y_m", "dtarget_z_m") + tuple(
     "dtarget_rot_" + s for s in _ROT6D) + ("gripper_cmd",)
 
-# Optional input features beyond the paper's (`02_preprocess --extra`, default none):
-# name -> (the modality it joins, the columns it appends after that modality's own). What
-# each one computes, and why, is 02_preprocess's (EXTRAS).
+# Optional features beyond the paper's (`02_preprocess --extra`, default none): name ->
+# (the modality it joins, the columns it appends after that modality's own). What each one
+# computes, and why, is 02_preprocess's (EXTRAS).
+LEAD_Z = "lead_z"         # the action extra that 04_rollout commands against the measured TCP
 EXTRA_FEATURES = {"cop": ("force", ("cop_x_m", "cop_y_m")),
-                  "height": ("pose", ("tcp_z_m",))}
+                  "height": ("pose", ("tcp_z_m",)),
+                  LEAD_Z: ("action", ("lead_z_m",))}
 EXTRA_NAMES = {name: cols for name, (_, cols) in EXTRA_FEATURES.items()}
 
 
@@ -42,7 +44,7 @@ class LayoutError(ValueError):
 
 
 def extras_of(extra, modality):
-    """The names among `extra` that add columns to `modality` ("force" or "pose")."""
+    """The names among `extra` that add columns to `modality` ("force", "pose", "action")."""
     return [e for e in extra if EXTRA_FEATURES[e][0] == modality]
 
 
@@ -57,12 +59,13 @@ def feature_layout(extra=()):
                           f"(known: {', '.join(EXTRA_NAMES)})")
     force = list(FORCE_NAMES) + [n for e in extras_of(extra, "force") for n in EXTRA_NAMES[e]]
     pose = list(POSE_NAMES) + [n for e in extras_of(extra, "pose") for n in EXTRA_NAMES[e]]
+    action = list(ACTION_NAMES) + [n for e in extras_of(extra, "action") for n in EXTRA_NAMES[e]]
     layout = {
         "schema": "sota-features-v1",
-        "names": {"force": force, "pose": pose, "action": list(ACTION_NAMES)},
+        "names": {"force": force, "pose": pose, "action": action},
         "d_force": len(force),
         "d_pose": len(pose),
-        "d_action": len(ACTION_NAMES),
+        "d_action": len(action),
         "T_w": T_W,
         "T_h": T_H,
         "direction_floor": {"force_n": FORCE_FLOOR_N, "torque_nm": TORQUE_FLOOR_NM},
