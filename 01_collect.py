@@ -23,8 +23,8 @@ Frames and signs (every later stage relies on these):
   step stops. Inertia counts too: a 5 cm jump in one 0.1 s step trips it.
 - `Env.workspace` = (lo, hi): every commanded TCP target is clamped into this world box.
 
-Design (README "Choices the paper leaves open" gives the reasons and the measurements
-behind them; README "Benchmarks" the measured figures, from `tools/bench.py collect`):
+Design (docs/choices.md gives the reasons and the measurements behind them;
+docs/benchmarks.md the measured figures, from `tools/bench.py collect`):
 - Controller: F = K e + Lambda D (v_ref - v), tau = J^T F + N^T tau_0 + h (Robot.torques),
   K = 1500 N/m in x and y, 500 N/m along world z (the insertion axis), 60 N m/rad.
 - Peg: a fixed link of a generated Panda URDF (in the temp dir; the F/T then equals the
@@ -310,8 +310,8 @@ class Robot:
 # A task is one self-contained block: the tool in the hand, scene + randomisation
 # (build), privileged phase and success rules, the scripted expert, and the visual
 # perturbations. The peg lives here, as the worked example; the other tasks live in
-# tasks/ (one file each) and are registered in TASKS by module name (README, "Adding a
-# task").
+# tasks/ (one file each) and are registered in TASKS by module name
+# (docs/adding_a_task.md).
 class Task(abc.ABC):
     name = "base"
     clearance_m = 0.0
@@ -570,7 +570,7 @@ class PegExpert:
     opening along the centre of pressure read from the F/T torque (0.4 mm a step per
     hole axis); once the tip drops 0.8 mm, push in at 8 mm/s with a bounded force.
 
-    Why this expert (measured with the quick-preset SO-TA policy, RESULTS.md): a policy
+    Why this expert (measured with the quick-preset SO-TA policy, docs/notebook/peg.md): a policy
     imitates whatever predicts the expert's action best, and what it cannot predict it
     reproduces as noise. Every action here is a function of what the policy observes:
     the hole as seen (approach), the wrench (press and walk), the motion (insertion).
@@ -984,7 +984,7 @@ def load_episode(path):
 
 # Recovery demonstrations (DART, Laskey et al. 2017). A scripted expert's approach is a
 # smooth servo, so after its first move the pose history alone predicts every later
-# action, and a policy trained on it copies the history instead of looking (RESULTS.md:
+# action, and a policy trained on it copies the history instead of looking (docs/notebook/connector.md:
 # the first move decides the whole approach). With recovery noise the executed xy target
 # is kicked off the expert's now and then: in the approach (phase 0) always on the first
 # move and then on RECOVERY_KICK_P of the steps, in the touch search (phase 1, optional,

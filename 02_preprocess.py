@@ -26,7 +26,7 @@ on a 2-core CPU. Rerunning with the same episodes and settings skips the work.
 
 Size on disk: frames are N x S x S x 3 bytes, features about 380 B a step and indices
 about 110 B a pair; `--size-report` predicts the total from the layout tables below
-(README "Benchmarks" lists it at 80, 96 and 224 px). Frames are stored once per step,
+(docs/benchmarks.md lists it at 80, 96 and 224 px). Frames are stored once per step,
 not once per window: copying T_w = 8 frames into every pair would take about 7x more.
 
 Output (all loadable with plain numpy, no need for this script):

@@ -23,7 +23,7 @@ What it does
     rebuilds the policy from the stored config and checks the schema version and the
     feature layout, without importing this file.
 
-How it is fast on a 2-core CPU (each lever's measured gain is in README "Benchmarks";
+How it is fast on a 2-core CPU (each lever's measured gain is in docs/benchmarks.md;
 `tools/bench.py train` times the steps)
     * A batch is drawn as runs of `run_len` consecutive windows of one episode. Windows
       of a run overlap in T_w - 1 frames, so 4 runs of 8 windows hold about 60 distinct
@@ -500,7 +500,7 @@ def mixed_precision(device, enabled=True):
     """(dtype, autocast context factory, GradScaler or None), chosen at run time.
     CUDA: bf16 autocast where the GPU has it (no scaler needed), else fp16 with a
     GradScaler. CPU: bf16 autocast where the CPU has bf16 hardware (AMX / AVX-512 BF16;
-    the validation loss matches fp32 at equal steps, README "Benchmarks"), else fp32.
+    the validation loss matches fp32 at equal steps, docs/benchmarks.md), else fp32.
     enabled=False (--fp32) forces fp32. sota.sinkhorn and the OT cost stay fp32 under
     autocast: Sinkhorn is unstable in low precision, its information sits in the
     kernel's tail."""

@@ -38,7 +38,7 @@ path, one episode and one decision at a time (rollout_episode; videos, --cutoff 
 05_explain use it).
 
 `--latency` measures whether the batch-1 decision would fit the 100 ms deadline of a
-real 10 Hz loop (Table III); README "Benchmarks" has the measured table at both presets.
+real 10 Hz loop (Table III); docs/benchmarks.md has the measured table at both presets.
 
 Commands (expected times on the shared 2-core CPU, quick preset, 80 px):
     # evaluation: results.jsonl, summary.json, eval.png (success bar + time KDE),

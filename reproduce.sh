@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The quick end-to-end reproduction (README "Main job"), stage by stage:
+# The quick end-to-end reproduction (README "Two commands"), stage by stage:
 #   01 collect expert demonstrations -> 02 preprocess -> 03 train SO-TA (quick preset)
 #   -> 04 evaluate on held-out seeds -> 05 explain one held-out episode,
 # then a final report with each stage's share of the wall time. The task is peg unless
@@ -58,8 +58,8 @@ stage() {  # stage NAME COMMAND... : run, time, and record the stage
   echo "=== [$name] done in $((SECONDS - t0)) s"
 }
 # ---- the task's recipe: what each stage needs beyond the peg's quick preset ----------
-# Each flag is a lever measured in RESULTS.md; a new task starts with none and adds the
-# ones its measurements call for (README "Adding a task").
+# Each flag is a lever measured in docs/notebook/ (docs/choices.md lists them); a new task
+# starts with none and adds the ones its measurements call for (docs/adding_a_task.md).
 COLLECT_FLAGS=(); PRE_FLAGS=(); TRAIN_FLAGS=(); ENCODER=""; ENCODER_FLAGS=()
 case "$TASK" in
   peg)
@@ -90,7 +90,7 @@ case "$TASK" in
   erase)
     # the last 15 windows of each demonstration: the expert lifts within 10 steps of the
     # last mark, so without them no window observes a clean surface and the moment to
-    # lift (RESULTS "Erase: the retreat was never in the training windows")
+    # lift (docs/notebook/erase.md, "the retreat was never in the training windows")
     PRE_FLAGS=(--pad-after 15);;
 esac
 steps_flag=(); [ -n "$STEPS" ] && steps_flag=(--steps "$STEPS")
@@ -186,8 +186,8 @@ print(f"\nmachine: {cpu}, {os.cpu_count()} cores, {isa}")
 print(f"wall time {total / 60:.1f} min; share by stage:")
 for name, sec in rows:
     print(f"  {name:22s} {int(sec):6d} s  {100 * int(sec) / total:5.1f}%")
-print(f"\nlearning curve (success and vision probe vs training samples; RESULTS.md has the "
-      f"measured one): .venv/bin/python diagnostics/learning_curve.py --run {runs}/{task}_sota "
+print(f"\nlearning curve (success and vision probe vs training samples; docs/notebook/peg.md has "
+      f"the measured one): .venv/bin/python diagnostics/learning_curve.py --run {runs}/{task}_sota "
       f"--data {data}/dataset.npz  (kept checkpoints {runs}/{task}_sota/ckpt_*.pt)")
 print(f"\nfigures: {runs}/{task}_sota/eval (success bar, time KDE), {runs}/{task}_sota/explain "
       f"(heatmaps, ratios), {data} (contact sheet)")

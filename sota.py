@@ -234,7 +234,7 @@ def _conv_out(n, k, s, p):
 
 PRESETS = {
     # Table I. The UNet widths make the DP part about 40 M (Table II) with FiLM reading the
-    # flattened Z_fused (see Diffusion section and README).
+    # flattened Z_fused (see Diffusion section and docs/choices.md, "Denoiser condition").
     "paper": Config(image_size=224, resnet_width=64, stem_stride=2, max_pool=True,
                     d_model=512, d_att=256, n_heads=4, n_layers_frame=1, n_layers_temporal=2,
                     N_sub=2, eps_ot=0.2, N_ot=5,

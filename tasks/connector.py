@@ -56,8 +56,8 @@ writes 200 demonstrations at 80 px in about 6-9 minutes on one core of the share
 machine (35 a minute per core at 80 px when it is quiet, 50 a minute without rendering).
     python tools/bench.py collect --task connector --episodes 200 --workers 1 \
         --out runs/connector_bench
-measures the expert (about 10 minutes). On seeds 0-199 (RESULTS.md "Connector world
-and expert" has the full table): 198/200 seated (the 2 misses are search timeouts),
+measures the expert (about 10 minutes). On seeds 0-199 (docs/notebook/connector.md, "the connector
+world and its expert", has the full table): 198/200 seated (the 2 misses are search timeouts),
 every one after a touch search; with the walk switched off 0/50, blind (touch only)
 5/50; median 13.5 s (136 steps), at most 25.7 s; largest filtered |f| 4.64 N (the
 seat), touch-down 1.6 N filtered. At
@@ -93,7 +93,7 @@ N_CLUTTER = 10
 N_DECOYS = 2
 SOCKET_FRICTION = 0.3
 # Colours: grey on grey. The socket walls are a few levels darker than the board; the
-# decoys are the socket's copy. Measured share and contrast: RESULTS.md.
+# decoys are the socket's copy. Measured share and contrast: docs/notebook/connector.md.
 BOARD_COLOR = (0.46, 0.47, 0.45, 1.0)
 SOCKET_COLOR = (0.53, 0.54, 0.52, 1.0)
 PLUG_COLOR = (0.12, 0.12, 0.13, 1.0)
@@ -132,7 +132,7 @@ class ConnectorTask(C.Task):
     # 04_rollout's lateral-lead clamp in contact: the target stays within 0.6 mm of the
     # plug sideways (0.9 N at K_xy = 1500 N/m, the expert walk's own bound), so a policy
     # pressing the seated plug cannot push it into a wall past the 5 N limit with an xy
-    # target that has drifted (RESULTS.md: 0/20 seated without, 7/20 with, same policy).
+    # target that has drifted (docs/notebook/connector.md: 0/20 seated without, 7/20 with, same policy).
     max_xy_lead_m = 0.0006
 
     def tool_xml(self):
@@ -495,7 +495,7 @@ class ConnectorSpiralTask(ConnectorTask):
     ConnectorExpert's search walks away from the centre of pressure, a ratio of two
     F/T components read only while the side force is released: 0.3 mm steps whose
     direction a policy has to compute from its min-max scaled F/T inputs, and which it
-    barely learns (RESULTS.md: on the search windows the trained policies move about as
+    barely learns (docs/notebook/connector.md: on the search windows the trained policies move about as
     far from the demonstration as holding still). Here the search is a pattern instead:
     an Archimedean spiral around the point of first contact, at a constant speed, pitch
     0.4 mm (so it passes within 0.2 mm of every point, inside the 0.3-0.4 mm a side the

@@ -73,8 +73,8 @@ Run:
 writes 200 demonstrations (about 137 steps, 13.6 s each) in a few minutes on one core.
     python tools/bench.py collect --task erase --episodes 200 --workers 1 --out runs/erase_bench
 measures the expert over seeds 0-199 and the open-loop ablation on seeds 0-49 (about
-8 min on one shared core). Expected (README "Benchmarks" and RESULTS.md "Erase world
-and expert" hold the full table): the expert 200/200, every mark erased, normal force
+8 min on one shared core). Expected (docs/benchmarks.md and docs/notebook/erase.md,
+"the erase world and its expert", hold the full table): the expert 200/200, every mark erased, normal force
 2.84 N mean with 0.25 N of spread while pressed, 99% of pressed steps in 2-4 N, worst
 filtered |f| 4.39 N; open loop 18/50, 47% of the marks (21 force trips; 11 timeouts pressing too
 light to erase). tests/test_erase.py measures the sliding law: 0.12 N of spread with

@@ -68,7 +68,7 @@ def test_sinkhorn_matches_float64_dense_reference(eps, n_iters):
 def test_sinkhorn_marginal_error_at_paper_N_ot():
     """At N_ot = 5, eps_ot = 0.2 (Table I): the last update is the column update, so the
     column sums are exact (float32 rounding) and the rows carry the error. Measured max
-    row error over 64 random 2x49 problems: 4.0e-3 (reported in the README)."""
+    row error over 64 random 2x49 problems: 4.0e-3 (reported in docs/benchmarks.md)."""
     C, gamma, beta = _problem(batch=(64,), seed=1)
     Pi = sota.sinkhorn(C.float(), gamma.float(), beta.float(), 0.2, 5).double()
     row_err = (Pi.sum(-1) - gamma).abs().max().item()

@@ -1,4 +1,4 @@
-"""Benchmarks and timing loops, beside the chapters: the figures of README "Benchmarks".
+"""Benchmarks and timing loops, beside the chapters: the figures of docs/benchmarks.md.
 
 Nothing here is needed to run the method; each command measures one chapter:
 
@@ -219,7 +219,7 @@ def bench_erase(n_seeds=200, workers=1, seed=0, speed_episodes=3, open_loop_seed
 
 
 def bench_collect(task="peg", n_seeds=100, workers=2, seed=0, clearance_m=None, speed_episodes=3):
-    """Everything README's "Collection" table reports: the expert's success rate, F/T
+    """Everything the "Collection" table of docs/benchmarks.md reports: the expert's success rate, F/T
     walks, episode lengths and forces over n_seeds seeds, the same seeds with the walk
     switched off, physics and rendering speed, the passive capture range and the peak
     force of a touch-down at several speeds. Prints progress, returns a dict."""
@@ -578,7 +578,7 @@ def print_model_timings(presets, threads, reps, reps_paper):
 
 # ----------------------------------------------------------------------------- CLI
 def main(argv=None):
-    ap = argparse.ArgumentParser(description="Benchmarks of the chapters (README \"Benchmarks\").")
+    ap = argparse.ArgumentParser(description="Benchmarks of the chapters (docs/benchmarks.md).")
     sub = ap.add_subparsers(dest="what", required=True)
     c = sub.add_parser("collect", help="01_collect's expert over many seeds, speed, forces")
     c.add_argument("--task", default="peg")

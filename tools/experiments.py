@@ -45,7 +45,7 @@ prints one line per training and evaluation (skipped, or the stage command it ru
 each experiment's rates next to the paper's and the McNemar pairs with p < 0.05. Wall time
 of the full set (6 trainings, 17 evaluations of 200 seeds) on 2 cores: about 4 h alone
 beyond the main job (a training about 29 min, an evaluation about 5 min, measured by
-stage; README "Experiments"), so it spans sessions and resumes.
+stage; docs/usage.md, "Experiments"), so it is built to be stopped and resumed.
 """
 import argparse
 import dataclasses
