@@ -391,7 +391,7 @@ class Task(abc.ABC):
         probes (diagnostics/parallax.py, lib/vision_probe.py) regress on it."""
         return None
 
-    # helpers shared by tasks
+    # methods shared by every task
     def visual_box(self, half_extents, pos, quat, rgba):
         p, cid = self.p, self.cid
         vs = p.createVisualShape(p.GEOM_BOX, halfExtents=half_extents, rgbaColor=rgba,

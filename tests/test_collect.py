@@ -58,7 +58,7 @@ def test_the_world_steps_at_control_hz_and_ends_on_the_paper_limits():
     env.close()
 
 
-def test_rotation_helpers_against_pybullet():
+def test_rotation_functions_against_pybullet():
     import pybullet as p
     rng = np.random.default_rng(0)
     for _ in range(20):
