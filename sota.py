@@ -1,7 +1,9 @@
 """sota.py: the SO-TA policy model (Sec. III-B, IV, V and VI of the SO-TA paper).
 
-One self-contained file, torch only (no torchvision, no downloaded weights), in the
-paper's reading order (Fig. sota_pipeline, top to bottom):
+One file, torch only (no torchvision, no downloaded weights, no simulator), in the
+paper's reading order (Fig. sota_pipeline, top to bottom). Its input widths come from the
+feature layout, lib/layout.py: copied with lib/__init__.py and lib/layout.py it runs
+anywhere (tests/test_sota.py does that in an empty folder).
 
   1. ResNet-18 with GroupNorm + 2D sinusoidal PE -> Z_img (B, T_w, N_patch, d_model)
      (Sec. V-A; block "ResNet + 2D PE")                        ResNet18GN, sincos_2d,
