@@ -570,8 +570,8 @@ class PegExpert:
     opening along the centre of pressure read from the F/T torque (0.4 mm a step per
     hole axis); once the tip drops 0.8 mm, push in at 8 mm/s with a bounded force.
 
-    Why this expert (measured with the quick-preset SO-TA policy, docs/notebook/peg.md): a policy
-    imitates whatever predicts the expert's action best, and what it cannot predict it
+    Why this expert (measured with the quick-preset SO-TA policy, docs/notebook/peg.md): a
+    policy imitates whatever predicts the expert's action best, and what it cannot predict it
     reproduces as noise. Every action here is a function of what the policy observes:
     the hole as seen (approach), the wrench (press and walk), the motion (insertion).
     Two earlier experts were not learnable in the CPU budget. One steered toward a
@@ -984,8 +984,8 @@ def load_episode(path):
 
 # Recovery demonstrations (DART, Laskey et al. 2017). A scripted expert's approach is a
 # smooth servo, so after its first move the pose history alone predicts every later
-# action, and a policy trained on it copies the history instead of looking (docs/notebook/connector.md:
-# the first move decides the whole approach). With recovery noise the executed xy target
+# action, and a policy trained on it copies the history instead of looking
+# (docs/notebook/connector.md: the first move decides the whole approach). With recovery noise the executed xy target
 # is kicked off the expert's now and then: in the approach (phase 0) always on the first
 # move and then on RECOVERY_KICK_P of the steps, in the touch search (phase 1, optional,
 # smaller kicks) on RECOVERY_KICK_P of its steps; each kick is N(0, s^2) per world axis.
