@@ -23,8 +23,8 @@ Frames and signs (every later stage relies on these):
   step stops. Inertia counts too: a 5 cm jump in one 0.1 s step trips it.
 - `Env.workspace` = (lo, hi): every commanded TCP target is clamped into this world box.
 
-Design (README "Choices the paper leaves open" gives the reasons and the measurements
-behind them; README "Benchmarks" the measured figures, from `tools/bench.py collect`):
+Design (docs/choices.md gives the reasons and the measurements behind them;
+docs/benchmarks.md the measured figures, from `tools/bench.py collect`):
 - Controller: F = K e + Lambda D (v_ref - v), tau = J^T F + N^T tau_0 + h (Robot.torques),
   K = 1500 N/m in x and y, 500 N/m along world z (the insertion axis), 60 N m/rad.
 - Peg: a fixed link of a generated Panda URDF (in the temp dir; the F/T then equals the
@@ -310,8 +310,8 @@ class Robot:
 # A task is one self-contained block: the tool in the hand, scene + randomisation
 # (build), privileged phase and success rules, the scripted expert, and the visual
 # perturbations. The peg lives here, as the worked example; the other tasks live in
-# tasks/ (one file each) and are registered in TASKS by module name (README, "Adding a
-# task").
+# tasks/ (one file each) and are registered in TASKS by module name
+# (docs/adding_a_task.md).
 class Task(abc.ABC):
     name = "base"
     clearance_m = 0.0
@@ -388,10 +388,10 @@ class Task(abc.ABC):
         """Analysis only (never observed): the world point (m) where the tool must go,
         the centre of the target's opening at the top of its fixture, or None where a
         task has no single target (erase wipes a region). The camera-geometry and vision
-        probes (tools/parallax.py, tools/vision_probe.py) regress on it."""
+        probes (diagnostics/parallax.py, lib/vision_probe.py) regress on it."""
         return None
 
-    # helpers shared by tasks
+    # methods shared by every task
     def visual_box(self, half_extents, pos, quat, rgba):
         p, cid = self.p, self.cid
         vs = p.createVisualShape(p.GEOM_BOX, halfExtents=half_extents, rgbaColor=rgba,
@@ -570,8 +570,8 @@ class PegExpert:
     opening along the centre of pressure read from the F/T torque (0.4 mm a step per
     hole axis); once the tip drops 0.8 mm, push in at 8 mm/s with a bounded force.
 
-    Why this expert (measured with the quick-preset SO-TA policy, RESULTS.md): a policy
-    imitates whatever predicts the expert's action best, and what it cannot predict it
+    Why this expert (measured with the quick-preset SO-TA policy, docs/notebook/peg.md): a
+    policy imitates whatever predicts the expert's action best, and what it cannot predict it
     reproduces as noise. Every action here is a function of what the policy observes:
     the hole as seen (approach), the wrench (press and walk), the motion (insertion).
     Two earlier experts were not learnable in the CPU budget. One steered toward a
@@ -984,8 +984,8 @@ def load_episode(path):
 
 # Recovery demonstrations (DART, Laskey et al. 2017). A scripted expert's approach is a
 # smooth servo, so after its first move the pose history alone predicts every later
-# action, and a policy trained on it copies the history instead of looking (RESULTS.md:
-# the first move decides the whole approach). With recovery noise the executed xy target
+# action, and a policy trained on it copies the history instead of looking
+# (docs/notebook/connector.md: the first move decides the whole approach). With recovery noise the executed xy target
 # is kicked off the expert's now and then: in the approach (phase 0) always on the first
 # move and then on RECOVERY_KICK_P of the steps, in the touch search (phase 1, optional,
 # smaller kicks) on RECOVERY_KICK_P of its steps; each kick is N(0, s^2) per world axis.
@@ -1209,7 +1209,7 @@ def collect(task, episodes, out, seed=0, workers=2, image_size=IMAGE_SIZE_PX, pe
                    schema_version=SCHEMA_VERSION)
     atomic_write_json(sp, summary)
     if metas:
-        from tools.report import contact_sheet
+        from lib.report import contact_sheet
         first = min(i for i in range(episodes) if os.path.exists(episode_path(out, i)))
         a, m = load_episode(episode_path(out, first))
         contact_sheet(a, m, os.path.join(out, "contact_sheet.png"))

@@ -1,7 +1,9 @@
 """sota.py: the SO-TA policy model (Sec. III-B, IV, V and VI of the SO-TA paper).
 
-One self-contained file, torch only (no torchvision, no downloaded weights), in the
-paper's reading order (Fig. sota_pipeline, top to bottom):
+One file, torch only (no torchvision, no downloaded weights, no simulator), in the
+paper's reading order (Fig. sota_pipeline, top to bottom). Its input widths come from the
+feature layout, lib/layout.py: copied with lib/__init__.py and lib/layout.py it runs
+anywhere (tests/test_sota.py does that in an empty folder).
 
   1. ResNet-18 with GroupNorm + 2D sinusoidal PE -> Z_img (B, T_w, N_patch, d_model)
      (Sec. V-A; block "ResNet + 2D PE")                        ResNet18GN, sincos_2d,
@@ -81,12 +83,11 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from lib import import_stage
-
-# The input widths and the windows are 02_preprocess's feature layout (its one home), so
-# the model and the features cannot disagree; a checkpoint stores both and load_policy
+# The input widths and the windows are the feature layout that 02_preprocess computes
+# (lib/layout.py, its one home: plain Python, so importing the model loads no simulator),
+# so the model and the features cannot disagree; a checkpoint stores both and load_policy
 # checks them.
-_LAYOUT = import_stage("02_preprocess").FEATURE_LAYOUT
+from lib.layout import FEATURE_LAYOUT as _LAYOUT
 
 FUSIONS = ("sota", "ca", "concat")
 MASKABLE = ("force", "pose", "image")
@@ -131,7 +132,7 @@ class Config:
     eps_ot: float = 0.2
     N_ot: int = 5
     d_forcefeat: int = 0           # concat baseline: force MLP width (0: = d_model)
-    # windows and features (02_preprocess.FEATURE_LAYOUT: 8, 16, 9, 10, 10)
+    # windows and features (lib/layout.FEATURE_LAYOUT: 8, 16, 9, 10, 10)
     T_w: int = _LAYOUT["T_w"]
     T_h: int = _LAYOUT["T_h"]
     d_force: int = _LAYOUT["d_force"]
@@ -235,7 +236,7 @@ def _conv_out(n, k, s, p):
 
 PRESETS = {
     # Table I. The UNet widths make the DP part about 40 M (Table II) with FiLM reading the
-    # flattened Z_fused (see Diffusion section and README).
+    # flattened Z_fused (see Diffusion section and docs/choices.md, "Denoiser condition").
     "paper": Config(image_size=224, resnet_width=64, stem_stride=2, max_pool=True,
                     d_model=512, d_att=256, n_heads=4, n_layers_frame=1, n_layers_temporal=2,
                     N_sub=2, eps_ot=0.2, N_ot=5,
