@@ -69,10 +69,11 @@ case "$TASK" in
     COLLECT_FLAGS=(--recovery-noise-mm 2)
     # an encoder pretrained to regress, from one frame, the demonstration's own future
     # displacement (its last TCP xy minus the current one: recorded poses only, no scene
-    # state), frozen while the policy trains
+    # state), frozen while the policy trains; being frozen, its tokens of every frame are
+    # computed once, at 4 augmentation shifts (03_train --feature-cache), not every step
     ENCODER="$RUNS/${TASK}_encoder/encoder.pt"
     ENCODER_FLAGS=(--labels demo-end)
-    TRAIN_FLAGS=(--init-encoder "$ENCODER" --freeze-encoder)
+    TRAIN_FLAGS=(--init-encoder "$ENCODER" --freeze-encoder --feature-cache 4)
     STEPS=${STEPS:-4800};;
   connector)
     # DART recovery kicks (2 mm in the approach, 0.5 mm in the touch search), so that
