@@ -132,6 +132,13 @@ MAX_Z_LEAD_M = 0.005
 # demonstrations has nothing that pulls an accumulated lead back. Our choice, not the
 # paper's. Off with --max-xy-lead 0.
 CONTACT_FORCE_N = 1.0
+# With the lead_z action column (02_preprocess --extra lead_z), how much deeper the
+# commanded lead may get in one control step. Over erase's 200 demonstrations the
+# expert's lead deepens by at most 0.51 mm a step in contact (its press ramp), while the
+# first lead_z policy jumped 2.2 mm between two chunks, a 1.1 N step of the normal force
+# that rang past the 5 N limit (18 of 50 tuning seeds aborted). Rising is not limited:
+# lifting off never pushes. Our choice, not the paper's.
+MAX_LEAD_DEEPEN_M = 0.0006
 # The workspace box is the task's (01_collect: env.workspace, world frame, m).
 GRIPPER_RANGE_M = (0.0, 0.08)   # Panda finger opening command (two fingers of 0-0.04 m)
 
@@ -491,6 +498,8 @@ class Episode:
         self.record, self.video_size, self.frames = record, video_size, []
         self.steps = self.decisions = 0
         self.think_s = 0.0      # s spent deciding (rollout_batch: this episode's share)
+        self.max_lead_deepen_m = MAX_LEAD_DEEPEN_M
+        self.lead_m = None      # the last commanded target z minus the TCP z (lead_z policies)
         self.obs = self.start_offset = None
 
     @property
@@ -521,16 +530,21 @@ class Episode:
         env = self.env
         lead_z = pre.LEAD_Z in self.cfg.extra
         for j in range(self.n_action):
+            tcp_z = float(self.obs["tcp_pos"][2])
             # Chain from the target actually in force, so a clamped step is not
             # compounded by the next increment.
             prev_pos, prev_quat, prev_grip = env.commanded()
             pos, quat, grip = pre.integrate_actions(act[j:j + 1, :10], np.asarray(prev_pos),
                                                        np.asarray(prev_quat))
             if lead_z:   # z against the TCP measured now: the lead sets the contact force
-                pos[0, 2] = float(self.obs["tcp_pos"][2]) + float(act[j, 10])
+                lead = float(act[j, 10])
+                if self.lead_m is not None and self.max_lead_deepen_m > 0:
+                    lead = max(lead, self.lead_m - self.max_lead_deepen_m)
+                pos[0, 2] = tcp_z + lead
             pos, quat, grip = self.clamp(pos[0], quat[0], float(np.ravel(grip)[0]),
                                          prev_pos, prev_quat, prev_grip, self.obs["tcp_pos"],
                                          self.obs["wrench"])
+            self.lead_m = float(pos[2]) - tcp_z     # the lead commanded, after the clamp
             self._step(pos, quat, grip)
             if not self.running:
                 break

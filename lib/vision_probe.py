@@ -99,11 +99,12 @@ def demo_contact_positions(ds, episodes):
 LABELS = {"demo-end": demo_end_positions, "demo-contact": demo_contact_positions}
 
 
-def probe_frames(ds, episodes, holes):
-    """Approach-phase steps of `episodes` -> (step indices, target offsets (n, 2) in mm)."""
+def probe_frames(ds, episodes, holes, phases=(0,)):
+    """The steps of `episodes` in `phases` (default: the approach) -> (step indices, target
+    offsets (n, 2) in mm)."""
     idx, y = [], []
     for e in episodes:
-        steps = np.flatnonzero((ds.episode == e) & (ds.phase == 0))[::FRAME_STRIDE]
+        steps = np.flatnonzero((ds.episode == e) & np.isin(ds.phase, phases))[::FRAME_STRIDE]
         idx.append(steps)
         y.append(1000.0 * (holes[e][None, :] - ds.tcp_pos[steps, :2]))
     return np.concatenate(idx), np.concatenate(y)
@@ -133,9 +134,9 @@ def r2(y, yhat):
     return 1.0 - ((y - yhat) ** 2).sum(0) / ((y - y.mean(0)) ** 2).sum(0)
 
 
-def probe(policy, ds, train_eps, val_eps, holes):
-    i_tr, y_tr = probe_frames(ds, train_eps, holes)
-    i_va, y_va = probe_frames(ds, val_eps, holes)
+def probe(policy, ds, train_eps, val_eps, holes, phases=(0,)):
+    i_tr, y_tr = probe_frames(ds, train_eps, holes, phases)
+    i_va, y_va = probe_frames(ds, val_eps, holes, phases)
     X_tr, X_va = encode(policy, ds.frames[i_tr]), encode(policy, ds.frames[i_va])
     # lambda by an inner split of the training episodes (the validation ones stay unseen)
     ep_tr = ds.episode[i_tr]
@@ -172,13 +173,13 @@ def readout(Z, how):
 
 
 def supervised_probe(policy, ds, train_eps, val_eps, holes, steps, batch=32, lr=3e-4, seed=0,
-                     save=None, how="flat"):
+                     save=None, how="flat", phases=(0,)):
     """Train a copy of policy's encoder + a linear head on the offset; score on val_eps;
     with save, write the trained encoder there (save_encoder)."""
     import copy
     enc = copy.deepcopy(policy).train()
-    i_tr, y_tr = probe_frames(ds, train_eps, holes)
-    i_va, y_va = probe_frames(ds, val_eps, holes)
+    i_tr, y_tr = probe_frames(ds, train_eps, holes, phases)
+    i_va, y_va = probe_frames(ds, val_eps, holes, phases)
     y_mu, y_sd = y_tr.mean(0), y_tr.std(0) + 1e-6
     with torch.no_grad():
         tok_shape = enc.encode_frames(sota.frames_to_tensor(ds.frames[i_tr[:2]])).shape[1:]
@@ -238,10 +239,18 @@ def main(argv=None):
                         "demonstration's own future displacement, from recorded poses only); "
                         "'demo-contact' the TCP's xy at the demonstration's first contact step "
                         "minus its xy now (where it touches down)")
+    p.add_argument("--phases", default="0",
+                   help="comma list of the phases whose frames are labelled (0 the approach, "
+                        "1 contact: erase's wiping, ...); default the approach")
     p.add_argument("--save-encoder", metavar="FILE",
                    help="with --supervised and one encoder: write the trained image pathway "
                         "there (03_train.py --init-encoder FILE)")
     args = p.parse_args(argv)
+    try:
+        phases = tuple(int(t) for t in args.phases.split(",") if t.strip())
+        assert phases
+    except (ValueError, AssertionError):
+        p.error(f"--phases {args.phases!r}: a comma list of phase numbers, e.g. 0,1")
     torch.set_num_threads(args.threads)
     pre = _stage("02_preprocess")
     try:
@@ -274,9 +283,9 @@ def main(argv=None):
         policy, _, ckpt = load_policy(path, device="cpu", use_ema=True)
         jobs.append((path, int(ckpt["step"]), policy.eval()))
     for name, step, policy in jobs:
-        fit = (supervised_probe(policy, ds, train_eps, val_eps, holes, args.supervised,
+        fit = (supervised_probe(policy, ds, train_eps, val_eps, holes, args.supervised, phases=phases,
                                 save=args.save_encoder, how=args.readout)
-               if args.supervised else probe(policy, ds, train_eps, val_eps, holes))
+               if args.supervised else probe(policy, ds, train_eps, val_eps, holes, phases))
         res = dict(ckpt=name, step=step, readout=args.readout if args.supervised else "flat",
                    labels=args.labels, **fit)
         print(f"{name}: step {step}  R2 x {res['r2_x']:.3f} y {res['r2_y']:.3f}  RMSE "

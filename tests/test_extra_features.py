@@ -195,8 +195,9 @@ def test_lead_z_is_the_targets_z_minus_the_measured_tcps():
 def test_lead_z_policy_commands_z_against_the_measured_tcp(tmp_path):
     """A policy trained with --extra lead_z has d_action 11, and 04_rollout's Episode
     commands each target's z as the TCP z measured at that step plus the chunk's lead,
-    while x and y chain the increments from the target in force (checked step by step
-    in the peg world with a hand-made chunk)."""
+    deepening it by at most MAX_LEAD_DEEPEN_M a step, while x and y chain the increments
+    from the target in force (checked step by step in the peg world with hand-made
+    chunks)."""
     d = tmp_path / "raw"
     d.mkdir()
     for i, (seed, T) in enumerate(((0, 40), (1, 36), (2, 44))):
@@ -222,13 +223,30 @@ def test_lead_z_policy_commands_z_against_the_measured_tcp(tmp_path):
         act = np.zeros((cfg.T_h, 11))
         act[:, 3] = act[:, 7] = 1.0           # 6D of the identity: no rotation
         act[:, 0] = 0.001                     # +1 mm in x a step
-        act[:, 10] = -0.004                   # 4 mm below the measured TCP
+        act[:, 10] = -0.002                   # 2 mm below the measured TCP
+        ep.max_lead_deepen_m = 0.0             # first without the deepening limit
         for _ in range(5):
             tcp = np.array(ep.obs["tcp_pos"], float)
             prev = np.array(ep.env.commanded()[0], float)
             ep.act(act, 0.0)
             now = np.array(ep.env.commanded()[0], float)
-            assert now[2] == pytest.approx(tcp[2] - 0.004, abs=1e-12)
+            assert now[2] == pytest.approx(tcp[2] - 0.002, abs=1e-12)
             np.testing.assert_allclose(now[:2], prev[:2] + [0.001, 0.0], atol=1e-12)
+        # with it: from the 2 mm now in force, a chunk asking 8 mm deepens 0.6 mm a step
+        # (3.8 mm after three, inside the peg's 5 mm z-lead clamp), and one asking to rise
+        # is followed at once
+        ep.max_lead_deepen_m = R.MAX_LEAD_DEEPEN_M
+        act[:, 0] = 0.0
+        act[:, 10] = -0.008
+        want = -0.002
+        for _ in range(3):
+            tcp = np.array(ep.obs["tcp_pos"], float)
+            ep.act(act, 0.0)
+            want -= R.MAX_LEAD_DEEPEN_M
+            assert ep.env.commanded()[0][2] == pytest.approx(tcp[2] + want, abs=1e-12)
+        act[:, 10] = 0.002
+        tcp = np.array(ep.obs["tcp_pos"], float)
+        ep.act(act, 0.0)
+        assert ep.env.commanded()[0][2] == pytest.approx(tcp[2] + 0.002, abs=1e-12)
     finally:
         ep.close()
