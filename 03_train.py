@@ -70,7 +70,7 @@ bf16 on AMX (TRAIN_PRESETS); the eps-prediction loss falls from about 1 to below
 Tests: tests/test_train.py (loss falls, EMA formula, exact resume, fresh-process reload,
 DDP on 2 gloo processes, sampler, augmentation, schedule, bad input).
 """
-import argparse
+
 import copy
 import dataclasses
 import json
@@ -89,17 +89,23 @@ import torch.nn as nn
 
 import sota                                   # the model (Policy, Config, PRESETS, EMA)
 from lib import import_stage
-from lib.checkpoint import (CKPT_NAME, META_NAME, SCHEMA_VERSION, CheckpointError,
-                            layout_mismatch, plain, read_checkpoint)
-from lib.files import atomic_torch_save, atomic_write, out_dir_problem
+from lib import train_cli                     # the flags (--help) and the configs they make
+from lib.checkpoint import CKPT_NAME, CheckpointError
+from lib.distributed import (close as close_ranks, dist_init, mean_over_ranks, n_cores,  # noqa: F401
+                             threads_per_rank, weights_in_sync, wrap_ddp)
+from lib.files import out_dir_problem
+# Plumbing with its home in lib/, named here too, as callers use it (tr.mixed_precision):
+# autocast, the files of RUN/ (checkpoint, resume, metrics) and the dataset checks.
+from lib.precision import cpu_has_fast_bf16, mixed_precision  # noqa: F401
+from lib.run_files import (CURVE_NAME, METRICS_NAME, TrainError, check_dataset,  # noqa: F401
+                           dataset_mismatch, init_image_pathway, load_encoder,
+                           load_train_dataset, resume_or_start, save_checkpoint)
 
 pre = import_stage("02_preprocess")           # dataset, Normalizer, FEATURE_LAYOUT
 
 # ---------------------------------------------------------------------------------------
 # Config
 # ---------------------------------------------------------------------------------------
-METRICS_NAME = "metrics.jsonl"
-CURVE_NAME = "loss.png"
 VAL_NOISE_SEED = 12345        # fixed noise for the validation loss, so lines compare
 
 
@@ -161,13 +167,318 @@ FUSIONS = sota.FUSIONS                        # ("sota", "ca", "concat")
 MASKABLE = sota.MASKABLE                      # ("force", "pose", "image")
 
 
-class TrainError(Exception):
-    """A bad input (file, field or flag); main() prints it as one line and exits 1."""
+# ---------------------------------------------------------------------------------------
+# Training: the loop, one optimiser step, the metrics lines
+# ---------------------------------------------------------------------------------------
+def train(data, out, fusion="sota", mask=(), preset="quick", cfg=None, tcfg=None,
+          device="auto", resume=False, steps=None, stop_after=None, threads=None,
+          in_ram=False, progress=True, argv=None, callback=None, init_encoder=None,
+          freeze_encoder=False):
+    """Train a policy; returns a dict(step, total_steps, loss, val_loss, policy, ema, info).
+
+    cfg (sota.Config) and tcfg (TrainConfig) default to the preset's; the preset's model
+    then takes the dataset's image size, while a given cfg must match the dataset.
+    `steps` overrides the preset's length; `stop_after` ends this call after that many
+    steps (with a checkpoint) as if the run had been killed, for time-boxed jobs and
+    resume tests. callback(step, policy, ema), if given, runs after every optimiser step
+    (tests, probes). init_encoder: a file of image-pathway weights (load_encoder) that
+    replaces the fresh initialisation of a new run; freeze_encoder keeps those weights
+    fixed (no gradient, no update). The torch thread count is set for
+    the run and restored afterwards.
+    """
+    threads_before = torch.get_num_threads()
+    try:
+        run = _setup(data, out, fusion, mask, preset, cfg, tcfg, device, resume, steps,
+                     threads, in_ram, argv, init_encoder, freeze_encoder, progress)
+        return _train_loop(run, stop_after, progress, callback)
+    finally:
+        torch.set_num_threads(threads_before)
+
+
+def _train_loop(run, stop_after, progress, callback):
+    """The loop: set the lr, draw the step's batch, one optimiser step (train_step), log
+    and validate every log_every steps, save every ckpt_every steps and at the end."""
+    tcfg, policy, opt, ema = run.tcfg, run.policy, run.opt, run.ema
+    end_step = run.total_steps if stop_after is None else min(run.total_steps,
+                                                              run.start_step + int(stop_after))
+    bar = _progress_bar(run, progress)
+    micro = tcfg.micro_batch if 0 < tcfg.micro_batch < run.local_B else run.local_B
+    interval = _Interval()
+    last_loss, last_val = run.last_loss, run.last_val
+    policy.train()
+    step = run.start_step
+    while step < end_step:
+        t0 = time.perf_counter()
+        lr = lr_at(step, tcfg, run.total_steps)
+        for g in opt.param_groups:
+            g["lr"] = lr
+        # Every random draw of this step comes from (seed, rank, step): exact resume.
+        aug_rng = np.random.default_rng(step_seed(tcfg.seed, run.rank, step, 1))
+        torch.manual_seed(step_seed(tcfg.seed, run.rank, step, 2))
+        batch = run.maker.make(run.sampler.batch(step, run.local_B), tcfg.aug_shift_px, aug_rng)
+        batch = batch.to(run.device, non_blocking=run.cuda)
+        step_loss = train_step(run.loss_fn, policy, opt, ema, batch, tcfg, micro, run.amp,
+                               run.scaler, ddp=run.world > 1)
+        step += 1
+        if callback is not None:
+            callback(step, policy, ema)
+        if not math.isfinite(step_loss):
+            raise TrainError(f"loss is {step_loss} at step {step} (lower --lr?)")
+        if run.cuda:
+            torch.cuda.synchronize()
+        interval.add(step_loss, len(batch) * run.world, time.perf_counter() - t0)
+        if bar is not None:
+            bar.update(1)
+            bar.set_postfix(loss=f"{step_loss:.4f}", lr=f"{lr:.2e}", refresh=False)
+        if step % tcfg.log_every == 0 or step == end_step:
+            last_loss, last_val = log_interval(run, step, lr, interval, last_val)
+        if (step % tcfg.ckpt_every == 0 or step == end_step
+                or (tcfg.keep_every and step % tcfg.keep_every == 0)):
+            save_checkpoint(run, step, last_loss, last_val)
+    if bar is not None:
+        bar.close()
+    _finish(run, step, last_loss, last_val)
+    return dict(step=step, total_steps=run.total_steps, loss=last_loss, val_loss=last_val,
+                policy=policy, ema=ema, info=run.info)
+
+
+def train_step(loss_fn, policy, opt, ema, batch, tcfg, micro, amp, scaler=None, ddp=False):
+    """One optimiser step on `batch`: eq. (diff_eps) loss (accumulated over chunks of
+    `micro` windows), backward, global-norm clipping, AdamW, EMA. Returns the loss."""
+    opt.zero_grad(set_to_none=True)
+    chunks = list(batch.split(micro)) if micro < len(batch) else [batch]
+    step_loss = 0.0
+    for i, b in enumerate(chunks):
+        weight = len(b) / len(batch)     # the mean over the whole batch
+        # DDP all-reduces the gradients once, on the last chunk
+        sync = loss_fn.no_sync() if ddp and i < len(chunks) - 1 else nullcontext()
+        with sync:
+            with amp():
+                loss = loss_fn(b.img, b.inv, b.force, b.pose, b.actions, tcfg.n_draws)
+            scaled = loss * weight
+            (scaler.scale(scaled) if scaler else scaled).backward()
+        step_loss += float(loss.detach()) * weight
+    if scaler:
+        scaler.unscale_(opt)
+    torch.nn.utils.clip_grad_norm_(policy.parameters(), tcfg.grad_clip)
+    if scaler:
+        scaler.step(opt)
+        scaler.update()
+    else:
+        opt.step()
+    ema.update(policy)
+    return step_loss
+
+
+def lr_at(step, tcfg, total_steps):
+    """Linear warm-up over warmup_steps, then cosine decay to 0 at total_steps."""
+    warm = min(tcfg.warmup_steps, max(total_steps - 1, 0))
+    if step < warm:
+        return tcfg.lr * (step + 1) / warm
+    progress = (step - warm) / max(1, total_steps - warm)
+    return tcfg.lr * 0.5 * (1.0 + math.cos(math.pi * min(progress, 1.0)))
+
+
+def step_seed(seed, rank, step, stream):
+    """A 63-bit seed that depends only on (seed, rank, step, stream)."""
+    ss = np.random.SeedSequence([int(seed), int(rank), int(step), int(stream)])
+    return int(ss.generate_state(1, dtype=np.uint64)[0] >> np.uint64(1))
+
+
+class _Interval:
+    """Sums over the steps since the last metrics line."""
+
+    def __init__(self):
+        self.loss, self.n, self.seconds, self.samples = 0.0, 0, 0.0, 0
+
+    def add(self, loss, samples, seconds):
+        self.loss += loss
+        self.n += 1
+        self.samples += samples
+        self.seconds += seconds
+
+
+def log_interval(run, step, lr, interval, last_val):
+    """One metrics.jsonl line (rank 0): the interval's mean training loss over all ranks,
+    the validation loss of the EMA weights (fixed windows, fixed noise), the speed.
+    Resets `interval`; returns (loss, val_loss)."""
+    last_loss = mean_over_ranks(interval.loss / interval.n, run.world, run.device)
+    sps = interval.samples / max(interval.seconds, 1e-9)
+    if run.is_main:
+        last_val = validation_loss(run.ema.model, run.maker, run.val_pairs, run.local_B,
+                                   run.tcfg.n_draws, run.device, run.amp)
+        row = dict(step=step, epoch=step * run.tcfg.batch_size / run.tcfg.samples_per_epoch,
+                   loss=last_loss, lr=lr, val_loss=last_val, samples_per_s=sps,
+                   peak_rss_mb=peak_rss_mb())
+        with open(run.metrics_path, "a") as f:
+            f.write(json.dumps(row) + "\n")
+    interval.__init__()
+    return last_loss, last_val
+
+
+def _progress_bar(run, progress):
+    if not (progress and run.is_main):
+        return None
+    from tqdm import tqdm
+    return tqdm(total=run.total_steps, initial=run.start_step, desc=f"train {run.fusion}",
+                dynamic_ncols=True, mininterval=1.0)
+
+
+def _finish(run, step, last_loss, last_val):
+    """After the loop: with DDP, check that all ranks hold the same weights (and save
+    that fact); at the end of the whole run, draw the loss curves."""
+    if run.world > 1:
+        run.info["ddp_weights_in_sync"] = weights_in_sync(run.policy, run.world, run.device)
+        save_checkpoint(run, step, last_loss, last_val)
+        dist.barrier()
+    if run.is_main and step >= run.total_steps and os.path.exists(run.metrics_path):
+        from lib.report import loss_curves
+        loss_curves(run.metrics_path, os.path.join(run.out, CURVE_NAME),
+                    title=f"{run.ds.meta.get('task', '')} {run.fusion} "
+                          f"mask={'+'.join(run.mask) or 'none'}")
 
 
 # ---------------------------------------------------------------------------------------
-# Small utilities
+# Setup: the arguments, the ranks, the data, the model, the optimiser
 # ---------------------------------------------------------------------------------------
+@dataclass
+class Run:
+    """Everything the training loop needs, built by `_setup`."""
+    data: str
+    out: str
+    fusion: str
+    mask: tuple
+    cfg: sota.Config
+    tcfg: TrainConfig
+    total_steps: int
+    rank: int
+    world: int
+    device: torch.device
+    local_B: int                 # windows per rank and step
+    ds: object                   # 02_preprocess.Dataset
+    maker: "BatchMaker"
+    sampler: "RunSampler"
+    val_pairs: np.ndarray        # fixed validation windows, or None
+    policy: sota.Policy
+    opt: torch.optim.Optimizer
+    ema: sota.EMA
+    amp: object                  # autocast context factory
+    scaler: object               # GradScaler for fp16 on CUDA, else None
+    info: dict                   # run facts stored in the checkpoint and meta.json
+    dataset_fp: dict = None      # 02_preprocess.dataset_fingerprint of ds, in the checkpoint
+    loss_fn: nn.Module = None    # PolicyLoss, DDP-wrapped with several ranks
+    start_step: int = 0
+    last_loss: float = None
+    last_val: float = None
+
+    @property
+    def is_main(self):
+        return self.rank == 0
+
+    @property
+    def cuda(self):
+        return self.device.type == "cuda"
+
+    @property
+    def metrics_path(self):
+        return os.path.join(self.out, METRICS_NAME)
+
+
+def _setup(data, out, fusion, mask, preset, cfg, tcfg, device, resume, steps, threads,
+           in_ram, argv, init_encoder=None, freeze_encoder=False, progress=True):
+    """Check the arguments, start the ranks, load the data, build the model, optimiser
+    and EMA (seeded), and resume from RUN/ckpt.pt when asked -> Run."""
+    if fusion not in FUSIONS:
+        raise TrainError(f"--fusion: unknown fusion {fusion!r} (choose from {', '.join(FUSIONS)})")
+    mask = parse_mask(",".join(mask)) if not isinstance(mask, str) else parse_mask(mask)
+    if preset not in TRAIN_PRESETS:
+        raise TrainError(f"--preset: unknown preset {preset!r}")
+    problem = out_dir_problem(out)       # before anything is computed or written
+    if problem:
+        raise TrainError(f"--out {out}: {problem}")
+    size_from_data = cfg is None
+    cfg = copy.deepcopy(cfg if cfg is not None else sota.PRESETS[preset])
+    tcfg = copy.deepcopy(tcfg if tcfg is not None else TRAIN_PRESETS[preset])
+    total_steps = int(steps) if steps is not None else tcfg.total_steps()
+    if total_steps < 1:
+        raise TrainError(f"--steps must be >= 1 (got {total_steps})")
+
+    device = resolve_device(device) if isinstance(device, str) else device
+    rank, world, local_rank, device = dist_init(device)
+    if tcfg.batch_size % world:
+        raise TrainError(f"--batch-size {tcfg.batch_size} is not divisible by the "
+                         f"{world} ranks")
+    if threads is None:
+        threads = threads_per_rank(world)
+    if device.type == "cpu":
+        torch.set_num_threads(int(threads))
+
+    ds = load_train_dataset(data)
+    if size_from_data:
+        cfg = dataclasses.replace(cfg, image_size=int(ds.meta["image_size"]))
+    if pre.extra_of(ds.meta.get("feature_layout")):   # 02_preprocess --extra
+        lay = ds.meta["feature_layout"]
+        cfg = dataclasses.replace(cfg, d_force=int(lay["d_force"]), d_pose=int(lay["d_pose"]),
+                                  d_action=int(lay["d_action"]), extra=pre.extra_of(lay))
+    check_dataset(ds, cfg, data)
+    maker = BatchMaker(ds, ds.normalizer, in_ram=in_ram)
+    weights = keyframe_weights(ds, tcfg.keyframe_weight) if tcfg.keyframe_weight != 1 else None
+    if tcfg.start_weight != 1:
+        w_start = start_weights(ds, tcfg.start_weight, cfg.T_w)
+        weights = w_start if weights is None else weights * w_start
+    sampler = RunSampler(ds.train_pairs, ds.obs_idx, ds.episode, tcfg.run_len,
+                         seed=tcfg.seed, rank=rank, window_weight=weights)
+    val_pairs = None
+    if len(ds.val_pairs):
+        val_pairs = RunSampler(ds.val_pairs, ds.obs_idx, ds.episode,
+                               tcfg.run_len).fixed_runs(tcfg.val_pairs_max)
+
+    torch.manual_seed(tcfg.seed)                 # the initial weights
+    policy = sota.Policy(cfg, fusion=fusion, mask=mask).to(device)  # channels_last inside
+    if freeze_encoder and not init_encoder:
+        raise TrainError("--freeze-encoder needs --init-encoder FILE (the weights to keep)")
+    if tcfg.feature_cache and not freeze_encoder:
+        raise TrainError("--feature-cache needs --freeze-encoder: a trained encoder's "
+                         "tokens change at every step")
+    if tcfg.feature_cache and "image" in mask:
+        raise TrainError("--feature-cache with --mask image: there is nothing to cache")
+    if init_encoder:                             # before the EMA copies the weights
+        init_image_pathway(policy, init_encoder, freeze_encoder)
+    opt = make_optimizer(policy, tcfg)
+    ema = sota.EMA(policy, power=cfg.ema_power, max_decay=cfg.ema_max)
+    amp_dtype, amp, scaler = mixed_precision(device, tcfg.mixed_precision)
+    info = dict(fusion=fusion, mask=list(mask), preset=preset, data=os.path.abspath(data),
+                world_size=world, device=str(device), threads=int(threads),
+                amp=str(amp_dtype) if amp_dtype else None, total_steps=total_steps,
+                n_params=num_params(policy), frames_in_ram=maker.frames_in_ram,
+                argv=argv, init_encoder=os.path.abspath(init_encoder) if init_encoder else None,
+                freeze_encoder=bool(freeze_encoder))
+    run = Run(data, out, fusion, mask, cfg, tcfg, total_steps, rank, world, device,
+              tcfg.batch_size // world, ds, maker, sampler, val_pairs, policy, opt, ema,
+              amp, scaler, info, dataset_fp=pre.dataset_fingerprint(ds))
+    resume_or_start(run, resume)
+    if tcfg.feature_cache:           # after resume: the tokens of the weights in use
+        maker.cache = FeatureCache(policy, ds.frames, tcfg.feature_cache, tcfg.aug_shift_px,
+                                   tcfg.seed, progress=progress and run.is_main)
+        info["feature_cache_mb"] = round(maker.cache.megabytes, 1)
+    run.loss_fn = PolicyLoss(policy, cached=maker.cache is not None)
+    if world > 1:
+        # With the image masked the policy skips its ResNet: those weights get no grad.
+        run.loss_fn = wrap_ddp(run.loss_fn, device, local_rank, find_unused="image" in mask)
+    return run
+
+
+def make_optimizer(policy, tcfg):
+    """AdamW (Diffusion Policy's betas and weight decay). The fused kernel took 13 ms a
+    step for the 9 M-parameter quick model against 45 ms for the default (foreach), one
+    thread; it computes the same update."""
+    kw = dict(lr=tcfg.lr, betas=tuple(tcfg.betas), weight_decay=tcfg.weight_decay)
+    try:
+        return torch.optim.AdamW(policy.parameters(), fused=True, **kw)
+    except (RuntimeError, TypeError):   # a device or dtype without the fused kernel
+        return torch.optim.AdamW(policy.parameters(), **kw)
+
+
 def parse_mask(text):
     """'none' | 'force' | 'pose' | 'force,pose' | ... -> sorted tuple of modality names."""
     if text is None or text.strip().lower() in ("", "none"):
@@ -180,31 +491,20 @@ def parse_mask(text):
     return tuple(sorted(set(names)))
 
 
-def peak_rss_mb():
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # Linux: KiB
-
-
-def step_seed(seed, rank, step, stream):
-    """A 63-bit seed that depends only on (seed, rank, step, stream)."""
-    ss = np.random.SeedSequence([int(seed), int(rank), int(step), int(stream)])
-    return int(ss.generate_state(1, dtype=np.uint64)[0] >> np.uint64(1))
-
-
-def lr_at(step, tcfg, total_steps):
-    """Linear warm-up over warmup_steps, then cosine decay to 0 at total_steps."""
-    warm = min(tcfg.warmup_steps, max(total_steps - 1, 0))
-    if step < warm:
-        return tcfg.lr * (step + 1) / warm
-    progress = (step - warm) / max(1, total_steps - warm)
-    return tcfg.lr * 0.5 * (1.0 + math.cos(math.pi * min(progress, 1.0)))
-
-
 def resolve_device(name):
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     if name == "cuda" and not torch.cuda.is_available():
         raise TrainError("--device cuda: no CUDA device is available (use auto or cpu)")
     return torch.device(name)
+
+
+def peak_rss_mb():
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # Linux: KiB
+
+
+def num_params(module):
+    return int(sum(p.numel() for p in module.parameters()))
 
 
 # ---------------------------------------------------------------------------------------
@@ -486,661 +786,16 @@ def validation_loss(policy, maker, pairs, batch_size, n_draws, device, amp):
 
 
 # ---------------------------------------------------------------------------------------
-# One optimiser step: precision, AdamW, ranks, checks of the data
-# ---------------------------------------------------------------------------------------
-def cpu_has_fast_bf16():
-    """True where the CPU multiplies bf16 in hardware (AMX tiles or AVX-512 BF16): there
-    bf16 autocast speeds the step up; elsewhere it emulates bf16 and is slower."""
-    cpu = getattr(torch, "cpu", None)
-    probes = ("_is_amx_tile_supported", "_is_avx512_bf16_supported")
-    return any(bool(getattr(cpu, n, lambda: False)()) for n in probes)
-
-
-def mixed_precision(device, enabled=True):
-    """(dtype, autocast context factory, GradScaler or None), chosen at run time.
-    CUDA: bf16 autocast where the GPU has it (no scaler needed), else fp16 with a
-    GradScaler. CPU: bf16 autocast where the CPU has bf16 hardware (AMX / AVX-512 BF16;
-    the validation loss matches fp32 at equal steps, docs/benchmarks.md), else fp32.
-    enabled=False (--fp32) forces fp32. sota.sinkhorn and the OT cost stay fp32 under
-    autocast: Sinkhorn is unstable in low precision, its information sits in the
-    kernel's tail."""
-    if not enabled:
-        return None, nullcontext, None
-    if device.type == "cpu":
-        if not cpu_has_fast_bf16():
-            return None, nullcontext, None
-        return torch.bfloat16, (lambda: torch.autocast("cpu", dtype=torch.bfloat16)), None
-    if device.type != "cuda":
-        return None, nullcontext, None
-    dtype = torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float16
-    scaler = torch.amp.GradScaler("cuda") if dtype == torch.float16 else None
-    return dtype, (lambda: torch.autocast("cuda", dtype=dtype)), scaler
-
-
-def train_step(loss_fn, policy, opt, ema, batch, tcfg, micro, amp, scaler=None, ddp=False):
-    """One optimiser step on `batch`: eq. (diff_eps) loss (accumulated over chunks of
-    `micro` windows), backward, global-norm clipping, AdamW, EMA. Returns the loss."""
-    opt.zero_grad(set_to_none=True)
-    chunks = list(batch.split(micro)) if micro < len(batch) else [batch]
-    step_loss = 0.0
-    for i, b in enumerate(chunks):
-        weight = len(b) / len(batch)     # the mean over the whole batch
-        # DDP all-reduces the gradients once, on the last chunk
-        sync = loss_fn.no_sync() if ddp and i < len(chunks) - 1 else nullcontext()
-        with sync:
-            with amp():
-                loss = loss_fn(b.img, b.inv, b.force, b.pose, b.actions, tcfg.n_draws)
-            scaled = loss * weight
-            (scaler.scale(scaled) if scaler else scaled).backward()
-        step_loss += float(loss.detach()) * weight
-    if scaler:
-        scaler.unscale_(opt)
-    torch.nn.utils.clip_grad_norm_(policy.parameters(), tcfg.grad_clip)
-    if scaler:
-        scaler.step(opt)
-        scaler.update()
-    else:
-        opt.step()
-    ema.update(policy)
-    return step_loss
-
-
-def make_optimizer(policy, tcfg):
-    """AdamW (Diffusion Policy's betas and weight decay). The fused kernel took 13 ms a
-    step for the 9 M-parameter quick model against 45 ms for the default (foreach), one
-    thread; it computes the same update."""
-    kw = dict(lr=tcfg.lr, betas=tuple(tcfg.betas), weight_decay=tcfg.weight_decay)
-    try:
-        return torch.optim.AdamW(policy.parameters(), fused=True, **kw)
-    except (RuntimeError, TypeError):   # a device or dtype without the fused kernel
-        return torch.optim.AdamW(policy.parameters(), **kw)
-
-
-def _dist_init(device):
-    """(rank, world, local_rank, device) under torchrun; (0, 1, 0, device) otherwise."""
-    world = int(os.environ.get("WORLD_SIZE", "1"))
-    if world <= 1:
-        return 0, 1, 0, device
-    rank, local_rank = int(os.environ["RANK"]), int(os.environ.get("LOCAL_RANK", 0))
-    if device.type == "cuda":
-        torch.cuda.set_device(local_rank)
-        device = torch.device("cuda", local_rank)
-    if not dist.is_initialized():
-        dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
-    return rank, world, local_rank, device
-
-
-def check_dataset(ds, cfg, data_path):
-    """The dataset must have been built for this model config (one-line errors)."""
-    meta = ds.meta
-    layout = meta.get("feature_layout")
-    if not isinstance(layout, dict):
-        raise TrainError(f"{data_path}: dataset meta has no feature_layout")
-    try:
-        ours = pre.layout_for(layout)
-    except pre.PreprocessError as e:
-        raise TrainError(f"{data_path}: dataset feature_layout: {e}")
-    diff = layout_mismatch(layout, ours)
-    if diff:
-        raise TrainError(f"{data_path}: dataset feature_layout field {diff[0]!r} is "
-                         f"{diff[1]!r} but 02_preprocess.FEATURE_LAYOUT has {diff[2]!r}; "
-                         f"rebuild it with 02_preprocess.py")
-    for key in ("d_force", "d_pose", "d_action", "T_w", "T_h"):
-        if key in layout and hasattr(cfg, key) and layout[key] != getattr(cfg, key):
-            raise TrainError(f"{data_path}: dataset feature_layout {key}={layout[key]} "
-                             f"does not match the model config {key}={getattr(cfg, key)}")
-    size = int(meta.get("image_size", ds.frames.shape[1]))
-    if size != cfg.image_size or ds.frames.shape[1:3] != (size, size):
-        raise TrainError(f"{data_path}: dataset image_size {size} (frames "
-                         f"{tuple(ds.frames.shape[1:3])}) does not match the model config "
-                         f"image_size {cfg.image_size}; rebuild with --image-size "
-                         f"{cfg.image_size} or pick the matching --preset")
-
-
-def _truncate_metrics(path, step):
-    """Keep the metrics lines of steps <= step (a resumed run redoes the rest)."""
-    if not os.path.exists(path):
-        return
-    keep = []
-    with open(path) as f:
-        for line in f:
-            try:
-                if json.loads(line)["step"] <= step:
-                    keep.append(line if line.endswith("\n") else line + "\n")
-            except (ValueError, KeyError):
-                pass        # a line cut by a kill
-    atomic_write(path, "".join(keep))
-
-
-def n_cores():
-    """The CPU cores this process may run on (its affinity mask, not the machine's count)."""
-    try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:          # not Linux
-        return os.cpu_count() or 1
-
-
-def num_params(module):
-    return int(sum(p.numel() for p in module.parameters()))
-
-# ---------------------------------------------------------------------------------------
-# Training: setup, the loop, saving
-# ---------------------------------------------------------------------------------------
-def train(data, out, fusion="sota", mask=(), preset="quick", cfg=None, tcfg=None,
-          device="auto", resume=False, steps=None, stop_after=None, threads=None,
-          in_ram=False, progress=True, argv=None, callback=None, init_encoder=None,
-          freeze_encoder=False):
-    """Train a policy; returns a dict(step, total_steps, loss, val_loss, policy, ema, info).
-
-    cfg (sota.Config) and tcfg (TrainConfig) default to the preset's; the preset's model
-    then takes the dataset's image size, while a given cfg must match the dataset.
-    `steps` overrides the preset's length; `stop_after` ends this call after that many
-    steps (with a checkpoint) as if the run had been killed, for time-boxed jobs and
-    resume tests. callback(step, policy, ema), if given, runs after every optimiser step
-    (tests, probes). init_encoder: a file of image-pathway weights (load_encoder) that
-    replaces the fresh initialisation of a new run; freeze_encoder keeps those weights
-    fixed (no gradient, no update). The torch thread count is set for
-    the run and restored afterwards.
-    """
-    threads_before = torch.get_num_threads()
-    try:
-        run = _setup(data, out, fusion, mask, preset, cfg, tcfg, device, resume, steps,
-                     threads, in_ram, argv, init_encoder, freeze_encoder, progress)
-        return _train_loop(run, stop_after, progress, callback)
-    finally:
-        torch.set_num_threads(threads_before)
-
-
-@dataclass
-class Run:
-    """Everything the training loop needs, built by `_setup`."""
-    data: str
-    out: str
-    fusion: str
-    mask: tuple
-    cfg: sota.Config
-    tcfg: TrainConfig
-    total_steps: int
-    rank: int
-    world: int
-    device: torch.device
-    local_B: int                 # windows per rank and step
-    ds: object                   # 02_preprocess.Dataset
-    maker: BatchMaker
-    sampler: RunSampler
-    val_pairs: np.ndarray        # fixed validation windows, or None
-    policy: sota.Policy
-    opt: torch.optim.Optimizer
-    ema: sota.EMA
-    amp: object                  # autocast context factory
-    scaler: object               # GradScaler for fp16 on CUDA, else None
-    info: dict                   # run facts stored in the checkpoint and meta.json
-    dataset_fp: dict = None      # 02_preprocess.dataset_fingerprint of ds, in the checkpoint
-    loss_fn: nn.Module = None    # PolicyLoss, DDP-wrapped with several ranks
-    start_step: int = 0
-    last_loss: float = None
-    last_val: float = None
-
-    @property
-    def is_main(self):
-        return self.rank == 0
-
-    @property
-    def cuda(self):
-        return self.device.type == "cuda"
-
-    @property
-    def metrics_path(self):
-        return os.path.join(self.out, METRICS_NAME)
-
-
-def _train_loop(run, stop_after, progress, callback):
-    """The loop: set the lr, draw the step's batch, one optimiser step (train_step), log
-    and validate every log_every steps, save every ckpt_every steps and at the end."""
-    tcfg, policy, opt, ema = run.tcfg, run.policy, run.opt, run.ema
-    end_step = run.total_steps if stop_after is None else min(run.total_steps,
-                                                              run.start_step + int(stop_after))
-    bar = _progress_bar(run, progress)
-    micro = tcfg.micro_batch if 0 < tcfg.micro_batch < run.local_B else run.local_B
-    interval = _Interval()
-    last_loss, last_val = run.last_loss, run.last_val
-    policy.train()
-    step = run.start_step
-    while step < end_step:
-        t0 = time.perf_counter()
-        lr = lr_at(step, tcfg, run.total_steps)
-        for g in opt.param_groups:
-            g["lr"] = lr
-        # Every random draw of this step comes from (seed, rank, step): exact resume.
-        aug_rng = np.random.default_rng(step_seed(tcfg.seed, run.rank, step, 1))
-        torch.manual_seed(step_seed(tcfg.seed, run.rank, step, 2))
-        batch = run.maker.make(run.sampler.batch(step, run.local_B), tcfg.aug_shift_px, aug_rng)
-        batch = batch.to(run.device, non_blocking=run.cuda)
-        step_loss = train_step(run.loss_fn, policy, opt, ema, batch, tcfg, micro, run.amp,
-                               run.scaler, ddp=run.world > 1)
-        step += 1
-        if callback is not None:
-            callback(step, policy, ema)
-        if not math.isfinite(step_loss):
-            raise TrainError(f"loss is {step_loss} at step {step} (lower --lr?)")
-        if run.cuda:
-            torch.cuda.synchronize()
-        interval.add(step_loss, len(batch) * run.world, time.perf_counter() - t0)
-        if bar is not None:
-            bar.update(1)
-            bar.set_postfix(loss=f"{step_loss:.4f}", lr=f"{lr:.2e}", refresh=False)
-        if step % tcfg.log_every == 0 or step == end_step:
-            last_loss, last_val = log_interval(run, step, lr, interval, last_val)
-        if (step % tcfg.ckpt_every == 0 or step == end_step
-                or (tcfg.keep_every and step % tcfg.keep_every == 0)):
-            save_checkpoint(run, step, last_loss, last_val)
-    if bar is not None:
-        bar.close()
-    _finish(run, step, last_loss, last_val)
-    return dict(step=step, total_steps=run.total_steps, loss=last_loss, val_loss=last_val,
-                policy=policy, ema=ema, info=run.info)
-
-
-class _Interval:
-    """Sums over the steps since the last metrics line."""
-
-    def __init__(self):
-        self.loss, self.n, self.seconds, self.samples = 0.0, 0, 0.0, 0
-
-    def add(self, loss, samples, seconds):
-        self.loss += loss
-        self.n += 1
-        self.samples += samples
-        self.seconds += seconds
-
-
-def log_interval(run, step, lr, interval, last_val):
-    """One metrics.jsonl line (rank 0): the interval's mean training loss over all ranks,
-    the validation loss of the EMA weights (fixed windows, fixed noise), the speed.
-    Resets `interval`; returns (loss, val_loss)."""
-    last_loss = interval.loss / interval.n
-    if run.world > 1:                # the mean over ranks (each saw its own batch)
-        t = torch.tensor([last_loss], dtype=torch.float64, device=run.device)
-        dist.all_reduce(t)
-        last_loss = float(t) / run.world
-    sps = interval.samples / max(interval.seconds, 1e-9)
-    if run.is_main:
-        last_val = validation_loss(run.ema.model, run.maker, run.val_pairs, run.local_B,
-                                   run.tcfg.n_draws, run.device, run.amp)
-        row = dict(step=step, epoch=step * run.tcfg.batch_size / run.tcfg.samples_per_epoch,
-                   loss=last_loss, lr=lr, val_loss=last_val, samples_per_s=sps,
-                   peak_rss_mb=peak_rss_mb())
-        with open(run.metrics_path, "a") as f:
-            f.write(json.dumps(row) + "\n")
-    interval.__init__()
-    return last_loss, last_val
-
-
-def _progress_bar(run, progress):
-    if not (progress and run.is_main):
-        return None
-    from tqdm import tqdm
-    return tqdm(total=run.total_steps, initial=run.start_step, desc=f"train {run.fusion}",
-                dynamic_ncols=True, mininterval=1.0)
-
-
-def _finish(run, step, last_loss, last_val):
-    """After the loop: with DDP, check that all ranks hold the same weights (and save
-    that fact); at the end of the whole run, draw the loss curves."""
-    if run.world > 1:
-        # All ranks must hold the same weights (DDP averages the gradients).
-        flat = torch.cat([p.detach().double().flatten() for p in run.policy.parameters()])
-        sums = [torch.zeros(2, dtype=torch.float64, device=run.device) for _ in range(run.world)]
-        dist.all_gather(sums, torch.stack([flat.sum(), (flat * flat).sum()]))
-        run.info["ddp_weights_in_sync"] = bool(all(torch.equal(s, sums[0]) for s in sums))
-        save_checkpoint(run, step, last_loss, last_val)
-        dist.barrier()
-    if run.is_main and step >= run.total_steps and os.path.exists(run.metrics_path):
-        from lib.report import loss_curves
-        loss_curves(run.metrics_path, os.path.join(run.out, CURVE_NAME),
-                    title=f"{run.ds.meta.get('task', '')} {run.fusion} "
-                          f"mask={'+'.join(run.mask) or 'none'}")
-
-
-def save_checkpoint(run, step, last_loss, last_val):
-    """RUN/ckpt.pt (lib.checkpoint's schema) and RUN/meta.json, atomically (rank 0 only);
-    with keep_every, also a copy RUN/ckpt_STEP.pt."""
-    if not run.is_main:
-        return
-    cfg, tcfg = run.cfg, run.tcfg
-    ckpt = dict(
-        schema_version=SCHEMA_VERSION, step=step, config=plain(dataclasses.asdict(cfg)),
-        train_config=plain(dataclasses.asdict(tcfg)), fusion=run.fusion, mask=list(run.mask),
-        stats=plain(run.ds.normalizer.to_dict()),
-        feature_layout=plain(run.ds.meta["feature_layout"]),
-        task=run.ds.meta.get("task"), image_size=int(cfg.image_size),
-        model=run.policy.state_dict(), ema=run.ema.model.state_dict(), ema_step=run.ema.step,
-        optimizer=run.opt.state_dict(), scaler=run.scaler.state_dict() if run.scaler else None,
-        loss=last_loss, val_loss=last_val, info=plain(run.info), dataset=run.dataset_fp)
-    atomic_torch_save(ckpt, os.path.join(run.out, CKPT_NAME))
-    if tcfg.keep_every and step % tcfg.keep_every == 0:
-        atomic_torch_save(ckpt, os.path.join(run.out, f"ckpt_{step:06d}.pt"))
-    meta = dict(schema_version=SCHEMA_VERSION, step=step, task=run.ds.meta.get("task"),
-                image_size=int(cfg.image_size), loss=last_loss, val_loss=last_val,
-                config=ckpt["config"], train_config=ckpt["train_config"],
-                feature_layout=ckpt["feature_layout"], info=ckpt["info"], dataset=run.dataset_fp,
-                dataset_meta={k: v for k, v in plain(run.ds.meta).items()
-                              if k not in ("episodes", "episode_files")},
-                written_utc=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()))
-    atomic_write(os.path.join(run.out, META_NAME), json.dumps(meta, indent=1) + "\n")
-
-
-def load_encoder(policy, path):
-    """Copy image-pathway weights (the ResNet and the patch projection; written by
-    lib/vision_probe.py --save-encoder) into a new policy. Everything else keeps its
-    seeded initialisation, and training then goes on as usual: the policy's loss is
-    unchanged, only where its encoder starts. Returns the names of the tensors copied."""
-    if not os.path.exists(path):
-        raise TrainError(f"--init-encoder {path}: file not found")
-    blob = torch.load(path, map_location="cpu", weights_only=False)
-    own = policy.state_dict()
-    bad = [k for k, v in blob["weights"].items() if k not in own or own[k].shape != v.shape]
-    if bad or not blob["weights"]:
-        raise TrainError(f"--init-encoder {path}: weights do not fit this model "
-                         f"({len(bad)} of {len(blob['weights'])} tensors, e.g. {bad[:1]}); "
-                         f"it was written for {blob.get('config', {}).get('resnet_width')}-"
-                         f"channel stage 1, this model has {policy.cfg.resnet_width}")
-    policy.load_state_dict(blob["weights"], strict=False)
-    return set(blob["weights"])
-
-
-def init_image_pathway(policy, path, freeze):
-    """--init-encoder path [--freeze-encoder]: load the image-pathway weights and, with
-    freeze, take exactly those tensors out of training (no gradient; AdamW skips them)."""
-    loaded = load_encoder(policy, path)
-    if freeze:
-        for name, q in policy.named_parameters():
-            if name in loaded:
-                q.requires_grad_(False)
-    return loaded
-
-
-def _setup(data, out, fusion, mask, preset, cfg, tcfg, device, resume, steps, threads,
-           in_ram, argv, init_encoder=None, freeze_encoder=False, progress=True):
-    """Check the arguments, start the ranks, load the data, build the model, optimiser
-    and EMA (seeded), and resume from RUN/ckpt.pt when asked -> Run."""
-    if fusion not in FUSIONS:
-        raise TrainError(f"--fusion: unknown fusion {fusion!r} (choose from {', '.join(FUSIONS)})")
-    mask = parse_mask(",".join(mask)) if not isinstance(mask, str) else parse_mask(mask)
-    if preset not in TRAIN_PRESETS:
-        raise TrainError(f"--preset: unknown preset {preset!r}")
-    problem = out_dir_problem(out)       # before anything is computed or written
-    if problem:
-        raise TrainError(f"--out {out}: {problem}")
-    size_from_data = cfg is None
-    cfg = copy.deepcopy(cfg if cfg is not None else sota.PRESETS[preset])
-    tcfg = copy.deepcopy(tcfg if tcfg is not None else TRAIN_PRESETS[preset])
-    total_steps = int(steps) if steps is not None else tcfg.total_steps()
-    if total_steps < 1:
-        raise TrainError(f"--steps must be >= 1 (got {total_steps})")
-
-    device = resolve_device(device) if isinstance(device, str) else device
-    rank, world, local_rank, device = _dist_init(device)
-    if tcfg.batch_size % world:
-        raise TrainError(f"--batch-size {tcfg.batch_size} is not divisible by the "
-                         f"{world} ranks")
-    if threads is None:
-        threads = max(1, n_cores() // int(os.environ.get("LOCAL_WORLD_SIZE", world)))
-    if device.type == "cpu":
-        torch.set_num_threads(int(threads))
-
-    ds = load_train_dataset(data)
-    if size_from_data:
-        cfg = dataclasses.replace(cfg, image_size=int(ds.meta["image_size"]))
-    if pre.extra_of(ds.meta.get("feature_layout")):   # 02_preprocess --extra
-        lay = ds.meta["feature_layout"]
-        cfg = dataclasses.replace(cfg, d_force=int(lay["d_force"]), d_pose=int(lay["d_pose"]),
-                                  d_action=int(lay["d_action"]), extra=pre.extra_of(lay))
-    check_dataset(ds, cfg, data)
-    maker = BatchMaker(ds, ds.normalizer, in_ram=in_ram)
-    weights = keyframe_weights(ds, tcfg.keyframe_weight) if tcfg.keyframe_weight != 1 else None
-    if tcfg.start_weight != 1:
-        w_start = start_weights(ds, tcfg.start_weight, cfg.T_w)
-        weights = w_start if weights is None else weights * w_start
-    sampler = RunSampler(ds.train_pairs, ds.obs_idx, ds.episode, tcfg.run_len,
-                         seed=tcfg.seed, rank=rank, window_weight=weights)
-    val_pairs = None
-    if len(ds.val_pairs):
-        val_pairs = RunSampler(ds.val_pairs, ds.obs_idx, ds.episode,
-                               tcfg.run_len).fixed_runs(tcfg.val_pairs_max)
-
-    torch.manual_seed(tcfg.seed)                 # the initial weights
-    policy = sota.Policy(cfg, fusion=fusion, mask=mask).to(device)  # channels_last inside
-    if freeze_encoder and not init_encoder:
-        raise TrainError("--freeze-encoder needs --init-encoder FILE (the weights to keep)")
-    if tcfg.feature_cache and not freeze_encoder:
-        raise TrainError("--feature-cache needs --freeze-encoder: a trained encoder's "
-                         "tokens change at every step")
-    if tcfg.feature_cache and "image" in mask:
-        raise TrainError("--feature-cache with --mask image: there is nothing to cache")
-    if init_encoder:                             # before the EMA copies the weights
-        init_image_pathway(policy, init_encoder, freeze_encoder)
-    opt = make_optimizer(policy, tcfg)
-    ema = sota.EMA(policy, power=cfg.ema_power, max_decay=cfg.ema_max)
-    amp_dtype, amp, scaler = mixed_precision(device, tcfg.mixed_precision)
-    info = dict(fusion=fusion, mask=list(mask), preset=preset, data=os.path.abspath(data),
-                world_size=world, device=str(device), threads=int(threads),
-                amp=str(amp_dtype) if amp_dtype else None, total_steps=total_steps,
-                n_params=num_params(policy), frames_in_ram=maker.frames_in_ram,
-                argv=argv, init_encoder=os.path.abspath(init_encoder) if init_encoder else None,
-                freeze_encoder=bool(freeze_encoder))
-    run = Run(data, out, fusion, mask, cfg, tcfg, total_steps, rank, world, device,
-              tcfg.batch_size // world, ds, maker, sampler, val_pairs, policy, opt, ema,
-              amp, scaler, info, dataset_fp=pre.dataset_fingerprint(ds))
-    _resume_or_start(run, resume)
-    if tcfg.feature_cache:           # after resume: the tokens of the weights in use
-        maker.cache = FeatureCache(policy, ds.frames, tcfg.feature_cache, tcfg.aug_shift_px,
-                                   tcfg.seed, progress=progress and run.is_main)
-        info["feature_cache_mb"] = round(maker.cache.megabytes, 1)
-    run.loss_fn = PolicyLoss(policy, cached=maker.cache is not None)
-    if world > 1:
-        # With the image masked the policy skips its ResNet: those weights get no grad.
-        run.loss_fn = nn.parallel.DistributedDataParallel(
-            run.loss_fn, device_ids=[local_rank] if device.type == "cuda" else None,
-            find_unused_parameters="image" in mask)
-    return run
-
-
-def load_train_dataset(data):
-    """02_preprocess.load_dataset of --data, with every failure as one TrainError line."""
-    if not os.path.exists(data):
-        raise TrainError(f"--data {data}: no such dataset (build it with 02_preprocess.py)")
-    try:
-        return pre.load_dataset(data)
-    except pre.PreprocessError as e:
-        raise TrainError(f"--data: {e}")
-    except (OSError, ValueError, KeyError) as e:
-        raise TrainError(f"--data {data}: cannot load the dataset ({type(e).__name__}: {e})")
-
-
-def dataset_mismatch(ckpt, fp):
-    """Where the dataset a checkpoint was trained on differs from the one of fingerprint
-    `fp` (02_preprocess.dataset_fingerprint) -> ((field, the checkpoint's value, fp's) or
-    None, [fields that could not be compared]). A checkpoint written before it recorded
-    the fingerprint is compared on what it always stored: the task, the feature layout and
-    the normaliser statistics. A field is skipped (listed) where either side lacks it,
-    e.g. the frames of a dataset built before 02_preprocess recorded their digest."""
-    have = ckpt.get("dataset")
-    if not isinstance(have, dict):
-        have = {"task": ckpt.get("task"), "feature_layout": pre.json_digest(ckpt["feature_layout"]),
-                "stats": pre.json_digest(ckpt["stats"])}
-    unchecked = []
-    for key in pre.FINGERPRINT_FIELDS:
-        a, b = have.get(key), fp.get(key)
-        if a is None or b is None:
-            unchecked.append(key)
-        elif a != b:
-            return (key, a, b), unchecked
-    return None, unchecked
-
-
-def _resume_or_start(run, resume):
-    """Continue from RUN/ckpt.pt (weights, EMA, optimiser, scaler, step; the same dataset,
-    fusion, mask and model config required) when resume is set; a fresh run refuses to
-    overwrite one. Metrics lines of steps not covered by the checkpoint are dropped.
-    Every check comes before anything in RUN is written."""
-    ckpt_path = os.path.join(run.out, CKPT_NAME)
-    if run.is_main:
-        os.makedirs(run.out, exist_ok=True)
-    if not os.path.exists(ckpt_path):
-        if resume and run.is_main:
-            print(f"note: --resume but {ckpt_path} does not exist yet; starting afresh",
-                  file=sys.stderr)
-        if run.is_main:
-            _truncate_metrics(run.metrics_path, 0)      # lines of a run killed before a ckpt
-        return
-    if not resume:
-        raise TrainError(f"{ckpt_path} exists: pass --resume to continue that run, "
-                         f"or choose another --out")
-    ckpt, _ = read_checkpoint(ckpt_path)
-    diff, unchecked = dataset_mismatch(ckpt, run.dataset_fp)
-    if diff:
-        key, a, b = diff
-        show = repr if key == "task" else (lambda v: f"digest {v[:12]}")
-        raise TrainError(f"--resume: {ckpt_path} was trained on another dataset than --data "
-                         f"{run.data}: {pre.FINGERPRINT_FIELDS[key]} {show(a)} there, "
-                         f"{show(b)} here; to train on this dataset, start a new run with "
-                         f"another --out")
-    if unchecked and run.is_main:
-        print(f"note: --resume: {ckpt_path} and --data {run.data} agree on "
-              f"{', '.join(pre.FINGERPRINT_FIELDS[k] for k in pre.FINGERPRINT_FIELDS if k not in unchecked)}; "
-              f"the {', '.join(pre.FINGERPRINT_FIELDS[k] for k in unchecked)} cannot be compared "
-              f"(not recorded by the older checkpoint or dataset)", file=sys.stderr)
-    for key, want in (("fusion", run.fusion), ("mask", list(run.mask)),
-                      ("config", plain(dataclasses.asdict(run.cfg)))):
-        if plain(ckpt[key]) != plain(want):
-            raise TrainError(f"--resume: {ckpt_path} was trained with another {key} "
-                             f"({ckpt[key]!r}, asked {want!r})")
-    run.policy.load_state_dict(ckpt["model"])
-    run.ema.model.load_state_dict(ckpt["ema"])
-    run.ema.step = int(ckpt["ema_step"])
-    run.opt.load_state_dict(ckpt["optimizer"])
-    if run.scaler is not None and ckpt.get("scaler"):
-        run.scaler.load_state_dict(ckpt["scaler"])
-    run.start_step = int(ckpt["step"])
-    run.last_loss, run.last_val = ckpt.get("loss"), ckpt.get("val_loss")
-    if run.is_main:
-        _truncate_metrics(run.metrics_path, run.start_step)
-# ---------------------------------------------------------------------------------------
 # CLI
 # ---------------------------------------------------------------------------------------
-# Flags that override one TrainConfig field of the preset: (field, type, least, help).
-TRAIN_FLAGS = (
-    ("epochs", int, 1, "override the preset's epochs"),
-    ("samples_per_epoch", int, 1, "override samples per epoch"),
-    ("batch_size", int, 1, "global batch size B (windows)"),
-    ("run_len", int, 1, "consecutive windows per run (1 = i.i.d.)"),
-    ("micro_batch", int, 0, "accumulate gradients over chunks of this many windows (0 = off)"),
-    ("n_draws", int, 1, "noise draws per encoded window"),
-    ("lr", float, 0, "peak learning rate"),
-    ("warmup_steps", int, 0, "linear warm-up steps"),
-    ("log_every", int, 1, "steps between metrics lines"),
-    ("ckpt_every", int, 1, "steps between checkpoints"),
-    ("keyframe_weight", float, 1, "draw windows whose expert action changes (xy motion, a "
-     "change of z step) this many times more often than the rest (1 = uniform)"),
-    ("start_weight", float, 1, "draw the windows whose history still holds the start (the "
-     "first T_w steps of an episode) this many times more often (1 = off)"),
-    ("feature_cache", int, 0, "with --freeze-encoder: encode every frame once, at this many "
-     "augmentation shifts (the first unshifted), instead of at every step (0 = off)"),
-    ("keep_every", int, 0, "also keep a copy ckpt_STEP.pt every this many steps (learning curves)"),
-    ("seed", int, 0, "seed of weights, batches, noise"),
-)
-
-
 def build_parser():
-    p = argparse.ArgumentParser(
-        description="Train the SO-TA diffusion policy (paper Sec. III-B, VII-A).",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    p.add_argument("--data", required=True, help="dataset.npz written by 02_preprocess.py")
-    p.add_argument("--out", help="run directory (ckpt.pt, meta.json, metrics.jsonl, loss.png)")
-    p.add_argument("--fusion", default="sota", choices=FUSIONS, help="fusion backbone")
-    p.add_argument("--mask", default="none",
-                   help="zero-mask inputs: none, or a comma list of force,pose,image")
-    p.add_argument("--preset", default="quick", choices=sorted(TRAIN_PRESETS),
-                   help="model sizes (sota.PRESETS) and training settings (TRAIN_PRESETS)")
-    p.add_argument("--steps", type=int, help="optimiser steps (overrides epochs x samples)")
-    for field, typ, _, text in TRAIN_FLAGS:
-        p.add_argument("--" + field.replace("_", "-"), type=typ, help=text)
-    p.add_argument("--model-json",
-                   help="JSON object (or a path to one) of sota.Config fields overriding "
-                        "the preset's model, e.g. '{\"d_model\": 64}'; image_size defaults "
-                        "to the dataset's")
-    p.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"),
-                   help="auto = cuda when available")
-    p.add_argument("--threads", type=int,
-                   help="torch CPU threads (default: cores / processes on this node)")
-    p.add_argument("--in-ram", action="store_true",
-                   help="copy the frames into RAM (default: memory-mapped, as fast here)")
-    p.add_argument("--resume", action="store_true",
-                   help="continue the run in --out from its checkpoint")
-    p.add_argument("--stop-after", type=int,
-                   help="stop (with a checkpoint) after this many steps of this call")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p.add_argument("--init-encoder", metavar="FILE",
-                   help="start a new run's image encoder from these weights "
-                        "(lib/vision_probe.py --supervised N --save-encoder FILE)")
-    p.add_argument("--freeze-encoder", action="store_true",
-                   help="with --init-encoder: keep those weights fixed while the rest trains")
-    p.add_argument("--fp32", action="store_true",
-                   help="no autocast: plain fp32 even where the CPU or GPU has fast bf16")
-    return p
-
-
-def _model_overrides(args):
-    """--model-json as a dict of sota.Config fields; image_size from the dataset when
-    the JSON does not set it (and the dataset can be read; train() reports it otherwise)."""
-    over = {}
-    if args.model_json:
-        text = args.model_json
-        if os.path.exists(text):
-            try:
-                with open(text) as f:
-                    text = f.read()
-            except OSError as e:
-                raise TrainError(f"--model-json {args.model_json}: cannot read it ({e.strerror})")
-        try:
-            over = json.loads(text)
-            assert isinstance(over, dict)
-        except (ValueError, AssertionError):
-            raise TrainError("--model-json: not a JSON object")
-        fields = {f.name for f in dataclasses.fields(sota.Config)}
-        bad = [k for k in over if k not in fields]
-        if bad:
-            raise TrainError(f"--model-json: sota.Config has no field {bad[0]!r}")
-    if "image_size" not in over:
-        try:
-            over["image_size"] = int(pre.dataset_meta(args.data)["image_size"])
-        except (pre.PreprocessError, KeyError):
-            pass        # a missing or bad dataset gets its own clear error when loaded
-    return over
+    """`03_train.py --help`: lib/train_cli.py's flags with this chapter's presets."""
+    return train_cli.build_parser(TRAIN_PRESETS)
 
 
 def configs_from_args(args):
     """(sota.Config, TrainConfig): the preset's, with the flags' overrides."""
-    try:        # sota.Config checks the fields' types and ranges (ValueError, one line)
-        cfg = dataclasses.replace(copy.deepcopy(sota.PRESETS[args.preset]),
-                                  **_model_overrides(args))
-    except ValueError as e:
-        raise TrainError(f"--model-json: {str(e).removeprefix('error: ')}")
-    tcfg = copy.deepcopy(TRAIN_PRESETS[args.preset])
-    for field, _, least, _ in TRAIN_FLAGS:
-        v = getattr(args, field)
-        if v is None:
-            continue
-        name = "--" + field.replace("_", "-")
-        if field == "lr" and not v > 0:
-            raise TrainError(f"{name} must be > 0 (got {v})")
-        if v < least:
-            raise TrainError(f"{name} must be >= {least} (got {v})")
-        setattr(tcfg, field, v)
-    if args.fp32:
-        tcfg.mixed_precision = False
-    return cfg, tcfg
+    return train_cli.configs_from_args(args, TRAIN_PRESETS)
 
 
 def main(argv=None):
@@ -1159,8 +814,7 @@ def main(argv=None):
     except (TrainError, CheckpointError) as e:
         raise SystemExit(f"error: {e}")
     finally:
-        if dist.is_initialized():
-            dist.destroy_process_group()
+        close_ranks()
     if int(os.environ.get("RANK", "0")) == 0:
         print(f"step {res['step']}/{res['total_steps']}  loss {res['loss']}  "
               f"val_loss {res['val_loss']}  -> {os.path.join(args.out, CKPT_NAME)}")
