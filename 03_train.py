@@ -72,11 +72,9 @@ DDP on 2 gloo processes, sampler, augmentation, schedule, bad input).
 """
 
 import copy
-import dataclasses
 import json
 import math
 import os
-import resource
 import sys
 import time
 from contextlib import nullcontext
@@ -91,15 +89,16 @@ import sota                                   # the model (Policy, Config, PRESE
 from lib import import_stage
 from lib import train_cli                     # the flags (--help) and the configs they make
 from lib.checkpoint import CKPT_NAME, CheckpointError
-from lib.distributed import (close as close_ranks, dist_init, mean_over_ranks, n_cores,  # noqa: F401
-                             threads_per_rank, weights_in_sync, wrap_ddp)
+# The plumbing has its home in lib/ and keeps its names here too (tr.mixed_precision):
+# autocast, the ranks and threads, the run's state and the files of RUN/.
+from lib.distributed import (close as close_ranks, n_cores, resolve_device,  # noqa: F401
+                             mean_over_ranks, start_ranks, weights_in_sync, wrap_ddp)
 from lib.files import out_dir_problem
-# Plumbing with its home in lib/, named here too, as callers use it (tr.mixed_precision):
-# autocast, the files of RUN/ (checkpoint, resume, metrics) and the dataset checks.
 from lib.precision import cpu_has_fast_bf16, mixed_precision  # noqa: F401
-from lib.run_files import (CURVE_NAME, METRICS_NAME, TrainError, check_dataset,  # noqa: F401
-                           dataset_mismatch, init_image_pathway, load_encoder,
-                           load_train_dataset, resume_or_start, save_checkpoint)
+from lib.run_files import (CURVE_NAME, METRICS_NAME, Interval, Run, TrainError,  # noqa: F401
+                           check_dataset, dataset_and_config, dataset_mismatch,
+                           init_image_pathway, load_encoder, load_train_dataset, num_params,
+                           peak_rss_mb, resume_or_start, save_checkpoint)
 
 pre = import_stage("02_preprocess")           # dataset, Normalizer, FEATURE_LAYOUT
 
@@ -203,7 +202,7 @@ def _train_loop(run, stop_after, progress, callback):
                                                               run.start_step + int(stop_after))
     bar = _progress_bar(run, progress)
     micro = tcfg.micro_batch if 0 < tcfg.micro_batch < run.local_B else run.local_B
-    interval = _Interval()
+    interval = Interval()
     last_loss, last_val = run.last_loss, run.last_val
     policy.train()
     step = run.start_step
@@ -285,19 +284,6 @@ def step_seed(seed, rank, step, stream):
     return int(ss.generate_state(1, dtype=np.uint64)[0] >> np.uint64(1))
 
 
-class _Interval:
-    """Sums over the steps since the last metrics line."""
-
-    def __init__(self):
-        self.loss, self.n, self.seconds, self.samples = 0.0, 0, 0.0, 0
-
-    def add(self, loss, samples, seconds):
-        self.loss += loss
-        self.n += 1
-        self.samples += samples
-        self.seconds += seconds
-
-
 def log_interval(run, step, lr, interval, last_val):
     """One metrics.jsonl line (rank 0): the interval's mean training loss over all ranks,
     the validation loss of the EMA weights (fixed windows, fixed noise), the speed.
@@ -341,49 +327,6 @@ def _finish(run, step, last_loss, last_val):
 # ---------------------------------------------------------------------------------------
 # Setup: the arguments, the ranks, the data, the model, the optimiser
 # ---------------------------------------------------------------------------------------
-@dataclass
-class Run:
-    """Everything the training loop needs, built by `_setup`."""
-    data: str
-    out: str
-    fusion: str
-    mask: tuple
-    cfg: sota.Config
-    tcfg: TrainConfig
-    total_steps: int
-    rank: int
-    world: int
-    device: torch.device
-    local_B: int                 # windows per rank and step
-    ds: object                   # 02_preprocess.Dataset
-    maker: "BatchMaker"
-    sampler: "RunSampler"
-    val_pairs: np.ndarray        # fixed validation windows, or None
-    policy: sota.Policy
-    opt: torch.optim.Optimizer
-    ema: sota.EMA
-    amp: object                  # autocast context factory
-    scaler: object               # GradScaler for fp16 on CUDA, else None
-    info: dict                   # run facts stored in the checkpoint and meta.json
-    dataset_fp: dict = None      # 02_preprocess.dataset_fingerprint of ds, in the checkpoint
-    loss_fn: nn.Module = None    # PolicyLoss, DDP-wrapped with several ranks
-    start_step: int = 0
-    last_loss: float = None
-    last_val: float = None
-
-    @property
-    def is_main(self):
-        return self.rank == 0
-
-    @property
-    def cuda(self):
-        return self.device.type == "cuda"
-
-    @property
-    def metrics_path(self):
-        return os.path.join(self.out, METRICS_NAME)
-
-
 def _setup(data, out, fusion, mask, preset, cfg, tcfg, device, resume, steps, threads,
            in_ram, argv, init_encoder=None, freeze_encoder=False, progress=True):
     """Check the arguments, start the ranks, load the data, build the model, optimiser
@@ -403,24 +346,8 @@ def _setup(data, out, fusion, mask, preset, cfg, tcfg, device, resume, steps, th
     if total_steps < 1:
         raise TrainError(f"--steps must be >= 1 (got {total_steps})")
 
-    device = resolve_device(device) if isinstance(device, str) else device
-    rank, world, local_rank, device = dist_init(device)
-    if tcfg.batch_size % world:
-        raise TrainError(f"--batch-size {tcfg.batch_size} is not divisible by the "
-                         f"{world} ranks")
-    if threads is None:
-        threads = threads_per_rank(world)
-    if device.type == "cpu":
-        torch.set_num_threads(int(threads))
-
-    ds = load_train_dataset(data)
-    if size_from_data:
-        cfg = dataclasses.replace(cfg, image_size=int(ds.meta["image_size"]))
-    if pre.extra_of(ds.meta.get("feature_layout")):   # 02_preprocess --extra
-        lay = ds.meta["feature_layout"]
-        cfg = dataclasses.replace(cfg, d_force=int(lay["d_force"]), d_pose=int(lay["d_pose"]),
-                                  d_action=int(lay["d_action"]), extra=pre.extra_of(lay))
-    check_dataset(ds, cfg, data)
+    rank, world, local_rank, device, threads = start_ranks(device, threads, tcfg.batch_size)
+    ds, cfg = dataset_and_config(data, cfg, size_from_data)
     maker = BatchMaker(ds, ds.normalizer, in_ram=in_ram)
     weights = keyframe_weights(ds, tcfg.keyframe_weight) if tcfg.keyframe_weight != 1 else None
     if tcfg.start_weight != 1:
@@ -489,22 +416,6 @@ def parse_mask(text):
         raise TrainError(f"--mask: unknown modality {bad[0]!r} (choose from "
                          f"none or a comma list of {', '.join(MASKABLE)})")
     return tuple(sorted(set(names)))
-
-
-def resolve_device(name):
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if name == "cuda" and not torch.cuda.is_available():
-        raise TrainError("--device cuda: no CUDA device is available (use auto or cpu)")
-    return torch.device(name)
-
-
-def peak_rss_mb():
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # Linux: KiB
-
-
-def num_params(module):
-    return int(sum(p.numel() for p in module.parameters()))
 
 
 # ---------------------------------------------------------------------------------------

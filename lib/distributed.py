@@ -5,12 +5,39 @@ the process group (NCCL on CUDA, gloo on CPU), `wrap_ddp` wraps the loss module 
 DistributedDataParallel, which averages the gradients, `mean_over_ranks` averages a
 logged number, and `weights_in_sync` checks after training that the ranks hold the same
 weights. With one process (WORLD_SIZE unset or 1) each of them does nothing.
+`start_ranks` does the first steps of a run: the device, the ranks, the threads.
 """
 import os
 
 import torch
 import torch.distributed as dist
 import torch.nn as nn
+
+from lib.run_files import TrainError
+
+
+def start_ranks(device, threads, batch_size):
+    """--device, torchrun's ranks and the torch threads of this process ->
+    (rank, world, local_rank, device, threads). The global batch must split evenly."""
+    device = resolve_device(device) if isinstance(device, str) else device
+    rank, world, local_rank, device = dist_init(device)
+    if batch_size % world:
+        raise TrainError(f"--batch-size {batch_size} is not divisible by the "
+                         f"{world} ranks")
+    if threads is None:
+        threads = threads_per_rank(world)
+    if device.type == "cpu":
+        torch.set_num_threads(int(threads))
+    return rank, world, local_rank, device, threads
+
+
+def resolve_device(name):
+    """--device: auto, cpu or cuda -> torch.device (cuda refused where there is none)."""
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name == "cuda" and not torch.cuda.is_available():
+        raise TrainError("--device cuda: no CUDA device is available (use auto or cpu)")
+    return torch.device(name)
 
 
 def dist_init(device):

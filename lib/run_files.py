@@ -1,22 +1,29 @@
 """The files of a training run (03_train): the dataset it reads, RUN/ it writes.
 
-    load_train_dataset, check_dataset   --data, loaded and checked against the model
+    Run                                 a run's state: what the loop and the files use
+    dataset_and_config, load_train_dataset, check_dataset
+                                        --data, loaded and checked against the model
                                         config, every failure one TrainError line
     save_checkpoint                     RUN/ckpt.pt (lib.checkpoint's schema) and
                                         RUN/meta.json, atomically
     resume_or_start, dataset_mismatch   --resume: the same dataset, fusion, mask and
                                         model config, or a one-line refusal
-    truncate_metrics                    RUN/metrics.jsonl cut back to a checkpoint's step
+    Interval, peak_rss_mb, truncate_metrics
+                                        what a RUN/metrics.jsonl line sums; the file cut
+                                        back to a checkpoint's step
     load_encoder, init_image_pathway    --init-encoder FILE [--freeze-encoder]
 
-`run` below is 03_train's Run (the fields the loop uses); nothing here imports 03_train.
+Nothing here imports 03_train.
 """
 import dataclasses
 import json
 import os
+import resource
 import sys
 import time
+from dataclasses import dataclass
 
+import numpy as np
 import torch
 
 from lib import import_stage
@@ -32,6 +39,65 @@ CURVE_NAME = "loss.png"
 
 class TrainError(Exception):
     """A bad input (file, field or flag); main() prints it as one line and exits 1."""
+
+
+@dataclass
+class Run:
+    """Everything 03_train's loop needs, built by its `_setup`, and what the files
+    of RUN/ below are written from."""
+    data: str
+    out: str
+    fusion: str
+    mask: tuple
+    cfg: object                  # sota.Config
+    tcfg: object                 # 03_train.TrainConfig
+    total_steps: int
+    rank: int
+    world: int
+    device: torch.device
+    local_B: int                 # windows per rank and step
+    ds: object                   # 02_preprocess.Dataset
+    maker: object                # 03_train.BatchMaker
+    sampler: object              # 03_train.RunSampler
+    val_pairs: np.ndarray        # fixed validation windows, or None
+    policy: object               # sota.Policy
+    opt: torch.optim.Optimizer
+    ema: object                  # sota.EMA
+    amp: object                  # autocast context factory
+    scaler: object               # GradScaler for fp16 on CUDA, else None
+    info: dict                   # run facts stored in the checkpoint and meta.json
+    dataset_fp: dict = None      # 02_preprocess.dataset_fingerprint of ds, in the checkpoint
+    loss_fn: object = None       # 03_train.PolicyLoss, DDP-wrapped with several ranks
+    start_step: int = 0
+    last_loss: float = None
+    last_val: float = None
+
+    @property
+    def is_main(self):
+        return self.rank == 0
+
+    @property
+    def cuda(self):
+        return self.device.type == "cuda"
+
+    @property
+    def metrics_path(self):
+        return os.path.join(self.out, METRICS_NAME)
+
+
+def dataset_and_config(data, cfg, size_from_data):
+    """--data loaded, and the model config fitted to it and checked -> (ds, cfg): the
+    dataset's image size where the config did not set one (size_from_data), the widths
+    of 02_preprocess --extra features."""
+    ds = load_train_dataset(data)
+    if size_from_data:
+        cfg = dataclasses.replace(cfg, image_size=int(ds.meta["image_size"]))
+    if pre.extra_of(ds.meta.get("feature_layout")):   # 02_preprocess --extra
+        lay = ds.meta["feature_layout"]
+        cfg = dataclasses.replace(cfg, d_force=int(lay["d_force"]), d_pose=int(lay["d_pose"]),
+                                  d_action=int(lay["d_action"]), extra=pre.extra_of(lay))
+    check_dataset(ds, cfg, data)
+    return ds, cfg
 
 
 def load_train_dataset(data):
@@ -199,6 +265,27 @@ def dataset_mismatch(ckpt, fp):
         elif a != b:
             return (key, a, b), unchecked
     return None, unchecked
+
+
+class Interval:
+    """Sums over the steps since the last metrics line."""
+
+    def __init__(self):
+        self.loss, self.n, self.seconds, self.samples = 0.0, 0, 0.0, 0
+
+    def add(self, loss, samples, seconds):
+        self.loss += loss
+        self.n += 1
+        self.samples += samples
+        self.seconds += seconds
+
+
+def peak_rss_mb():
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # Linux: KiB
+
+
+def num_params(module):
+    return int(sum(p.numel() for p in module.parameters()))
 
 
 def truncate_metrics(path, step):
