@@ -18,6 +18,7 @@ What it does
         meta.json      the human-readable summary of the same (no weights)
         metrics.jsonl  one line per log interval: step, loss, lr, val_loss, samples_per_s
         loss.png       the loss curves, drawn at the end (lib/report.py)
+    lib/run_files.py writes and resumes these files.
 
     Later stages read the checkpoint with `lib.checkpoint.load_policy(path)`, which
     rebuilds the policy from the stored config and checks the schema version and the
@@ -57,7 +58,8 @@ Randomness and resume
 Multi-GPU
     `torchrun --nproc_per_node N 03_train.py ...` trains with DistributedDataParallel
     (NCCL on CUDA, gloo on CPU). --batch-size is the global batch; each rank draws its
-    own batch of batch_size / N windows. Rank 0 writes the run directory.
+    own batch of batch_size / N windows. Rank 0 writes the run directory. The ranks,
+    their threads and the DDP wrapper are in lib/distributed.py.
 
 Run
     .venv/bin/python 03_train.py --data data/peg/dataset.npz --fusion sota \

@@ -10,6 +10,11 @@ Plumbing that several chapters would otherwise copy:
                     element by element (bit-identical for one row or a whole episode)
     lib.checkpoint  the checkpoint schema and `load_policy`: what 03_train writes and
                     04_rollout / 05_explain read, without importing the trainer
+    lib.run_files   03_train's run: its state, the dataset checks, RUN/ckpt.pt and
+                    meta.json, --resume, metrics.jsonl, --init-encoder
+    lib.distributed 03_train's device, torchrun ranks, threads and DDP
+    lib.precision   the autocast dtype the hardware runs fast (training, pretraining)
+    lib.train_cli   03_train's flags and the configs they make
     import_stage    (here) import a chapter whose file name starts with a digit
     run_command     (here) the main() of a command: one-line errors, exit status 2
     brief           (here) an exception as a short line for such an error

@@ -1,8 +1,9 @@
 """Mixed precision for training: which autocast dtype the hardware runs fast.
 
-`mixed_precision(device)` is 03_train's rule (and the rule of the encoder pretraining in
-lib/vision_probe.py and of tools/bench.py train): bf16 autocast where the CPU or GPU has
-bf16 in hardware, fp16 with a GradScaler on a CUDA GPU without it, fp32 otherwise.
+`mixed_precision(device)` is 03_train's rule (tools/bench.py train times it beside fp32):
+bf16 autocast where the CPU or GPU has bf16 in hardware, fp16 with a GradScaler on a
+CUDA GPU without it, fp32 otherwise. The encoder pretraining in lib/vision_probe.py
+follows the CPU half of it (`cpu_has_fast_bf16`).
 """
 from contextlib import nullcontext
 

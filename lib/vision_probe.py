@@ -50,6 +50,7 @@ import sota  # noqa: E402
 from lib import import_stage as _stage  # noqa: E402
 from lib.checkpoint import load_policy, read_checkpoint  # noqa: E402
 from lib.camera import target_xyz  # noqa: E402
+from lib.precision import cpu_has_fast_bf16  # noqa: E402
 
 RIDGE_LAMBDAS = (1e-1, 1e0, 1e1, 1e2, 1e3)   # chosen on a split of the training episodes
 FRAME_STRIDE = 2                             # every 2nd approach frame (neighbours are near copies)
@@ -191,7 +192,7 @@ def supervised_probe(policy, ds, train_eps, val_eps, holes, steps, batch=32, lr=
     yt = torch.tensor((y_tr - y_mu) / y_sd, dtype=torch.float32)
     # bf16 autocast only where the CPU has bf16 hardware (03_train's rule): without AMX
     # or AVX-512 BF16 torch emulates it, many times slower than fp32
-    fast_bf16 = _stage("03_train").cpu_has_fast_bf16()
+    fast_bf16 = cpu_has_fast_bf16()
     from tqdm import tqdm
     bar = tqdm(range(int(steps)), desc="supervised encoder", unit="step", mininterval=2.0)
     for k in bar:
