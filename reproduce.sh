@@ -21,7 +21,7 @@
 # Every stage is resumable: rerunning the script skips what is already on disk.
 # Knobs (environment variables): TASK (a name in 01_collect.TASKS: peg, connector, erase), EPISODES (demonstrations), EVAL_EPISODES (rollouts),
 # EVAL_SEED (first held-out seed), IMAGE_SIZE, DATA, RUNS, STEPS (training steps; empty
-# keeps the preset's), ENCODER_STEPS (the peg's and connector's encoder pretraining), PY (python
+# keeps the preset's), ENCODER_STEPS (the encoder pretraining of the tasks that have one), PY (python
 # interpreter); for experiments also EXPLAIN_EPISODES,
 # VIDEOS=0, TIMEOUT, N_INFER, TRAIN_THREADS (tools/experiments.py --help).
 set -euo pipefail
@@ -91,8 +91,16 @@ case "$TASK" in
   erase)
     # the last 15 windows of each demonstration: the expert lifts within 10 steps of the
     # last mark, so without them no window observes a clean surface and the moment to
-    # lift (docs/notebook/erase.md, "the retreat was never in the training windows")
-    PRE_FLAGS=(--pad-after 15);;
+    # lift (docs/notebook/erase.md, "the retreat was never in the training windows").
+    # The press as its own action column, the target's z minus the measured TCP's: in
+    # contact it sets the force, which the increments carried only as a running sum.
+    PRE_FLAGS=(--pad-after 15 --extra lead_z)
+    # an encoder pretrained on the demonstration's own future displacement (its last TCP
+    # xy minus the current one) over the approach and the wiping frames, frozen, its
+    # tokens cached at 4 augmentation shifts
+    ENCODER="$RUNS/${TASK}_encoder/encoder.pt"
+    ENCODER_FLAGS=(--labels demo-end --phases 0,1)
+    TRAIN_FLAGS=(--init-encoder "$ENCODER" --freeze-encoder --feature-cache 4);;
 esac
 steps_flag=(); [ -n "$STEPS" ] && steps_flag=(--steps "$STEPS")
 
