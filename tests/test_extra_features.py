@@ -128,17 +128,28 @@ def test_extra_dataset_layout_and_live_parity(extra_data):
             np.testing.assert_array_equal(w.pose(), ds.pose[ds.obs_idx[pairs[k - 1]]])
 
 
-@pytest.mark.slow
-def test_cop_policy_trains_loads_and_acts(extra_data, tmp_path):
-    raw, data = extra_data
+def tiny_cfg_tcfg():
+    """A tiny model and a 2-step training: enough to write a loadable checkpoint."""
     cfg = sota.Config.from_dict({**sota.dataclasses.asdict(sota.Config()), "image_size": 32,
                                  "resnet_width": 16, "d_model": 32, "d_att": 16,
                                  "unet_dims": [32, 64], "d_step": 16, "n_heads": 2, "N_infer": 2})
     tcfg = tr.TrainConfig(epochs=1, samples_per_epoch=64, batch_size=8, run_len=8, lr=1e-3,
                           warmup_steps=1, log_every=2, ckpt_every=1000, val_pairs_max=8)
-    out = str(tmp_path / "run")
+    return cfg, tcfg
+
+
+def train_tiny(data, out):
+    """-> (cfg, tcfg, policy, normalizer, ckpt) of a 2-step tiny run on `data` into `out`."""
+    cfg, tcfg = tiny_cfg_tcfg()
     tr.train(data, out, cfg=cfg, tcfg=tcfg, steps=2, threads=1, progress=False)
-    policy, normalizer, ckpt = ck.load_policy(out)
+    return (cfg, tcfg) + tuple(ck.load_policy(out))
+
+
+@pytest.mark.slow
+def test_cop_policy_trains_loads_and_acts(extra_data, tmp_path):
+    raw, data = extra_data
+    out = str(tmp_path / "run")
+    cfg, tcfg, policy, normalizer, ckpt = train_tiny(data, out)
     assert policy.cfg.d_force == 11 and policy.cfg.d_pose == 11
     assert tuple(policy.cfg.extra) == ("cop", "height")
     runner = R.PolicyRunner(policy, normalizer, n_infer=2)
@@ -207,14 +218,8 @@ def test_lead_z_policy_commands_z_against_the_measured_tcp(tmp_path):
     pre.build_dataset(str(d), data, val_frac=0.34, seed=0, progress=False, extra=["lead_z"])
     ds = pre.load_dataset(data)
     assert ds.action.shape[1] == 11
-    cfg = sota.Config.from_dict({**sota.dataclasses.asdict(sota.Config()), "image_size": 32,
-                                 "resnet_width": 16, "d_model": 32, "d_att": 16,
-                                 "unet_dims": [32, 64], "d_step": 16, "n_heads": 2, "N_infer": 2})
-    tcfg = tr.TrainConfig(epochs=1, samples_per_epoch=64, batch_size=8, run_len=8, lr=1e-3,
-                          warmup_steps=1, log_every=2, ckpt_every=1000, val_pairs_max=8)
     out = str(tmp_path / "run")
-    tr.train(data, out, cfg=cfg, tcfg=tcfg, steps=2, threads=1, progress=False)
-    policy, normalizer, ckpt = ck.load_policy(out)
+    cfg, tcfg, policy, normalizer, ckpt = train_tiny(data, out)
     assert policy.cfg.d_action == 11 and tuple(policy.cfg.extra) == ("lead_z",)
     ep = R.Episode(policy, normalizer, ckpt, seed=4, n_infer=2, n_action=1, timeout_s=5.0,
                    task="peg")
