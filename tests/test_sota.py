@@ -486,10 +486,14 @@ def test_import_sota_loads_no_simulator_code():
         import os, sys
         import sota
         root = os.path.realpath(os.getcwd())
+        # the installed packages, which a clean clone keeps inside the repository (.venv)
+        env = os.path.realpath(sys.prefix)
         print([m for m in sys.modules if "pybullet" in m or m in ("01_collect", "02_preprocess")])
-        files = {os.path.relpath(os.path.realpath(f), root) for f in
+        paths = {os.path.realpath(f) for f in
                  (getattr(m, "__file__", None) for m in list(sys.modules.values()))
                  if f and os.path.isabs(f)}       # torch._ops and torch._classes have bare names
+        files = {os.path.relpath(f, root) for f in paths
+                 if not f.startswith(env + os.sep) and "site-packages" not in f}
         print(sorted(f for f in files if not f.startswith("..")))
     """, ROOT)
     loaded, files = out.strip().splitlines()
