@@ -1276,7 +1276,8 @@ def build_parser():
     ap.add_argument("--max-xy-lead", type=float, default=None,
                     help="m: in contact (|f| > 1 N), keep each target within this of the "
                          "measured TCP in x and y (bounds the side push at K_xy x this; "
-                         "0 = off; default the task's, off for peg and erase)")
+                         "0 = off; default the task's Task.max_xy_lead_m: 0.6 mm for "
+                         "peg and connector, off for erase)")
     ap.add_argument("--no-cache", action="store_true",
                     help="re-encode all T_w frames at every decision (for checks; same actions)")
     ap.add_argument("--video", type=int, nargs="?", const=1, default=0,
