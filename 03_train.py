@@ -329,6 +329,18 @@ def _finish(run, step, last_loss, last_val):
 # ---------------------------------------------------------------------------------------
 # Setup: the arguments, the ranks, the data, the model, the optimiser
 # ---------------------------------------------------------------------------------------
+def check_encoder_flags(init_encoder, freeze_encoder, feature_cache, mask):
+    """--init-encoder / --freeze-encoder / --feature-cache / --mask combinations that
+    cannot work (one-line TrainError)."""
+    if freeze_encoder and not init_encoder:
+        raise TrainError("--freeze-encoder needs --init-encoder FILE (the weights to keep)")
+    if feature_cache and not freeze_encoder:
+        raise TrainError("--feature-cache needs --freeze-encoder: a trained encoder's "
+                         "tokens change at every step")
+    if feature_cache and "image" in mask:
+        raise TrainError("--feature-cache with --mask image: there is nothing to cache")
+
+
 def _setup(data, out, fusion, mask, preset, cfg, tcfg, device, resume, steps, threads,
            in_ram, argv, init_encoder=None, freeze_encoder=False, progress=True):
     """Check the arguments, start the ranks, load the data, build the model, optimiser
@@ -364,13 +376,7 @@ def _setup(data, out, fusion, mask, preset, cfg, tcfg, device, resume, steps, th
 
     torch.manual_seed(tcfg.seed)                 # the initial weights
     policy = sota.Policy(cfg, fusion=fusion, mask=mask).to(device)  # channels_last inside
-    if freeze_encoder and not init_encoder:
-        raise TrainError("--freeze-encoder needs --init-encoder FILE (the weights to keep)")
-    if tcfg.feature_cache and not freeze_encoder:
-        raise TrainError("--feature-cache needs --freeze-encoder: a trained encoder's "
-                         "tokens change at every step")
-    if tcfg.feature_cache and "image" in mask:
-        raise TrainError("--feature-cache with --mask image: there is nothing to cache")
+    check_encoder_flags(init_encoder, freeze_encoder, tcfg.feature_cache, mask)
     if init_encoder:                             # before the EMA copies the weights
         init_image_pathway(policy, init_encoder, freeze_encoder)
     opt = make_optimizer(policy, tcfg)

@@ -528,16 +528,18 @@ class Episode:
         self.think_s += think_s
         self.decisions += 1
         env = self.env
-        lead_z = pre.LEAD_Z in self.cfg.extra
+        n_inc = len(pre.ACTION_NAMES)             # the increments; the action extras follow
+        lead_col = (n_inc + pre.extras_of(self.cfg.extra, "action").index(pre.LEAD_Z)
+                    if pre.LEAD_Z in self.cfg.extra else None)
         for j in range(self.n_action):
             tcp_z = float(self.obs["tcp_pos"][2])
             # Chain from the target actually in force, so a clamped step is not
             # compounded by the next increment.
             prev_pos, prev_quat, prev_grip = env.commanded()
-            pos, quat, grip = pre.integrate_actions(act[j:j + 1, :10], np.asarray(prev_pos),
+            pos, quat, grip = pre.integrate_actions(act[j:j + 1, :n_inc], np.asarray(prev_pos),
                                                        np.asarray(prev_quat))
-            if lead_z:   # z against the TCP measured now: the lead sets the contact force
-                lead = float(act[j, 10])
+            if lead_col is not None:   # z against the TCP measured now: the lead sets the force
+                lead = float(act[j, lead_col])
                 if self.lead_m is not None and self.max_lead_deepen_m > 0:
                     lead = max(lead, self.lead_m - self.max_lead_deepen_m)
                 pos[0, 2] = tcp_z + lead

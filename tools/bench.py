@@ -442,13 +442,13 @@ def _bench_train_one(args, cfg, tcfg, ds, device, amp_on, rates):
     maker = tr.BatchMaker(ds, ds.normalizer, in_ram=args.in_ram)
     sampler = tr.RunSampler(ds.train_pairs, ds.obs_idx, ds.episode, tcfg.run_len, tcfg.seed)
     torch.manual_seed(tcfg.seed)
-    policy = sota.Policy(cfg, fusion=args.fusion, mask=tr.parse_mask(args.mask)).to(device)
+    mask = tr.parse_mask(args.mask)
+    tr.check_encoder_flags(args.init_encoder, args.freeze_encoder, tcfg.feature_cache, mask)
+    policy = sota.Policy(cfg, fusion=args.fusion, mask=mask).to(device)
     if args.init_encoder:            # the frozen-encoder recipes: 03_train's own loading
         tr.init_image_pathway(policy, args.init_encoder, args.freeze_encoder)
     cache_s = 0.0
     if tcfg.feature_cache:           # built once before training (03_train.FeatureCache)
-        if not args.freeze_encoder:
-            raise tr.TrainError("--feature-cache needs --freeze-encoder")
         t0 = time.perf_counter()
         maker.cache = tr.FeatureCache(policy, ds.frames, tcfg.feature_cache, tcfg.aug_shift_px,
                                       tcfg.seed, progress=False)
