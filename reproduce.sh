@@ -150,7 +150,8 @@ if [ "$MODE" = cutoff ]; then
 fi
 if [ "$MODE" = experiments ]; then
   stage experiments "$PY" tools/experiments.py --data "$DATA/dataset.npz" --runs "$RUNS" \
-        --episodes "$EVAL_EPISODES" --seed "$EVAL_SEED" --workers "$WORKERS" "${steps_flag[@]}"
+        --episodes "$EVAL_EPISODES" --seed "$EVAL_SEED" --workers "$WORKERS" "${steps_flag[@]}" \
+        "${TRAIN_FLAGS[@]}"
 fi
 mv "$TIMES_FILE.new" "$TIMES_FILE"
 

@@ -171,19 +171,24 @@ def load_encoder(policy, path):
     """Copy image-pathway weights (the ResNet and the patch projection; written by
     lib/vision_probe.py --save-encoder) into a new policy. Everything else keeps its
     seeded initialisation, and training then goes on as usual: the policy's loss is
-    unchanged, only where its encoder starts. Returns the names of the tensors copied."""
+    unchanged, only where its encoder starts. The concatenation baseline has no patch
+    projection (it pools the ResNet's map), so it takes the ResNet alone: with the mean
+    read-out the encoder was pretrained through, the pooled map already holds what the
+    probe read (a 1x1 projection commutes with the mean). Returns the names copied."""
     if not os.path.exists(path):
         raise TrainError(f"--init-encoder {path}: file not found")
     blob = torch.load(path, map_location="cpu", weights_only=False)
     own = policy.state_dict()
-    bad = [k for k, v in blob["weights"].items() if k not in own or own[k].shape != v.shape]
-    if bad or not blob["weights"]:
+    usable = {k: v for k, v in blob["weights"].items() if k in own}
+    bad = [k for k, v in usable.items() if own[k].shape != v.shape]
+    if bad or not any(k.startswith("resnet.") for k in usable):
+        bad = bad or sorted(set(blob["weights"]) - set(own))
         raise TrainError(f"--init-encoder {path}: weights do not fit this model "
                          f"({len(bad)} of {len(blob['weights'])} tensors, e.g. {bad[:1]}); "
                          f"it was written for {blob.get('config', {}).get('resnet_width')}-"
                          f"channel stage 1, this model has {policy.cfg.resnet_width}")
-    policy.load_state_dict(blob["weights"], strict=False)
-    return set(blob["weights"])
+    policy.load_state_dict(usable, strict=False)
+    return set(usable)
 
 
 def init_image_pathway(policy, path, freeze):

@@ -167,6 +167,25 @@ def test_phase_aggregation_by_hand():
 
 # ---------------------------------------------------------------------------------------
 # End to end, tiny
+def test_every_training_gets_the_tasks_recipe_flags():
+    """reproduce.sh passes the task's TRAIN_FLAGS on; every fusion and training mask gets
+    them alike, so the conditions differ only in what the experiment varies."""
+    args = ex.build_parser().parse_args(
+        ["--init-encoder", "runs/peg_encoder/encoder.pt", "--freeze-encoder",
+         "--feature-cache", "4", "--steps", "10"])
+    runner = object.__new__(ex.Runner)
+    runner.args, runner.data, runner.task, runner.runs = args, "d.npz", "peg", "runs"
+    for t in ex.trainings_needed(ex.build_plan(), ex.EXPERIMENTS):
+        argv = runner.train_argv(t)
+        i = argv.index("--init-encoder")
+        assert argv[i + 1] == "runs/peg_encoder/encoder.pt", t
+        assert "--freeze-encoder" in argv and argv[argv.index("--feature-cache") + 1] == "4"
+    bare = object.__new__(ex.Runner)
+    bare.args, bare.data, bare.task, bare.runs = ex.build_parser().parse_args([]), "d", "peg", "r"
+    argv = bare.train_argv(ex.SOTA)
+    assert not {"--init-encoder", "--freeze-encoder", "--feature-cache"} & set(argv)
+
+
 # ---------------------------------------------------------------------------------------
 @pytest.mark.slow
 def test_experiments_command_end_to_end_and_resume(tmp_path):

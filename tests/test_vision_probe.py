@@ -32,14 +32,14 @@ def test_dual_ridge_equals_the_primal_closed_form():
     assert vp.ridge_fit(X, Y, lam)(Xn) == pytest.approx(expect, rel=1e-9, abs=1e-9)
 
 
-def _tiny(seed, **kw):
+def _tiny(seed, fusion="sota", **kw):
     import dataclasses
     import torch
     sota = importlib.import_module("sota")
     from test_e2e import TINY_MODEL
     cfg = dataclasses.replace(sota.PRESETS["quick"], image_size=32, **{**TINY_MODEL, **kw})
     torch.manual_seed(seed)
-    return sota.Policy(cfg, fusion="sota")
+    return sota.Policy(cfg, fusion=fusion)
 
 
 def test_saved_encoder_loads_into_a_new_policy_and_nothing_else(tmp_path):
@@ -62,6 +62,27 @@ def test_saved_encoder_loads_into_a_new_policy_and_nothing_else(tmp_path):
         T.load_encoder(_tiny(3, resnet_width=8), path)           # another width: refused
     with pytest.raises(T.TrainError, match="not found"):
         T.load_encoder(dst, str(tmp_path / "missing.pt"))
+
+
+def test_the_concat_baseline_takes_the_resnet_of_a_saved_encoder(tmp_path):
+    """concat pools the ResNet's map and has no patch projection: it loads the ResNet
+    tensors, leaves the rest seeded, and --freeze-encoder freezes exactly those."""
+    import torch
+    T = importlib.import_module("03_train")
+    src, cat = _tiny(1), _tiny(2, fusion="concat")
+    before = {k: v.clone() for k, v in cat.state_dict().items()}
+    path = str(tmp_path / "enc.pt")
+    vp.save_encoder(src, path)
+    loaded = T.init_image_pathway(cat, path, freeze=True)
+    resnet = {k for k in before if k.startswith("resnet.")}
+    assert loaded == resnet & set(src.state_dict())
+    assert not any(k.startswith("patch_proj.") for k in loaded)
+    s, d = src.state_dict(), cat.state_dict()
+    for k in before:
+        assert torch.equal(d[k], s[k] if k in loaded else before[k]), k
+    frozen = {n for n, q in cat.named_parameters() if not q.requires_grad}
+    assert frozen and frozen <= loaded
+    assert all(q.requires_grad for n, q in cat.named_parameters() if not n.startswith("resnet."))
 
 
 def test_readout_mean_and_flat():

@@ -270,9 +270,14 @@ class Runner:
         argv = ["--data", self.data, "--fusion", t.fusion, "--mask", ",".join(t.mask) or "none",
                 "--preset", a.preset, "--out", self.run_dir(t), "--resume"]
         for flag, v in (("--steps", a.steps), ("--batch-size", a.batch_size),
-                        ("--model-json", a.model_json), ("--threads", a.train_threads)):
+                        ("--model-json", a.model_json), ("--threads", a.train_threads),
+                        ("--init-encoder", a.init_encoder), ("--feature-cache", a.feature_cache),
+                        ("--start-weight", a.start_weight)):
             if v is not None:
                 argv += [flag, str(v)]
+        # the task's recipe (reproduce.sh's TRAIN_FLAGS) for every fusion and mask alike,
+        # so that the conditions differ only in what each experiment varies
+        argv += ["--freeze-encoder"] if a.freeze_encoder else []
         return argv + (["--no-progress"] if a.quiet else [])
 
     def train(self, t):
@@ -881,6 +886,14 @@ def build_parser():
     ap.add_argument("--preset", default=_env("PRESET", "quick"), help="03_train preset")
     ap.add_argument("--batch-size", type=int, default=None, help="03_train --batch-size")
     ap.add_argument("--model-json", default=None, help="03_train --model-json (sota.Config fields)")
+    ap.add_argument("--init-encoder", metavar="FILE", default=None,
+                    help="03_train --init-encoder, for every training (the task's recipe)")
+    ap.add_argument("--freeze-encoder", action="store_true",
+                    help="03_train --freeze-encoder, for every training")
+    ap.add_argument("--feature-cache", type=int, default=None, metavar="K",
+                    help="03_train --feature-cache, for every training")
+    ap.add_argument("--start-weight", type=float, default=None,
+                    help="03_train --start-weight, for every training")
     ap.add_argument("--train-threads", type=int, default=_env("TRAIN_THREADS", None, int),
                     help="03_train --threads (default $TRAIN_THREADS, else 03_train's)")
     ap.add_argument("--timeout", type=float, default=_env("TIMEOUT", None, float),
