@@ -688,9 +688,7 @@ class PegExpert:
 # (task_class) so that a task's file is read only by those who run it.
 TASKS = {"peg": PegTask,
          "erase": "tasks.erase:EraseTask",
-         "erase_lineend": "tasks.erase:EraseLineEndTask",     # the same world, a later lift
-         "connector": "tasks.connector:ConnectorTask",
-         "connector_spiral": "tasks.connector:ConnectorSpiralTask"}   # the same world, a spiral search
+         "connector": "tasks.connector:ConnectorTask"}
 
 
 def task_class(name):

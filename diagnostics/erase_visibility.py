@@ -5,9 +5,9 @@ included). A policy knows only its 8-frame window. If the last ink is hidden (un
 pad and the hand, or outside the view) for longer than the window before the expert
 lifts, identical windows are followed by wiping in one demonstration and by the lift in
 another, and the switch cannot be learned. This tool replays the expert of a task
-(`erase`: it lifts the step the last mark is erased; `erase_lineend`: it sweeps on to
-the end of its raster line first) on the given seeds and, at every control step,
-renders the wrist camera at the policy's size with its segmentation and depth buffers:
+(`erase`: it lifts the step the last mark is erased) on the given seeds and, at every
+control step, renders the wrist camera at the policy's size with its segmentation and
+depth buffers:
 
   ink px        pixels of the ink bodies (the marks still inked) in the frame;
   marks seen    marks whose centre is in the frame and not occluded (a depth test at
@@ -21,7 +21,6 @@ by what the image shows; a lift with the blob half hidden is not.
 
 Run:
     .venv/bin/python diagnostics/erase_visibility.py --task erase --seeds 5000-5019
-    .venv/bin/python diagnostics/erase_visibility.py --task erase_lineend --seeds 5000-5019
 About 8 s per seed on one core.
 """
 import argparse
@@ -120,7 +119,7 @@ def parse_seeds(text):
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0],
                                  formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    ap.add_argument("--task", default="erase", help="erase or erase_lineend (or a fork's variant)")
+    ap.add_argument("--task", default="erase", help="erase (or a fork's variant of it)")
     ap.add_argument("--seeds", default="5000-5019", help="seeds: 5000-5019 or 1,2,3")
     ap.add_argument("--image-size", type=int, default=80, help="the policy's frame size (px)")
     args = ap.parse_args(argv)

@@ -393,27 +393,6 @@ class EraseTask(C.Task):
                     erase_in_band=float(np.mean((f >= lo) & (f <= hi))) if len(f) else 0.0)
 
 
-class EraseLineEndTask(EraseTask):
-    """The same world; only the expert's moment to lift differs (`--task erase_lineend`).
-
-    EraseExpert lifts the step the last mark is erased. That moment is often hidden:
-    replaying the expert on 20 seeds, the last ink was out of the wrist image (under
-    the pad and hand, or past the view's edge) for 5-11 control steps before it was
-    erased on 11 of them, longer than the policy's 8-frame window on 8. So identical
-    windows (no ink in view, the pad mid-line) are followed by wiping in one
-    demonstration and by the lift in another, and a policy cannot learn the switch.
-    Here the expert sweeps on to the end of the raster line it is on, and the lines
-    overrun the blob by the pad's half length plus 2 mm: the lift always starts at a
-    turn (where the sweep slows to 1 cm/s, visible in the pose history) with the pad
-    off the blob, so what decides it, ink in view or not, is in the newest frame.
-    The task's world, rules and success are EraseTask's; a policy trained on these
-    demonstrations is evaluated in the same world."""
-    name = "erase_lineend"
-
-    def expert(self, rng):
-        return EraseExpert(self, rng, lift_at_line_end=True)
-
-
 # ----------------------------------------------------------------------------- expert
 class EraseExpert:
     """Scripted leader for erasing. What it knows: the marks as the wrist image shows
@@ -433,10 +412,6 @@ class EraseExpert:
               to hold PRESS_FORCE_N; after the raster, marks still inked (as seen) get a
               new raster over their own bounding box;
       retreat when no ink is left (as seen), lift along the normal at 3 cm/s to 3 cm.
-              With lift_at_line_end (the erase_lineend task) it first sweeps on to
-              the end of the raster line it is on, and the lines overrun the blob by
-              the pad's half length plus 2 mm: the lift then always starts at a turn,
-              with the pad off the blob (see EraseLineEndTask for why).
     open_loop=True is the ablation without touch: it descends to the estimated surface
     minus the preload depth PRESS_FORCE_N / K_n and rasters at that fixed depth.
 
@@ -475,11 +450,8 @@ class EraseExpert:
     line_half_cover_m = PAD_HALF_M[1] - 0.004
     line_overrun_m = 0.003
 
-    def __init__(self, task, rng, open_loop=False, lift_at_line_end=False):
+    def __init__(self, task, rng, open_loop=False):
         self.task, self.env = task, task.env
-        self.lift_at_line_end = bool(lift_at_line_end)
-        if self.lift_at_line_end:            # at a line's end the pad has left the blob
-            self.line_overrun_m = PAD_HALF_M[0] + 0.002
         S = task.surface
         top = S.top + np.r_[rng.uniform(-task.est_xy_noise_m, task.est_xy_noise_m, 2),
                             rng.uniform(-task.est_height_noise_m, task.est_height_noise_m)]
@@ -494,7 +466,6 @@ class EraseExpert:
         self.ell = 0.0                       # arc length travelled along the path (m)
         self.h_cmd = None                    # commanded height above the estimated surface
         self.passes = 1
-        self.at_turn = False                 # lift_at_line_end: the sweep reached a turn
         self.normal_log = []                 # F/T normal force per erase step (N)
 
     # --- the raster
@@ -525,13 +496,6 @@ class EraseExpert:
                 return self.path[k] + seg[k] * (ell / max(L, 1e-12)), min(ell, L - ell), False
             ell -= L
         return self.path[-1], 0.0, True
-
-    def _next_waypoint_ell(self, ell):
-        """Arc length (m) of the first waypoint (a turn or the end) at or after ell,
-        less 1 um so that a sweep that has just turned is not counted at it again."""
-        cum = np.cumsum(np.linalg.norm(np.diff(self.path, axis=0), axis=1))
-        ahead = cum[cum > ell + 1e-6]
-        return float(ahead[0]) if len(ahead) else float(cum[-1])
 
     def _speed(self, corner_m):
         """Sweep speed (m/s): sweep_speed_mps on the lines, down to corner_speed_mps at a
@@ -597,20 +561,15 @@ class EraseExpert:
             return self.pos.copy(), self.quat.copy(), self.grip, 1
         if self.stage == "erase":
             clean = not len(self.task.remaining_marks())
-            if clean and (not self.lift_at_line_end or self.at_turn):
+            if clean:
                 self.stage = "retreat"
             else:
                 self.normal_log.append(f_n)
                 if not self.open_loop:
                     self._force_loop(f_n)
-                ell0 = self.ell
                 self.ell += self._speed(self._path_point(self.ell)[1]) * dt
-                if clean:           # lift_at_line_end: sweep on, stop at the next turn
-                    turn = self._next_waypoint_ell(ell0)
-                    self.at_turn = self.ell >= turn
-                    self.ell = min(self.ell, turn)
                 (s, u), _, done = self._path_point(self.ell)
-                if done and not clean:                 # ink left after the raster: again
+                if done:                               # ink left after the raster: again
                     self.path = np.vstack([[s, u], self._plan((s, u))])
                     self.ell = 0.0
                     self.passes += 1

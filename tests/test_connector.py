@@ -198,30 +198,6 @@ def test_expert_seats_the_plug_on_fixed_seeds(seed):
     env.close()
 
 
-@pytest.mark.slow
-def test_spiral_search_geometry_and_expert():
-    """connector_spiral: the offsets lie on r = b theta with the set pitch, the arc
-    length between successive steps is the set speed times 0.1 s (to 3%, the small-angle
-    term), and the expert seats the plug on a fixed seed with its search phase longer
-    than the centre-of-pressure walk's but inside the timeout."""
-    env = make(1)
-    env.reset()
-    ex = CN.ConnectorSpiralExpert(env.task, np.random.default_rng(0))
-    ds = ex.spiral_speed_mps / C.CONTROL_HZ
-    s = np.arange(200, 2000) * ds
-    off = np.array([ex.spiral_offset(v) for v in s])
-    r, theta = np.linalg.norm(off, axis=1), np.sqrt(2 * s * 2 * np.pi / ex.spiral_pitch_m)
-    np.testing.assert_allclose(r, ex.spiral_pitch_m / (2 * np.pi) * theta, rtol=1e-12)
-    np.testing.assert_allclose(np.arctan2(off[:, 1], off[:, 0]), np.angle(np.exp(1j * theta)), atol=1e-9)
-    step = np.linalg.norm(np.diff(off, axis=0), axis=1)
-    np.testing.assert_allclose(step, ds, rtol=0.03)
-    env.close()
-    arrays, meta = C.run_episode("connector_spiral", seed=1, image_size=16)
-    plain = C.run_episode("connector", seed=1, image_size=16)[1]
-    assert meta["success"] and meta["max_force_n"] <= C.FORCE_LIMIT_N, meta
-    assert plain["search_steps"] < meta["search_steps"] < 400, (plain["search_steps"], meta["search_steps"])
-
-
 def test_the_rollout_clamp_defaults_to_the_tasks_z_lead():
     """04_rollout's force-aware clamp takes the task's max_z_lead_m unless told: the
     connector's lets the expert's 4.6 N seat through (9.2 mm of lead) and bounds a static

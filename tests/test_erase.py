@@ -144,38 +144,6 @@ def test_expert_erases_everything_and_retreats(seed):
     env.close()
 
 
-def lift_clearance_m(task_name, seed):
-    """Run the expert of `task_name` on `seed`; at the step it starts to lift (the first
-    action higher above the surface than the one before, once every mark is erased),
-    the distance (m, along the arc) from the pad's centre to the nearest mark, and
-    the episode's success."""
-    env = C.make_env(task_name, seed, 8)
-    env.render_enabled = False
-    arrays, meta = C.run_episode(seed=seed, env=env)
-    S, marks_s = env.task.surface, env.task.surface.coords(env.task.marks_world)[0]
-    h = np.array([S.coords(x)[2] for x in arrays["action_pos"]])
-    clean = np.flatnonzero(arrays["phase"] >= 2)[0]
-    k = clean + np.flatnonzero(np.diff(h[clean:]) > 1e-4)[0] + 1
-    s_pad = S.coords(arrays["action_pos"][k - 1])[0]
-    env.close()
-    return float(np.min(np.abs(marks_s - s_pad))), meta["success"]
-
-
-@pytest.mark.slow
-def test_lineend_expert_lifts_at_a_turn_with_the_pad_off_the_blob():
-    """erase_lineend: the lift starts where the pad (10 mm half length along the arc)
-    no longer covers any mark, on every seed; the plain expert lifts mid-blob on some."""
-    plain, late = [], []
-    for seed in (0, 1, 2):
-        d, ok = lift_clearance_m("erase", seed)
-        plain.append(d)
-        d, ok_late = lift_clearance_m("erase_lineend", seed)
-        late.append(d)
-        assert ok and ok_late, seed
-    assert min(late) > E.PAD_HALF_M[0], late
-    assert min(plain) < E.PAD_HALF_M[0], plain
-
-
 def run_expert(seed, open_loop, timeout_s=20.0):
     """The erase expert on `seed`, with or without its F/T loop -> fraction erased."""
     env = make(seed, timeout_s=timeout_s)
