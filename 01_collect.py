@@ -56,23 +56,29 @@ The expert's success rate, forces, speeds and capture range over many seeds are 
 benchmark beside this file: `python tools/bench.py collect --episodes 200 --workers 2`.
 """
 import abc
-import argparse
 import hashlib
 import json
 import math
 import os
 import sys
 import tempfile
-import time
 
 import numpy as np
 
-from lib.files import atomic_savez, atomic_write, atomic_write_json, format_problem
+from lib.files import atomic_write
 from lib.rotations import (quat_from_axis_angle, quat_multiply, quat_to_matrix,
                            rotvec_from_matrix, slerp)
+# The plumbing has its home in lib/ and keeps its names here too (01_collect.load_episode):
+# the episode file (its arrays, writer and reader), the collection run (workers, progress,
+# retries, resume, summary) and the command line.
+from lib.collect_cli import check_args, parse_args
+from lib.collection import RETRY_SEED_STRIDE, collect, resume_mismatch  # noqa: F401
+from lib.episode_files import (EPISODE_FORMAT, EPISODE_KEYS, META_KEYS,  # noqa: F401
+                               OPTIONAL_FORMAT, SCHEMA_VERSION, EpisodeError, episode_path,
+                               existing_episode_meta, load_episode, save_episode)
+from lib.recovery import RECOVERY_KICK_P, recovery_kick  # noqa: F401  (not in the paper)
 
 # ----------------------------------------------------------------------------- config
-SCHEMA_VERSION = 1
 PHASES = ("approach", "search", "insertion", "done")
 CONTROL_HZ = 10                 # f_infer: targets and logging (paper Table I)
 PHYSICS_HZ = 240                # the OSC impedance law is stable here (a plain J^T PD needs 1 kHz, 4x slower)
@@ -919,104 +925,15 @@ def make_env(task="peg", seed=0, image_size=IMAGE_SIZE_PX, perturb=(), gui=False
 
 
 # ----------------------------------------------------------------------------- episodes
-# The arrays of an episode file: name -> (dtype, shape after the T steps); rgb is
-# (T, H, W, 3). Step k holds observation k and action k (the target for [t_k, t_k+1)).
-EPISODE_FORMAT = {
-    "rgb": (np.uint8, None), "wrench": (np.float32, (6,)), "gripper_force": (np.float32, ()),
-    "tcp_pos": (np.float64, (3,)), "tcp_quat": (np.float64, (4,)),
-    "gripper_pos": (np.float32, ()), "action_pos": (np.float64, (3,)),
-    "action_quat": (np.float64, (4,)), "action_gripper": (np.float32, ()),
-    "phase": (np.int8, ()), "t": (np.float64, ()),
-}
-EPISODE_KEYS = tuple(EPISODE_FORMAT)
-# Written only by a collection with recovery noise (--recovery-noise-mm): the target
-# actually executed at step k, when it differs from the expert's label action_pos[k].
-OPTIONAL_FORMAT = {"exec_pos": (np.float64, (3,))}
-META_KEYS = ("task", "seed", "success", "clearance_m", "image_size", "schema_version", "control_hz")
-
-
-class EpisodeError(ValueError):
-    """An episode file that is missing, unreadable or not in the episode format."""
-
-
-def save_episode(path, arrays, meta):
-    """Write one episode .npz atomically (tmp file + os.replace): a killed run never
-    leaves a half-written episode under the final name."""
-    missing = [k for k in EPISODE_KEYS if k not in arrays]
-    if missing:
-        raise EpisodeError(f"{path}: missing arrays {missing}")
-    atomic_savez(path, meta=np.array(json.dumps(meta)),
-                 **{k: np.asarray(arrays[k]) for k in EPISODE_KEYS + tuple(OPTIONAL_FORMAT)
-                    if k in arrays})
-
-
-def load_episode(path):
-    """-> (arrays dict, meta dict); EpisodeError with the file and field on bad input."""
-    if not os.path.isfile(path):
-        raise EpisodeError(f"{path}: no such episode file")
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            arrays = {k: z[k] for k in z.files if k != "meta"}
-            meta_raw = z["meta"] if "meta" in z.files else None
-    except Exception as e:                       # zipfile/pickle/truncation errors
-        # np.load calls any file that is not a zip or .npy "pickled data": say what it is
-        problem = format_problem(path, "npz") or f"{type(e).__name__}: {e}"
-        raise EpisodeError(f"{path}: unreadable episode file ({problem})") from None
-    if meta_raw is None:
-        raise EpisodeError(f"{path}: missing field 'meta'")
-    try:
-        meta = json.loads(str(meta_raw))
-    except json.JSONDecodeError:
-        raise EpisodeError(f"{path}: field 'meta' is not a JSON string") from None
-    missing = [k for k in EPISODE_KEYS if k not in arrays] + [k for k in META_KEYS if k not in meta]
-    if missing:
-        raise EpisodeError(f"{path}: missing field {missing[0]!r}")
-    if meta["schema_version"] != SCHEMA_VERSION:
-        raise EpisodeError(f"{path}: schema_version {meta['schema_version']} != {SCHEMA_VERSION}")
-    T = len(arrays["t"])
-    bad = [k for k in EPISODE_KEYS + tuple(OPTIONAL_FORMAT) if k in arrays and len(arrays[k]) != T]
-    if bad:
-        raise EpisodeError(f"{path}: field {bad[0]!r} has {len(arrays[bad[0]])} steps, 't' has {T}")
-    return arrays, meta
-
-
-# Recovery demonstrations (DART, Laskey et al. 2017). A scripted expert's approach is a
-# smooth servo, so after its first move the pose history alone predicts every later
-# action, and a policy trained on it copies the history instead of looking
-# (docs/notebook/connector.md: the first move decides the whole approach). With recovery noise the executed xy target
-# is kicked off the expert's now and then: in the approach (phase 0) always on the first
-# move and then on RECOVERY_KICK_P of the steps, in the touch search (phase 1, optional,
-# smaller kicks) on RECOVERY_KICK_P of its steps; each kick is N(0, s^2) per world axis.
-# A step is kicked only where the expert's stage and the task's phase agree (an expert
-# still approaching while the task already reports contact is left alone). The expert
-# continues from where it was kicked (its target, `expert.pos`, takes the kick: every
-# expert here keeps its target there), so the steps after a kick record the expert's
-# correction from a state its clean self never visits, and only the image (or, in the
-# search, the touch) says which way that correction goes. The label stays the expert's
-# own action (action_pos); the executed target is saved as exec_pos, and 02_preprocess
-# takes each action increment from the executed target before it, the target in force
-# at run time.
-RECOVERY_KICK_P = 0.1
-
-
-def recovery_kick(rng, sigma_m, step, phase):
-    """xy kick (m, world) added to the executed target at control step `step`, or None.
-    sigma_m: (approach sd, search sd) in m; phase: 0 approach, 1 search, else none."""
-    if phase not in (0, 1) or sigma_m[phase] <= 0 or step < 1:
-        return None                     # step 0 is the start hold
-    first_move = phase == 0 and step == 1
-    if not first_move and rng.random() >= RECOVERY_KICK_P:
-        return None
-    return rng.normal(0.0, sigma_m[phase], 2)
-
-
+# One expert rollout, recorded step by step; the file it is saved to, its writer and its
+# reader are lib/episode_files.py, a collection of many is lib/collection.py.
 def run_episode(task="peg", seed=0, image_size=IMAGE_SIZE_PX, perturb=(), timeout_s=TIMEOUT_S,
                 force_limit_n=FORCE_LIMIT_N, env=None, clearance_m=None, recovery_noise_m=0.0,
                 search_noise_m=0.0):
     """Roll the expert out once. -> (arrays, meta). Step k holds obs_k and action_k;
     the last step is the terminal observation, its action recorded, never executed.
     recovery_noise_m / search_noise_m > 0 kick the executed targets of the approach / the
-    touch search (see RECOVERY_KICK_P) and add arrays["exec_pos"]; the kicks have their
+    touch search (lib/recovery.py) and add arrays["exec_pos"]; the kicks have their
     own random stream, seeded by `seed`."""
     own = env is None
     env = env or make_env(task, seed, image_size, perturb, timeout_s=timeout_s,
@@ -1075,190 +992,11 @@ def run_episode(task="peg", seed=0, image_size=IMAGE_SIZE_PX, perturb=(), timeou
     return arrays, meta
 
 
-# ----------------------------------------------------------------------------- collection
-RETRY_SEED_STRIDE = 100_000     # attempt j of episode i uses seed + i + j * RETRY_SEED_STRIDE
-
-
-def episode_path(out, i):
-    return os.path.join(out, f"episode_{i:05d}.npz")
-
-
-def _collect_one(job):
-    """Worker: episode i, retrying with new seeds until the expert succeeds.
-    Each worker process has its own PyBullet DIRECT client (torch is never imported)."""
-    (i, base_seed, task, image_size, perturb, out, keep_failures, max_attempts, timeout_s,
-     clearance_m, recovery_noise_m, search_noise_m) = job
-    env = make_env(task, base_seed + i, image_size, perturb, timeout_s=timeout_s, clearance_m=clearance_m)
-    t0 = time.time()
-    failures = []
-    try:
-        for j in range(max_attempts):
-            seed = base_seed + i + j * RETRY_SEED_STRIDE
-            arrays, meta = run_episode(seed=seed, env=env, recovery_noise_m=recovery_noise_m,
-                                       search_noise_m=search_noise_m)
-            meta.update(episode=i, attempts=j + 1)
-            if meta["success"]:
-                save_episode(episode_path(out, i), arrays, meta)
-                return dict(i=i, ok=True, attempts=j + 1, steps=meta["steps"], failures=failures,
-                            seconds=time.time() - t0, search_steps=meta["search_steps"],
-                            max_force_n=meta["max_force_n"])
-            failures.append(dict(seed=seed, status=meta["status"]))
-            if keep_failures:
-                save_episode(os.path.join(out, f"failed_{i:05d}_a{j}.npz"), arrays, meta)
-    finally:
-        env.close()
-    return dict(i=i, ok=False, attempts=max_attempts, steps=0, failures=failures,
-                seconds=time.time() - t0, search_steps=0, max_force_n=float("nan"))
-
-
-def existing_episode_meta(path):
-    """The metadata of a readable episode file at path, or None (missing or broken)."""
-    try:
-        return load_episode(path)[1]
-    except EpisodeError:
-        return None
-
-
-def resume_mismatch(meta, task, image_size, perturb, recovery_noise_m, search_noise_m):
-    """(setting, on disk, requested) for the first setting in which an episode already on
-    disk differs from this collection's, or None. A resumed collection must not mix, say,
-    clean demonstrations with kicked ones: the dataset would silently be neither."""
-    want = dict(task=task, image_size=int(image_size), perturb=list(perturb),
-                recovery_noise_m=float(recovery_noise_m), search_noise_m=float(search_noise_m))
-    for key, v in want.items():
-        have = meta.get(key, 0.0 if key.endswith("_noise_m") else None)   # noise: absent = 0
-        if have != v:
-            return key, have, v
-    return None
-
-
-def collect(task, episodes, out, seed=0, workers=2, image_size=IMAGE_SIZE_PX, perturb=(),
-            keep_failures=False, max_attempts=5, timeout_s=TIMEOUT_S, progress=True, clearance_m=None,
-            recovery_noise_m=0.0, search_noise_m=0.0):
-    """Collect `episodes` successful expert episodes into `out` (resumable). -> summary."""
-    from tqdm import tqdm
-    make_env(task, seed, image_size, perturb).close()          # validates names early
-    try:
-        os.makedirs(out, exist_ok=True)
-        probe = os.path.join(out, f".write_test_{os.getpid()}")
-        open(probe, "w").close()
-        os.remove(probe)
-    except OSError as e:
-        raise SystemExit(f"error: output folder {out!r} is not writable ({e.strerror})")
-    todo = []
-    for i in range(episodes):
-        meta = existing_episode_meta(episode_path(out, i))
-        if meta is None:
-            todo.append(i)
-            continue
-        bad = resume_mismatch(meta, task, image_size, perturb, recovery_noise_m, search_noise_m)
-        if bad:
-            raise SystemExit(f"error: {episode_path(out, i)} was collected with {bad[0]}={bad[1]!r}, "
-                             f"this run asks for {bad[2]!r}: use another --out folder")
-    t0 = time.time()
-    jobs = [(i, seed, task, image_size, tuple(perturb), out, keep_failures, max_attempts, timeout_s,
-             clearance_m, recovery_noise_m, search_noise_m) for i in todo]
-    results = []
-    bar = tqdm(total=episodes, initial=episodes - len(todo), desc=f"collect {task}",
-               unit="ep", disable=not progress)
-    if workers > 1 and len(jobs) > 1:
-        import multiprocessing as mp
-        with mp.get_context("spawn").Pool(workers) as pool:
-            for r in pool.imap_unordered(_collect_one, jobs):
-                results.append(r)
-                bar.update(1)
-    else:
-        for job in jobs:
-            results.append(_collect_one(job))
-            bar.update(1)
-    bar.close()
-    seconds = time.time() - t0
-    # The summary covers every episode on disk (earlier runs included) plus this run's
-    # failed attempts, so a resumed collection reports the same totals.
-    metas = []
-    for i in range(episodes):
-        path = episode_path(out, i)
-        if os.path.exists(path):
-            metas.append(load_episode(path)[1])
-    prev = {}
-    sp = os.path.join(out, "summary.json")
-    if os.path.exists(sp) and len(todo) < episodes:
-        try:
-            prev = json.load(open(sp))
-        except (OSError, json.JSONDecodeError):
-            prev = {}
-    attempts = sum(m.get("attempts", 1) for m in metas) + sum(r["attempts"] for r in results if not r["ok"])
-    successes = len(metas)
-    steps = int(sum(m["steps"] for m in metas))
-    search = [m.get("walk_steps", 0) for m in metas]
-    summary = dict(task=task, episodes=successes, attempts=int(attempts), successes=successes,
-                   expert_success_rate=successes / max(attempts, 1), steps=steps,
-                   seconds=round(seconds + prev.get("seconds", 0.0) * (len(todo) < episodes), 2),
-                   clearance_m=clearance_m if clearance_m is not None else task_class(task).clearance_m,
-                   image_size=image_size, seed=seed,
-                   perturb=list(perturb), workers=workers, requested=episodes,
-                   failed_episodes=[r["i"] for r in results if not r["ok"]],
-                   failure_status={s: sum(f["status"] == s for r in results for f in r["failures"])
-                                   for s in ("force", "timeout")},
-                   searching_fraction=float(np.mean([s >= 1 for s in search])) if search else 0.0,
-                   mean_steps=steps / max(successes, 1),
-                   max_force_n=max([m["max_force_n"] for m in metas], default=0.0),
-                   contact_spike_max_n=max([m.get("contact_spike_n", 0.0) for m in metas], default=0.0),
-                   schema_version=SCHEMA_VERSION)
-    atomic_write_json(sp, summary)
-    if metas:
-        from lib.report import contact_sheet
-        first = min(i for i in range(episodes) if os.path.exists(episode_path(out, i)))
-        a, m = load_episode(episode_path(out, first))
-        contact_sheet(a, m, os.path.join(out, "contact_sheet.png"))
-    return summary
-
-
-def parse_args(argv=None):
-    ap = argparse.ArgumentParser(description="Collect scripted expert demonstrations in the "
-                                 "PyBullet world (one .npz per episode, summary.json, contact sheet).")
-    ap.add_argument("--task", default="peg", help=f"task name, one of: {', '.join(TASKS)}")
-    ap.add_argument("--episodes", type=int, default=200, help="number of successful episodes to save")
-    ap.add_argument("--out", default="data/peg", help="output folder (created; existing episodes are kept)")
-    ap.add_argument("--seed", type=int, default=0, help="base seed: episode i uses seed+i "
-                    f"(retry j: +j*{RETRY_SEED_STRIDE})")
-    ap.add_argument("--workers", type=int, default=2, help="worker processes (one PyBullet client each)")
-    ap.add_argument("--image-size", type=int, default=IMAGE_SIZE_PX,
-                    help=f"wrist camera size in px ({IMAGE_SIZE_PX} quick, 224 paper)")
-    ap.add_argument("--perturb", default="", help=f"comma list of visual perturbations: {','.join(PERTURBATIONS)}")
-    ap.add_argument("--keep-failures", action="store_true", help="also save failed attempts as failed_*.npz")
-    ap.add_argument("--max-attempts", type=int, default=5, help="attempts (new seeds) per episode before giving up")
-    ap.add_argument("--timeout", type=float, default=TIMEOUT_S, help="episode timeout in s")
-    ap.add_argument("--clearance-mm", type=float, default=None,
-                    help="override the task's total clearance in mm (experiments; default: the task's)")
-    ap.add_argument("--recovery-noise-mm", type=float, default=0.0,
-                    help="recovery demonstrations: sd (mm, per xy axis) of the kicks given to the "
-                         "executed approach target, on the first move and on "
-                         f"{RECOVERY_KICK_P:.0%}% of later approach steps (0 = none)")
-    ap.add_argument("--search-noise-mm", type=float, default=0.0,
-                    help="recovery demonstrations in the touch search: sd (mm, per xy axis) of the "
-                         f"kicks on {RECOVERY_KICK_P:.0%}% of its steps (0 = none)")
-    ap.add_argument("--gui", action="store_true", help="watch one episode in the PyBullet GUI (no saving)")
-    ap.add_argument("--no-progress", action="store_true", help="hide the progress bar")
-    return ap.parse_args(argv)
-
-
 def main(argv=None):
+    """`01_collect.py`: the flags and their checks (lib/collect_cli.py), then one episode in
+    the GUI or a collection."""
     args = parse_args(argv)
-    perturb = tuple(x for x in args.perturb.split(",") if x)
-    if args.task not in TASKS:
-        raise SystemExit(f"error: unknown --task {args.task!r}; valid tasks: {', '.join(TASKS)}")
-    bad = [k for k in perturb if k not in PERTURBATIONS]
-    if bad:
-        raise SystemExit(f"error: unknown --perturb {bad[0]!r}; valid: {', '.join(PERTURBATIONS)}")
-    if args.episodes < 1 or args.workers < 1 or args.image_size < 8 or args.max_attempts < 1:
-        raise SystemExit("error: --episodes, --workers, --max-attempts must be >= 1 and --image-size >= 8")
-    clearance_m = None if args.clearance_mm is None else args.clearance_mm * 1e-3
-    if clearance_m is not None and not 0.0 <= clearance_m < 0.01:
-        raise SystemExit(f"error: --clearance-mm must be in [0, 10), got {args.clearance_mm}")
-    for flag, v in (("--recovery-noise-mm", args.recovery_noise_mm), ("--search-noise-mm", args.search_noise_mm)):
-        if not 0.0 <= v <= 10.0:
-            raise SystemExit(f"error: {flag} must be in [0, 10], got {v}")
+    perturb, clearance_m = check_args(args)
     if args.gui:
         env = make_env(args.task, args.seed, args.image_size, perturb, gui=True,
                        timeout_s=args.timeout, clearance_m=clearance_m)

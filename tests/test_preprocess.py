@@ -10,6 +10,7 @@ import sys
 import numpy as np
 import pytest
 
+from lib import dataset_files
 from lib import rotations as rot
 from synthetic import save_synthetic_episode, synthetic_episode
 
@@ -692,7 +693,7 @@ def test_an_episode_collected_anew_is_caught_by_its_middle_frame(tmp_path, monke
     """The cheap check reads each episode's middle frame besides the evenly spaced
     blocks: with only 2 of those (the file's first and last 4 kB), new frames for the
     middle episode alone are still refused."""
-    monkeypatch.setattr(pp, "FRAME_SAMPLES", 2)
+    monkeypatch.setattr(dataset_files, "FRAME_SAMPLES", 2)
     paths = write_episodes(str(tmp_path), [(0, 25), (1, 25), (2, 25)])
     out = str(tmp_path / "ds.npz")
     pp.build_dataset(str(tmp_path), out, val_frac=0, progress=False)
