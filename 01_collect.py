@@ -49,7 +49,9 @@ Run:
 writes data/peg/episode_00000.npz ... (one per successful episode, atomic), summary.json
 and contact_sheet.png: 3 min on the shared 2-core machine (about 1 min when idle),
 5.5 MB at 80 px. Rerunning skips episodes already on disk. Episode i uses seed
-(seed + i), and its retry j uses seed + i + 100000 j.
+(seed + i), and its retry j uses seed + i + 100000 j. The episode file (its arrays,
+writer and reader) is lib/episode_files.py; the run over many episodes (worker
+processes, retries, resuming, the summary) lib/collection.py; the flags lib/collect_cli.py.
 Evaluation seeds (04_rollout) start at 1000, so they never repeat a training scene of
 runs below 1000 episodes.
 The expert's success rate, forces, speeds and capture range over many seeds are a

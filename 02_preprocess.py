@@ -87,7 +87,8 @@ from lib.layout import (ACTION_NAMES, COP_FZ_FLOOR_N, EXTRA_NAMES, FEATURE_LAYOU
                         FORCE_FLOOR_N, FORCE_NAMES, LEAD_Z, POSE_NAMES, T_H, T_W,
                         TORQUE_FLOOR_NM, extra_of, extras_of)
 # The files (the episodes read, the dataset written, their fingerprints and checks) have
-# their home in lib/dataset_files.py and keep their names here too (02_preprocess.load_dataset).
+# their home in lib/dataset_files.py and keep their names here too
+# (02_preprocess.load_dataset).
 from lib.dataset_files import (FINGERPRINT_FIELDS, PAIR_ARRAYS, SCHEMA,  # noqa: F401
                                SCHEMA_VERSION, STEP_ARRAYS, Dataset, PreprocessError,
                                build_params, check_episode, dataset_fingerprint, dataset_meta,

@@ -8,6 +8,13 @@ Plumbing that several chapters would otherwise copy:
                     of an --out folder and of a file's format; the fingerprint hash
     lib.rotations   quaternions (x, y, z, w), rotation matrices and the 6D rotation,
                     element by element (bit-identical for one row or a whole episode)
+    lib.episode_files  the episode file: its arrays, the atomic writer and the one
+                    reader (01_collect writes it, every later stage reads it)
+    lib.collection  01_collect's run over many episodes: worker processes, progress,
+                    retries, resume, summary.json
+    lib.collect_cli 01_collect's flags and their checks
+    lib.dataset_files  02_preprocess's files: the episodes it reads and checks, the
+                    dataset and frames files, their fingerprints, load_dataset
     lib.checkpoint  the checkpoint schema and `load_policy`: what 03_train writes and
                     04_rollout / 05_explain read, without importing the trainer
     lib.run_files   03_train's run: its state, the dataset checks, RUN/ckpt.pt and
@@ -24,6 +31,7 @@ Parts of a stage that a reader of the method can skip:
                     eval / cutoff plots, latency.md, explain figures, phases.md)
     lib.video       rollout videos (04 --video) and the explain overlay (05), VP9 WebM
     lib.timing      the parts of one decision, under 04_rollout --latency's Table III
+    lib.recovery    01_collect's recovery kicks (DART, --recovery-noise-mm; not in the paper)
     lib.camera      the wrist camera's projection in numpy (benchmarks, probe labels,
                     diagnostics)
     lib.vision_probe  the encoder pretraining of the peg and connector recipes
