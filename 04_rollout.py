@@ -76,25 +76,35 @@ evaluated; envs_per_worker is recorded, not matched), summary.json, eval.png, cu
 cutoff.png, videos/seed_XXXXX.webm (VP9; .mp4 where opencv lacks VP9), latency.json,
 latency.md, compare.png. The figures, tables and videos
 are drawn by lib/report.py and lib/video.py.
+
+This file keeps the method: the closed loop, the clamp, the protocol and its statistics.
+Its plumbing is in lib/ (each name also reachable here): eval_files.py (the checkpoint,
+results.jsonl, eval_config.json, a folder's summary), eval_workers.py (the worker
+processes), eval_cli.py (the flags), latency.py (--latency), frame_cache.py.
 """
-import argparse
 import collections
-import hashlib
-import json
+import contextlib
 import math
-import multiprocessing as mp
 import os
-import pickle
-import queue
 import time
 
 import numpy as np
 import torch
 
 import sota
-from lib import brief, import_stage, run_command
-from lib.checkpoint import CheckpointError, load_policy, weights_digest
-from lib.files import atomic_write, atomic_write_json, json_default, out_dir_problem
+from lib import import_stage, run_command
+# plumbing of this stage, in lib/ (each name is also reachable here, as 04_rollout.<name>)
+from lib.eval_cli import (build_parser, check_eval_flags, eval_settings,  # noqa: F401
+                          parse_list, resolve_cutoff)
+from lib.eval_files import (RolloutError, analyze, append_result,  # noqa: F401
+                            check_compatible, claim_folder, compare, folder_results,
+                            load_checkpoint, print_compare, print_summary, read_results,
+                            set_mask)
+from lib.eval_workers import run_seeds
+from lib.files import out_dir_problem
+from lib.frame_cache import ENCODE_BATCH_MAX, FrameCache, encode_new_frames  # noqa: F401
+from lib.latency import (LATENCY_N_INFER, LATENCY_REPEATS, LATENCY_WINDOWS,  # noqa: F401
+                         measure_latency, run_latency, window_frames)
 from lib.rotations import quat_conjugate, quat_multiply
 
 C = import_stage("01_collect")        # the world: make_env, TASKS, limits, CONTROL_HZ
@@ -152,123 +162,12 @@ CUTOFF_PERCENTILE = 99.0
 CUTOFF_N_SIM = 10000            # simulated wrapped episodes per candidate cutoff
 CUTOFF_GRID_S = 1.0             # candidate cutoffs: every second plus every success time
 
-LATENCY_N_INFER = tuple(range(1, 11))  # Table III columns
-LATENCY_WINDOWS = 20            # validation windows timed per N_infer
-LATENCY_REPEATS = 2             # timings per window and N_infer
 REASONS = ("success", "force", "timeout")
 
 
-class RolloutError(Exception):
-    """Bad input (checkpoint, flags, folders): main() prints it as one line and exits 2."""
-
-
 # ---------------------------------------------------------------------------------------
-# Checkpoint loading and compatibility with the world
+# The policy side of the loop: observation window, frame cache (lib/), one decision
 # ---------------------------------------------------------------------------------------
-def parse_list(text, allowed, flag):
-    if text is None or text == "" or text == "none":
-        return ()
-    items = tuple(s.strip() for s in text.split(",") if s.strip())
-    bad = [s for s in items if s not in allowed]
-    if bad:
-        raise RolloutError(f"{flag}: unknown value(s) {bad}; choose from {sorted(allowed)}")
-    return items
-
-
-def load_checkpoint(path, task=None, extra_mask=()):
-    """lib.checkpoint.load_policy plus the checks this stage needs: the checkpoint's task is
-    a world 01_collect knows (and the one asked for); load_policy has already
-    checked the schema and that its feature layout is the one 02_preprocess computes now.
-    extra_mask extends the checkpoint's zero-mask."""
-    if not os.path.exists(path):
-        raise RolloutError(f"--ckpt {path}: file not found")
-    try:
-        policy, normalizer, ckpt = load_policy(path, device="cpu", use_ema=True)
-    except CheckpointError as e:  # missing, corrupt, schema, layout: already one line
-        raise RolloutError(str(e))
-    except Exception as e:
-        raise RolloutError(f"--ckpt {path}: cannot load checkpoint ({brief(e, 160)})")
-    check_compatible(ckpt, path, task)
-    mask = tuple(sorted(set(ckpt.get("mask") or ()) | set(extra_mask)))
-    set_mask(policy, mask)
-    policy.eval()
-    return policy, normalizer, ckpt, mask
-
-
-def check_compatible(ckpt, path, task=None):
-    ck_task = ckpt.get("task")
-    if ck_task not in C.TASKS:
-        raise RolloutError(f"{path}: checkpoint task '{ck_task}' is not a task of the world "
-                           f"(01_collect.TASKS: {sorted(C.TASKS)})")
-    if task is not None and task != ck_task:
-        raise RolloutError(f"{path}: checkpoint was trained on task '{ck_task}', not '{task}'")
-
-
-def _jsonable(x):
-    return json.loads(json.dumps(x, default=json_default)) if x is not None else None
-
-
-def set_mask(policy, mask):
-    """Zero-mask these modalities at evaluation time (the Policy applies the mask to its
-    normalised inputs, as in training)."""
-    if hasattr(policy, "set_mask"):
-        policy.set_mask(mask)
-    else:
-        policy.mask = tuple(mask)
-
-
-# ---------------------------------------------------------------------------------------
-# The policy side of the loop: observation window, frame cache, one decision
-# ---------------------------------------------------------------------------------------
-class FrameCache:
-    """Patch tokens of each distinct frame, encoded once. Keyed by the frame's bytes, so
-    it needs no knowledge of how ObsWindow pads the window: the T_w-1 older frames of a
-    window were all seen at earlier steps, and padding repeats a frame already cached."""
-
-    def __init__(self, policy, capacity):
-        self.policy = policy
-        self.capacity = capacity
-        self.tokens = collections.OrderedDict()
-        self.n_encoded = 0
-
-    @staticmethod
-    def key(frame):
-        return hashlib.blake2b(np.ascontiguousarray(frame).tobytes(), digest_size=16).digest()
-
-    def lacking(self, frames):
-        """[(key, frame)] of the distinct frames not cached yet, in first-seen order."""
-        out = {}
-        for f in frames:
-            k = self.key(f)
-            if k not in self.tokens and k not in out:
-                out[k] = f
-        return list(out.items())
-
-    def put(self, key, tokens):
-        """Store one frame's tokens (N_patch, d_model), encoded by the caller."""
-        self.tokens[key] = tokens
-        self.n_encoded += 1
-
-    def get(self, frames):
-        """(T_w,H,W,3) uint8 -> (T_w, N_patch, d_model), encoding only unseen frames."""
-        keys = [self.key(f) for f in frames]
-        missing = [i for i, k in enumerate(keys) if k not in self.tokens]
-        uniq = list(dict.fromkeys(keys[i] for i in missing))
-        if uniq:
-            first = {k: i for i, k in reversed(list(enumerate(keys)))}
-            batch = np.stack([frames[first[k]] for k in uniq])
-            with torch.no_grad():
-                z = self.policy.encode_frames(sota.frames_to_tensor(batch))
-            self.n_encoded += len(uniq)
-            for k, zk in zip(uniq, z):
-                self.tokens[k] = zk
-        for k in keys:
-            self.tokens.move_to_end(k)
-        while len(self.tokens) > self.capacity:
-            self.tokens.popitem(last=False)
-        return torch.stack([self.tokens[k] for k in keys])
-
-
 class PolicyRunner:
     """obs dicts in, unnormalised action chunks (T_h, 10) out.
 
@@ -312,28 +211,6 @@ class PolicyRunner:
     def _norm(self, name, x):
         x = self.normalizer.normalize(name, np.asarray(x, np.float64))
         return torch.as_tensor(np.asarray(x), dtype=torch.float32)[None]
-
-
-# Frames per encoder call in encode_new_frames (16 envs x n_action = 4 new frames are 64
-# per decision round): measured on the 2-core EPYC at 80 px, one thread, the ResNet
-# costs 4.0 ms a frame at batch 1, 2.2 ms at 8-32 and 2.4 ms at 64.
-ENCODE_BATCH_MAX = 32
-
-
-def encode_new_frames(runners):
-    """Encode the frames that the runners' windows hold and their caches lack, all runners
-    together, in batches of at most ENCODE_BATCH_MAX; each frame's tokens go to its own
-    runner's cache. With encode_on_push these are none (push encoded them)."""
-    todo = [(r, k, f) for r in runners if r.use_cache for k, f in r.cache.lacking(r.window.frames())]
-    if not todo:
-        return
-    policy = runners[0].policy
-    with torch.no_grad():
-        for i in range(0, len(todo), ENCODE_BATCH_MAX):
-            part = todo[i:i + ENCODE_BATCH_MAX]
-            z = policy.encode_frames(sota.frames_to_tensor(np.stack([f for _, _, f in part])))
-            for (r, k, _), zk in zip(part, z):
-                r.cache.put(k, zk)
 
 
 def decide_batch(runners, noises):
@@ -707,255 +584,38 @@ def rollout_with_cutoff(policy, normalizer, ckpt, seed, n_infer, n_action, cutof
 # ---------------------------------------------------------------------------------------
 # Evaluation over seeds, with workers and resume
 # ---------------------------------------------------------------------------------------
-_W = {}  # per-worker state: the loaded policy and the settings
-
-
-def _exit_with_parent(parent_pid, poll_s=1.0):
-    """A worker's watchdog thread: end the process once its parent is gone. A killed
-    evaluation (SIGTERM, SIGKILL) runs no clean-up, and its spawned workers would go on
-    simulating for nobody, on the cores the next job needs."""
-    while os.getppid() == parent_pid:
-        time.sleep(poll_s)
-    os._exit(1)
-
-
-def _worker_init(settings):
-    import threading
-    threading.Thread(target=_exit_with_parent, args=(os.getppid(),), daemon=True).start()
-    torch.set_num_threads(1)
-    policy, normalizer, ckpt, _ = load_checkpoint(settings["ckpt"], settings["task"],
-                                                  settings["extra_mask"])
-    # A worker loads the checkpoint again: a run still training into the same path may
-    # have replaced it since run() recorded its weights. Reported by the first episode
-    # (_check_weights), not here: a Pool restarts a failing initializer forever.
-    changed = (settings.get("ckpt_weights") and
-               weights_digest(ckpt) != settings["ckpt_weights"])
-    _W.update(settings=settings, policy=policy, normalizer=normalizer, ckpt=ckpt,
-              weights_changed=bool(changed))
-
-
-def _check_weights():
-    if _W.get("weights_changed"):
-        raise RolloutError(f"--ckpt {_W['settings']['ckpt']}: replaced while the evaluation "
-                           f"started (a worker read other weights); rerun once nothing writes it")
-
-
-def _episode_kw(s):
-    """The settings every episode of an evaluation takes (rollout_episode / rollout_batch)."""
-    return dict(task=s["task"], use_cache=s["use_cache"], force_limit_n=s["force_limit_n"],
-                max_z_lead_m=s["max_z_lead_m"], max_xy_lead_m=s["max_xy_lead_m"])
-
-
-def _worker_run(seed):
-    _check_weights()
-    s = _W["settings"]
-    record = seed in s["video_seeds"]
-    kw = _episode_kw(s)
-    if s["cutoff_s"] is not None:
-        # the episode's timeout is the wrapper's total budget (100 s in the paper)
-        r = rollout_with_cutoff(_W["policy"], _W["normalizer"], _W["ckpt"], seed,
-                                s["n_infer"], s["n_action"], s["cutoff_s"],
-                                budget_s=s["timeout_s"], perturb=s["perturb"], **kw)
-    else:
-        r = rollout_episode(_W["policy"], _W["normalizer"], _W["ckpt"], seed, s["n_infer"],
-                            s["n_action"], s["timeout_s"], s["perturb"], record=record, **kw)
-        if record:
-            os.makedirs(os.path.join(s["out"], "videos"), exist_ok=True)
-            from lib.video import VideoError, write_rollout_video
-            try:
-                write_rollout_video(r.pop("frames"),
-                                    os.path.join(s["out"], "videos", f"seed_{seed:05d}.webm"))
-            except VideoError as e:
-                raise RolloutError(str(e))
-    return r
-
-
-def _same_setting(key, a, b):
-    """Does a result folder's stored setting equal this run's? The checkpoint is compared
-    as a file, so that the same one reached through another checkout or a linked runs/
-    folder resumes the evaluation."""
-    if key == "ckpt" and isinstance(a, str) and isinstance(b, str):
-        return os.path.realpath(a) == os.path.realpath(b)
-    return _jsonable(a) == _jsonable(b)
-
-
 def evaluate(settings, seeds, workers=1, progress=True, envs_per_worker=1):
     """Run the seeds not yet in OUT/results.jsonl, appending each as it finishes.
     Returns all records (old and new) in seed order.
     envs_per_worker K = 1: one episode at a time per worker (rollout_episode), the seeds
     handed out as workers free up. K > 1 (single attempts; the cutoff wrapper always runs
     one at a time): worker w of W takes the seeds w, w + W, w + 2W, ... of the list to
-    run, K at a time (rollout_batch), so the same command forms the same batches."""
+    run, K at a time (rollout_batch), so the same command forms the same batches.
+    The worker processes are lib/eval_workers.py's; OUT/eval_config.json (claim_folder)
+    refuses a folder that holds another evaluation's results."""
     out = settings["out"]
     os.makedirs(out, exist_ok=True)
     res_path = os.path.join(out, "results.jsonl")
-    cfg_path = os.path.join(out, "eval_config.json")
-    fixed = {k: settings[k] for k in ("ckpt", "task", "n_infer", "n_action", "timeout_s",
-                                      "force_limit_n", "perturb", "mask", "use_cache",
-                                      "cutoff_s", "ckpt_step", "fusion", "max_z_lead_m")}
-    if settings.get("max_xy_lead_m"):     # only when on: older result folders stay resumable
-        fixed["max_xy_lead_m"] = settings["max_xy_lead_m"]
-    if settings.get("ckpt_weights"):      # the weights: another checkpoint under one path
-        fixed["ckpt_weights"] = settings["ckpt_weights"]
-    if os.path.exists(cfg_path):
-        old = json.load(open(cfg_path))
-        # a folder written before the weights were recorded is resumed (and records them)
-        diff = sorted(k for k in fixed if not (k == "ckpt_weights" and k not in old)
-                      and not _same_setting(k, old.get(k), fixed[k]))
-        if diff == ["ckpt_weights"]:
-            raise RolloutError(f"{out}: holds results of other weights saved under --ckpt "
-                               f"{settings['ckpt']} (ckpt_weights differ: the checkpoint was "
-                               f"replaced); use another --out or delete it")
-        if diff:
-            raise RolloutError(f"{out}: holds results for other settings (differs in {diff}); "
-                               f"use another --out or delete it")
     envs = int(envs_per_worker) if settings["cutoff_s"] is None else 1
-    # envs_per_worker is recorded, not matched on resume: it changes the batches, and
-    # with them only the float32 rounding of the decisions (rollout_batch).
-    atomic_write_json(cfg_path, {**fixed, "envs_per_worker": envs}, sort_keys=True)
+    claim_folder(settings, envs)
     done = {r["seed"] for r in read_results(res_path)}
     todo = [s for s in seeds if s not in done]
     bar = _tqdm(len(todo), progress)
-    if todo and envs > 1:
-        for r in _evaluate_batched(settings, todo, workers, envs):
-            append_result(res_path, r)
-            bar.update(1)
-            bar.set_postfix_str(f"seed {r['seed']} {r['reason']} {r['time_s']:.1f}s")
-    elif todo:
-        if workers <= 1:
-            _worker_init(settings)
-            it = map(_worker_run, todo)
-            pool = None
-        else:
-            pool = mp.get_context("spawn").Pool(min(workers, len(todo)), _worker_init,
-                                                (settings,))
-            it = pool.imap_unordered(_worker_run, todo)
-        try:
-            for r in it:
+    if todo:
+        with contextlib.closing(run_seeds(settings, todo, workers, envs)) as records:
+            for r in records:
                 append_result(res_path, r)
                 bar.update(1)
                 bar.set_postfix_str(f"seed {r['seed']} {r['reason']} {r['time_s']:.1f}s")
-        finally:
-            if pool is not None:
-                pool.terminate()
-                pool.join()
     bar.close()
     wanted = set(seeds)
     return sorted((r for r in read_results(res_path) if r["seed"] in wanted),
                   key=lambda r: r["seed"])
 
 
-def _evaluate_batched(settings, todo, workers, envs):
-    """The records of the seeds `todo`, as they finish: in this process (workers 1) or in
-    W spawned workers, worker w running todo[w::W] K = envs at a time (_batch_worker)."""
-    n = min(workers, len(todo))
-    if n <= 1:
-        _worker_init(settings)
-        yield from _worker_run_batch(todo, envs)
-        return
-    ctx = mp.get_context("spawn")
-    q = ctx.Queue()
-    procs = [ctx.Process(target=_batch_worker, args=(settings, todo[w::n], envs, q),
-                         daemon=True) for w in range(n)]
-    for p in procs:
-        p.start()
-    try:
-        running = n
-        while running:
-            try:
-                kind, payload = q.get(timeout=2.0)
-            except queue.Empty:
-                dead = [p.exitcode for p in procs if p.exitcode not in (None, 0)]
-                if dead:
-                    raise RolloutError(f"an evaluation worker died (exit code {dead[0]}) "
-                                       f"without a message; rerun to resume")
-                continue
-            if kind == "record":
-                yield payload
-            elif kind == "done":
-                running -= 1
-            else:
-                raise payload
-    finally:
-        for p in procs:
-            if p.is_alive():
-                p.terminate()
-            p.join()
-
-
-def _batch_worker(settings, seeds, envs, q):
-    """A spawned worker of _evaluate_batched: ("record", r) per finished episode, then
-    ("done", None); or ("error", exception), re-raised in the main process."""
-    try:
-        _worker_init(settings)
-        for r in _worker_run_batch(seeds, envs):
-            q.put(("record", r))
-        q.put(("done", None))
-    except BaseException as e:      # also KeyboardInterrupt: the main process decides
-        try:
-            pickle.dumps(e)
-        except Exception:
-            e = RolloutError(f"evaluation worker: {type(e).__name__}: {e}")
-        q.put(("error", e))
-
-
-def _worker_run_batch(seeds, envs):
-    """One worker's seeds: those with a video one at a time (_worker_run: the recording
-    path), the others K = envs at a time (rollout_batch)."""
-    _check_weights()
-    s = _W["settings"]
-    video = [x for x in seeds if x in s["video_seeds"]]
-    for seed in video:
-        yield _worker_run(seed)
-    yield from rollout_batch(_W["policy"], _W["normalizer"], _W["ckpt"],
-                             [x for x in seeds if x not in video], s["n_infer"],
-                             s["n_action"], s["timeout_s"], s["perturb"], envs=envs,
-                             **_episode_kw(s))
-
-
 def _tqdm(total, enabled):
     from tqdm import tqdm
     return tqdm(total=total, disable=not enabled, desc="episodes", unit="ep")
-
-
-# ---------------------------------------------------------------------------------------
-# results.jsonl: append as episodes finish, resume after a crash
-# ---------------------------------------------------------------------------------------
-def read_results(path):
-    """Records in results.jsonl. A line cut short by a crash (the last one) is dropped
-    and the file is rewritten without it, so appending can continue."""
-    if not os.path.exists(path):
-        return []
-    with open(path) as f:
-        text = f.read()
-    records, good = [], []
-    lines = text.split("\n")
-    for i, line in enumerate(lines):
-        if not line.strip():
-            continue
-        try:
-            rec = json.loads(line)
-        except json.JSONDecodeError:
-            if i >= len(lines) - 2:  # the last line: a torn write
-                break
-            raise RolloutError(f"{path}: line {i + 1} is not JSON")
-        for key in ("seed", "success", "reason", "time_s", "max_force_n", "steps"):
-            if key not in rec:
-                raise RolloutError(f"{path}: line {i + 1} lacks field '{key}'")
-        records.append(rec)
-        good.append(line)
-    clean = "".join(g + "\n" for g in good)
-    if clean != text:
-        atomic_write(path, clean)
-    return records
-
-
-def append_result(path, rec):
-    """One line per finished episode, flushed to disk at once."""
-    with open(path, "a") as f:
-        f.write(json.dumps(rec, sort_keys=True) + "\n")
-        f.flush()
-        os.fsync(f.fileno())
 
 
 # ---------------------------------------------------------------------------------------
@@ -1080,394 +740,42 @@ def select_cutoff(success, time_s, candidates=None, n_sim=CUTOFF_N_SIM,
     }
 
 
-# ---------------------------------------------------------------------------------------
-# An evaluation folder: summary, cutoff selection, comparison (figures: lib/report.py)
-# ---------------------------------------------------------------------------------------
-def _fmt(v, spec=".1f"):
-    return "-" if v is None else format(v, spec)
-
-
-def folder_results(out_dir, flag):
-    """The records of an evaluation folder; RolloutError (naming `flag`) when its
-    results.jsonl is missing or holds no episode."""
-    path = os.path.join(out_dir, "results.jsonl")
-    if not os.path.exists(path):
-        raise RolloutError(f"{flag}: {path} not found")
-    records = read_results(path)
-    if not records:
-        raise RolloutError(f"{flag}: {path} has no episodes")
-    return records
-
-
-def analyze(out_dir, records=None, title="", n_sim=CUTOFF_N_SIM):
-    """summary.json, eval.png, and (for single-attempt runs) cutoff.json + cutoff.png."""
-    if not records:
-        records = folder_results(out_dir, "--analyze")
-    cfg_path = os.path.join(out_dir, "eval_config.json")
-    cfg = json.load(open(cfg_path)) if os.path.exists(cfg_path) else {}
-    top = {k: cfg[k] for k in ("task", "fusion", "mask", "perturb", "n_infer", "n_action",
-                               "timeout_s", "force_limit_n", "cutoff_s") if k in cfg}
-    summary = summarize(records, {"config": cfg, **top})
-    atomic_write_json(os.path.join(out_dir, "summary.json"), summary, sort_keys=True)
-    from lib.report import plot_cutoff, plot_eval
-    plot_eval([(title or os.path.basename(os.path.normpath(out_dir)), records)],
-              os.path.join(out_dir, "eval.png"), title)
-    if cfg.get("cutoff_s") is None and any(r["success"] for r in records):
-        # single attempts are the input of the wrapper (with no success there is no
-        # cutoff to select)
-        success = [r["success"] for r in records]
-        times = [r["time_s"] for r in records]
-        # the single attempts' timeout is the budget of the wrapped episode
-        sel = select_cutoff(success, times, n_sim=n_sim,
-                            budget_s=float(cfg.get("timeout_s") or CUTOFF_BUDGET_S))
-        atomic_write_json(os.path.join(out_dir, "cutoff.json"), sel, sort_keys=True)
-        plot_cutoff(sel, success, times, os.path.join(out_dir, "cutoff.png"))
-        summary["cutoff"] = {k: sel[k] for k in ("cutoff_s", "p_s", "success_rate", "feasible",
-                                                 "no_cutoff")}
-        atomic_write_json(os.path.join(out_dir, "summary.json"), summary, sort_keys=True)
-    return summary
-
-
-def compare(dirs, out_dir):
-    """compare.png (lib/report.plot_eval of every folder) and compare.json (their
-    summaries), in out_dir."""
-    runs = [(_label(d), folder_results(d, "--compare")) for d in dirs]
-    os.makedirs(out_dir, exist_ok=True)
-    from lib.report import plot_eval
-    plot_eval(runs, os.path.join(out_dir, "compare.png"))
-    table = {label: summarize(rec) for label, rec in runs}
-    atomic_write_json(os.path.join(out_dir, "compare.json"), table, sort_keys=True)
-    return table
-
-
-def _label(d):
-    """runs/peg_sota/eval_mask_force -> peg_sota/eval_mask_force"""
-    parts = os.path.normpath(d).split(os.sep)
-    return "/".join(parts[-2:])
-
-
-# ---------------------------------------------------------------------------------------
-# Latency (Table III)
-# ---------------------------------------------------------------------------------------
-def window_frames(ds, pair, image_size):
-    """The T_w frames of a dataset pair at the model's input size, (T_w, S, S, 3) uint8."""
-    frames = np.asarray(ds.frames[np.asarray(ds.obs_idx[pair])])
-    if frames.shape[1] != image_size:
-        frames = np.stack([pre.preprocess_image(f, image_size) for f in frames])
-    return frames
-
-
-def measure_latency(policy, normalizer, ds, n_infer_list=LATENCY_N_INFER,
-                    n_windows=LATENCY_WINDOWS, repeats=LATENCY_REPEATS, seed=0, progress=True):
-    """Time one control decision (batch 1) on held-out validation windows, with the
-    frame cache (only the newest frame encoded; the other T_w-1 already cached) and
-    without (all T_w frames encoded), and the first-step z MAE (m) against the
-    demonstrated action. Same windows and same noise for every N_infer.
-    Returns (rows, pairs): one row per N_infer, and the validation pair indices used."""
-    cfg = policy.cfg
-    val = np.asarray(ds.val_pairs)
-    if val.size == 0:
-        raise RolloutError("--data: the dataset has no validation pairs")
-    rng = np.random.default_rng(seed)
-    pick = rng.choice(val, size=min(n_windows, val.size), replace=False)
-    z_idx = pre.ACTION_NAMES.index("dtarget_z_m")    # world z: Table III's first-step z MAE
-    windows = []
-    for p in pick:
-        oi = np.asarray(ds.obs_idx[p])
-        ai = np.asarray(ds.act_idx[p])
-        frames = window_frames(ds, p, int(cfg.image_size))
-        o_force = torch.as_tensor(normalizer.normalize("force", np.asarray(ds.force[oi], np.float64)),
-                                  dtype=torch.float32)[None]
-        o_pose = torch.as_tensor(normalizer.normalize("pose", np.asarray(ds.pose[oi], np.float64)),
-                                 dtype=torch.float32)[None]
-        with torch.no_grad():
-            old_tokens = policy.encode_frames(sota.frames_to_tensor(frames[:-1]))
-        windows.append({"frames": frames, "force": o_force, "pose": o_pose, "old": old_tokens,
-                        "z_true": float(ds.action[ai[0], z_idx]),
-                        "noise": decision_noise(cfg, seed, int(p))})
-
-    def decide(w, n, cached):
-        if cached:  # the newest frame only; the other T_w-1 come from the cache
-            z_new = policy.encode_frames(sota.frames_to_tensor(w["frames"][-1:]))
-            Z_img = torch.cat([w["old"], z_new])[None]
-        else:
-            Z_img = policy.encode_frames(sota.frames_to_tensor(w["frames"]))[None]
-        Z_fused, _ = policy.fuse(Z_img, w["force"], w["pose"])
-        return policy.sample(Z_fused, n, noise=w["noise"])
-
-    rows = []
-    with torch.no_grad():
-        for _ in range(3):  # warm-up: allocator, oneDNN kernel selection
-            decide(windows[0], max(n_infer_list), True)
-            decide(windows[0], 1, False)
-        for n in _progress(n_infer_list, progress):
-            row = {"n_infer": int(n)}
-            ms = {True: [], False: []}
-            err = []
-            for w in windows:
-                # Cached and uncached alternate, so load from other processes on a shared
-                # machine hits both alike; the min is the closest to an idle machine.
-                for r in range(repeats):
-                    for cached in (True, False):
-                        t0 = time.perf_counter()
-                        a = decide(w, n, cached)
-                        ms[cached].append(1000.0 * (time.perf_counter() - t0))
-                        if cached and r == 0:
-                            act = normalizer.unnormalize("action", a[0].numpy().astype(np.float64))
-                            err.append(abs(float(act[0, z_idx]) - w["z_true"]))
-            for cached in (True, False):
-                key = "cached" if cached else "uncached"
-                row[f"{key}_ms"] = float(np.mean(ms[cached]))
-                row[f"{key}_ms_median"] = float(np.median(ms[cached]))
-                row[f"{key}_ms_min"] = float(np.min(ms[cached]))
-                row[f"{key}_hz"] = 1000.0 / float(np.mean(ms[cached]))  # Table III's row
-            row["z_mae_m"] = float(np.mean(err))
-            row["cache_speedup"] = row["uncached_ms_median"] / row["cached_ms_median"]
-            rows.append(row)
-    return rows, [int(p) for p in pick]
-
-
-def _progress(it, enabled):
-    from tqdm import tqdm
-    return tqdm(list(it), disable=not enabled, desc="N_infer", unit="N")
-
 
 # ---------------------------------------------------------------------------------------
 # CLI
 # ---------------------------------------------------------------------------------------
-def build_parser():
-    ap = argparse.ArgumentParser(
-        allow_abbrev=False,  # "--episode 3" is a typo, not --episodes
-        description="Closed-loop evaluation of a trained policy in the 01_collect world, "
-                    "latency table, cutoff-and-reset (paper Sec. VII).")
-    ap.add_argument("--ckpt", help="checkpoint written by 03_train (RUN/ckpt.pt)")
-    ap.add_argument("--out", help="output folder (results.jsonl, summary.json, figures)")
-    ap.add_argument("--episodes", type=int, default=DEFAULT_EPISODES,
-                    help="number of rollouts; seeds SEED .. SEED+EPISODES-1")
-    ap.add_argument("--seed", type=int, default=DEFAULT_SEED,
-                    help="first rollout seed (seed s gives the same scene for every checkpoint)")
-    ap.add_argument("--workers", type=int, default=2,
-                    help="worker processes (each uses one torch thread)")
-    ap.add_argument("--envs-per-worker", type=int, default=DEFAULT_ENVS_PER_WORKER,
-                    metavar="K",
-                    help="episodes each worker steps in lockstep, with one batched policy "
-                         "call per decision for all of them (same per-seed noise; outcomes "
-                         "as one at a time up to float32 rounding; decision_ms is the batch's "
-                         "time divided among its episodes). 1 = one episode at a time, the "
-                         "reference path; --video episodes and --cutoff always run one at a "
-                         f"time (default {DEFAULT_ENVS_PER_WORKER})")
-    ap.add_argument("--task", default=None,
-                    help="world to evaluate in (default: the checkpoint's task; a different one is an error)")
-    ap.add_argument("--perturb", default="",
-                    help="comma list of visual perturbations: light,distractor,occlusion")
-    ap.add_argument("--mask", default="",
-                    help="comma list of modalities to zero-mask at evaluation, added to the "
-                         "checkpoint's own mask: image,force,pose")
-    ap.add_argument("--n-infer", type=int, default=None,
-                    help="DDIM steps per decision, N_infer (default: the checkpoint config's)")
-    ap.add_argument("--n-action", type=int, default=DEFAULT_N_ACTION,
-                    help=f"actions of each T_h chunk executed before replanning (default {DEFAULT_N_ACTION})")
-    ap.add_argument("--timeout", type=float, default=None,
-                    help="episode timeout in seconds (default 01_collect.TIMEOUT_S = 100)")
-    ap.add_argument("--force-limit", type=float, default=None,
-                    help="safety abort threshold in N on the filtered wrist force (default 01_collect.FORCE_LIMIT_N = 5)")
-    ap.add_argument("--max-z-lead", type=float, default=None,
-                    help="m: keep each target at most this far below the measured TCP in "
-                         "z (bounds the static press at K_z x this; 0 = off; default the "
-                         f"task's, {MAX_Z_LEAD_M} for the peg)")
-    ap.add_argument("--max-xy-lead", type=float, default=None,
-                    help="m: in contact (|f| > 1 N), keep each target within this of the "
-                         "measured TCP in x and y (bounds the side push at K_xy x this; "
-                         "0 = off; default the task's Task.max_xy_lead_m: 0.6 mm for "
-                         "peg and connector, off for erase)")
-    ap.add_argument("--no-cache", action="store_true",
-                    help="re-encode all T_w frames at every decision (for checks; same actions)")
-    ap.add_argument("--video", type=int, nargs="?", const=1, default=0,
-                    help="write a VP9 WebM video (wrist view beside third person) of the first N episodes (bare flag: 1)")
-    ap.add_argument("--latency", action="store_true",
-                    help="Table III: time one decision for N_infer=1..10 with and without the frame cache; needs --data")
-    ap.add_argument("--data", help="dataset written by 02_preprocess (for --latency: validation windows)")
-    ap.add_argument("--latency-windows", type=int, default=LATENCY_WINDOWS,
-                    help="validation windows timed per N_infer")
-    ap.add_argument("--latency-repeats", type=int, default=LATENCY_REPEATS,
-                    help="timings per window and N_infer")
-    ap.add_argument("--latency-preset", default=None,
-                    help="--latency with an untrained policy of this sota.PRESETS size (quick, "
-                         "paper) instead of --ckpt: timings only")
-    ap.add_argument("--fusion", default="sota", choices=("sota", "ca", "concat"),
-                    help="fusion of the untrained --latency-preset policy")
-    ap.add_argument("--threads", type=int, default=1,
-                    help="torch threads for --latency (evaluation workers always use 1). "
-                         "Default 1: on a machine shared with other jobs, 2 threads measured "
-                         "2-5x slower than 1; use 2 on an idle 2-core machine")
-    ap.add_argument("--cutoff", default=None,
-                    help="run the cutoff-and-reset wrapper live: SECONDS, or 'auto' to use the "
-                         "cutoff selected from --cutoff-from's single-attempt results")
-    ap.add_argument("--cutoff-from", default=None,
-                    help="an evaluation folder of single-attempt results (for --cutoff auto)")
-    ap.add_argument("--n-sim", type=int, default=CUTOFF_N_SIM,
-                    help="bootstrap episodes per candidate cutoff")
-    ap.add_argument("--compare", nargs="+", metavar="DIR",
-                    help="overlay the results of several evaluation folders into OUT/compare.png")
-    ap.add_argument("--analyze", action="store_true",
-                    help="recompute summary.json, figures and cutoff.json from OUT/results.jsonl")
-    ap.add_argument("--quiet", action="store_true", help="no progress bars")
-    return ap
-
-
-def resolve_cutoff(args):
-    if args.cutoff is None:
-        return None
-    if args.cutoff == "auto":
-        if not args.cutoff_from:
-            raise RolloutError("--cutoff auto needs --cutoff-from DIR (single-attempt results)")
-        cfg_path = os.path.join(args.cutoff_from, "eval_config.json")
-        if os.path.exists(cfg_path) and json.load(open(cfg_path)).get("cutoff_s") is not None:
-            raise RolloutError(f"--cutoff-from {args.cutoff_from}: holds wrapped (cutoff) "
-                               f"results; select from a single-attempt evaluation")
-        path = os.path.join(args.cutoff_from, "cutoff.json")
-        if not os.path.exists(path):
-            analyze(args.cutoff_from, n_sim=args.n_sim)
-        if not os.path.exists(path):
-            raise RolloutError(f"--cutoff-from {args.cutoff_from}: no single-attempt success "
-                               f"there, so no cutoff to select")
-        sel = json.load(open(path))
-        return float(sel["cutoff_s"])
-    try:
-        t = float(args.cutoff)
-    except ValueError:
-        raise RolloutError(f"--cutoff {args.cutoff!r}: expected seconds or 'auto'")
-    if not t > 0:
-        raise RolloutError(f"--cutoff {t}: must be > 0 s")
-    return t
-
-
 def run(args):
+    """The command: --compare / --analyze redo the figures of finished folders, --latency
+    times decisions (lib/latency.py); otherwise an evaluation of --ckpt: the checkpoint
+    loaded and checked once, its seeds run (evaluate), the folder analysed (summary,
+    eval.png, the cutoff selected from single attempts)."""
     if not args.out:
         raise RolloutError("--out is required")
     problem = out_dir_problem(args.out)   # before any episode runs
     if problem:
         raise RolloutError(f"--out {args.out}: {problem}")
     if args.compare:
-        table = compare(args.compare, args.out)
-        for label, s in table.items():
-            print(f"{label:32s} {s['successes']}/{s['n']} ({100 * s['success_rate']:.1f}%, "
-                  f"Wilson {100 * s['ci_low']:.1f}-{100 * s['ci_high']:.1f}%)")
-        print(f"wrote {os.path.join(args.out, 'compare.png')}")
+        print_compare(compare(args.compare, args.out), args.out)
         return
     if args.analyze:
-        s = analyze(args.out, n_sim=args.n_sim)
-        _print_summary(s, args.out)
+        print_summary(analyze(args.out, n_sim=args.n_sim), args.out)
         return
     perturb = parse_list(args.perturb, set(C.PERTURBATIONS), "--perturb")
     extra_mask = parse_list(args.mask, {"image", "force", "pose"}, "--mask")
     if args.latency:
         run_latency(args, extra_mask)
         return
-    if not args.ckpt:
-        raise RolloutError("--ckpt is required (or use --compare / --analyze)")
-    if args.episodes < 1:
-        raise RolloutError(f"--episodes {args.episodes}: must be >= 1")
-    if args.workers < 1:
-        raise RolloutError(f"--workers {args.workers}: must be >= 1")
-    if args.envs_per_worker < 1:
-        raise RolloutError(f"--envs-per-worker {args.envs_per_worker}: must be >= 1")
+    check_eval_flags(args)
     # Load once here: bad checkpoints fail fast with one line, before any worker starts.
     policy, normalizer, ckpt, mask = load_checkpoint(args.ckpt, args.task, extra_mask)
-    n_infer = int(policy.cfg.N_infer) if args.n_infer is None else args.n_infer
-    if not 1 <= n_infer <= int(policy.cfg.N_diff):
-        raise RolloutError(f"--n-infer {n_infer}: must be in 1..N_diff={policy.cfg.N_diff}")
-    if args.timeout is not None and not args.timeout > 0:
-        raise RolloutError(f"--timeout {args.timeout}: must be > 0 s")
-    if args.max_z_lead is None:
-        args.max_z_lead = task_max_z_lead_m(args.task or ckpt["task"])
-    if not args.max_z_lead >= 0:
-        raise RolloutError(f"--max-z-lead {args.max_z_lead}: must be >= 0 m")
-    if args.max_xy_lead is None:
-        args.max_xy_lead = task_max_xy_lead_m(args.task or ckpt["task"])
-    if not args.max_xy_lead >= 0:
-        raise RolloutError(f"--max-xy-lead {args.max_xy_lead}: must be >= 0 m")
-    if args.force_limit is not None and not args.force_limit > 0:
-        raise RolloutError(f"--force-limit {args.force_limit}: must be > 0 N")
-    if not 1 <= args.n_action <= int(policy.cfg.T_h):
-        raise RolloutError(f"--n-action {args.n_action}: must be in 1..T_h={policy.cfg.T_h}")
-    cutoff_s = resolve_cutoff(args)
-    seeds = list(range(args.seed, args.seed + args.episodes))
-    settings = {
-        "ckpt": os.path.abspath(args.ckpt), "ckpt_step": ckpt.get("step"),
-        "task": args.task or ckpt["task"], "n_infer": n_infer, "n_action": args.n_action,
-        "timeout_s": float(args.timeout if args.timeout is not None else C.TIMEOUT_S),
-        "force_limit_n": float(args.force_limit if args.force_limit is not None
-                               else C.FORCE_LIMIT_N),
-        "perturb": list(perturb), "mask": list(mask), "extra_mask": list(extra_mask),
-        "use_cache": not args.no_cache, "cutoff_s": cutoff_s, "out": args.out,
-        "video_seeds": seeds[:args.video] if cutoff_s is None else [],
-        "fusion": ckpt.get("fusion"), "max_z_lead_m": float(args.max_z_lead),
-        "max_xy_lead_m": float(args.max_xy_lead), "ckpt_weights": weights_digest(ckpt),
-    }
+    settings, seeds = eval_settings(args, ckpt, policy.cfg, perturb, mask, extra_mask)
     del policy  # the workers load their own copy
     records = evaluate(settings, seeds, args.workers, progress=not args.quiet,
                        envs_per_worker=args.envs_per_worker)
     s = analyze(args.out, records, title=f"{ckpt.get('fusion')} {settings['task']} "
                 f"mask={','.join(mask) or '-'} perturb={','.join(perturb) or '-'}",
                 n_sim=args.n_sim)
-    _print_summary(s, args.out)
-
-
-def run_latency(args, extra_mask):
-    """--latency: with --ckpt, the trained policy; with --latency-preset, an untrained
-    policy of that sota.PRESETS size (timings only: the z MAE is then meaningless)."""
-    if not args.data:
-        raise RolloutError("--latency needs --data DATASET (02_preprocess output)")
-    if not os.path.exists(args.data):
-        raise RolloutError(f"--data {args.data}: file not found")
-    if bool(args.ckpt) == bool(args.latency_preset):
-        raise RolloutError("--latency needs exactly one of --ckpt or --latency-preset")
-    torch.set_num_threads(args.threads)
-    try:
-        ds = pre.load_dataset(args.data)
-    except pre.PreprocessError as e:
-        raise RolloutError(str(e))
-    if args.ckpt:
-        policy, normalizer, ckpt, mask = load_checkpoint(args.ckpt, args.task, extra_mask)
-        fusion, trained = ckpt.get("fusion"), True
-    else:
-        if args.latency_preset not in sota.PRESETS:
-            raise RolloutError(f"--latency-preset {args.latency_preset!r}: one of "
-                               f"{sorted(sota.PRESETS)}")
-        torch.manual_seed(0)
-        fusion, mask, trained = args.fusion, tuple(extra_mask), False
-        policy = sota.Policy(sota.PRESETS[args.latency_preset], fusion=fusion, mask=mask).eval()
-        normalizer = ds.normalizer
-    rows, pairs = measure_latency(policy, normalizer, ds, n_windows=args.latency_windows,
-                                  repeats=args.latency_repeats, progress=not args.quiet)
-    from lib.timing import time_components
-    from lib.report import machine_description, write_latency
-    components = time_components(policy, ds)
-    n_params = sum(p.numel() for p in policy.parameters())
-    info = {"machine": machine_description(torch.get_num_threads()), "fusion": fusion,
-            "image_size": int(policy.cfg.image_size), "ckpt": args.ckpt,
-            "preset": args.latency_preset, "trained": trained, "n_params": n_params,
-            "data": args.data, "n_windows": len(pairs), "control_hz": C.CONTROL_HZ,
-            "mask": list(mask), "pairs": pairs, "repeats": args.latency_repeats,
-            "components": components}
-    print(write_latency(rows, info, args.out))
-
-
-def _print_summary(s, out):
-    fmt = _fmt
-    print(f"{out}: success {s['successes']}/{s['n']} = {100 * s['success_rate']:.1f}% "
-          f"(Wilson 95% {100 * s['ci_low']:.1f}-{100 * s['ci_high']:.1f}%), success-only time "
-          f"mean {fmt(s['success_time_mean_s'])} s, median {fmt(s['success_time_median_s'])} s, "
-          f"failures {s.get('failures', s['reasons'])}")
-    if s.get("final_offset_mm_median") is not None:
-        print(f"lateral offset from the target (analysis only), median: start "
-              f"{s['start_offset_mm_median']:.2f} mm -> end {s['final_offset_mm_median']:.2f} mm")
-    if "cutoff" in s:
-        cs = s["cutoff"]
-        print(f"cutoff-and-reset: t = {cs['cutoff_s']:g} s -> p99 {_fmt(cs['p_s'])} s at "
-              f"{100 * cs['success_rate']:.1f}% (single attempt: p99 {_fmt(cs['no_cutoff']['p_s'])} s "
-              f"at {100 * cs['no_cutoff']['success_rate']:.1f}%){'' if cs['feasible'] else ' [constraint not met]'}")
+    print_summary(s, args.out)
 
 
 def main(argv=None):

@@ -15,6 +15,11 @@ Plumbing that several chapters would otherwise copy:
     lib.distributed 03_train's device, torchrun ranks, threads and DDP
     lib.precision   the autocast dtype the hardware runs fast (training, pretraining)
     lib.train_cli   03_train's flags and the configs they make
+    lib.eval_files  04_rollout's files: the checkpoint it evaluates, results.jsonl and
+                    eval_config.json (resume), a folder's summary, cutoff and figures
+    lib.eval_workers  04_rollout's worker processes and their watchdog
+    lib.eval_cli    04_rollout's flags and the evaluation settings they make
+    lib.frame_cache 04_rollout's frame cache: each camera frame encoded once
     import_stage    (here) import a chapter whose file name starts with a digit
     run_command     (here) the main() of a command: one-line errors, exit status 2
     brief           (here) an exception as a short line for such an error
@@ -23,6 +28,7 @@ Parts of a stage that a reader of the method can skip:
     lib.report      the figures and tables the stages write (contact sheet, loss curves,
                     eval / cutoff plots, latency.md, explain figures, phases.md)
     lib.video       rollout videos (04 --video) and the explain overlay (05), VP9 WebM
+    lib.latency     04_rollout --latency: Table III, one decision's time against N_infer
     lib.timing      the parts of one decision, under 04_rollout --latency's Table III
     lib.camera      the wrist camera's projection in numpy (benchmarks, probe labels,
                     diagnostics)

@@ -28,9 +28,10 @@ def time_components(policy, ds, n_reps=10, seed=0):
     costs about encode_frame + fuse + sample_1 + (N_infer - 1) * ddim_step."""
     import torch
     sota, ro = import_stage("sota"), import_stage("04_rollout")
+    from lib.latency import window_frames
     cfg = policy.cfg
     p = int(np.asarray(ds.val_pairs)[0])
-    frames = ro.window_frames(ds, p, int(cfg.image_size))
+    frames = window_frames(ds, p, int(cfg.image_size))
     x_all, x_new = sota.frames_to_tensor(frames), sota.frames_to_tensor(frames[-1:])
     o_force = torch.zeros(1, int(cfg.T_w), int(cfg.d_force))
     o_pose = torch.zeros(1, int(cfg.T_w), int(cfg.d_pose))

@@ -15,6 +15,7 @@ import pytest
 import torch
 
 from lib import checkpoint as ck
+from lib import eval_workers
 from lib import rotations as rot
 from lib import report, video
 from synthetic import save_synthetic_episode, synthetic_episode
@@ -641,7 +642,7 @@ def test_evaluation_appends_resumes_and_matches_across_workers(ckpt_path, tmp_pa
     assert s["n"] == 4 and s["config"]["mask"] == ["force"]
     # a rerun does nothing new
     calls = []
-    monkeypatch.setattr(R, "_worker_run", lambda seed: calls.append(seed))
+    monkeypatch.setattr(eval_workers, "_worker_run", lambda seed: calls.append(seed))
     R.main(base + ["--episodes", "4", "--workers", "1"])
     assert calls == []
     # ... nor does one that reaches the same checkpoint through a linked folder
@@ -867,7 +868,7 @@ def test_evaluation_folder_refuses_another_checkpoint_under_the_same_path(tiny, 
     os.makedirs(run)
     ckpt = save_tiny_checkpoint(str(run / "ckpt.pt"), policy, normalizer)
     out = str(tmp_path / "eval")
-    monkeypatch.setattr(R, "_worker_run", lambda seed: _rec(seed))   # no simulation
+    monkeypatch.setattr(eval_workers, "_worker_run", lambda seed: _rec(seed))   # no simulation
     argv = ["--ckpt", ckpt, "--out", out, "--episodes", "2", "--workers", "1", "--quiet",
             "--n-sim", "200"]
     R.main(argv)
@@ -896,12 +897,12 @@ def test_a_worker_that_reads_other_weights_refuses_to_run(ckpt_path, monkeypatch
     """A checkpoint replaced between run()'s check and a worker's own load (a run still
     training into the same path) must not add that worker's episodes to the folder."""
     settings = {"ckpt": ckpt_path, "task": "peg", "extra_mask": [], "ckpt_weights": "0" * 32}
-    monkeypatch.setattr(R, "_W", {})
-    R._worker_init(settings)
+    monkeypatch.setattr(eval_workers, "_W", {})
+    eval_workers._worker_init(settings)
     with pytest.raises(R.RolloutError, match="replaced while the evaluation started"):
-        R._worker_run(1000)
+        eval_workers._worker_run(1000)
     with pytest.raises(R.RolloutError, match="replaced while the evaluation started"):
-        next(R._worker_run_batch([1000], 1))
+        next(eval_workers._worker_run_batch([1000], 1))
 
 
 @pytest.mark.slow
@@ -920,8 +921,8 @@ def test_an_evaluation_worker_ends_when_its_parent_is_killed(tmp_path):
         f"sys.path.insert(0, {root!r})\n"
         "def child(path):\n"
         "    import threading\n"
-        "    R = importlib.import_module('04_rollout')\n"
-        "    threading.Thread(target=R._exit_with_parent, args=(os.getppid(), 0.05), daemon=True).start()\n"
+        "    W = importlib.import_module('lib.eval_workers')\n"
+        "    threading.Thread(target=W._exit_with_parent, args=(os.getppid(), 0.05), daemon=True).start()\n"
         "    open(path, 'w').write(str(os.getpid()))\n"
         "    time.sleep(60)\n"
         "if __name__ == '__main__':\n"
