@@ -15,6 +15,7 @@ Plumbing that several chapters would otherwise copy:
     lib.distributed 03_train's device, torchrun ranks, threads and DDP
     lib.precision   the autocast dtype the hardware runs fast (training, pretraining)
     lib.train_cli   03_train's flags and the configs they make
+    lib.batches     03_train's batches: distinct frames, gathers, shifts, token cache
     lib.eval_files  04_rollout's files: the checkpoint it evaluates, results.jsonl and
                     eval_config.json (resume), a folder's summary, cutoff and figures
     lib.eval_workers  04_rollout's worker processes and their watchdog

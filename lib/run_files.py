@@ -57,7 +57,7 @@ class Run:
     device: torch.device
     local_B: int                 # windows per rank and step
     ds: object                   # 02_preprocess.Dataset
-    maker: object                # 03_train.BatchMaker
+    maker: object                # lib.batches.BatchMaker
     sampler: object              # 03_train.RunSampler
     val_pairs: np.ndarray        # fixed validation windows, or None
     policy: object               # sota.Policy
