@@ -193,6 +193,13 @@ flags = next((l.split() for l in open("/proc/cpuinfo") if l.startswith("flags"))
 isa = "AMX bf16" if "amx_bf16" in flags else ("AVX-512" if "avx512f" in flags else
                                               ("AVX2" if "avx2" in flags else "no AVX2"))
 print(f"\nmachine: {cpu}, {os.cpu_count()} cores, {isa}")
+# The same CPU name covers hosts of different speeds: the training's own throughput says
+# which one this was (docs/benchmarks.md gives tools/bench.py train's figures)
+mpath = os.path.join(runs, f"{task}_sota", "metrics.jsonl")
+sps = sorted(r["samples_per_s"] for r in (json.loads(l) for l in open(mpath) if l.strip())
+             if r.get("samples_per_s")) if os.path.exists(mpath) else []
+if sps:
+    print(f"training speed: median {sps[len(sps) // 2]:.0f} samples/s over {len(sps)} logged intervals")
 print(f"wall time {total / 60:.1f} min; share by stage:")
 for name, sec in rows:
     print(f"  {name:22s} {int(sec):6d} s  {100 * int(sec) / total:5.1f}%")
