@@ -23,25 +23,17 @@ Frames and signs (every later stage relies on these):
   step stops. Inertia counts too: a 5 cm jump in one 0.1 s step trips it.
 - `Env.workspace` = (lo, hi): every commanded TCP target is clamped into this world box.
 
-Design (docs/choices.md gives the reasons and the measurements behind them;
-docs/benchmarks.md the measured figures, from `tools/bench.py collect`):
+Design (the reasons and the measurements behind each: docs/choices.md; the figures:
+docs/benchmarks.md, from `tools/bench.py collect`):
 - Controller: F = K e + Lambda D (v_ref - v), tau = J^T F + N^T tau_0 + h (Robot.torques),
   K = 1500 N/m in x and y, 500 N/m along world z (the insertion axis), 60 N m/rad.
-- Peg: a fixed link of a generated Panda URDF (in the temp dir; the F/T then equals the
-  contact force, with no slip). Round (r = 10 mm, URDF_USE_IMPLICIT_CYLINDER, no 1 mm
-  hull margin), because yaw is not observable from pose increments and an 80 px image.
-- Clearance 0.1 mm (total): the tightest at which the task, not the contact model's own
-  penetration, decides whether the expert gets in.
-- Start: the TCP 20-40 mm from the hole in a random direction, 5-7 cm above the block.
-  Touch alone finds the opening only while the peg still overlaps it (the centre of
-  pressure then points the way), up to about 20 mm: the expert with its visual approach
-  switched off succeeds on 7% of 200 seeds, the full expert on 100%, and the peg hides
-  at most half of the hole and its rim from the wrist camera at any start
-  (`tools/bench.py collect`). So the policy has to look.
-- Passive capture: the peg slides in by itself from offsets up to about 1.2 mm (Bullet
-  rounds the cylinder's rim, which then guides it over the wall's edge). The expert's
-  approach stops 2.5-3 mm off (its visual dead band), so almost every demonstration
-  contains an F/T-guided walk, and with the walk switched off the expert mostly fails.
+- Peg: a fixed link of a generated Panda URDF (the F/T then equals the contact force),
+  round (r = 10 mm: yaw is not observable), in a square hole at 0.1 mm total clearance.
+- Start: the TCP 20-40 mm from the hole, 5-7 cm above the block, beyond touch's reach
+  (the expert without its visual approach succeeds on 7% of 200 seeds), with the hole in
+  the wrist camera's view. So the policy has to look.
+- Passive capture up to about 1.2 mm; the expert's approach stops 2.5-3 mm off, so almost
+  every demonstration contains an F/T-guided walk along the centre of pressure.
 
 Run:
     python 01_collect.py --task peg --episodes 200 --out data/peg --seed 0 --workers 2 \

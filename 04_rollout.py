@@ -24,18 +24,10 @@ the same seeds.
 The simulation is synchronous: physics waits while the policy thinks, so the success
 rates do not depend on this CPU's speed. That also lets an evaluation worker step K
 episodes in lockstep (--envs-per-worker K, default 16; rollout_batch) and make ONE policy
-call per decision round for all of them: at batch 1 a decision is mostly per-call
-overhead (93 ms at the quick preset), at batch 16 it costs 15 ms an episode, and the new
-frames of all K are encoded in one batch (2.2 ms a frame instead of 4). Each decision
-keeps its own seeded noise, so an episode does what it does alone, up to float32
-rounding: the batched UNet's epsilon differs by about 1e-6, which DDIM's first step from
-pure noise multiplies by 1/sqrt(alpha_bar_99) = 2,000 before the clip to [-1, 1]; measured
-up to 9e-4 in the normalised actions of a (30-step) 80 px quick checkpoint at batch 16,
-7e-7 with the untrained test policy, whose x0 clips (tests/test_rollout.py). On 40 seeds
-of 12 s with that checkpoint, K = 16 and K = 1 gave the same reason and steps on every
-seed and final TCP positions within 4 um. K = 1 is the reference
-path, one episode and one decision at a time (rollout_episode; videos, --cutoff and
-05_explain use it).
+call per decision round for all of them. Each decision keeps its own seeded noise, so an
+episode does what it does alone, up to float32 rounding (docs/benchmarks.md, "Batched
+evaluation", measures how close). K = 1 is the reference path, one episode and one
+decision at a time (rollout_episode; videos, --cutoff and 05_explain use it).
 
 `--latency` measures whether the batch-1 decision would fit the 100 ms deadline of a
 real 10 Hz loop (Table III); docs/benchmarks.md has the measured table at both presets.
