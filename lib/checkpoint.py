@@ -45,13 +45,38 @@ def plain(x):
     return x
 
 
-def read_checkpoint(path):
+# load_policy's last read: (file identity, checkpoint without its training state). An
+# evaluation reads its checkpoint in run() and again in each worker, and the experiments
+# command evaluates one checkpoint under up to eight conditions in one process; the
+# weights-only unpickler takes about 0.2 s even for a tiny model. The key is the file's
+# inode, size and mtime, so a checkpoint replaced since (a run still training into the
+# path) is read again.
+_LAST_READ = {}
+
+
+def _file_key(path):
+    st = os.stat(path)
+    return os.path.abspath(path), st.st_ino, st.st_size, st.st_mtime_ns
+
+
+def read_checkpoint(path, cached=False):
     """torch.load with one-line errors -> (checkpoint dict, path); the schema is checked.
-    `path` may be the run folder."""
+    `path` may be the run folder. cached: reuse load_policy's last read of an unchanged
+    file (a shallow copy, without the optimiser and scaler state, whose tensors a resumed
+    optimiser would update in place)."""
     if os.path.isdir(path):
         path = os.path.join(path, CKPT_NAME)
     if not os.path.exists(path):
         raise CheckpointError(f"{path}: no such checkpoint")
+    if cached:
+        key = _file_key(path)
+        if _LAST_READ.get("key") == key:
+            return dict(_LAST_READ["ckpt"], config=dict(_LAST_READ["ckpt"]["config"])), path
+        ckpt, path = read_checkpoint(path)
+        for k in ("optimizer", "scaler"):       # training state: not needed to act
+            ckpt.pop(k, None)
+        _LAST_READ.update(key=key, ckpt=ckpt)
+        return dict(ckpt, config=dict(ckpt["config"])), path
     # torch warns about what it reads in a damaged file (e.g. a "pickle protocol 70"):
     # those warnings are dropped when the load fails, so the error stays one line
     with warnings.catch_warnings(record=True) as caught:
@@ -109,7 +134,7 @@ def load_policy(path, device="cpu", use_ema=True):
     corrupt file, another schema version, or a feature layout that differs from
     02_preprocess.FEATURE_LAYOUT (the features this code computes; its home is lib/layout).
     """
-    ckpt, path = read_checkpoint(path)
+    ckpt, path = read_checkpoint(path, cached=True)
     try:
         ours = layout.layout_for(ckpt["feature_layout"])
     except layout.LayoutError as e:
@@ -138,6 +163,4 @@ def load_policy(path, device="cpu", use_ema=True):
     # needs it, so the stage is imported here, not when this module is.
     normalizer = import_stage("02_preprocess").Normalizer.from_dict(ckpt["stats"])
     policy.to(device).eval()
-    for key in ("optimizer", "scaler"):      # training state: not needed to act
-        ckpt.pop(key, None)
-    return policy, normalizer, ckpt
+    return policy, normalizer, ckpt       # read without the optimiser and scaler state

@@ -193,6 +193,35 @@ def test_checkpoint_reloads_in_fresh_process(data, trained, tmp_path):
 
 
 @pytest.mark.slow
+def test_a_policy_read_twice_is_read_once_until_the_file_changes(trained, tmp_path):
+    """load_policy reuses its last read of an unchanged file (an evaluation reads its
+    checkpoint in run() and in each worker); a replaced file is read again, the copy
+    handed out is the caller's to change, and training's own reads keep the optimiser."""
+    import shutil
+    run, _ = trained
+    path = str(tmp_path / ck.CKPT_NAME)
+    shutil.copy(os.path.join(run, ck.CKPT_NAME), path)
+    p1, _, c1 = ck.load_policy(path)
+    assert "optimizer" not in c1 and "optimizer" in ck.read_checkpoint(path)[0]
+    c1["config"]["d_model"] = -1                          # a caller's edit stays its own
+    c1.pop("ema")
+    p2, _, c2 = ck.load_policy(path)
+    assert c2["ema"] is ck._LAST_READ["ckpt"]["ema"]       # from memory, not the file
+    assert c2["config"]["d_model"] == tiny_cfg().d_model
+    assert all(torch.equal(a, b) for a, b in zip(p1.state_dict().values(),
+                                                 p2.state_dict().values()))
+    # replaced (as a training writes it: a new file renamed over the old): read again
+    raw = ck.read_checkpoint(path)[0]
+    raw["ema"] = {k: torch.zeros_like(v) if v.is_floating_point() else v
+                  for k, v in raw["ema"].items()}
+    torch.save(raw, path + ".tmp")
+    os.replace(path + ".tmp", path)
+    p3, _, c3 = ck.load_policy(path)
+    assert c3["ema"] is not c2["ema"]
+    assert all(not p.any() for p in p3.parameters())
+
+
+@pytest.mark.slow
 def test_ddp_two_gloo_processes(data, tmp_path):
     out = str(tmp_path / "ddp")
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node",
