@@ -113,7 +113,7 @@ DEFAULT_SEED = 1000             # first held-out seed (01_collect demonstrations
 # (rollout_batch); 1 = one episode at a time (rollout_episode, the reference path).
 DEFAULT_ENVS_PER_WORKER = 16
 # Clamp on each commanded target, relative to the previous commanded target. The expert
-# moves at most 3 cm/s and never rotates after the start (01_collect PegExpert). Measured
+# moves at most 3 cm/s and never rotates after the start (tasks/peg.py, PegExpert). Measured
 # with a wild policy (random chunks, all clamped) in free air: 1 cm + 5 deg per step made
 # the tool's inertia alone read 5-8 N on the filtered F/T (a spurious safety abort);
 # 5 mm + 1 deg per step kept it at 1.7-2.4 N (8 seeds).
@@ -141,6 +141,13 @@ CONTACT_FORCE_N = 1.0
 # that rang past the 5 N limit (18 of 50 tuning seeds aborted). Rising is not limited:
 # lifting off never pushes. Our choice, not the paper's.
 MAX_LEAD_DEEPEN_M = 0.0006
+# A ceiling on the commanded z, for tasks that set Task.max_rise_m (default off): no target
+# more than max_rise_m above the TCP's height at the episode's start (a height the policy
+# itself measured, not the scene's). Every demonstration of erase lifts 2 cm at its end
+# and never comes back, so a policy that lifts early with ink left flies on up (in free
+# air its lead is an upward velocity) and times out out of the demonstrations' reach;
+# held at its start height, it sees the ink again and comes back down. Our choice, not
+# the paper's. Off with --max-rise inf.
 # The workspace box is the task's (01_collect: env.workspace, world frame, m).
 GRIPPER_RANGE_M = (0.0, 0.08)   # Panda finger opening command (two fingers of 0-0.04 m)
 
@@ -244,6 +251,11 @@ def task_max_xy_lead_m(task):
     return _task_lead_m(task, "max_xy_lead_m", 0.0)
 
 
+def task_max_rise_m(task):
+    """The z ceiling above the start for `task`: its Task.max_rise_m, else inf (off)."""
+    return _task_lead_m(task, "max_rise_m", math.inf)
+
+
 def task_max_z_lead_m(task):
     """The z-lead clamp for `task`: its Task.max_z_lead_m where it sets one (a task that
     must press harder than the peg, e.g. erase), else MAX_Z_LEAD_M."""
@@ -256,13 +268,16 @@ def task_max_z_lead_m(task):
 class Clamp:
     """Limits on each commanded target, relative to the previous commanded target:
     |dp| <= max_step_m, rotation angle <= max_step_rad, p inside the workspace box,
-    gripper inside its range. Positions in the world frame (m), quaternions (x,y,z,w)."""
+    gripper inside its range, z at most max_rise_m above the start (start_episode).
+    Positions in the world frame (m), quaternions (x,y,z,w)."""
 
     def __init__(self, box_lo, box_hi, max_step_m=MAX_STEP_TRANSLATION_M,
                  max_step_rad=MAX_STEP_ROTATION_RAD, gripper_lo=0.0, gripper_hi=0.08,
-                 max_z_lead_m=MAX_Z_LEAD_M, max_xy_lead_m=0.0):
+                 max_z_lead_m=MAX_Z_LEAD_M, max_xy_lead_m=0.0, max_rise_m=math.inf):
         self.max_z_lead_m = float(max_z_lead_m)
         self.max_xy_lead_m = float(max_xy_lead_m)
+        self.max_rise_m = float(max_rise_m)
+        self.z_ceiling = math.inf     # set by start_episode
         self.box_lo = np.asarray(box_lo, float)
         self.box_hi = np.asarray(box_hi, float)
         self.max_step_m = float(max_step_m)
@@ -271,16 +286,25 @@ class Clamp:
         self.n_clamped = 0  # how many targets were changed (logged per episode)
 
     @classmethod
-    def from_env(cls, env, max_z_lead_m=None, max_xy_lead_m=None):
+    def from_env(cls, env, max_z_lead_m=None, max_xy_lead_m=None, max_rise_m=None):
         """The task's workspace box (01_collect Env.workspace) and the default step limits;
-        max_z_lead_m / max_xy_lead_m None: the task's (task_max_z_lead_m, task_max_xy_lead_m)."""
+        max_z_lead_m / max_xy_lead_m / max_rise_m None: the task's (task_max_z_lead_m,
+        task_max_xy_lead_m, task_max_rise_m)."""
         lo, hi = env.workspace
         if max_z_lead_m is None:
             max_z_lead_m = task_max_z_lead_m(env.task_name)
         if max_xy_lead_m is None:
             max_xy_lead_m = task_max_xy_lead_m(env.task_name)
+        if max_rise_m is None:
+            max_rise_m = task_max_rise_m(env.task_name)
         return cls(lo, hi, gripper_lo=GRIPPER_RANGE_M[0], gripper_hi=GRIPPER_RANGE_M[1],
-                   max_z_lead_m=max_z_lead_m, max_xy_lead_m=max_xy_lead_m)
+                   max_z_lead_m=max_z_lead_m, max_xy_lead_m=max_xy_lead_m,
+                   max_rise_m=max_rise_m)
+
+    def start_episode(self, tcp_pos):
+        """An episode (or a cutoff-and-reset attempt) starts with the TCP at tcp_pos: the
+        z ceiling is max_rise_m above it."""
+        self.z_ceiling = float(tcp_pos[2]) + self.max_rise_m
 
     def __call__(self, pos, quat, gripper, prev_pos, prev_quat, prev_gripper=None,
                  tcp_pos=None, wrench=None):
@@ -299,6 +323,7 @@ class Clamp:
         # The box projection cannot lengthen the step when prev_pos is inside the box
         # (projection onto a convex set is non-expansive).
         new_pos = np.clip(prev_pos + d, self.box_lo, self.box_hi)
+        new_pos[2] = min(new_pos[2], self.z_ceiling)
         if tcp_pos is not None and self.max_z_lead_m > 0:
             new_pos[2] = max(new_pos[2], float(tcp_pos[2]) - self.max_z_lead_m)
         if (tcp_pos is not None and wrench is not None and self.max_xy_lead_m > 0
@@ -347,7 +372,7 @@ class Episode:
                  perturb=(), record=False, *, task=None, use_cache=True,
                  force_limit_n=None, attempt=0, clamp=None, env=None,
                  video_size=(320, 240), max_z_lead_m=None, max_xy_lead_m=None,
-                 encode_on_push=True):
+                 max_rise_m=None, encode_on_push=True):
         task = task or ckpt["task"]
         self.n_action = int(n_action)
         T_h = int(policy.cfg.T_h)
@@ -361,7 +386,7 @@ class Episode:
             env = C.make_env(task=task, seed=int(seed), image_size=int(ckpt.get("image_size") or
                              policy.cfg.image_size), perturb=tuple(perturb), **kw)
         self.env = env
-        self.clamp = clamp or Clamp.from_env(env, max_z_lead_m, max_xy_lead_m)
+        self.clamp = clamp or Clamp.from_env(env, max_z_lead_m, max_xy_lead_m, max_rise_m)
         self.runner = PolicyRunner(policy, normalizer, n_infer, use_cache, encode_on_push)
         self.cfg, self.seed, self.attempt = policy.cfg, int(seed), int(attempt)
         self.record, self.video_size, self.frames = record, video_size, []
@@ -379,6 +404,7 @@ class Episode:
         """Reset the scene of the seed and take the first observation."""
         obs = self.env.reset()
         self.start_offset = self.env.task.target_offset_m()
+        self.clamp.start_episode(obs["tcp_pos"])
         self._observe(obs)
         if not self.runner.window.ready:
             # Step 0 has no pose increment yet and no training pair ends there
@@ -458,7 +484,8 @@ class Episode:
 def rollout_episode(policy, normalizer, ckpt, seed, n_infer, n_action, timeout_s,
                     perturb=(), record=False, *, task=None, use_cache=True,
                     force_limit_n=None, attempt=0, clamp=None, env=None,
-                    video_size=(320, 240), max_z_lead_m=None, max_xy_lead_m=None):
+                    video_size=(320, 240), max_z_lead_m=None, max_xy_lead_m=None,
+                    max_rise_m=None):
     """Run the policy in closed loop from the initial scene of `seed` until success, the
     force abort or the timeout. Returns dict(seed, success, reason, time_s, max_force_n,
     steps, decisions, decision_ms, clamped, final_tcp_pos[, frames]). With record=True,
@@ -469,7 +496,8 @@ def rollout_episode(policy, normalizer, ckpt, seed, n_infer, n_action, timeout_s
     ep = Episode(policy, normalizer, ckpt, seed, n_infer, n_action, timeout_s, perturb,
                  record, task=task, use_cache=use_cache, force_limit_n=force_limit_n,
                  attempt=attempt, clamp=clamp, env=env, video_size=video_size,
-                 max_z_lead_m=max_z_lead_m, max_xy_lead_m=max_xy_lead_m)
+                 max_z_lead_m=max_z_lead_m, max_xy_lead_m=max_xy_lead_m,
+                 max_rise_m=max_rise_m)
     try:
         ep.start()
         while ep.running:
@@ -486,7 +514,7 @@ def rollout_episode(policy, normalizer, ckpt, seed, n_infer, n_action, timeout_s
 
 def rollout_batch(policy, normalizer, ckpt, seeds, n_infer, n_action, timeout_s,
                   perturb=(), *, envs=None, task=None, use_cache=True, force_limit_n=None,
-                  max_z_lead_m=None, max_xy_lead_m=None):
+                  max_z_lead_m=None, max_xy_lead_m=None, max_rise_m=None):
     """rollout_episode for many seeds, `envs` (K) episodes at a time, in lockstep: a
     generator of the records (rollout_episode's fields) in the order the episodes end.
 
@@ -509,7 +537,8 @@ def rollout_batch(policy, normalizer, ckpt, seeds, n_infer, n_action, timeout_s,
     pending = collections.deque(int(s) for s in seeds)
     slots = [None] * k
     kw = dict(task=task, use_cache=use_cache, force_limit_n=force_limit_n,
-              max_z_lead_m=max_z_lead_m, max_xy_lead_m=max_xy_lead_m, encode_on_push=False)
+              max_z_lead_m=max_z_lead_m, max_xy_lead_m=max_xy_lead_m,
+              max_rise_m=max_rise_m, encode_on_push=False)
 
     def finish(i):
         ep, slots[i] = slots[i], None

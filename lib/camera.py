@@ -37,7 +37,7 @@ def in_view(d):
 
 
 # The peg hole as the camera sees it: the opening (10.05 mm half width) and the 5 mm dark
-# rim band around it (01_collect.PegTask._hole_visual), in the hole frame.
+# rim band around it (tasks/peg.py, PegTask._hole_visual), in the hole frame.
 HOLE_FOOTPRINT_HALF_M = 0.015
 
 

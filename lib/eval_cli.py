@@ -15,6 +15,7 @@ task's clamp limits) and lib.latency's.
 """
 import argparse
 import json
+import math
 import os
 
 from lib import import_stage
@@ -77,6 +78,10 @@ def build_parser():
                          "measured TCP in x and y (bounds the side push at K_xy x this; "
                          "0 = off; default the task's Task.max_xy_lead_m: 0.6 mm for "
                          "peg and connector, off for erase)")
+    ap.add_argument("--max-rise", type=float, default=None,
+                    help="m: keep each target at most this far above the TCP's height at "
+                         "the episode's start (inf = off; default the task's "
+                         "Task.max_rise_m: -0.005 for erase, off for peg and connector)")
     ap.add_argument("--no-cache", action="store_true",
                     help="re-encode all T_w frames at every decision (for checks; same actions)")
     ap.add_argument("--video", type=int, nargs="?", const=1, default=0,
@@ -164,7 +169,7 @@ def check_eval_flags(args):
 def eval_settings(args, ckpt, cfg, perturb, mask, extra_mask):
     """-> (settings, seeds) of an evaluation of the loaded checkpoint `ckpt` (its
     sota.Config cfg and zero-mask `mask`): the flags checked against it, the task's
-    clamp limits where --max-z-lead / --max-xy-lead are not given (written back to
+    clamp limits where --max-z-lead / --max-xy-lead / --max-rise are not given (written back to
     args), --cutoff resolved."""
     ro = _rollout()
     n_infer = int(cfg.N_infer) if args.n_infer is None else args.n_infer
@@ -180,6 +185,10 @@ def eval_settings(args, ckpt, cfg, perturb, mask, extra_mask):
         args.max_xy_lead = ro.task_max_xy_lead_m(args.task or ckpt["task"])
     if not args.max_xy_lead >= 0:
         raise RolloutError(f"--max-xy-lead {args.max_xy_lead}: must be >= 0 m")
+    if args.max_rise is None:
+        args.max_rise = ro.task_max_rise_m(args.task or ckpt["task"])
+    if math.isnan(args.max_rise):
+        raise RolloutError(f"--max-rise {args.max_rise}: must be a number of m, or inf (off)")
     if args.force_limit is not None and not args.force_limit > 0:
         raise RolloutError(f"--force-limit {args.force_limit}: must be > 0 N")
     if not 1 <= args.n_action <= int(cfg.T_h):
@@ -196,6 +205,7 @@ def eval_settings(args, ckpt, cfg, perturb, mask, extra_mask):
         "use_cache": not args.no_cache, "cutoff_s": cutoff_s, "out": args.out,
         "video_seeds": seeds[:args.video] if cutoff_s is None else [],
         "fusion": ckpt.get("fusion"), "max_z_lead_m": float(args.max_z_lead),
-        "max_xy_lead_m": float(args.max_xy_lead), "ckpt_weights": weights_digest(ckpt),
+        "max_xy_lead_m": float(args.max_xy_lead), "max_rise_m": float(args.max_rise),
+        "ckpt_weights": weights_digest(ckpt),
     }
     return settings, seeds

@@ -18,6 +18,7 @@ The statistics themselves are 04_rollout's (summarize, select_cutoff), imported 
 folder is analysed.
 """
 import json
+import math
 import os
 
 from lib import brief, import_stage
@@ -144,6 +145,8 @@ def claim_folder(settings, envs):
                                       "cutoff_s", "ckpt_step", "fusion", "max_z_lead_m")}
     if settings.get("max_xy_lead_m"):     # only when on: older result folders stay resumable
         fixed["max_xy_lead_m"] = settings["max_xy_lead_m"]
+    if math.isfinite(settings.get("max_rise_m", math.inf)):   # likewise (JSON has no inf)
+        fixed["max_rise_m"] = settings["max_rise_m"]
     if settings.get("ckpt_weights"):      # the weights: another checkpoint under one path
         fixed["ckpt_weights"] = settings["ckpt_weights"]
     if os.path.exists(cfg_path):

@@ -210,7 +210,7 @@ def test_peg_starts_beyond_touch_range_with_the_hole_in_view():
     only the image says where to go. The camera model projects the hole into the
     wrist image, and a ray test shows the peg never hides most of it."""
     import tools.bench as bench
-    t = C.PegTask
+    t = C.task_class("peg")
     for seed in range(6):
         env = C.make_env("peg", seed=seed, image_size=8)
         env.render_enabled = False

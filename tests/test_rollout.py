@@ -841,6 +841,31 @@ def test_clamp_bounds_the_lateral_lead_only_in_contact():
     assert R.task_max_xy_lead_m("connector") == 0.0006
 
 
+def test_clamp_ceiling_is_the_start_height_plus_max_rise():
+    """The z ceiling (Task.max_rise_m): once an episode starts with the TCP at z0, no
+    target goes above z0 + max_rise_m, whatever the policy asks; below it, and with the
+    ceiling off (inf), targets pass unchanged. A new episode sets a new ceiling."""
+    lo, hi = np.array([0.3, -0.3, 0.0]), np.array([0.8, 0.3, 0.4])
+    q = np.array([1.0, 0.0, 0.0, 0.0])
+    start = np.array([0.55, 0.0, 0.140])
+    cl = R.Clamp(lo, hi, max_z_lead_m=0.0, max_rise_m=0.0)
+    cl.start_episode(start)
+    prev = start + np.array([0.0, 0.0, -0.002])
+    up = prev + np.array([0.001, 0.0, 0.004])                 # 2 mm above the start
+    pos, _, _ = cl(up, q, 0.02, prev, q, 0.02)
+    np.testing.assert_allclose(pos, [up[0], up[1], start[2]], atol=1e-15)
+    assert cl.n_clamped == 1
+    down = prev + np.array([0.0, 0.001, -0.003])
+    np.testing.assert_allclose(cl(down, q, 0.02, prev, q, 0.02)[0], down, atol=1e-15)
+    cl.start_episode(start + np.array([0.0, 0.0, 0.010]))      # the next attempt's start
+    np.testing.assert_allclose(cl(up, q, 0.02, prev, q, 0.02)[0], up, atol=1e-15)
+    off = R.Clamp(lo, hi, max_z_lead_m=0.0)                    # default: no ceiling
+    off.start_episode(start)
+    np.testing.assert_allclose(off(up, q, 0.02, prev, q, 0.02)[0], up, atol=1e-15)
+    assert R.task_max_rise_m("erase") == -0.005
+    assert R.task_max_rise_m("peg") == R.task_max_rise_m("connector") == math.inf
+
+
 # ---------------------------------------------------------------------------------------
 # Issue 30: --out under a file; an evaluation folder never mixes two checkpoints
 # ---------------------------------------------------------------------------------------
