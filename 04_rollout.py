@@ -142,12 +142,9 @@ CONTACT_FORCE_N = 1.0
 # lifting off never pushes. Our choice, not the paper's.
 MAX_LEAD_DEEPEN_M = 0.0006
 # A ceiling on the commanded z, for tasks that set Task.max_rise_m (default off): no target
-# more than max_rise_m above the TCP's height at the episode's start (a height the policy
-# itself measured, not the scene's). Every demonstration of erase lifts 2 cm at its end
-# and never comes back, so a policy that lifts early with ink left flies on up (in free
-# air its lead is an upward velocity) and times out out of the demonstrations' reach;
-# held at its start height, it sees the ink again and comes back down. Our choice, not
-# the paper's. Off with --max-rise inf.
+# more than max_rise_m above the TCP's height at the episode's start, so that a policy that
+# lifts early stays where the demonstrations began (erase; docs/choices.md has the
+# measurements). Our choice, not the paper's. Off with --max-rise inf.
 # The workspace box is the task's (01_collect: env.workspace, world frame, m).
 GRIPPER_RANGE_M = (0.0, 0.08)   # Panda finger opening command (two fingers of 0-0.04 m)
 
