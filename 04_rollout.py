@@ -238,25 +238,26 @@ def decision_noise(cfg, seed, decision, attempt=0):
     return torch.randn((1, int(cfg.T_h), int(cfg.d_action)), generator=g)
 
 
-def _task_lead_m(task, name, default):
-    lead = getattr(C.task_class(task), name, None)
-    return default if lead is None else float(lead)
+def _task_limit_m(task, name, default):
+    """Task attribute `name` (a clamp limit in m), or `default` where the task sets None."""
+    v = getattr(C.task_class(task), name, None)
+    return default if v is None else float(v)
 
 
 def task_max_xy_lead_m(task):
     """The lateral-lead clamp in contact for `task`: its Task.max_xy_lead_m, else 0 (off)."""
-    return _task_lead_m(task, "max_xy_lead_m", 0.0)
+    return _task_limit_m(task, "max_xy_lead_m", 0.0)
 
 
 def task_max_rise_m(task):
     """The z ceiling above the start for `task`: its Task.max_rise_m, else inf (off)."""
-    return _task_lead_m(task, "max_rise_m", math.inf)
+    return _task_limit_m(task, "max_rise_m", math.inf)
 
 
 def task_max_z_lead_m(task):
     """The z-lead clamp for `task`: its Task.max_z_lead_m where it sets one (a task that
     must press harder than the peg, e.g. erase), else MAX_Z_LEAD_M."""
-    return _task_lead_m(task, "max_z_lead_m", MAX_Z_LEAD_M)
+    return _task_limit_m(task, "max_z_lead_m", MAX_Z_LEAD_M)
 
 
 # ---------------------------------------------------------------------------------------

@@ -15,7 +15,6 @@
 The episodes are 04_rollout's (rollout_episode, rollout_batch, rollout_with_cutoff),
 imported when a worker runs one; results.jsonl is written by the caller.
 """
-import math
 import multiprocessing as mp
 import os
 import pickle
@@ -93,7 +92,7 @@ def _episode_kw(s):
     """The settings every episode of an evaluation takes (rollout_episode / rollout_batch)."""
     return dict(task=s["task"], use_cache=s["use_cache"], force_limit_n=s["force_limit_n"],
                 max_z_lead_m=s["max_z_lead_m"], max_xy_lead_m=s["max_xy_lead_m"],
-                max_rise_m=s.get("max_rise_m", math.inf))
+                max_rise_m=s["max_rise_m"])
 
 
 def _worker_run(seed):

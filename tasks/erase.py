@@ -254,12 +254,9 @@ class EraseTask(C.Task):
     # 6.1 mm downward (3 N through K_z = 500 N/m, plus the tilt); 8 mm bounds the static
     # press at 4 N, whose |f| with the friction (mu = 0.5) is 4.5 N, below the 5 N limit.
     max_z_lead_m = 0.008
-    # 04_rollout's ceiling: no target higher than 5 mm below the TCP's start height
-    # (3-4 cm over the surface top), which still leaves 5 mm over the 2 cm retreat. A policy that lifts with ink left then
-    # hovers where the demonstrations began, sees the ink and comes back down, instead of
-    # flying out of the demonstrations' reach. Tuning seeds 5000-5049, one checkpoint:
-    # 26/50 without, 38/50 at the start height, 40/50 at 5 mm below it
-    # (docs/notebook/erase.md, 2026-12-21).
+    # 04_rollout's z ceiling: no target higher than 5 mm below the TCP's start height
+    # (3-4 cm over the surface top; 5 mm still clear of the 2 cm retreat), so that a policy
+    # that lifts with ink left comes back down (docs/choices.md, --max-rise).
     max_rise_m = -0.005
 
     def tool_xml(self):

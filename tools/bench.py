@@ -271,8 +271,9 @@ def bench_collect(task="peg", n_seeds=100, workers=2, seed=0, clearance_m=None, 
         res["hole_visibility"] = measure_hole_visibility(seeds=range(seed, seed + n_seeds))
         res["capture_range"] = measure_capture_range(task, clearance_m)
         # (filtered, raw) peak |f| in N when touching the block top at each approach speed
+        from tasks.peg import PegExpert
         res["impact_peak_n"] = {f"{v * 1e3:.0f}mm_s": measure_impact(task, v)
-                                for v in (importlib.import_module("tasks.peg").PegExpert.approach_speed_mps, 0.01, 0.02, 0.05)}
+                                for v in (PegExpert.approach_speed_mps, 0.01, 0.02, 0.05)}
     elif task == "connector":
         res["socket_visibility"] = measure_socket_visibility(seeds=range(seed, seed + 20))
         res["floor_impact_peak_n"] = {f"{v * 1e3:.0f}mm_s": measure_floor_impact(v, seed)
