@@ -63,17 +63,32 @@ def expert_outcomes(data_dir):
     with open(summ) as f:
         s = json.load(f)
     pre = import_stage("02_preprocess")
-    times, seeds = [], []
+    times, seeds, metas = [], [], []
     for path in sorted(glob.glob(os.path.join(data_dir, "episode_*.npz"))):
         _, meta = pre.read_episode(path)
         if meta.get("success", True):
             # 01_collect writes duration_s; steps at the control rate is the same clock
             times.append(float(meta.get("duration_s", meta["steps"] / meta["control_hz"])))
             seeds.append(int(meta["seed"]))
+            metas.append(meta)
     if not times:
         raise ReportError(f"--data {data_dir}: no successful episode_*.npz")
     return {"task": s.get("task", "peg"), "attempts": int(s["attempts"]),
-            "successes": int(s["successes"]), "times_s": times, "seeds": seeds}
+            "successes": int(s["successes"]), "times_s": times, "seeds": seeds,
+            "pressing": pressing(metas)}
+
+
+def pressing(rows):
+    """Erase's pressing force in contact (EraseTask.episode_metrics' erase_contact_*),
+    averaged over the episodes (demonstration metas or rollout records) that pressed:
+    -> dict(n, force_mean_n, in_band), or None where no row holds the statistic (other
+    tasks, or files written before it existed)."""
+    rows = [r for r in rows if r.get("erase_contact_steps", 0) > 0]
+    if not rows:
+        return None
+    return {"n": len(rows),
+            "force_mean_n": float(np.mean([r["erase_contact_force_mean_n"] for r in rows])),
+            "in_band": float(np.mean([r["erase_contact_in_band"] for r in rows]))}
 
 
 def policy_outcomes(eval_dir):
@@ -165,7 +180,8 @@ def build_report(data_dir, eval_dirs, labels=None, cache=None):
     out = {"task": ex["task"], "data": data_dir,
            "expert": {"successes": ex["successes"], "attempts": ex["attempts"],
                       "ci_low": ex_lo, "ci_high": ex_hi, "time": time_stats(ex["times_s"]),
-                      "modes_s": density_modes(ex["times_s"], grid), "times_s": ex["times_s"]},
+                      "modes_s": density_modes(ex["times_s"], grid), "times_s": ex["times_s"],
+                      "pressing": ex["pressing"]},
            "runs": []}
     cache = {} if cache is None else cache
     for run in runs:
@@ -183,6 +199,8 @@ def build_report(data_dir, eval_dirs, labels=None, cache=None):
             row["placement"] = {str(k): v for k, v in pl.items()}
             row["success_by_seed"] = {str(r["seed"]): bool(r["success"]) for r in rec}
             row["by_placement"] = placement_table(rec, pl)
+            row["pressing"] = {"successes": pressing([r for r in rec if r["success"]]),
+                               "all": pressing(rec)}
         out["runs"].append(row)
     out["placement_cache"] = cache
     return out
@@ -275,9 +293,16 @@ def summary_lines(rep):
     ex = rep["expert"]
     out = [line("expert (demonstrations)", ex["successes"], ex["attempts"], ex["ci_low"],
                 ex["ci_high"], ex["time"], ex["modes_s"])]
+    def press(lab, p):
+        if p:
+            out.append(f"{'':28s} pressing in contact, {lab}: {p['force_mean_n']:.2f} N mean, "
+                       f"{100 * p['in_band']:.0f}% of the steps in band ({p['n']} episodes)")
+    press("the expert", ex.get("pressing"))
     for r in rep["runs"]:
         out.append(line(r["label"], r["successes"], r["n"], r["ci_low"], r["ci_high"], r["time"],
                         r["modes_s"]))
+        for k, p in r.get("pressing", {}).items():
+            press(k, p)
         out.append(f"{'':28s} reasons {', '.join(f'{k} {v}' for k, v in r['reasons'].items())}")
         if "marks_erased" in r:
             out.append(f"{'':28s} marks erased, mean {100 * np.mean(r['marks_erased']):.1f}%")

@@ -122,6 +122,7 @@ START_HEIGHT_M = (0.03, 0.04)           # TCP start above the surface top
 START_RANGE_M = 0.015                   # TCP start +-15 mm (x, y) around the blob centre
 START_YAW_RAD = math.radians(10)
 FORCE_BAND_N = (2.0, 4.0)               # "in band": erase threshold .. setpoint + 1 N
+CONTACT_N = 0.5                         # "in contact": pad-surface normal force above this
 
 SURFACE_RGBA = (0.82, 0.84, 0.88, 1.0)  # pale glaze
 INK_RGBA = (0.08, 0.10, 0.40, 1.0)      # dark blue ink
@@ -384,17 +385,27 @@ class EraseTask(C.Task):
     def episode_metrics(self):
         """Fraction of marks erased, and the pad-surface normal force (N) over the erase
         phase from the first control step pressed above ERASE_FORCE_N on (the touch-down
-        ramp left out; a step with the pad off the surface counts as 0 N)."""
+        ramp left out), two ways: erase_force_* over every such step (a step with the pad
+        off the surface counts as 0 N, so a policy that hovers between passes scores low),
+        and erase_contact_* over the steps in contact only (above CONTACT_N): how hard
+        it presses when it presses, the figure to hold beside the expert's."""
         f = np.array([f for ph, f in self._contact_log if ph == 1])
         pressed = np.flatnonzero(f > ERASE_FORCE_N)
         f = f[pressed[0]:] if len(pressed) else f[:0]
+        c = f[f > CONTACT_N]
         lo, hi = FORCE_BAND_N
+
+        def band(x):
+            return float(np.mean((x >= lo) & (x <= hi))) if len(x) else 0.0
         return dict(n_marks=int(len(self.erased)), marks_erased=float(self.erased.mean()),
                     erase_pressed_steps=int(len(f)),
                     erase_force_mean_n=float(f.mean()) if len(f) else 0.0,
                     erase_force_std_n=float(f.std()) if len(f) else 0.0,
                     erase_force_max_n=float(f.max()) if len(f) else 0.0,
-                    erase_in_band=float(np.mean((f >= lo) & (f <= hi))) if len(f) else 0.0)
+                    erase_in_band=band(f),
+                    erase_contact_steps=int(len(c)),
+                    erase_contact_force_mean_n=float(c.mean()) if len(c) else 0.0,
+                    erase_contact_in_band=band(c))
 
 
 # ----------------------------------------------------------------------------- expert

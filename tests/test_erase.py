@@ -125,6 +125,26 @@ def test_feedforward_law_keeps_the_sliding_force_steady():
     assert f_abs.std() > 1.5 and f_abs.max() - f_abs.min() > 4.0
 
 
+def test_pressing_force_metrics_count_hover_as_zero_or_leave_it_out():
+    """episode_metrics by hand on a made-up log: the erase-phase steps from the first one
+    pressed above 2 N on are [2.5, 0, 3, 1, 5] N; in contact (above 0.5 N) [2.5, 3, 1, 5]."""
+    t = object.__new__(E.EraseTask)           # no world: only the log and the marks
+    t.erased = np.array([True, True, False, True])
+    t._contact_log = [(0, 0.0), (1, 0.3), (1, 2.5), (1, 0.0), (1, 3.0), (1, 1.0), (1, 5.0),
+                      (2, 0.0)]
+    m = t.episode_metrics()
+    assert m["marks_erased"] == 0.75 and m["erase_pressed_steps"] == 5
+    assert m["erase_force_mean_n"] == pytest.approx(11.5 / 5)
+    assert m["erase_in_band"] == pytest.approx(2 / 5)
+    assert m["erase_contact_steps"] == 4
+    assert m["erase_contact_force_mean_n"] == pytest.approx(11.5 / 4)
+    assert m["erase_contact_in_band"] == pytest.approx(2 / 4)
+    t._contact_log = [(1, 0.3), (1, 1.9)]     # never pressed: nothing counted
+    m = t.episode_metrics()
+    assert m["erase_pressed_steps"] == m["erase_contact_steps"] == 0
+    assert m["erase_contact_force_mean_n"] == 0.0
+
+
 # ----------------------------------------------------------------------------- expert
 @pytest.mark.slow
 @pytest.mark.parametrize("seed", [0, 1])
@@ -137,6 +157,9 @@ def test_expert_erases_everything_and_retreats(seed):
     ph = arrays["phase"]
     assert np.all(np.diff(ph) >= 0) and set(ph) == {0, 1, 2, 3}
     assert 1.5 < meta["erase_force_mean_n"] < 3.5 and meta["max_force_n"] < C.FORCE_LIMIT_N
+    # the expert keeps contact while it wipes: leaving the hover out changes little
+    assert meta["erase_contact_force_mean_n"] >= meta["erase_force_mean_n"]
+    assert meta["erase_contact_in_band"] > 0.9
     assert C.task_phases("erase") == ("approach", "erase", "retreat", "done")
     # determinism: the same seed gives the same episode
     arrays2, meta2 = C.run_episode(seed=seed, env=env)

@@ -76,6 +76,16 @@ def test_placement_bins_by_hand():
     assert rows[2]["marks_erased_mean"] == pytest.approx(0.65)
 
 
+def test_pressing_averages_the_episodes_that_pressed():
+    rows = [{"erase_contact_steps": 10, "erase_contact_force_mean_n": 3.0, "erase_contact_in_band": 1.0},
+            {"erase_contact_steps": 5, "erase_contact_force_mean_n": 2.0, "erase_contact_in_band": 0.5},
+            {"erase_contact_steps": 0, "erase_contact_force_mean_n": 0.0, "erase_contact_in_band": 0.0},
+            {"seed": 7}]                          # a record written before the statistic
+    p = tr.pressing(rows)
+    assert p == {"n": 2, "force_mean_n": 2.5, "in_band": 0.75}
+    assert tr.pressing([{"seed": 1}]) is None
+
+
 def test_missing_folders_are_one_line_errors(tmp_path, capsys):
     data, ev = _fake_task(tmp_path)
     assert tr.main(["--data", str(tmp_path / "nope"), "--eval", ev, "--out", str(tmp_path)]) == 2
