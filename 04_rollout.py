@@ -18,66 +18,52 @@ Receding horizon (the Diffusion Policy picture, T_w = 8 observed, T_h = 16 predi
     predicted:               a a a a a a a a a a a a a a a a
     executed:                a a a a              (n_action = 4, then replan)
 
-Default n_action = 4 (DEFAULT_N_ACTION says why); measure another with `--n-action 8` on
-the same seeds.
+Default n_action = 4 (DEFAULT_N_ACTION says why; try `--n-action 8` on the same seeds).
+The simulation is synchronous: physics waits while the policy thinks, so the rates do not
+depend on this CPU's speed, and a worker can step K episodes in lockstep with ONE policy
+call per decision round (--envs-per-worker K, default 16; rollout_batch). Each decision
+keeps its own seeded noise, so an episode does what it does alone, up to float32 rounding
+(docs/benchmarks.md, "Batched evaluation"). K = 1 is the reference path (rollout_episode;
+videos, --cutoff and 05_explain use it). `--latency`: would the batch-1 decision fit the
+100 ms deadline of a real 10 Hz loop (Table III; docs/benchmarks.md has the table)?
 
-The simulation is synchronous: physics waits while the policy thinks, so the success
-rates do not depend on this CPU's speed. That also lets an evaluation worker step K
-episodes in lockstep (--envs-per-worker K, default 16; rollout_batch) and make ONE policy
-call per decision round for all of them. Each decision keeps its own seeded noise, so an
-episode does what it does alone, up to float32 rounding (docs/benchmarks.md, "Batched
-evaluation", measures how close). K = 1 is the reference path, one episode and one
-decision at a time (rollout_episode; videos, --cutoff and 05_explain use it).
-
-`--latency` measures whether the batch-1 decision would fit the 100 ms deadline of a
-real 10 Hz loop (Table III); docs/benchmarks.md has the measured table at both presets.
-
-Commands (expected times on the shared 2-core CPU, quick preset, 80 px):
+Commands (2-core AMD EPYC, quick preset, 80 px):
     # evaluation: results.jsonl, summary.json, eval.png (success bar + time KDE),
-    # cutoff.json + cutoff.png. About 0.2 s of wall time per simulated second and worker
-    # (N_infer = 10, n_action = 4, 16 episodes per worker in lockstep): 200 episodes of
-    # 12 s on 2 workers took 241 s (100 env steps/s); each episode that times out
-    # (100 s) adds about 10 s. The env steps are now 2/3 of the time (10-13 ms each: the
-    # impedance loop's 24 physics steps 7 ms, the wrist render 3 ms), the policy 6 ms.
+    # cutoff.json + cutoff.png. The peg's 200 seeds on 2 workers: about 4.5 min (about
+    # 120 env steps/s, 16 episodes per worker); each 100 s timeout adds about 8 s
     python 04_rollout.py --ckpt runs/peg_sota/ckpt.pt --episodes 200 --seed 1000 \\
         --workers 2 --out runs/peg_sota/eval
-    # the same one episode at a time per worker (the reference path): 2.5x slower,
-    # 0.5 s per simulated second and worker (40 env steps/s on 2 workers)
+    # one episode at a time per worker, the reference path: about 2.2x slower
     python 04_rollout.py --ckpt ... --envs-per-worker 1 --out runs/peg_sota/eval_k1
-    # visual perturbations, modality zero-masking at evaluation time
+    # visual perturbations; modality zero-masking at evaluation time
     python 04_rollout.py --ckpt ... --perturb light,distractor,occlusion --out ...
     python 04_rollout.py --ckpt ... --mask force --out runs/peg_sota/eval_mask_force
     # a video of the first episode (wrist view beside a third-person view; VP9 WebM)
     python 04_rollout.py --ckpt ... --episodes 1 --video --out runs/peg_sota/video
-    # Table III: latency vs N_infer with and without the frame cache (about 1 min at
-    # the quick preset; the paper preset, untrained, timings only: about 6 min)
+    # Table III: latency vs N_infer, with and without the frame cache (about 1 min; the
+    # paper preset, untrained, timings only, with --latency-preset paper: about 6 min)
     python 04_rollout.py --ckpt ... --latency --data data/peg/dataset.npz --out ...
-    python 04_rollout.py --latency --latency-preset paper --data data/peg/dataset.npz \\
-        --latency-windows 5 --out runs/latency_paper
-    # cutoff-and-reset run live (auto: the cutoff selected from single-attempt results)
+    # cutoff-and-reset live (auto: the cutoff selected from single-attempt results)
     python 04_rollout.py --ckpt ... --cutoff auto --cutoff-from runs/peg_sota/eval \\
         --out runs/peg_sota/eval_cutoff
-    # overlay several evaluations; or recompute summary and figures from results.jsonl
+    # overlay several evaluations; or redo summary and figures from results.jsonl
     python 04_rollout.py --compare runs/peg_sota/eval runs/peg_ca/eval --out runs/compare
     python 04_rollout.py --analyze --out runs/peg_sota/eval
 
 Outputs in --out: results.jsonl (one line per finished episode; a rerun skips the seeds
-already there), eval_config.json (the settings; a rerun with other settings, or with
-another checkpoint under the same path, is refused: it records the digest of the weights
-evaluated; envs_per_worker is recorded, not matched), summary.json, eval.png, cutoff.json,
-cutoff.png, videos/seed_XXXXX.webm (VP9; .mp4 where opencv lacks VP9), latency.json,
-latency.md, compare.png. The figures, tables and videos
-are drawn by lib/report.py and lib/video.py.
+there), eval_config.json (the settings and the digest of the weights: a rerun with others
+is refused; envs_per_worker is recorded, not matched), summary.json, eval.png,
+cutoff.json, cutoff.png, videos/seed_XXXXX.webm, latency.json, latency.md, compare.png
+(drawn by lib/report.py and lib/video.py).
 
 This file keeps the method: the closed loop, the clamp, the protocol and its statistics.
 Its plumbing is in lib/ (each name also reachable here): eval_files.py (the checkpoint,
-results.jsonl, eval_config.json, a folder's summary), eval_workers.py (the worker
-processes), eval_cli.py (the flags), latency.py (--latency), frame_cache.py.
+results.jsonl, eval_config.json, a folder's summary), eval_workers.py (evaluate: the
+seeds over the worker processes, resumable), eval_cli.py (the flags), latency.py
+(--latency), frame_cache.py.
 """
 import collections
-import contextlib
 import math
-import os
 import time
 
 import numpy as np
@@ -92,7 +78,7 @@ from lib.eval_files import (RolloutError, analyze, append_result,  # noqa: F401
                             check_compatible, claim_folder, compare, folder_results,
                             load_checkpoint, print_compare, print_summary, read_results,
                             set_mask)
-from lib.eval_workers import run_seeds
+from lib.eval_workers import evaluate   # the seeds over W workers, resumable
 from lib.files import out_dir_problem
 from lib.frame_cache import ENCODE_BATCH_MAX, FrameCache, encode_new_frames  # noqa: F401
 from lib.latency import (LATENCY_N_INFER, LATENCY_REPEATS, LATENCY_WINDOWS,  # noqa: F401
@@ -119,33 +105,23 @@ DEFAULT_ENVS_PER_WORKER = 16
 # 5 mm + 1 deg per step kept it at 1.7-2.4 N (8 seeds).
 MAX_STEP_TRANSLATION_M = 0.005  # per control step (0.1 s), i.e. 5 cm/s
 MAX_STEP_ROTATION_RAD = math.radians(1.0)  # per control step, i.e. 10 deg/s
-# How far the commanded target may lead the measured TCP downward (world z, the
-# insertion axis). Under the impedance law the static contact force is K_z times this
-# lead, so 5 mm bounds a press at 2.5 N (K_z = 500 N/m), half the 5 N safety limit,
-# while the expert never leads by more than 3 mm (its 1.5 N press; measured over 200
-# demonstrations). Our choice, not the paper's: it is the "clamped" of the paper's
-# pipeline made force-aware, as force-limited impedance controllers on real arms do.
+# The clamp's force-aware limits, our choice, not the paper's (docs/choices.md holds the
+# measurements behind each). MAX_Z_LEAD_M: how far the target may lead the measured TCP
+# downward (world z); under the impedance law the static press is K_z times the lead, so
+# 5 mm bounds it at 2.5 N, half the 5 N limit (the peg expert leads by at most 3 mm).
 # Off with --max-z-lead 0.
 MAX_Z_LEAD_M = 0.005
-# The same idea sideways, for tasks that set Task.max_xy_lead_m (default off): while the
-# wrist feels contact (|f| > CONTACT_FORCE_N), the target is kept within max_xy_lead_m
-# of the measured TCP in x and y. A blocked TCP turns a lateral lead into a side force
-# (K_xy = 1,500 N/m: 0.6 mm is 0.9 N), and a policy that never saw a side load in the
-# demonstrations has nothing that pulls an accumulated lead back. Our choice, not the
-# paper's. Off with --max-xy-lead 0.
+# For tasks that set Task.max_xy_lead_m: while the wrist feels contact (|f| above this),
+# the target stays within max_xy_lead_m of the TCP in x and y (a blocked TCP turns a
+# lateral lead into a side force, K_xy times the lead). Off with --max-xy-lead 0.
 CONTACT_FORCE_N = 1.0
-# With the lead_z action column (02_preprocess --extra lead_z), how much deeper the
-# commanded lead may get in one control step. Over erase's 200 demonstrations the
-# expert's lead deepens by at most 0.51 mm a step in contact (its press ramp), while the
-# first lead_z policy jumped 2.2 mm between two chunks, a 1.1 N step of the normal force
-# that rang past the 5 N limit (18 of 50 tuning seeds aborted). Rising is not limited:
-# lifting off never pushes. Our choice, not the paper's.
+# With the lead_z action column (02_preprocess --extra lead_z): how much deeper the lead
+# may get in one control step (the erase expert's largest is 0.51 mm); a jump between
+# chunks is a step of the normal force. Rising is not limited: lifting never pushes.
 MAX_LEAD_DEEPEN_M = 0.0006
-# A ceiling on the commanded z, for tasks that set Task.max_rise_m (default off): no target
-# more than max_rise_m above the TCP's height at the episode's start, so that a policy that
-# lifts early stays where the demonstrations began (erase; docs/choices.md has the
-# measurements). Our choice, not the paper's. Off with --max-rise inf.
-# The workspace box is the task's (01_collect: env.workspace, world frame, m).
+# For tasks that set Task.max_rise_m (erase): no target above the start height plus
+# max_rise_m, so a policy that lifts early stays where the demonstrations began.
+# Off with --max-rise inf. The workspace box is the task's (env.workspace, world, m).
 GRIPPER_RANGE_M = (0.0, 0.08)   # Panda finger opening command (two fingers of 0-0.04 m)
 
 WILSON_Z = 1.959963984540054    # two-sided 95% normal quantile
@@ -238,26 +214,16 @@ def decision_noise(cfg, seed, decision, attempt=0):
     return torch.randn((1, int(cfg.T_h), int(cfg.d_action)), generator=g)
 
 
-def _task_limit_m(task, name, default):
-    """Task attribute `name` (a clamp limit in m), or `default` where the task sets None."""
+# The clamp limits a task may set as Task attributes (None there keeps these defaults)
+CLAMP_DEFAULTS = {"max_z_lead_m": MAX_Z_LEAD_M, "max_xy_lead_m": 0.0, "max_rise_m": math.inf}
+
+
+def task_limit_m(task, name):
+    """The clamp limit `name` (a key of CLAMP_DEFAULTS, m) for `task`: its Task attribute
+    where it sets one (erase presses harder and has a ceiling; the connector bounds its
+    lateral lead), else the default (0 and inf: off)."""
     v = getattr(C.task_class(task), name, None)
-    return default if v is None else float(v)
-
-
-def task_max_xy_lead_m(task):
-    """The lateral-lead clamp in contact for `task`: its Task.max_xy_lead_m, else 0 (off)."""
-    return _task_limit_m(task, "max_xy_lead_m", 0.0)
-
-
-def task_max_rise_m(task):
-    """The z ceiling above the start for `task`: its Task.max_rise_m, else inf (off)."""
-    return _task_limit_m(task, "max_rise_m", math.inf)
-
-
-def task_max_z_lead_m(task):
-    """The z-lead clamp for `task`: its Task.max_z_lead_m where it sets one (a task that
-    must press harder than the peg, e.g. erase), else MAX_Z_LEAD_M."""
-    return _task_limit_m(task, "max_z_lead_m", MAX_Z_LEAD_M)
+    return CLAMP_DEFAULTS[name] if v is None else float(v)
 
 
 # ---------------------------------------------------------------------------------------
@@ -286,18 +252,11 @@ class Clamp:
     @classmethod
     def from_env(cls, env, max_z_lead_m=None, max_xy_lead_m=None, max_rise_m=None):
         """The task's workspace box (01_collect Env.workspace) and the default step limits;
-        max_z_lead_m / max_xy_lead_m / max_rise_m None: the task's (task_max_z_lead_m,
-        task_max_xy_lead_m, task_max_rise_m)."""
-        lo, hi = env.workspace
-        if max_z_lead_m is None:
-            max_z_lead_m = task_max_z_lead_m(env.task_name)
-        if max_xy_lead_m is None:
-            max_xy_lead_m = task_max_xy_lead_m(env.task_name)
-        if max_rise_m is None:
-            max_rise_m = task_max_rise_m(env.task_name)
-        return cls(lo, hi, gripper_lo=GRIPPER_RANGE_M[0], gripper_hi=GRIPPER_RANGE_M[1],
-                   max_z_lead_m=max_z_lead_m, max_xy_lead_m=max_xy_lead_m,
-                   max_rise_m=max_rise_m)
+        a limit given as None is the task's (task_limit_m)."""
+        given = dict(max_z_lead_m=max_z_lead_m, max_xy_lead_m=max_xy_lead_m, max_rise_m=max_rise_m)
+        lim = {k: task_limit_m(env.task_name, k) if v is None else v for k, v in given.items()}
+        return cls(*env.workspace, gripper_lo=GRIPPER_RANGE_M[0],
+                   gripper_hi=GRIPPER_RANGE_M[1], **lim)
 
     def start_episode(self, tcp_pos):
         """An episode (or a cutoff-and-reset attempt) starts with the TCP at tcp_pos: the
@@ -598,43 +557,6 @@ def rollout_with_cutoff(policy, normalizer, ckpt, seed, n_infer, n_action, cutof
     return {"seed": int(seed), "success": reason == "success", "reason": reason,
             "time_s": round(min(elapsed, budget_s), 4), "max_force_n": round(max_f, 4),
             "steps": steps, "attempts": attempts, "attempt_reasons": reasons}
-
-
-# ---------------------------------------------------------------------------------------
-# Evaluation over seeds, with workers and resume
-# ---------------------------------------------------------------------------------------
-def evaluate(settings, seeds, workers=1, progress=True, envs_per_worker=1):
-    """Run the seeds not yet in OUT/results.jsonl, appending each as it finishes.
-    Returns all records (old and new) in seed order.
-    envs_per_worker K = 1: one episode at a time per worker (rollout_episode), the seeds
-    handed out as workers free up. K > 1 (single attempts; the cutoff wrapper always runs
-    one at a time): worker w of W takes the seeds w, w + W, w + 2W, ... of the list to
-    run, K at a time (rollout_batch), so the same command forms the same batches.
-    The worker processes are lib/eval_workers.py's; OUT/eval_config.json (claim_folder)
-    refuses a folder that holds another evaluation's results."""
-    out = settings["out"]
-    os.makedirs(out, exist_ok=True)
-    res_path = os.path.join(out, "results.jsonl")
-    envs = int(envs_per_worker) if settings["cutoff_s"] is None else 1
-    claim_folder(settings, envs)
-    done = {r["seed"] for r in read_results(res_path)}
-    todo = [s for s in seeds if s not in done]
-    bar = _tqdm(len(todo), progress)
-    if todo:
-        with contextlib.closing(run_seeds(settings, todo, workers, envs)) as records:
-            for r in records:
-                append_result(res_path, r)
-                bar.update(1)
-                bar.set_postfix_str(f"seed {r['seed']} {r['reason']} {r['time_s']:.1f}s")
-    bar.close()
-    wanted = set(seeds)
-    return sorted((r for r in read_results(res_path) if r["seed"] in wanted),
-                  key=lambda r: r["seed"])
-
-
-def _tqdm(total, enabled):
-    from tqdm import tqdm
-    return tqdm(total=total, disable=not enabled, desc="episodes", unit="ep")
 
 
 # ---------------------------------------------------------------------------------------

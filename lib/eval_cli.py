@@ -178,15 +178,15 @@ def eval_settings(args, ckpt, cfg, perturb, mask, extra_mask):
     if args.timeout is not None and not args.timeout > 0:
         raise RolloutError(f"--timeout {args.timeout}: must be > 0 s")
     if args.max_z_lead is None:
-        args.max_z_lead = ro.task_max_z_lead_m(args.task or ckpt["task"])
+        args.max_z_lead = ro.task_limit_m(args.task or ckpt["task"], "max_z_lead_m")
     if not args.max_z_lead >= 0:
         raise RolloutError(f"--max-z-lead {args.max_z_lead}: must be >= 0 m")
     if args.max_xy_lead is None:
-        args.max_xy_lead = ro.task_max_xy_lead_m(args.task or ckpt["task"])
+        args.max_xy_lead = ro.task_limit_m(args.task or ckpt["task"], "max_xy_lead_m")
     if not args.max_xy_lead >= 0:
         raise RolloutError(f"--max-xy-lead {args.max_xy_lead}: must be >= 0 m")
     if args.max_rise is None:
-        args.max_rise = ro.task_max_rise_m(args.task or ckpt["task"])
+        args.max_rise = ro.task_limit_m(args.task or ckpt["task"], "max_rise_m")
     if math.isnan(args.max_rise):
         raise RolloutError(f"--max-rise {args.max_rise}: must be a number of m, or inf (off)")
     if args.force_limit is not None and not args.force_limit > 0:

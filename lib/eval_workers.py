@@ -1,5 +1,7 @@
-"""04_rollout's worker processes: how its evaluate() spreads the seeds over W cores.
+"""04_rollout's evaluation over seeds: resumable, spread over W cores.
 
+    evaluate                            the seeds not yet in OUT/results.jsonl, each
+                                        appended as it finishes (04_rollout's command)
     run_seeds                           the records of the seeds to run, as they finish:
                                         K = 1 episode at a time per worker (a Pool, or this
                                         process for one worker), or K in lockstep
@@ -15,6 +17,7 @@
 The episodes are 04_rollout's (rollout_episode, rollout_batch, rollout_with_cutoff),
 imported when a worker runs one; results.jsonl is written by the caller.
 """
+import contextlib
 import multiprocessing as mp
 import os
 import pickle
@@ -25,11 +28,46 @@ import torch
 
 from lib import import_stage
 from lib.checkpoint import weights_digest
-from lib.eval_files import RolloutError, load_checkpoint
+from lib.eval_files import (RolloutError, append_result, claim_folder, load_checkpoint,
+                            read_results)
 
 
 def _rollout():
     return import_stage("04_rollout")
+
+
+def evaluate(settings, seeds, workers=1, progress=True, envs_per_worker=1):
+    """Run the seeds not yet in OUT/results.jsonl, appending each as it finishes.
+    Returns all records (old and new) in seed order.
+    envs_per_worker K = 1: one episode at a time per worker (rollout_episode), the seeds
+    handed out as workers free up. K > 1 (single attempts; the cutoff wrapper always runs
+    one at a time): worker w of W takes the seeds w, w + W, w + 2W, ... of the list to
+    run, K at a time (rollout_batch), so the same command forms the same batches.
+    OUT/eval_config.json (claim_folder) refuses a folder that holds another
+    evaluation's results."""
+    out = settings["out"]
+    os.makedirs(out, exist_ok=True)
+    res_path = os.path.join(out, "results.jsonl")
+    envs = int(envs_per_worker) if settings["cutoff_s"] is None else 1
+    claim_folder(settings, envs)
+    done = {r["seed"] for r in read_results(res_path)}
+    todo = [s for s in seeds if s not in done]
+    bar = _tqdm(len(todo), progress)
+    if todo:
+        with contextlib.closing(run_seeds(settings, todo, workers, envs)) as records:
+            for r in records:
+                append_result(res_path, r)
+                bar.update(1)
+                bar.set_postfix_str(f"seed {r['seed']} {r['reason']} {r['time_s']:.1f}s")
+    bar.close()
+    wanted = set(seeds)
+    return sorted((r for r in read_results(res_path) if r["seed"] in wanted),
+                  key=lambda r: r["seed"])
+
+
+def _tqdm(total, enabled):
+    from tqdm import tqdm
+    return tqdm(total=total, disable=not enabled, desc="episodes", unit="ep")
 
 
 def run_seeds(settings, todo, workers, envs):

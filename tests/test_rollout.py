@@ -103,10 +103,10 @@ def test_summary_counts_and_success_only_times():
 
 
 def test_z_lead_clamp_is_the_tasks():
-    assert R.task_max_z_lead_m("peg") == R.MAX_Z_LEAD_M == 0.005
-    assert R.task_max_z_lead_m("erase") == 0.008
+    assert R.task_limit_m("peg", "max_z_lead_m") == R.MAX_Z_LEAD_M == 0.005
+    assert R.task_limit_m("erase", "max_z_lead_m") == 0.008
     # the connector's seat needs 4.5-5 N: its lead passes a 4.75 N press, not a 5 N one
-    assert 4.75 < R.task_max_z_lead_m("connector") * R.C.K_Z_N_PER_M < R.C.FORCE_LIMIT_N
+    assert 4.75 < R.task_limit_m("connector", "max_z_lead_m") * R.C.K_Z_N_PER_M < R.C.FORCE_LIMIT_N
 
 
 @pytest.mark.parametrize("n", [1, 7, 200])
@@ -837,8 +837,8 @@ def test_clamp_bounds_the_lateral_lead_only_in_contact():
     air = np.array([0.01, 0.0, 0.3, 0.0, 0.0, 0.0])
     for w, c in ((air, cl), (None, cl), (pressed, R.Clamp(lo, hi, max_z_lead_m=0.005))):
         np.testing.assert_allclose(c(want, q, 0.02, prev, q, 0.02, tcp, w)[0], want, atol=1e-12)
-    assert R.task_max_xy_lead_m("peg") == 0.0006 and R.task_max_xy_lead_m("erase") == 0.0
-    assert R.task_max_xy_lead_m("connector") == 0.0006
+    assert R.task_limit_m("peg", "max_xy_lead_m") == 0.0006 and R.task_limit_m("erase", "max_xy_lead_m") == 0.0
+    assert R.task_limit_m("connector", "max_xy_lead_m") == 0.0006
 
 
 def test_clamp_ceiling_is_the_start_height_plus_max_rise():
@@ -862,8 +862,8 @@ def test_clamp_ceiling_is_the_start_height_plus_max_rise():
     off = R.Clamp(lo, hi, max_z_lead_m=0.0)                    # default: no ceiling
     off.start_episode(start)
     np.testing.assert_allclose(off(up, q, 0.02, prev, q, 0.02)[0], up, atol=1e-15)
-    assert R.task_max_rise_m("erase") == -0.005
-    assert R.task_max_rise_m("peg") == R.task_max_rise_m("connector") == math.inf
+    assert R.task_limit_m("erase", "max_rise_m") == -0.005
+    assert R.task_limit_m("peg", "max_rise_m") == R.task_limit_m("connector", "max_rise_m") == math.inf
 
 
 # ---------------------------------------------------------------------------------------
