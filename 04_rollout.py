@@ -53,8 +53,8 @@ Commands (2-core AMD EPYC, quick preset, 80 px):
 Outputs in --out: results.jsonl (one line per finished episode; a rerun skips the seeds
 there), eval_config.json (the settings and the digest of the weights: a rerun with others
 is refused; envs_per_worker is recorded, not matched), summary.json, eval.png,
-cutoff.json, cutoff.png, videos/seed_XXXXX.webm, latency.json, latency.md, compare.png
-(drawn by lib/report.py and lib/video.py).
+cutoff.json, cutoff.png, videos/seed_01000.webm and so on (VP9; .mp4 where opencv lacks
+VP9), latency.json, latency.md, compare.png (drawn by lib/report.py and lib/video.py).
 
 This file keeps the method: the closed loop, the clamp, the protocol and its statistics.
 Its plumbing is in lib/ (each name also reachable here): eval_files.py (the checkpoint,

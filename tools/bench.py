@@ -43,6 +43,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from lib import import_stage                                   # noqa: E402
 from lib.files import atomic_write_json                        # noqa: E402
+from lib.task_report import pressing                            # noqa: E402
 from lib.timing import times_ms                                # noqa: E402
 
 
@@ -180,11 +181,12 @@ def _erase_stats(metas):
                 failures={m["seed"]: m["status"] for m in metas if not m["success"]},
                 marks_erased_mean=float(np.mean([m["marks_erased"] for m in metas])),
                 marks_erased_min=float(min(m["marks_erased"] for m in metas)),
-                # per episode: mean and std of the contact normal force over the erase
-                # phase's contact steps; here their means over the episodes
+                # per episode: mean and std of the normal force over the erase phase from
+                # the first press on (hover as 0 N); here their means over the episodes
                 erase_force_mean_n=float(np.mean([m["erase_force_mean_n"] for m in metas])),
                 erase_force_std_n=float(np.mean([m["erase_force_std_n"] for m in metas])),
                 erase_in_band=float(np.mean([m["erase_in_band"] for m in metas])),
+                erase_in_contact=pressing(metas),     # the same in contact only
                 max_force_n=float(max(m["max_force_n"] for m in metas)),
                 max_force_p50_n=float(np.median([m["max_force_n"] for m in metas])))
 
