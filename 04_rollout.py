@@ -97,7 +97,7 @@ DEFAULT_EPISODES = 200          # paper protocol: about 200 rollouts per conditi
 DEFAULT_SEED = 1000             # first held-out seed (01_collect demonstrations use 0..)
 # Episodes per worker stepped in lockstep, one batched policy call per decision round
 # (rollout_batch); 1 = one episode at a time (rollout_episode, the reference path).
-DEFAULT_ENVS_PER_WORKER = 16
+DEFAULT_ENVS_PER_WORKER = 32
 # Clamp on each commanded target, relative to the previous commanded target. The expert
 # moves at most 3 cm/s and never rotates after the start (tasks/peg.py, PegExpert). Measured
 # with a wild policy (random chunks, all clamped) in free air: 1 cm + 5 deg per step made
