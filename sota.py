@@ -661,6 +661,7 @@ class Policy(nn.Module):
         z_att, aux = self.attn(z_fp.reshape(B * T, -1), Z_img.reshape(B * T, P, -1))
         Z_sota = self.att_out(z_att).view(B, T, -1)                    # (B, T_w, d_model)
         tokens = torch.stack([Z_force, Z_pose, Z_sota], dim=2).view(B * T, 3, -1)
+        aux = {**aux, "z_att": z_att}    # z_sota (eq. sota_merge) or z_ca: what the image gave
         return tokens, {k: v.view(B, T, *v.shape[1:]) for k, v in aux.items()}
 
     def _frame(self, tokens):
@@ -673,7 +674,8 @@ class Policy(nn.Module):
         """Z_img (B, T_w, N_patch, d_model) [concat: (B, T_w, 1, d_vis) or (B, T_w, d_vis)],
         o_force (B, T_w, 9), o_pose (B, T_w, 10) normalised -> (Z_fused (B, T_w, d), aux).
         aux: zeta (B,T_w,N_patch), gamma (B,T_w,N_sub), Pi (B,T_w,N_sub,N_patch) [sota],
-        gate (B,T_w,3), Z_frame (B,T_w,d_model) [sota, ca]; {} for concat."""
+        z_att (B,T_w,d_att) (z_sota [sota], z_ca [ca]), gate (B,T_w,3), Z_frame
+        (B,T_w,d_model) [sota, ca]; {} for concat."""
         B, T = o_force.shape[:2]
         if self.fusion == "concat":
             Z_img = Z_img.reshape(B, T, -1)

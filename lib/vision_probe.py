@@ -17,6 +17,12 @@ Run:
 prints one line per checkpoint (step, R^2 of x and y, RMSE in mm) and, with --out,
 appends them to a JSON lines file. About 20 s per checkpoint on 2 cores.
 
+With --token z_att the probe reads the fusion's read-out instead, z_sota (eq. sota_merge),
+of the window ending at each frame (its wrench and poses as in training). A frozen
+encoder's tokens are the same at every step of training; z_sota is what the policy
+learns to take from them, so its probe over checkpoints (03_train --keep-every) shows the
+policy learning to look.
+
 With --supervised STEPS the question changes from "has training taught the encoder to
 look?" to "can this encoder see the target in these frames at all?": the encoder (of each
 checkpoint, or freshly initialised with --init) is trained end to end with a linear head
@@ -135,10 +141,46 @@ def r2(y, yhat):
     return 1.0 - ((y - yhat) ** 2).sum(0) / ((y - y.mean(0)) ** 2).sum(0)
 
 
-def probe(policy, ds, train_eps, val_eps, holes, phases=(0,)):
+@torch.no_grad()
+def encode_z_att(policy, normalizer, ds, steps, batch=64):
+    """Global step rows -> z_att (n, d_att) of the window ending at each: the image's
+    summary after the fusion's attention (z_sota, eq. sota_merge; z_ca for
+    cross-attention), from the frames, wrench and poses of the window as in training
+    (02_preprocess.window_steps). With a frozen encoder the image tokens never change
+    while the policy trains; z_sota is where training can teach the policy to look."""
+    if policy.fusion == "concat":
+        raise SystemExit("error: --token z_att: concatenation has no attention read-out "
+                         "(use --token image)")
+    pre = _stage("02_preprocess")
+    local = np.asarray(ds.step)[steps]
+    rows = np.stack([s - k + pre.window_steps(k, policy.cfg.T_w) for s, k in zip(steps, local)])
+    f32 = lambda x: torch.from_numpy(np.ascontiguousarray(x, dtype=np.float32))
+    feats = []
+    for a in range(0, len(rows), batch):
+        r = rows[a:a + batch]                                          # (B, T_w) rows
+        uniq, inv = np.unique(r, return_inverse=True)
+        Z = policy.encode_frames(sota.frames_to_tensor(ds.frames[uniq]))  # (U, N_patch, d)
+        Z_img = Z[torch.from_numpy(inv.reshape(r.shape))]              # (B, T_w, N_patch, d)
+        o_force = f32(normalizer.normalize("force", np.asarray(ds.force[r.ravel()]))).view(*r.shape, -1)
+        o_pose = f32(normalizer.normalize("pose", np.asarray(ds.pose[r.ravel()]))).view(*r.shape, -1)
+        _, aux = policy.fuse(Z_img, o_force, o_pose)
+        feats.append(aux["z_att"][:, -1].float().numpy())               # the newest frame's
+    return np.concatenate(feats)
+
+
+def probe(policy, ds, train_eps, val_eps, holes, phases=(0,), token="image", normalizer=None):
+    """Ridge probe of the target offset from the image tokens (token 'image': Z_img,
+    flattened) or from the fusion's read-out (token 'z_att': encode_z_att; the windows
+    need a predecessor step, so an episode's step 0 is left out)."""
     i_tr, y_tr = probe_frames(ds, train_eps, holes, phases)
     i_va, y_va = probe_frames(ds, val_eps, holes, phases)
-    X_tr, X_va = encode(policy, ds.frames[i_tr]), encode(policy, ds.frames[i_va])
+    if token == "z_att":
+        keep_tr, keep_va = np.asarray(ds.step)[i_tr] >= 1, np.asarray(ds.step)[i_va] >= 1
+        i_tr, y_tr, i_va, y_va = i_tr[keep_tr], y_tr[keep_tr], i_va[keep_va], y_va[keep_va]
+        norm = ds.normalizer if normalizer is None else normalizer
+        X_tr, X_va = (encode_z_att(policy, norm, ds, i_tr), encode_z_att(policy, norm, ds, i_va))
+    else:
+        X_tr, X_va = encode(policy, ds.frames[i_tr]), encode(policy, ds.frames[i_va])
     # lambda by an inner split of the training episodes (the validation ones stay unseen)
     ep_tr = ds.episode[i_tr]
     inner = np.isin(ep_tr, train_eps[: len(train_eps) * 3 // 4])
@@ -173,19 +215,43 @@ def readout(Z, how):
     return Z.mean(1) if how == "mean" else Z.flatten(1)
 
 
+class HeightHead(torch.nn.Module):
+    """A linear head whose weights are affine in the TCP's height h (standardised):
+    offset = W0 z + h W1 z + b. Seen from an off-axis wrist camera, one image position
+    means a world offset that grows with the depth below the camera, so the offset is
+    about (a + b h) times the target's image coordinate: a plain linear head on z alone
+    must guess h, and the encoder learns what guess it can (the connector's x, R^2 0.1-0.5;
+    diagnostics/parallax.py). With h given to the head, z only has to say where the
+    target is in the image. The policy knows h too (02_preprocess --extra height)."""
+
+    def __init__(self, d, with_height=True):
+        super().__init__()
+        self.w0 = torch.nn.Linear(d, 2)        # without the height: the plain linear head
+        self.w1 = torch.nn.Linear(d, 2, bias=False) if with_height else None
+
+    def forward(self, z, h):
+        return self.w0(z) if self.w1 is None else self.w0(z) + h[:, None] * self.w1(z)
+
+
 def supervised_probe(policy, ds, train_eps, val_eps, holes, steps, batch=32, lr=3e-4, seed=0,
-                     save=None, how="flat", phases=(0,)):
+                     save=None, how="flat", phases=(0,), height_head=False):
     """Train a copy of policy's encoder + a linear head on the offset; score on val_eps;
-    with save, write the trained encoder there (save_encoder)."""
+    with save, write the trained encoder there (save_encoder). height_head: the head's
+    weights are affine in the TCP's height (HeightHead)."""
     import copy
     enc = copy.deepcopy(policy).train()
     i_tr, y_tr = probe_frames(ds, train_eps, holes, phases)
     i_va, y_va = probe_frames(ds, val_eps, holes, phases)
     y_mu, y_sd = y_tr.mean(0), y_tr.std(0) + 1e-6
+    # the TCP's height (world z, m), standardised on the training frames (HeightHead)
+    z_tr, z_va = ds.tcp_pos[i_tr, 2], ds.tcp_pos[i_va, 2]
+    h_mu, h_sd = z_tr.mean(), z_tr.std() + 1e-9
+    h_tr = torch.tensor((z_tr - h_mu) / h_sd, dtype=torch.float32)
+    h_va = torch.tensor((z_va - h_mu) / h_sd, dtype=torch.float32)
     with torch.no_grad():
         tok_shape = enc.encode_frames(sota.frames_to_tensor(ds.frames[i_tr[:2]])).shape[1:]
     d = readout(torch.zeros(1, *tok_shape), how).shape[1]
-    head = torch.nn.Linear(d, 2)
+    head = HeightHead(d, with_height=height_head)
     params = [q for q in enc.parameters() if q.requires_grad] + list(head.parameters())
     opt = torch.optim.AdamW(params, lr=lr, weight_decay=1e-4)
     g = np.random.default_rng(seed)
@@ -199,7 +265,7 @@ def supervised_probe(policy, ds, train_eps, val_eps, holes, steps, batch=32, lr=
         b = g.integers(0, len(i_tr), batch)
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=fast_bf16):
             z = readout(enc.encode_frames(sota.frames_to_tensor(ds.frames[i_tr[b]])), how)
-        loss = torch.nn.functional.mse_loss(head(z.float()), yt[b])
+        loss = torch.nn.functional.mse_loss(head(z.float(), h_tr[b]), yt[b])
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
@@ -211,7 +277,7 @@ def supervised_probe(policy, ds, train_eps, val_eps, holes, steps, batch=32, lr=
         save_encoder(enc, save)
     with torch.no_grad():
         Z = encode(enc, ds.frames[i_va]).reshape(len(i_va), *tok_shape)
-        pred = head(readout(Z, how)).numpy() * y_sd + y_mu
+        pred = head(readout(Z, how), h_va).numpy() * y_sd + y_mu
     r = r2(y_va, pred)
     rmse = np.sqrt(((y_va - pred) ** 2).mean(0))
     return dict(r2_x=float(r[0]), r2_y=float(r[1]), rmse_x_mm=float(rmse[0]),
@@ -227,6 +293,11 @@ def main(argv=None):
     p.add_argument("--train-episodes", type=int, default=80, help="episodes to fit the probe on")
     p.add_argument("--out", help="append one JSON line per checkpoint to this file")
     p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--token", choices=("image", "z_att"), default="image",
+                   help="what the linear probe reads: 'image' the encoder's patch tokens Z_img; "
+                        "'z_att' the fusion's read-out of them, z_sota (eq. sota_merge) or z_ca, "
+                        "of the window ending at the frame (for a frozen encoder, the part "
+                        "that training changes)")
     p.add_argument("--supervised", type=int, default=0, metavar="STEPS",
                    help="train each encoder end to end on the offset for STEPS steps first "
                         "(can it see the target at all?); 0: the linear probe of frozen tokens")
@@ -243,6 +314,9 @@ def main(argv=None):
     p.add_argument("--phases", default="0",
                    help="comma list of the phases whose frames are labelled (0 the approach, "
                         "1 contact: erase's wiping, ...); default the approach")
+    p.add_argument("--height-head", action="store_true",
+                   help="with --supervised: the head's weights are affine in the TCP's height "
+                        "(an off-axis camera's image offset scales with the depth; the connector)")
     p.add_argument("--save-encoder", metavar="FILE",
                    help="with --supervised and one encoder: write the trained image pathway "
                         "there (03_train.py --init-encoder FILE)")
@@ -264,6 +338,9 @@ def main(argv=None):
     train_eps = np.array([i for i, f in enumerate(names) if f not in val_files])[: args.train_episodes]
     if args.supervised < 0:
         p.error(f"--supervised {args.supervised}: must be >= 0")
+    if args.supervised and args.token != "image":
+        p.error("--token z_att is a linear probe of a checkpoint's read-out; --supervised "
+                "trains the encoder alone (--token image)")
     if args.save_encoder and (not args.supervised or len(args.ckpt) + bool(args.init) != 1):
         p.error("--save-encoder needs --supervised STEPS and exactly one encoder (--init or one --ckpt)")
     if args.save_encoder:
@@ -281,14 +358,19 @@ def main(argv=None):
         torch.manual_seed(0)
         jobs.append(("init", 0, sota.Policy(cfg, fusion=ckpt0["fusion"] if ckpt0 else "sota").eval()))
     for path in args.ckpt:
-        policy, _, ckpt = load_policy(path, device="cpu", use_ema=True)
-        jobs.append((path, int(ckpt["step"]), policy.eval()))
-    for name, step, policy in jobs:
+        policy, normalizer, ckpt = load_policy(path, device="cpu", use_ema=True)
+        jobs.append((path, int(ckpt["step"]), policy.eval(), normalizer))
+    if args.init:
+        jobs[0] = jobs[0] + (ds.normalizer,)
+    for name, step, policy, normalizer in jobs:
         fit = (supervised_probe(policy, ds, train_eps, val_eps, holes, args.supervised, phases=phases,
-                                save=args.save_encoder, how=args.readout)
-               if args.supervised else probe(policy, ds, train_eps, val_eps, holes, phases))
+                                save=args.save_encoder, how=args.readout,
+                                height_head=args.height_head)
+               if args.supervised else probe(policy, ds, train_eps, val_eps, holes, phases,
+                                             token=args.token, normalizer=normalizer))
         res = dict(ckpt=name, step=step, readout=args.readout if args.supervised else "flat",
-                   labels=args.labels, **fit)
+                   token="image" if args.supervised else args.token,
+                   labels=args.labels, height_head=bool(args.supervised and args.height_head), **fit)
         print(f"{name}: step {step}  R2 x {res['r2_x']:.3f} y {res['r2_y']:.3f}  RMSE "
               f"{res['rmse_x_mm']:.2f} / {res['rmse_y_mm']:.2f} mm (target std "
               f"{res['target_std_mm']:.2f} mm, {res['n_val']} val frames)", flush=True)

@@ -106,3 +106,65 @@ def test_demo_labels_are_the_recorded_end_and_first_contact():
     np.testing.assert_array_equal(touch[0], [6.0, 7.0])      # step 2, the first in contact
     np.testing.assert_array_equal(touch[1], [18.0, 19.0])    # never touched: its last step
     assert set(vp.LABELS) == {"demo-end", "demo-contact"}
+
+
+def test_height_head_is_linear_in_z_and_h_z_and_plain_without_height():
+    """HeightHead (--height-head): offset = W0 z + h W1 z + b. Targets of the off-axis
+    camera's form, y = (1 + 0.5 h) u (the image offset u scaled by the depth), are fitted
+    exactly by least squares on [z, h z] and not on z alone (R^2 1/(1 + 0.25 var h) for
+    independent h); the head with the least-squares weights predicts what the closed form
+    does. Without the height it is torch.nn.Linear(d, 2) drawn from the same seed, so the
+    encoders pretrained before it are unchanged."""
+    import torch
+    rng = np.random.default_rng(3)
+    n, d = 400, 3
+    Z, h = rng.normal(size=(n, d)), rng.normal(size=n)
+    Y = np.stack([(1 + 0.5 * h) * Z[:, 0], (1 - 0.2 * h) * Z[:, 1]], 1)
+    aug = np.c_[Z, h[:, None] * Z, np.ones(n)]
+    coef = np.linalg.lstsq(aug, Y, rcond=None)[0]                       # (2 d + 1, 2)
+    assert vp.r2(Y, aug @ coef) == pytest.approx([1.0, 1.0], abs=1e-12)
+    plain = np.c_[Z, np.ones(n)]
+    r_plain = vp.r2(Y, plain @ np.linalg.lstsq(plain, Y, rcond=None)[0])
+    assert r_plain[0] == pytest.approx(1 / 1.25, abs=0.05) and r_plain[1] < 0.99
+    head = vp.HeightHead(d).double()
+    with torch.no_grad():
+        head.w0.weight.copy_(torch.tensor(coef[:d].T))
+        head.w0.bias.copy_(torch.tensor(coef[-1]))
+        head.w1.weight.copy_(torch.tensor(coef[d:2 * d].T))
+        out = head(torch.tensor(Z), torch.tensor(h)).numpy()
+    np.testing.assert_allclose(out, aug @ coef, rtol=1e-12, atol=1e-12)
+    torch.manual_seed(0)
+    ref = torch.nn.Linear(d, 2)
+    torch.manual_seed(0)
+    bare = vp.HeightHead(d, with_height=False)
+    assert bare.w1 is None and list(bare.parameters())[0].shape == (2, d)
+    assert torch.equal(bare.w0.weight, ref.weight) and torch.equal(bare.w0.bias, ref.bias)
+    z = torch.tensor(Z, dtype=torch.float32)
+    assert torch.equal(bare(z, torch.tensor(h, dtype=torch.float32)), ref(z))
+
+
+def test_z_att_probe_reads_the_training_window_of_each_frame(tmp_path):
+    """encode_z_att (--token z_att) rebuilds the window ending at a step from the episode
+    layout (02_preprocess.window_steps). The reference is the dataset's own windows
+    (obs_idx, from episode_windows): for every pair, z_att of its last observed step
+    equals the fusion's z_sota on Dataset.window(pair), fused directly."""
+    import torch
+    from synthetic import synthetic_dataset
+    pre = importlib.import_module("02_preprocess")
+    sota = importlib.import_module("sota")
+    ds = pre.load_dataset(synthetic_dataset(tmp_path, 2, T=30, image_size=32, seed=0))
+    policy = _tiny(4).eval()
+    pairs = np.arange(0, len(ds), 5)
+    last = np.asarray(ds.obs_idx)[pairs, -1]
+    got = vp.encode_z_att(policy, ds.normalizer, ds, last, batch=3)
+    f32 = lambda x: torch.tensor(np.asarray(x), dtype=torch.float32)
+    with torch.no_grad():
+        for row, j in zip(got, pairs):
+            w = ds.window(j)
+            Z = policy.encode_frames(sota.frames_to_tensor(w["frames"]))[None]
+            _, aux = policy.fuse(Z, f32(ds.normalizer.normalize("force", w["force"]))[None],
+                                 f32(ds.normalizer.normalize("pose", w["pose"]))[None])
+            np.testing.assert_allclose(row, aux["z_att"][0, -1].numpy(), rtol=1e-5, atol=1e-6)
+    assert got.shape == (len(pairs), policy.cfg.d_att)
+    with pytest.raises(SystemExit, match="concatenation has no attention"):
+        vp.encode_z_att(_tiny(4, fusion="concat"), ds.normalizer, ds, last[:1])
