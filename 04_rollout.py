@@ -30,7 +30,7 @@ videos, --cutoff and 05_explain use it). `--latency`: would the batch-1 decision
 Commands (2-core AMD EPYC, quick preset, 80 px):
     # evaluation: results.jsonl, summary.json, eval.png (success bar + time KDE),
     # cutoff.json + cutoff.png. The peg's 200 seeds on 2 workers: about 4.5 min (about
-    # 120 env steps/s, 16 episodes per worker); each 100 s timeout adds about 8 s
+    # 120 env steps/s, 32 episodes per worker); each 100 s timeout adds about 8 s
     python 04_rollout.py --ckpt runs/peg_sota/ckpt.pt --episodes 200 --seed 1000 \\
         --workers 2 --out runs/peg_sota/eval
     # one episode at a time per worker, the reference path: about 2.2x slower
@@ -97,6 +97,8 @@ DEFAULT_EPISODES = 200          # paper protocol: about 200 rollouts per conditi
 DEFAULT_SEED = 1000             # first held-out seed (01_collect demonstrations use 0..)
 # Episodes per worker stepped in lockstep, one batched policy call per decision round
 # (rollout_batch); 1 = one episode at a time (rollout_episode, the reference path).
+# 32 against 16: 1.04x on the peg (the same records, bit for bit), 1.16x on erase's
+# longer episodes (docs/benchmarks.md, "Evaluation").
 DEFAULT_ENVS_PER_WORKER = 32
 # Clamp on each commanded target, relative to the previous commanded target. The expert
 # moves at most 3 cm/s and never rotates after the start (tasks/peg.py, PegExpert). Measured

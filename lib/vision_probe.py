@@ -290,6 +290,9 @@ def main(argv=None):
     p.add_argument("--data", required=True, help="dataset.npz of 02_preprocess")
     p.add_argument("--ckpt", nargs="*", default=[], help="checkpoints of 03_train")
     p.add_argument("--init", action="store_true", help="also probe a freshly initialised encoder")
+    p.add_argument("--init-encoder", metavar="FILE",
+                   help="with --init: these image-pathway weights in the fresh policy "
+                        "(a frozen-encoder recipe's step 0: its encoder, an untrained fusion)")
     p.add_argument("--train-episodes", type=int, default=80, help="episodes to fit the probe on")
     p.add_argument("--out", help="append one JSON line per checkpoint to this file")
     p.add_argument("--threads", type=int, default=2)
@@ -338,6 +341,8 @@ def main(argv=None):
     train_eps = np.array([i for i, f in enumerate(names) if f not in val_files])[: args.train_episodes]
     if args.supervised < 0:
         p.error(f"--supervised {args.supervised}: must be >= 0")
+    if args.init_encoder and not args.init:
+        p.error("--init-encoder FILE goes with --init (the fresh policy it fills)")
     if args.supervised and args.token != "image":
         p.error("--token z_att is a linear probe of a checkpoint's read-out; --supervised "
                 "trains the encoder alone (--token image)")
@@ -356,7 +361,14 @@ def main(argv=None):
         ckpt0 = read_checkpoint(args.ckpt[0])[0] if args.ckpt else None
         cfg = sota.Config.from_dict(ckpt0["config"]) if ckpt0 else sota.PRESETS["quick"]
         torch.manual_seed(0)
-        jobs.append(("init", 0, sota.Policy(cfg, fusion=ckpt0["fusion"] if ckpt0 else "sota").eval()))
+        fresh = sota.Policy(cfg, fusion=ckpt0["fusion"] if ckpt0 else "sota")
+        if args.init_encoder:
+            from lib.run_files import TrainError, load_encoder
+            try:
+                load_encoder(fresh, args.init_encoder)
+            except TrainError as e:
+                raise SystemExit(f"error: {e}")
+        jobs.append(("init" + (f"+{args.init_encoder}" if args.init_encoder else ""), 0, fresh.eval()))
     for path in args.ckpt:
         policy, normalizer, ckpt = load_policy(path, device="cpu", use_ema=True)
         jobs.append((path, int(ckpt["step"]), policy.eval(), normalizer))
