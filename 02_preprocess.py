@@ -95,7 +95,7 @@ from lib.dataset_files import (FINGERPRINT_FIELDS, PAIR_ARRAYS, SCHEMA,  # noqa:
                                dataset_size_bytes, dataset_up_to_date, episode_files,
                                fmt_bytes, frames_file_of, frames_mismatch, frames_path_for,
                                frames_sample_digest, json_digest, load_dataset, read_episode,
-                               size_report, write_npy_header)
+                               size_report, source_episode, write_npy_header)
 from lib.episode_files import EPISODE_FORMAT
 from lib.files import atomic_open, atomic_savez, atomic_write_json, new_digest, out_dir_problem
 from lib.rotations import (ID6, matmul3, matrix_from_rot6d, matrix_to_quat, quat_normalize,

@@ -41,6 +41,7 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 from lib import import_stage  # noqa: E402
 from lib.checkpoint import CheckpointError, load_policy  # noqa: E402
+from lib.dataset_files import source_episode  # noqa: E402
 from lib.files import atomic_write_json  # noqa: E402
 from lib.camera import (HOLE_FOOTPRINT_HALF_M, camera_pose, hole_lattice,  # noqa: E402
                         in_view, to_camera)
@@ -174,8 +175,7 @@ def main(argv=None):
     except OSError as e:
         raise SystemExit(f"error: --out {args.out}: {e.strerror}")
     grid_hw = tuple(policy.cfg.grid)
-    files = [os.path.join(meta["source"], os.path.basename(f))
-             for f in meta["val_episodes"]][:args.episodes]
+    files = [source_episode(meta, args.data, f) for f in meta["val_episodes"]][:args.episodes]
     from tqdm import tqdm
     per_ep, rows, ratios, phases = [], [], [], []
     for f in tqdm(files, desc="ot focus", unit="ep"):

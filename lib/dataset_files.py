@@ -14,6 +14,7 @@
     build_params, dataset_up_to_date    what a build depends on; rerunning skips the work
     Dataset, dataset_meta, load_dataset the dataset opened (frames memory-mapped, checked
                                         against the npz's fingerprint of them)
+    source_episode                      one of its raw episode files, found from any folder
     dataset_size_bytes, size_report     the size on disk, predicted from the tables
 
 02_preprocess keeps these names (`02_preprocess.load_dataset`); the features, windows
@@ -227,14 +228,16 @@ class Dataset:
     """A loaded dataset: per-step arrays (index with obs_idx / act_idx), frames memory-mapped.
     frames (N,S,S,3) uint8 | force (N,9) | pose (N,10) | action (N,10) float32 raw |
     phase (N,) | episode (N,) | step (N,) | obs_idx (P,T_w) | act_idx (P,T_h) |
-    pair_episode (P,) | train_pairs, val_pairs (pair indices) | normalizer | meta."""
+    pair_episode (P,) | train_pairs, val_pairs (pair indices) | normalizer | meta |
+    path (the file load_dataset opened)."""
 
-    def __init__(self, arrays, frames, normalizer, meta):
+    def __init__(self, arrays, frames, normalizer, meta, path=None):
         for k, v in arrays.items():
             setattr(self, k, v)
         self.frames = frames
         self.normalizer = normalizer
         self.meta = meta
+        self.path = path
 
     def __len__(self):
         return len(self.obs_idx)
@@ -396,4 +399,18 @@ def load_dataset(path, mmap=True):
         print(f"note: {path} records no frames fingerprint (built before 02_preprocess "
               f"recorded one), so {os.path.basename(fr)} is not checked against it; rerun "
               f"02_preprocess.py to rebuild it", file=sys.stderr)
-    return Dataset(arrays, frames, normalizer, meta)
+    return Dataset(arrays, frames, normalizer, meta, path)
+
+
+def source_episode(meta, data_path, name):
+    """The raw episode file `name` (a file name or a path as the dataset's meta records it)
+    of the dataset at data_path. 02_preprocess records the --raw folder as it was given,
+    relative to the folder it ran in; from any other folder the file is looked up beside
+    the dataset (reproduce.sh writes data/TASK/dataset.npz among its episodes). -> a path:
+    the recorded one where neither place holds the file, so that the reader's
+    EpisodeError names what the meta says."""
+    recorded = os.path.join(meta["source"], os.path.basename(name))
+    if os.path.isfile(recorded):
+        return recorded
+    beside = os.path.join(os.path.dirname(os.path.abspath(data_path)), os.path.basename(name))
+    return beside if os.path.isfile(beside) else recorded

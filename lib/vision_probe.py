@@ -55,6 +55,8 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import sota  # noqa: E402
 from lib import import_stage as _stage  # noqa: E402
 from lib.checkpoint import load_policy, read_checkpoint  # noqa: E402
+from lib.dataset_files import source_episode  # noqa: E402
+from lib.episode_files import EpisodeError  # noqa: E402
 from lib.camera import target_xyz  # noqa: E402
 from lib.precision import cpu_has_fast_bf16  # noqa: E402
 
@@ -66,10 +68,9 @@ def target_positions(ds, episodes):
     """{dataset episode index: target xy (world, m), Task.target_xyz} from each episode file's seed."""
     c = _stage("01_collect")
     files = ds.meta["episode_files"]
-    raw = ds.meta["source"]
     out = {}
     for e in episodes:
-        meta = c.load_episode(os.path.join(raw, files[e]))[1]
+        meta = c.load_episode(source_episode(ds.meta, ds.path, files[e]))[1]
         env = c.make_env(meta["task"], int(meta["seed"]), 8)
         env.render_enabled = False
         env.reset()
@@ -355,7 +356,10 @@ def main(argv=None):
         except OSError as e:
             raise SystemExit(f"error: --save-encoder {args.save_encoder}: {e.strerror}")
     eps = np.r_[train_eps, val_eps]
-    holes = target_positions(ds, eps) if args.labels == "scene" else LABELS[args.labels](ds, eps)
+    try:
+        holes = target_positions(ds, eps) if args.labels == "scene" else LABELS[args.labels](ds, eps)
+    except EpisodeError as e:     # --labels scene rebuilds each scene from its episode file
+        raise SystemExit(f"error: --data {args.data}: {e}")
     jobs = []
     if args.init:
         ckpt0 = read_checkpoint(args.ckpt[0])[0] if args.ckpt else None

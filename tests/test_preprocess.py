@@ -403,6 +403,20 @@ def test_dataset_counts_split_and_meta(built):
     assert json.load(open(os.path.join(built["dir"], "stats.json"))) == ds.normalizer.to_dict()
 
 
+def test_source_episode_finds_the_raw_files_from_another_folder(built, tmp_path, monkeypatch):
+    """The meta records --raw as given; a relative one read from elsewhere is looked up
+    beside the dataset, and a file in neither place keeps the recorded path (its error)."""
+    name = built["ds"].meta["episode_files"][0]
+    rel = {**built["ds"].meta, "source": "raw_as_given"}       # relative to another cwd
+    monkeypatch.chdir(tmp_path)
+    assert not os.path.exists(os.path.join("raw_as_given", name))
+    found = pp.source_episode(rel, built["out"], name)
+    assert found == os.path.join(built["dir"], name) and os.path.isfile(found)
+    assert pp.source_episode(rel, built["out"], "episode_99999.npz") == os.path.join(
+        "raw_as_given", "episode_99999.npz")
+    assert built["ds"].path == built["out"]
+
+
 def test_dataset_features_match_the_episode_files(built):
     ds = built["ds"]
     for e, path in enumerate(os.path.join(built["dir"], f) for f in ds.meta["episode_files"]):

@@ -62,6 +62,7 @@ sys.path.insert(0, ROOT)
 from lib import import_stage as _stage  # noqa: E402
 from lib import report, run_command  # noqa: E402
 from lib.checkpoint import CheckpointError, load_policy  # noqa: E402
+from lib.dataset_files import source_episode  # noqa: E402
 from lib.files import atomic_savez, atomic_write, atomic_write_json, pyplot, save_figure  # noqa: E402
 from lib.video import write_rollout_video  # noqa: E402
 from tools import perturb_sheet, stats  # noqa: E402
@@ -351,13 +352,9 @@ class Runner:
 # Interpretability: 05_explain over many held-out episodes
 # ---------------------------------------------------------------------------------------
 def validation_episodes(meta, data_path):
-    """The dataset's validation episode files (02_preprocess meta, never trained on). A
-    path recorded relative to another working folder is looked up beside the dataset."""
-    out = []
-    for p in meta.get("val_episodes", []):
-        alt = os.path.join(os.path.dirname(os.path.abspath(data_path)), os.path.basename(p))
-        out.append(p if os.path.exists(p) else alt)
-    return out
+    """The dataset's validation episode files (02_preprocess meta, never trained on),
+    found from any working folder (lib.dataset_files.source_episode)."""
+    return [source_episode(meta, data_path, p) for p in meta.get("val_episodes", [])]
 
 
 def explain_episodes(ckpt_path, episodes, out_dir, progress=False, task=None):
