@@ -162,6 +162,7 @@ class PegTask(C.Task):
 
     def add_perturbations(self, kinds, rng):
         p, cid = self.p, self.cid
+        self.decoy_xy = []      # world xy (m) of the look-alike blocks, for diagnostics only
         if "distractor" in kinds:
             # Look-alikes: two loose blue pegs (7-11 cm from the hole) and a decoy block
             # identical to the real one (11-13 cm), all visual-only, in the wrist camera's
@@ -177,6 +178,7 @@ class PegTask(C.Task):
                     q = p.getQuaternionFromEuler([math.pi / 2, 0, rng.uniform(0, math.pi)])
                     p.createMultiBody(0, -1, vs, [*xy, C.PEG_RADIUS_M], q, physicsClientId=cid)
                 else:                                # the real block's look, no collision
+                    self.decoy_xy.append(xy.copy())
                     q = quat_from_axis_angle([0, 0, 1], rng.uniform(-0.5, 0.5))
                     p.createMultiBody(0, -1, self._hole_visual(*self._hole_geometry), [*xy, 0.0], q,
                                       physicsClientId=cid)

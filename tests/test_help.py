@@ -44,6 +44,7 @@ ENTRY_POINTS = {
     "diagnostics/learning_curve.py": ("--help",),
     "diagnostics/ot_focus.py": ("--ckpt",),
     "diagnostics/parallax.py": ("--data",),
+    "diagnostics/perturb_ends.py": ("--eval",),
 }
 
 
