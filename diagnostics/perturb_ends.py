@@ -17,7 +17,6 @@ About 0.1 s per seed on one core. The connector's decoy_xy lists its two built-i
 sockets (the distractor's third one is not recorded); erase has none.
 """
 import argparse
-import json
 import os
 import sys
 
@@ -26,7 +25,9 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from lib import import_stage                           # noqa: E402
+from lib.eval_files import RolloutError               # noqa: E402
 from lib.files import atomic_write_json                # noqa: E402
+from lib.task_report import ReportError, policy_outcomes  # noqa: E402
 
 NEAR_MM = (10.0, 20.0)          # "ends at the look-alike": within these xy distances
 
@@ -77,16 +78,15 @@ def main(argv=None):
                     help="an 04_rollout output folder (results.jsonl, eval_config.json)")
     ap.add_argument("--out", metavar="FILE.json", help="also write the rows and the summary")
     args = ap.parse_args(argv)
-    paths = [os.path.join(args.eval, f) for f in ("eval_config.json", "results.jsonl")]
-    for p in paths:
-        if not os.path.isfile(p):
-            raise SystemExit(f"error: --eval {args.eval}: no {os.path.basename(p)} there")
-    try:
-        cfg = json.load(open(paths[0]))
-        records = [json.loads(line) for line in open(paths[1]) if line.strip()]
-        task, perturb = cfg["task"], cfg.get("perturb") or []
-    except (ValueError, KeyError) as e:
-        raise SystemExit(f"error: --eval {args.eval}: unreadable evaluation files ({e})")
+    try:            # results.jsonl read as 04_rollout resumes it (lib.eval_files.read_results)
+        records, cfg = policy_outcomes(args.eval)
+    except (ReportError, RolloutError) as e:
+        raise SystemExit(f"error: {e}")
+    except ValueError as e:
+        raise SystemExit(f"error: --eval {args.eval}: eval_config.json is not JSON ({e})")
+    if "task" not in cfg:
+        raise SystemExit(f"error: --eval {args.eval}: eval_config.json has no field 'task'")
+    task, perturb = cfg["task"], cfg.get("perturb") or []
     rows = ends(records, task, perturb)
     s = summary(rows)
     print(f"{task}, perturb {','.join(perturb) or 'none'}: {s['failures']} failures of "

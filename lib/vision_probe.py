@@ -372,12 +372,11 @@ def main(argv=None):
                 load_encoder(fresh, args.init_encoder)
             except TrainError as e:
                 raise SystemExit(f"error: {e}")
-        jobs.append(("init" + (f"+{args.init_encoder}" if args.init_encoder else ""), 0, fresh.eval()))
+        jobs.append(("init" + (f"+{args.init_encoder}" if args.init_encoder else ""), 0,
+                     fresh.eval(), ds.normalizer))
     for path in args.ckpt:
         policy, normalizer, ckpt = load_policy(path, device="cpu", use_ema=True)
         jobs.append((path, int(ckpt["step"]), policy.eval(), normalizer))
-    if args.init:
-        jobs[0] = jobs[0] + (ds.normalizer,)
     for name, step, policy, normalizer in jobs:
         fit = (supervised_probe(policy, ds, train_eps, val_eps, holes, args.supervised, phases=phases,
                                 save=args.save_encoder, how=args.readout,

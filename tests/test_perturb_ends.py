@@ -42,9 +42,10 @@ def test_ends_measures_to_the_hole_and_to_the_decoy(tmp_path, capsys):
     perturb = ["light", "distractor", "occlusion"]
     target, (decoy,) = pe.scene_targets("peg", 1001, perturb)
     at_decoy = [*(decoy + [0.003, -0.004]), 0.05]            # 5 mm from the decoy's centre
-    records = [{"seed": 1001, "success": False, "final_tcp_pos": at_decoy},
+    rest = {"reason": "timeout", "time_s": 100.0, "max_force_n": 1.0, "steps": 1000}
+    records = [{"seed": 1001, "success": False, "final_tcp_pos": at_decoy, **rest},
                {"seed": 1000, "success": True, "final_tcp_pos": [*pe.scene_targets(
-                   "peg", 1000, perturb)[0], 0.02]}]
+                   "peg", 1000, perturb)[0], 0.02], **rest}]
     rows = pe.ends(records, "peg", perturb)
     assert [r["seed"] for r in rows] == [1000, 1001]
     assert rows[0]["target_mm"] == pytest.approx(0.0, abs=1e-6)
@@ -59,5 +60,5 @@ def test_ends_measures_to_the_hole_and_to_the_decoy(tmp_path, capsys):
     pe.main(["--eval", str(ev), "--out", str(tmp_path / "ends.json")])
     assert "ending within 10 mm of a look-alike: 1" in capsys.readouterr().out
     assert json.load(open(tmp_path / "ends.json"))["summary"] == json.loads(json.dumps(s))
-    with pytest.raises(SystemExit, match="no eval_config.json there"):
+    with pytest.raises(SystemExit, match="no results.jsonl / eval_config.json"):
         pe.main(["--eval", str(tmp_path)])
