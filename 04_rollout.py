@@ -21,8 +21,8 @@ Receding horizon (the Diffusion Policy picture, T_w = 8 observed, T_h = 16 predi
 Default n_action = 4 (DEFAULT_N_ACTION says why; try `--n-action 8` on the same seeds).
 The simulation is synchronous: physics waits while the policy thinks, so the rates do not
 depend on this CPU's speed, and a worker can step K episodes in lockstep with ONE policy
-call per decision round (--envs-per-worker K, default 16; rollout_batch). Each decision
-keeps its own seeded noise, so an episode does what it does alone, up to float32 rounding
+call per decision round (--envs-per-worker K, default DEFAULT_ENVS_PER_WORKER = 32;
+rollout_batch). Each decision keeps its own seeded noise, so an episode does what it does alone, up to float32 rounding
 (docs/benchmarks.md, "Batched evaluation"). K = 1 is the reference path (rollout_episode;
 videos, --cutoff and 05_explain use it). `--latency`: would the batch-1 decision fit the
 100 ms deadline of a real 10 Hz loop (Table III; docs/benchmarks.md has the table)?
