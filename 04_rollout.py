@@ -24,8 +24,9 @@ depend on this CPU's speed, and a worker can step K episodes in lockstep with ON
 call per decision round (--envs-per-worker K, default DEFAULT_ENVS_PER_WORKER = 32;
 rollout_batch). Each decision keeps its own seeded noise, so an episode does what it
 does alone, up to float32 rounding (docs/benchmarks.md, "Batched evaluation"). K = 1 is
-the reference path (rollout_episode; videos, --cutoff and 05_explain use it). `--latency`: would the batch-1 decision fit the
-100 ms deadline of a real 10 Hz loop (Table III; docs/benchmarks.md has the table)?
+the reference path (rollout_episode; videos, --cutoff and 05_explain use it).
+`--latency`: would the batch-1 decision fit the 100 ms deadline of a real 10 Hz loop
+(Table III; docs/benchmarks.md has the table)?
 
 Commands (2-core AMD EPYC, quick preset, 80 px):
     # evaluation: results.jsonl, summary.json, eval.png (success bar + time KDE),
