@@ -327,6 +327,10 @@ class Task(abc.ABC):
     max_z_lead_m = None
     # How far above its start height 04_rollout lets a target rise (m); None: no ceiling.
     max_rise_m = None
+    # Analysis only (never observed): world xy (m) of the scene's look-alikes of the
+    # target, which a task that places them sets in build or add_perturbations
+    # (diagnostics/perturb_ends.py measures where rollouts end against them).
+    decoy_xy = ()
 
     def tool_xml(self):
         """The tool's URDF <link name=tool_link> (origin = TCP, z out of the gripper)."""

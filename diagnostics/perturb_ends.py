@@ -38,7 +38,7 @@ def scene_targets(task, seed, perturb):
     env.render_enabled = False
     try:
         env.reset()
-        decoys = [np.asarray(d, float)[:2] for d in getattr(env.task, "decoy_xy", [])]
+        decoys = [np.asarray(d, float)[:2] for d in env.task.decoy_xy]
         return np.asarray(env.task.target_xyz(), float)[:2], decoys
     finally:
         env.close()
