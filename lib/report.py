@@ -134,30 +134,40 @@ def _density_axis(ax, xlabel):
         ax.legend(fontsize=8)
 
 
-def plot_eval(runs, path, title=""):
+def plot_eval(runs, path, title="", styles=None):
     """Success rate with its Wilson 95% interval (left) and success-only completion-time
     KDE (right), in the style of the paper's Figs. peg_ablation / peg_compare.
-    runs: list of (label, records)."""
+    runs: list of (label, records). styles: optional, one dict per run with "color",
+    "linestyle" (of its density line) and "group": consecutive runs of one group stand
+    together, with a gap before the next group (e.g. one condition, two fusions)."""
     plt = pyplot()
     fig, (ax0, ax1) = plt.subplots(1, 2, figsize=(10, 3.8), gridspec_kw={"width_ratios": [1, 1.6]})
     colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    styles = styles or [{} for _ in runs]
     t_max = max([r["time_s"] for _, rec in runs for r in rec] + [10.0])
     grid = np.linspace(0.0, t_max * 1.05, 400)
+    xs, x = [], 0.0
+    for i, st in enumerate(styles):
+        if i and st.get("group") is not None and st.get("group") != styles[i - 1].get("group"):
+            x += 0.6                                      # the gap between two groups
+        xs.append(x)
+        x += 1.0
     for i, (label, rec) in enumerate(runs):
         s = _rollout().summarize(rec)
-        c = colors[i % len(colors)]
+        c = styles[i].get("color", colors[i % len(colors)])
         rate = 100 * s["success_rate"]
         err = [[max(0.0, rate - 100 * s["ci_low"])], [max(0.0, 100 * s["ci_high"] - rate)]]
-        ax0.bar(i, rate, color=c, yerr=err, capsize=4)
+        ax0.bar(xs[i], rate, color=c, yerr=err, capsize=4)
         # upright counts overflow narrow bars: beyond 6 bars they are written vertically
-        ax0.text(i, 2, f"{s['successes']}/{s['n']}", ha="center", va="bottom",
+        ax0.text(xs[i], 2, f"{s['successes']}/{s['n']}", ha="center", va="bottom",
                  rotation=0 if len(runs) <= 6 else 90, fontsize=8 if len(runs) <= 6 else 7,
                  color="white" if rate > 25 else "black")
         times = [r["time_s"] for r in rec if r["success"]]
         if times:
-            ax1.plot(grid, gaussian_kde(times, grid), color=c, label=f"{label} (n={len(times)})")
+            ax1.plot(grid, gaussian_kde(times, grid), color=c, label=f"{label} (n={len(times)})",
+                     linestyle=styles[i].get("linestyle", "-"))
             ax1.plot(times, np.zeros(len(times)), "|", color=c, alpha=0.5)
-    ax0.set_xticks(range(len(runs)))
+    ax0.set_xticks(xs)
     # steeper labels when there are many bars, so that neighbours do not overlap
     ax0.set_xticklabels([lab for lab, _ in runs], rotation=20 if len(runs) <= 4 else 45,
                         ha="right", fontsize=8)

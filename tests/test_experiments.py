@@ -145,6 +145,26 @@ def test_plan_folder_names_match_reproduce_sh_and_cover_the_issue():
         "eval_perturb_light_timeout2s"
 
 
+def test_perturbation_figure_stands_condition_by_condition():
+    """figure_order: the perturbation bars go clean, each perturbation alone, all of them,
+    SO-TA then concat within each; one colour per fusion, one group per condition; the
+    other experiments keep the plan's order."""
+    plan = ex.build_plan()
+    conds = plan["perturbation"]
+    named = [(c.label, [{"seed": 0, "success": True}]) for c in conds]
+    runs, styles = ex.figure_order("perturbation", conds, named)
+    assert [lab for lab, _ in runs] == [
+        "SO-TA, clean", "concat, clean", "SO-TA, light", "concat, light",
+        "SO-TA, distractor", "concat, distractor", "SO-TA, occlusion", "concat, occlusion",
+        "SO-TA, all perturbations", "concat, all perturbations"]
+    assert [st["color"] for st in styles] == ["C0", "C1"] * 5
+    assert [st["group"] for st in styles] == [0, 0, 1, 1, 2, 2, 3, 3, 4, 4]
+    # a condition that did not run yet leaves no hole and no error
+    runs2, styles2 = ex.figure_order("perturbation", conds, named[1:])
+    assert len(runs2) == len(styles2) == 9
+    assert ex.figure_order("fusion", plan["fusion"], named[:2]) == (named[:2], None)
+
+
 def test_phase_aggregation_by_hand():
     def phase(p, frames, force, pose):
         return {"phase": p, "frames": frames, "force": {"mean": force}, "pose": {"mean": pose},

@@ -562,6 +562,29 @@ def experiment_table(runner, exp, conds):
     return {"conditions": rows, "pairs": pairs}, named
 
 
+def figure_order(exp, conds, named):
+    """The bars of an experiment's figure: in the plan's order, except the perturbation
+    experiment's, which stand condition by condition (clean, each perturbation alone, all
+    together), the two fusions side by side, a colour per fusion and a line style per
+    condition. -> (runs, styles) for lib.report.plot_eval."""
+    if exp != "perturbation":
+        return named, None
+    by_label = {c.label: c for c in conds}
+    singles = list(_stage("01_collect").PERTURBATIONS)
+
+    def rank(c):                            # clean 0, each alone 1.., all of them last
+        return 0 if not c.perturb else 1 + singles.index(c.perturb[0]) \
+            if len(c.perturb) == 1 else 1 + len(singles)
+
+    fusions = [SOTA, CONCAT]
+    runs = sorted(named, key=lambda lr: (rank(by_label[lr[0]]),
+                                         fusions.index(by_label[lr[0]].training)))
+    lines = ["-", "--", ":", "-.", (0, (5, 1, 1, 1, 1, 1))]
+    styles = [dict(color=f"C{fusions.index(by_label[lab].training)}", group=rank(by_label[lab]),
+                   linestyle=lines[rank(by_label[lab]) % len(lines)]) for lab, _ in runs]
+    return runs, styles
+
+
 def phase_maps(per_episode, maps_dir):
     """Per phase (task order): the mean over episodes of each episode's mean frame and
     mean eq. (heatmap). -> [(name, episodes, rgb (S, S, 3) uint8, heat (h, w))]."""
@@ -705,7 +728,8 @@ def write_report(runner, plan, interp, videos, sheet):
         table, named = experiment_table(runner, exp, conds)
         fig = f"{exp}.png"
         if named:
-            report.plot_eval(named, os.path.join(runner.out, fig), title=titles[exp])
+            runs, styles = figure_order(exp, conds, named)
+            report.plot_eval(runs, os.path.join(runner.out, fig), title=titles[exp], styles=styles)
         table["figure"] = fig if named else None
         doc["experiments"][exp] = table
         md += experiment_markdown(titles[exp], exp, conds, table, fig if named else None,
