@@ -148,7 +148,7 @@ def test_plan_folder_names_match_reproduce_sh_and_cover_the_issue():
 def test_perturbation_figure_stands_condition_by_condition():
     """figure_order: the perturbation bars go clean, each perturbation alone, all of them,
     SO-TA then concat within each; one colour per fusion, one group per condition; the
-    other experiments keep the plan's order."""
+    ablation keeps the plan's order, grouped by fusion, in the same colours."""
     plan = ex.build_plan()
     conds = plan["perturbation"]
     named = [(c.label, [{"seed": 0, "success": True}]) for c in conds]
@@ -162,7 +162,16 @@ def test_perturbation_figure_stands_condition_by_condition():
     # a condition that did not run yet leaves no hole and no error
     runs2, styles2 = ex.figure_order("perturbation", conds, named[1:])
     assert len(runs2) == len(styles2) == 9
-    assert ex.figure_order("fusion", plan["fusion"], named[:2]) == (named[:2], None)
+    # the ablation groups by fusion, its colours the same as the perturbation's
+    abl = plan["ablation"]
+    named = [(c.label, [{"seed": 0, "success": True}]) for c in abl]
+    runs, styles = ex.figure_order("ablation", abl, named)
+    assert runs == named
+    assert [st["color"] for st in styles] == ["C1"] * 4 + ["C0"] * 3
+    assert [st["group"] for st in styles] == ["concat"] * 4 + ["sota"] * 3
+    fus = [(c.label, []) for c in plan["fusion"]]
+    assert [st["color"] for st in ex.figure_order("fusion", plan["fusion"], fus)[1]] == \
+        ["C0", "C2", "C1"]
 
 
 def test_phase_aggregation_by_hand():

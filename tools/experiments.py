@@ -562,27 +562,39 @@ def experiment_table(runner, exp, conds):
     return {"conditions": rows, "pairs": pairs}, named
 
 
+# one colour per fusion in every figure, so that a bar reads the same across experiments
+FUSION_COLORS = {"sota": "C0", "concat": "C1", "ca": "C2"}
+LINE_STYLES = ["-", "--", ":", "-.", (0, (5, 1, 1, 1, 1, 1))]
+
+
 def figure_order(exp, conds, named):
-    """The bars of an experiment's figure: in the plan's order, except the perturbation
-    experiment's, which stand condition by condition (clean, each perturbation alone, all
-    together), the two fusions side by side, a colour per fusion and a line style per
-    condition. -> (runs, styles) for lib.report.plot_eval."""
-    if exp != "perturbation":
-        return named, None
+    """The bars of an experiment's figure, a colour per fusion (FUSION_COLORS). The
+    perturbation experiment's stand condition by condition (clean, each perturbation
+    alone, all together), the two fusions side by side, a line style per condition; the
+    ablation's in the plan's order, grouped by fusion; the fusion comparison's as
+    planned. -> (runs, styles) for lib.report.plot_eval."""
     by_label = {c.label: c for c in conds}
-    singles = list(_stage("01_collect").PERTURBATIONS)
+    fusion = [by_label[lab].training.fusion for lab, _ in named]
+    if exp == "perturbation":
+        singles = list(_stage("01_collect").PERTURBATIONS)
 
-    def rank(c):                            # clean 0, each alone 1.., all of them last
-        return 0 if not c.perturb else 1 + singles.index(c.perturb[0]) \
-            if len(c.perturb) == 1 else 1 + len(singles)
+        def rank(c):                        # clean 0, each alone 1.., all of them last
+            return 0 if not c.perturb else 1 + singles.index(c.perturb[0]) \
+                if len(c.perturb) == 1 else 1 + len(singles)
 
-    fusions = [SOTA, CONCAT]
-    runs = sorted(named, key=lambda lr: (rank(by_label[lr[0]]),
-                                         fusions.index(by_label[lr[0]].training)))
-    lines = ["-", "--", ":", "-.", (0, (5, 1, 1, 1, 1, 1))]
-    styles = [dict(color=f"C{fusions.index(by_label[lab].training)}", group=rank(by_label[lab]),
-                   linestyle=lines[rank(by_label[lab]) % len(lines)]) for lab, _ in runs]
-    return runs, styles
+        order = list(FUSION_COLORS)
+        runs = sorted(named, key=lambda lr: (rank(by_label[lr[0]]),
+                                             order.index(by_label[lr[0]].training.fusion)))
+        return runs, [dict(color=FUSION_COLORS[by_label[lab].training.fusion],
+                           group=rank(by_label[lab]),
+                           linestyle=LINE_STYLES[rank(by_label[lab]) % len(LINE_STYLES)])
+                      for lab, _ in runs]
+    if exp == "ablation":
+        within = [fusion[:i].count(f) for i, f in enumerate(fusion)]
+        return named, [dict(color=FUSION_COLORS[f], group=f,
+                            linestyle=LINE_STYLES[k % len(LINE_STYLES)])
+                       for f, k in zip(fusion, within)]
+    return named, [dict(color=FUSION_COLORS[f]) for f in fusion]
 
 
 def phase_maps(per_episode, maps_dir):
