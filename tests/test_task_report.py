@@ -113,5 +113,9 @@ def test_lead_trace_logs_what_the_env_did():
         lead_x = e["target"][0] - e["tcp"][0]
         assert 0.0 < lead_x < 0.002                          # moving towards it, not there
         assert "lead x" in lt.trace_line(e) and e["status"] == "running"
+        # the peg has a target point: the logged offset is the task's own, as a length
+        off = env.task.target_offset_m()
+        assert e["offset"] == pytest.approx(float(np.hypot(*off)))
+        assert f"off {1000 * e['offset']:5.2f} mm" in lt.trace_line(e)
     finally:
         env.close()
