@@ -579,8 +579,11 @@ def figure_order(exp, conds, named):
         singles = list(_stage("01_collect").PERTURBATIONS)
 
         def rank(c):                        # clean 0, each alone 1.., all of them last
-            return 0 if not c.perturb else 1 + singles.index(c.perturb[0]) \
-                if len(c.perturb) == 1 else 1 + len(singles)
+            if not c.perturb:
+                return 0
+            if len(c.perturb) == 1:
+                return 1 + singles.index(c.perturb[0])
+            return 1 + len(singles)
 
         order = list(FUSION_COLORS)
         runs = sorted(named, key=lambda lr: (rank(by_label[lr[0]]),
