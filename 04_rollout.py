@@ -705,7 +705,7 @@ def run(args):
         print_summary(analyze(args.out, n_sim=args.n_sim), args.out)
         return
     perturb = parse_list(args.perturb, set(C.PERTURBATIONS), "--perturb")
-    extra_mask = parse_list(args.mask, {"image", "force", "pose"}, "--mask")
+    extra_mask = parse_list(args.mask, set(sota.MASKABLE), "--mask")
     if args.latency:
         run_latency(args, extra_mask)
         return

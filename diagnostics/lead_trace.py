@@ -79,14 +79,13 @@ def main(argv=None):
     if not os.path.exists(args.ckpt):
         ap.error(f"--ckpt {args.ckpt}: file not found")
     import torch
+    import sota
+    from lib.eval_cli import parse_list
     from lib.eval_files import RolloutError, load_checkpoint
     C, R = import_stage("01_collect"), import_stage("04_rollout")
     torch.set_num_threads(1)
-    extra = [m for m in args.mask.split(",") if m.strip()]
-    bad = [m for m in extra if m not in ("force", "image", "pose")]
-    if bad:
-        ap.error(f"--mask: unknown input {bad[0]!r}; choose from force, image, pose")
-    try:
+    try:                                    # the same checks as 04_rollout's --mask
+        extra = parse_list(args.mask, set(sota.MASKABLE), "--mask")
         policy, normalizer, ckpt, mask = load_checkpoint(args.ckpt, extra_mask=extra)
     except RolloutError as e:
         ap.error(str(e))

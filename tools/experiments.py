@@ -588,10 +588,10 @@ def figure_order(exp, conds, named):
         order = list(FUSION_COLORS)
         runs = sorted(named, key=lambda lr: (rank(by_label[lr[0]]),
                                              order.index(by_label[lr[0]].training.fusion)))
-        return runs, [dict(color=FUSION_COLORS[by_label[lab].training.fusion],
-                           group=rank(by_label[lab]),
-                           linestyle=LINE_STYLES[rank(by_label[lab]) % len(LINE_STYLES)])
-                      for lab, _ in runs]
+        ranks = [rank(by_label[lab]) for lab, _ in runs]
+        return runs, [dict(color=FUSION_COLORS[by_label[lab].training.fusion], group=k,
+                           linestyle=LINE_STYLES[k % len(LINE_STYLES)])
+                      for (lab, _), k in zip(runs, ranks)]
     if exp == "ablation":
         within = [fusion[:i].count(f) for i, f in enumerate(fusion)]
         return named, [dict(color=FUSION_COLORS[f], group=f,
