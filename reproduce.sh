@@ -83,11 +83,14 @@ case "$TASK" in
     # press; and the TCP's height as a pose input: from the off-axis wrist camera the
     # socket's x and the hand's height look alike (diagnostics/parallax.py)
     PRE_FLAGS=(--pad-after 15 --extra height)
-    # an encoder pretrained on the socket's offset (privileged labels of the training
-    # episodes; a step the paper does not have), frozen while the policy trains
+    # an encoder pretrained on the demonstration's own future displacement (its last TCP
+    # xy, the plug seated, minus the current one: recorded poses only), through a head
+    # affine in the TCP's height, so that the features need only say where the socket is
+    # in the image and not guess the height that the off-axis view confounds with x;
+    # frozen while the policy trains, its tokens cached at 4 augmentation shifts
     ENCODER="$RUNS/${TASK}_encoder/encoder.pt"
-    ENCODER_FLAGS=(--labels scene)
-    TRAIN_FLAGS=(--start-weight 4 --init-encoder "$ENCODER" --freeze-encoder);;
+    ENCODER_FLAGS=(--labels demo-end --height-head)
+    TRAIN_FLAGS=(--start-weight 4 --init-encoder "$ENCODER" --freeze-encoder --feature-cache 4);;
   erase)
     # the last 15 windows of each demonstration: the expert lifts within 10 steps of the
     # last mark, so without them no window observes a clean surface and the moment to
