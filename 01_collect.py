@@ -71,7 +71,7 @@ from lib.collection import RETRY_SEED_STRIDE, collect, resume_mismatch  # noqa: 
 from lib.episode_files import (EPISODE_FORMAT, EPISODE_KEYS, META_KEYS,  # noqa: F401
                                OPTIONAL_FORMAT, SCHEMA_VERSION, EpisodeError, episode_path,
                                existing_episode_meta, load_episode, save_episode)
-from lib.recovery import LIFT_KICK_P, RECOVERY_KICK_P, lift_kick, recovery_kick  # noqa: F401  (not in the paper)
+from lib.recovery import RECOVERY_KICK_P, recovery_kick  # noqa: F401  (not in the paper)
 
 # ----------------------------------------------------------------------------- config
 PHASES = ("approach", "search", "insertion", "done")
@@ -327,9 +327,6 @@ class Task(abc.ABC):
     max_z_lead_m = None
     # How far above its start height 04_rollout lets a target rise (m); None: no ceiling.
     max_rise_m = None
-    # Whether the task's expert can resume after 01_collect --lift-noise-mm raises its
-    # target in contact (its expert then has a `lifted(exec_pos)` method; lib/recovery.py).
-    expert_resumes_after_lift = False
     # Analysis only (never observed): world xy (m) of the scene's look-alikes of the
     # target, which a task that places them sets in build or add_perturbations
     # (diagnostics/perturb_ends.py measures where rollouts end against them).
@@ -647,24 +644,20 @@ def make_env(task="peg", seed=0, image_size=IMAGE_SIZE_PX, perturb=(), gui=False
 # reader are lib/episode_files.py, a collection of many is lib/collection.py.
 def run_episode(task="peg", seed=0, image_size=IMAGE_SIZE_PX, perturb=(), timeout_s=TIMEOUT_S,
                 force_limit_n=FORCE_LIMIT_N, env=None, clearance_m=None, recovery_noise_m=0.0,
-                search_noise_m=0.0, lift_noise_m=0.0):
+                search_noise_m=0.0):
     """Roll the expert out once. -> (arrays, meta). Step k holds obs_k and action_k;
     the last step is the terminal observation, its action recorded, never executed.
     recovery_noise_m / search_noise_m > 0 kick the executed targets of the approach / the
-    touch search (lib/recovery.py) and add arrays["exec_pos"]; lift_noise_m > 0 lifts the
-    executed target in contact, for an expert that resumes after a lift (`expert.lifted`).
-    The kicks have their own random streams, seeded by `seed`."""
+    touch search (lib/recovery.py) and add arrays["exec_pos"]; the kicks have their
+    own random stream, seeded by `seed`."""
     own = env is None
     env = env or make_env(task, seed, image_size, perturb, timeout_s=timeout_s,
                           force_limit_n=force_limit_n, clearance_m=clearance_m)
     obs = env.reset(seed)
     expert = env.expert()
-    if lift_noise_m > 0 and not env.task.expert_resumes_after_lift:
-        raise ValueError(f"lift noise: the {env.task_name} expert cannot resume after a lift")
     rec = {k: [] for k in EPISODE_KEYS}
     kick_rng = np.random.default_rng([int(seed), 0xDA27])
-    lift_rng = np.random.default_rng([int(seed), 0x11F7])   # its own: the xy kicks stay as they were
-    exec_log, n_kicks, n_lifts = [], 0, 0
+    exec_log, n_kicks = [], 0
     n_search = 0
     first_contact = None
     while True:
@@ -678,12 +671,6 @@ def run_episode(task="peg", seed=0, image_size=IMAGE_SIZE_PX, perturb=(), timeou
             exec_pos[:2] += kick
             expert.pos[:2] += kick          # the expert goes on from the executed target
             n_kicks += 1
-        lift = lift_kick(lift_rng, lift_noise_m, agreed) if lift_noise_m > 0 else None
-        if lift is not None:
-            exec_pos = exec_pos.copy()
-            exec_pos[2] += lift
-            expert.lifted(exec_pos)         # ... and from the raised target
-            n_lifts += 1
         exec_log.append(exec_pos)
         if first_contact is None and obs["phase"] >= 1:
             first_contact = len(rec["t"])
@@ -696,7 +683,7 @@ def run_episode(task="peg", seed=0, image_size=IMAGE_SIZE_PX, perturb=(), timeou
             break
         obs = env.step(exec_pos, quat, grip)
     arrays = {k: np.array(rec[k], dtype) for k, (dtype, _) in EPISODE_FORMAT.items()}
-    noisy = recovery_noise_m > 0 or search_noise_m > 0 or lift_noise_m > 0
+    noisy = recovery_noise_m > 0 or search_noise_m > 0
     if noisy:
         arrays["exec_pos"] = np.array(exec_log, np.float64)
     # first-contact spike: the largest force in the 0.5 s around the first contact step
@@ -714,8 +701,6 @@ def run_episode(task="peg", seed=0, image_size=IMAGE_SIZE_PX, perturb=(), timeou
     if noisy:
         meta.update(recovery_noise_m=float(recovery_noise_m), search_noise_m=float(search_noise_m),
                     recovery_kicks=n_kicks)
-    if lift_noise_m > 0:
-        meta.update(lift_noise_m=float(lift_noise_m), lift_kicks=n_lifts)
     meta.update(env.task.episode_metrics())
     if own:
         env.close()
@@ -737,7 +722,7 @@ def main(argv=None):
     s = collect(args.task, args.episodes, args.out, args.seed, args.workers, args.image_size, perturb,
                 args.keep_failures, args.max_attempts, args.timeout, progress=not args.no_progress,
                 clearance_m=clearance_m, recovery_noise_m=args.recovery_noise_mm * 1e-3,
-                search_noise_m=args.search_noise_mm * 1e-3, lift_noise_m=args.lift_noise_mm * 1e-3)
+                search_noise_m=args.search_noise_mm * 1e-3)
     print(json.dumps(s, indent=2))
     return 0
 

@@ -350,34 +350,6 @@ def episode_windows(L, T_w=T_W, T_h=T_H, pad_after=0):
     return obs_idx.astype(np.int32).reshape(P, T_w), act_idx.astype(np.int32).reshape(P, T_h)
 
 
-# A lift kick (01_collect --lift-noise-mm, lib/recovery.py) raises the executed target at
-# step k, and the expert goes on from there. A chunk that starts before k and runs past it
-# would ask the policy to predict the kick from observations that cannot show it, and for
-# the first LIFT_SETTLE_STEPS after it the TCP is still rising to the raised target, so
-# lead_z labels say "the target is above me" while the pose history shows a rise: a
-# runaway lift to learn. Those windows are dropped; the descent after them is kept.
-LIFT_SETTLE_STEPS = 3
-
-
-def lift_kicked_steps(action_pos, exec_pos):
-    """Steps whose executed target was raised above the expert's (lift kicks), from the
-    recorded arrays; xy kicks leave z alone, so they never count."""
-    if exec_pos is None:
-        return np.zeros(0, np.int64)
-    dz = np.asarray(exec_pos, np.float64)[:, 2] - np.asarray(action_pos, np.float64)[:, 2]
-    return np.flatnonzero(dz > 0)
-
-
-def windows_clear_of_lifts(first_steps, kicked, T_h=T_H, settle=LIFT_SETTLE_STEPS):
-    """(P,) chunk first steps i, kicked steps k -> (P,) bool: the windows to keep, those
-    with no k in i <= k < i + T_h - 1 (the kick inside the chunk, rows after it too) and
-    none with k < i <= k + settle (the rise right after it)."""
-    i = np.asarray(first_steps)[:, None]
-    k = np.asarray(kicked)[None, :]
-    bad = ((i <= k) & (k < i + T_h - 1)) | ((k < i) & (i <= k + settle))
-    return ~bad.any(axis=1)
-
-
 def window_steps(i, T_w=T_W):
     """Steps observed by the window ending at step i (the same rule as episode_windows;
     i = 0, before any increment exists, repeats step 0)."""
@@ -626,10 +598,6 @@ def _read_all(files, frames_path, image_size, T_w, T_h, keep_failed, progress, p
                       "action_gripper", "wrench"):
                 cols[k].append(arrays[k])
             o, a = episode_windows(L, T_w, T_h, pad_after)
-            kicked = lift_kicked_steps(arrays["action_pos"], arrays.get("exec_pos"))
-            if len(kicked):
-                keep = windows_clear_of_lifts(a[:, 0], kicked, T_h)
-                o, a = o[keep], a[keep]
             pairs["obs_idx"].append(o + n)  # global row indices into the per-step arrays
             pairs["act_idx"].append(a + n)
             pairs["pair_episode"].append(np.full(len(o), e))

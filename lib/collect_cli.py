@@ -42,10 +42,6 @@ def parse_args(argv=None):
     ap.add_argument("--search-noise-mm", type=float, default=0.0,
                     help="recovery demonstrations in the touch search: sd (mm, per xy axis) of the "
                          f"kicks on {C.RECOVERY_KICK_P:.0%}% of its steps (0 = none)")
-    ap.add_argument("--lift-noise-mm", type=float, default=0.0,
-                    help="recovery demonstrations after a lift (erase): the largest lift (mm) of the "
-                         f"executed target in contact, on {C.LIFT_KICK_P:.0%}% of its steps; the "
-                         "expert comes back down onto the ink that is left (0 = none)")
     ap.add_argument("--gui", action="store_true", help="watch one episode in the PyBullet GUI (no saving)")
     ap.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     return ap.parse_args(argv)
@@ -69,10 +65,4 @@ def check_args(args):
     for flag, v in (("--recovery-noise-mm", args.recovery_noise_mm), ("--search-noise-mm", args.search_noise_mm)):
         if not 0.0 <= v <= 10.0:
             raise SystemExit(f"error: {flag} must be in [0, 10], got {v}")
-    if not 0.0 <= args.lift_noise_mm <= 50.0:
-        raise SystemExit(f"error: --lift-noise-mm must be in [0, 50], got {args.lift_noise_mm}")
-    if args.lift_noise_mm > 0 and not C.task_class(args.task).expert_resumes_after_lift:
-        raise SystemExit(f"error: --lift-noise-mm: the {args.task} expert cannot resume after a "
-                         "lift (tasks whose expert can: "
-                         f"{', '.join(t for t in C.TASKS if C.task_class(t).expert_resumes_after_lift)})")
     return perturb, clearance_m

@@ -1,9 +1,8 @@
 """Recovery demonstrations (DART, Laskey et al. 2017), not in the paper: the kicks that
 01_collect's run_episode gives the executed target with --recovery-noise-mm (the
-approach), --search-noise-mm (the touch search) and --lift-noise-mm (a lift off the
-surface in contact, for an expert that can resume after one: erase). Off by default;
-01_collect keeps the names (`01_collect.recovery_kick`, `01_collect.lift_kick`), and
-02_preprocess reads the executed targets (exec_pos) they leave in an episode.
+approach) and --search-noise-mm (the touch search). Off by default; 01_collect keeps the
+names (`01_collect.recovery_kick`), and 02_preprocess reads the executed targets
+(exec_pos) they leave in an episode.
 """
 
 # A scripted expert's approach is a smooth servo, so after its first move the pose
@@ -34,23 +33,3 @@ def recovery_kick(rng, sigma_m, step, phase):
     if not first_move and rng.random() >= RECOVERY_KICK_P:
         return None
     return rng.normal(0.0, sigma_m[phase], 2)
-
-
-# A policy that wipes lifts off now and then with ink still on the surface, and from
-# there it is in states no demonstration visits: the expert lifts only once the surface is
-# clean (docs/notebook/erase.md). A lift kick raises the executed target in contact by
-# U(LIFT_MIN_FRAC, 1) times the given height, on LIFT_KICK_P of the steps where the expert
-# and the task agree that the tool is in contact (phase 1). The expert resumes from the
-# raised target (`expert.lifted`): it comes back down onto the ink that is left, presses
-# and wipes on, and those steps are what the kick adds to the labels. The kick itself is
-# never a label (the row of the kicked step is the expert's own target, as for the xy kicks).
-LIFT_KICK_P = 0.02
-LIFT_MIN_FRAC = 0.25
-
-
-def lift_kick(rng, lift_m, phase):
-    """Upward kick (m, world z) added to the executed target, or None. lift_m: the largest
-    lift (m); phase: the agreed phase (lifts only in contact, phase 1)."""
-    if lift_m <= 0 or phase != 1 or rng.random() >= LIFT_KICK_P:
-        return None
-    return float(lift_m * rng.uniform(LIFT_MIN_FRAC, 1.0))

@@ -259,7 +259,6 @@ class EraseTask(C.Task):
     # (3-4 cm over the surface top; 5 mm still clear of the 2 cm retreat), so that a policy
     # that lifts with ink left comes back down (docs/choices.md, --max-rise).
     max_rise_m = -0.005
-    expert_resumes_after_lift = True       # EraseExpert.lifted
 
     def tool_xml(self):
         return eraser_tool_xml()
@@ -463,7 +462,6 @@ class EraseExpert:
     press_gain = 0.3             # standing still, the loop may be faster
     press_tol_n = 0.4            # preload reached: start sliding
     max_depth_step_m = 0.0005    # the loop moves the target at most 0.5 mm a step
-    release_quiet_steps = 3      # after a lift (lifted): quiet steps before contact counts
     line_half_cover_m = PAD_HALF_M[1] - 0.004
     line_overrun_m = 0.003
 
@@ -484,20 +482,6 @@ class EraseExpert:
         self.h_cmd = None                    # commanded height above the estimated surface
         self.passes = 1
         self.normal_log = []                 # F/T normal force per erase step (N)
-        self.release_steps = 0               # after a lift: steps left before contact counts
-
-    def lifted(self, exec_pos):
-        """01_collect --lift-noise-mm raised the executed target to exec_pos while the pad
-        wiped (lib/recovery.py): go on from there as from a start, over the ink that is
-        left: replan the raster from here, come back down at the touch speed, press, wipe.
-        As the pad leaves the surface the force rings for a step or two (a 1 N reading a
-        step after the release, measured), so contact counts again only after
-        release_quiet_steps below contact_force_n in a row."""
-        self.pos = np.array(exec_pos, np.float64)
-        self.stage = "approach"
-        self.path = self._plan(self.est.coords(self.pos)[:2])
-        self.ell, self.h_cmd = 0.0, None
-        self.release_steps = self.release_quiet_steps
 
     # --- the raster
     def _plan(self, from_su):
@@ -572,14 +556,11 @@ class EraseExpert:
                     self.stage, self.h_cmd = "erase", h_goal
                 else:
                     self.pos[2] -= min(self.touch_speed_mps * dt, h - h_goal)
-            elif f_n > self.contact_force_n and not self.release_steps:
+            elif f_n > self.contact_force_n:
                 self.stage = "press"
                 self.h_cmd = self.est.coords(self.pos)[2]
                 self.press_steps = 0
             else:
-                # after a lift, contact counts again once the pad is quietly off the surface
-                self.release_steps = (self.release_quiet_steps if f_n > self.contact_force_n
-                                      else self.release_steps - 1) if self.release_steps else 0
                 self.pos[2] -= self.touch_speed_mps * dt
             if self.stage == "approach":
                 return self.pos.copy(), self.quat.copy(), self.grip, 0

@@ -167,31 +167,6 @@ def test_expert_erases_everything_and_retreats(seed):
     env.close()
 
 
-@pytest.mark.slow
-def test_lift_kicks_raise_the_target_and_the_expert_comes_back_down():
-    """01_collect --lift-noise-mm: on some steps in contact the executed target is raised
-    (z only) by 25-100% of the given height; the pad leaves the surface, the expert's next
-    label starts from the raised target and descends at its touch speed, and it still
-    erases everything. Before the first kick the episode is the clean one (the lifts have
-    their own random stream)."""
-    lift = 0.02
-    clean, _ = C.run_episode("erase", seed=2, image_size=8)
-    a, m = C.run_episode("erase", seed=2, image_size=8, lift_noise_m=lift)
-    assert m["success"] and m["marks_erased"] == 1.0 and m["max_force_n"] < C.FORCE_LIMIT_N
-    d = a["exec_pos"] - a["action_pos"]
-    kicked = np.flatnonzero(np.any(d != 0, axis=1))
-    assert len(kicked) == m["lift_kicks"] >= 1
-    np.testing.assert_array_equal(d[kicked, :2], 0.0)
-    assert np.all((d[kicked, 2] >= 0.25 * lift) & (d[kicked, 2] <= lift))
-    assert np.all(a["phase"][kicked] == 1)
-    dt = 1.0 / C.CONTROL_HZ
-    for k in kicked:
-        assert a["tcp_pos"][k + 1:k + 4, 2].max() - a["tcp_pos"][k, 2] > 0.003   # off the surface
-        np.testing.assert_allclose(a["exec_pos"][k, 2] - a["action_pos"][k + 1, 2],
-                                   E.EraseExpert.touch_speed_mps * dt, atol=1e-12)
-    np.testing.assert_array_equal(a["tcp_pos"][:kicked[0] + 1], clean["tcp_pos"][:kicked[0] + 1])
-
-
 def run_expert(seed, open_loop, timeout_s=20.0):
     """The erase expert on `seed`, with or without its F/T loop -> fraction erased."""
     env = make(seed, timeout_s=timeout_s)

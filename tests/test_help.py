@@ -25,7 +25,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 # script -> the flags its --help must list
 ENTRY_POINTS = {
-    "01_collect.py": ("--search-noise-mm", "--lift-noise-mm"),
+    "01_collect.py": ("--search-noise-mm",),
     "02_preprocess.py": ("--image-size", "--val-frac"),
     "03_train.py": ("--fusion",),
     "04_rollout.py": ("--ckpt",),

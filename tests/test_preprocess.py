@@ -194,24 +194,6 @@ def test_action_features_from_executed_targets():
     np.testing.assert_allclose(h, f, atol=1e-15)       # no kick: the plain labels
 
 
-def test_windows_clear_of_lifts_against_a_loop():
-    """A window is dropped when a lift kick falls inside its chunk with rows after it, or
-    up to LIFT_SETTLE_STEPS before its first step; checked window by window."""
-    T_h, settle = 16, pp.LIFT_SETTLE_STEPS
-    first = np.arange(1, 120)
-    kicked = np.array([20, 23, 90])
-    keep = pp.windows_clear_of_lifts(first, kicked, T_h)
-    for i, kp in zip(first, keep):
-        inside = any(i <= k <= i + T_h - 2 for k in kicked)
-        rising = any(i - settle <= k < i for k in kicked)
-        assert kp == (not inside and not rising), i
-    assert keep.sum() == len(first) - len(set(range(20 - 14, 26 + 1)) | set(range(90 - 14, 93 + 1)))
-    assert pp.windows_clear_of_lifts(first, np.zeros(0, int), T_h).all()
-    a = np.zeros((6, 3)); e = a.copy(); e[2, 2] = 0.01; e[4, :2] = 0.002   # a lift, an xy kick
-    np.testing.assert_array_equal(pp.lift_kicked_steps(a, e), [2])
-    assert len(pp.lift_kicked_steps(a, None)) == 0
-
-
 def test_build_dataset_uses_exec_pos_when_an_episode_has_it(tmp_path):
     a, m = synthetic_episode(0, 30, 8)
     e = a["action_pos"].copy()
