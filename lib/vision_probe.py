@@ -35,12 +35,11 @@ it to this encoder. About 1 min per 200 steps on one core.
 With --labels demo-end the offset is no longer the scene's: each frame is labelled with
 the demonstration's own future displacement, the TCP's xy at the demonstration's last
 step (the tool seated in the target) minus its xy at that frame. That needs only the
-recorded poses, as a real robot would log them, and is how the peg recipe pretrains its
-encoder (reproduce.sh); the connector's recipe uses the scene labels. With --labels
-demo-contact the label is the TCP's xy at the demonstration's first contact step (phase
-1, from the F/T) minus its xy now: where the tool touches down. For erase that is where
-the expert starts to wipe the blob, while its last step is the retreat above the last
-mark, so erase's recipe pretrains on it.
+recorded poses, as a real robot would log them, and is how every recipe in reproduce.sh
+pretrains its encoder (erase's over the approach and wiping frames, `--phases 0,1`; the
+connector's through --height-head). With --labels demo-contact the label is the TCP's xy
+at the demonstration's first contact step (phase 1, from the F/T) minus its xy now: where
+the tool touches down (tried for erase, docs/notebook/erase.md, and not kept).
 """
 import argparse
 import dataclasses
