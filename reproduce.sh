@@ -89,6 +89,10 @@ case "$TASK" in
     ENCODER_FLAGS=(--labels scene)
     TRAIN_FLAGS=(--start-weight 4 --init-encoder "$ENCODER" --freeze-encoder);;
   erase)
+    # lift kicks (up to 20 mm, on 2% of the steps in contact): the expert comes back down
+    # onto the ink that is left, which the clean demonstrations never show (a policy that
+    # lifts too early has only its own guess to come back by)
+    COLLECT_FLAGS=(--lift-noise-mm 20)
     # the last 15 windows of each demonstration: the expert lifts within 10 steps of the
     # last mark, so without them no window observes a clean surface and the moment to
     # lift (docs/notebook/erase.md, "the retreat was never in the training windows").
