@@ -82,7 +82,9 @@ case "$TASK" in
     # the last 15 windows of each demonstration, so that some window observes the seat
     # press; and the TCP's height as a pose input: from the off-axis wrist camera the
     # socket's x and the hand's height look alike (diagnostics/parallax.py)
-    PRE_FLAGS=(--pad-after 15 --extra height)
+    # The seat press as its own action column (the target's z minus the measured TCP's):
+    # the seat needs 4.5-5 N and the abort is at 5 N, half a millimetre of lead at K_z
+    PRE_FLAGS=(--pad-after 15 --extra height lead_z)
     # an encoder pretrained on the demonstration's own future displacement (its last TCP
     # xy, the plug seated, minus the current one: recorded poses only), through a head
     # affine in the TCP's height, so that the features need only say where the socket is
