@@ -4,7 +4,7 @@
 #   -> 04 evaluate on held-out seeds -> 05 explain one held-out episode,
 # then a final report with each stage's share of the wall time. The task is peg unless
 # TASK says otherwise (TASK=connector or TASK=erase: the same stages, with the task's
-# recipe flags below; the peg and the connector add one stage, their encoder pretraining).
+# recipe flags below; each task's recipe adds one stage, its encoder pretraining).
 #
 #   bash reproduce.sh              # the quick reproduction (SO-TA only)
 #   TASK=connector bash reproduce.sh cutoff
