@@ -119,8 +119,9 @@ stage collect "$PY" 01_collect.py --task "$TASK" --episodes "$EPISODES" --out "$
       --workers "$WORKERS" --image-size "$IMAGE_SIZE" "${COLLECT_FLAGS[@]}"
 stage preprocess "$PY" 02_preprocess.py --raw "$DATA" --out "$DATA/dataset.npz" --image-size "$IMAGE_SIZE" \
       "${PRE_FLAGS[@]}"
-# the encoder learns from the first 85% of the demonstrations, all of the training split
-# (02_preprocess holds out a tenth): 170 of 200, the number every recorded result used
+# the encoder learns from the first training episodes, as many as 85% of the
+# demonstrations (02_preprocess holds out a tenth): 170 of the 180 training episodes of
+# 200, the number every recorded result used
 ENCODER_TRAIN=$((EPISODES * 17 / 20))
 if [ -n "$ENCODER" ] && [ ! -f "$ENCODER" ]; then
   stage pretrain_encoder "$PY" lib/vision_probe.py --data "$DATA/dataset.npz" --init --supervised "$ENCODER_STEPS" \
