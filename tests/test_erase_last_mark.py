@@ -1,0 +1,42 @@
+"""Tests of diagnostics/erase_last_mark.py's per-seed summary on a trace built by hand:
+the step of the last erasure, the left mark's rank from the blob centre, the TCP's
+closest approach to it and the force while over it, and the shares after the last
+erasure (every figure worked out below from the trace itself)."""
+import numpy as np
+
+import diagnostics.erase_last_mark as L
+
+
+def _step(left, tcp_xy, force, seen=False, ink=0):
+    return dict(left=np.array(left), tcp=np.r_[tcp_xy, 0.1], seen=seen, ink_px=ink, force=force)
+
+
+def test_summary_of_a_hand_made_trace():
+    # three marks on a line from the blob centre at x = 0: 10, 20 and 30 mm out
+    marks = np.array([[0.010, 0.0, 0.1], [0.020, 0.0, 0.1], [0.030, 0.0, 0.1]])
+    centre = np.array([0.0, 0.0, 0.1])
+    trace = [
+        _step([1, 1, 1], (0.010, 0.0), 3.0),
+        _step([0, 1, 1], (0.020, 0.0), 3.0),            # mark 0 erased here (step 1)
+        _step([0, 0, 1], (0.027, 0.0), 1.5),            # mark 1 erased here (step 2): the last
+        _step([0, 0, 1], (0.033, 0.004), 0.2, seen=True, ink=5),
+        _step([0, 0, 1], (0.050, 0.0), 0.0, ink=3),
+    ]
+    r = L.summarize_seed(dict(seed=7, reason="timeout"), trace, marks, centre)
+    assert r["n_left"] == 1 and r["last_erase_step"] == 2 and r["steps"] == 5
+    (m,) = r["left"]
+    assert m["rank"] == 3                                     # the outermost of three
+    assert np.isclose(m["closest_mm"], 3.0)                   # step 2: 3 mm short of it
+    # within 5 mm of it: step 2 only (3 mm, 1.5 N); step 3 is sqrt(3^2 + 4^2) = 5 mm away, not < 5
+    assert np.isclose(m["force_near_n"], 1.5)
+    # after the last erasure: steps 2, 3, 4
+    assert np.isclose(r["seen_after"], 1 / 3)
+    assert np.isclose(r["ink_after"], 2 / 3)
+    assert np.isclose(r["contact_after"], 1 / 3)              # 1.5 N > 0.5 N; 0.2 and 0 not
+
+
+def test_a_clean_trace_leaves_nothing():
+    marks = np.array([[0.01, 0.0, 0.1]])
+    trace = [_step([1], (0.0, 0.0), 0.0), _step([0], (0.01, 0.0), 3.0)]
+    r = L.summarize_seed(dict(seed=1, reason="success"), trace, marks, np.zeros(3))
+    assert r["n_left"] == 0 and r["left"] == [] and r["last_erase_step"] == 1
