@@ -39,7 +39,10 @@ recorded poses, as a real robot would log them, and is how every recipe in repro
 pretrains its encoder (erase's over the approach and wiping frames, `--phases 0,1`; the
 connector's through --height-head). With --labels demo-contact the label is the TCP's xy
 at the demonstration's first contact step (phase 1, from the F/T) minus its xy now: where
-the tool touches down (tried for erase, docs/notebook/erase.md, and not kept).
+the tool touches down (tried for erase, docs/notebook/erase.md, and not kept). With
+--labels demo-extent each frame has four labels, how far the demonstration's TCP will
+still go in +x, +y, -x and -y (the largest and smallest of its future xy minus its xy
+now): for erase, the extent of the ink left, which the outermost marks set.
 """
 import argparse
 import dataclasses
@@ -103,17 +106,39 @@ def demo_contact_positions(ds, episodes):
     return out
 
 
-LABELS = {"demo-end": demo_end_positions, "demo-contact": demo_contact_positions}
+def demo_extent_labels(ds, episodes):
+    """{dataset episode index: (steps, 4) per-step labels (m)}: from each step on, how far
+    the demonstration's TCP will still go, the largest and the smallest of its future x
+    and y minus its xy now, ordered (x_max, y_max, x_min, y_min) so that x and y
+    alternate. A raster over a blob reaches every mark within the pad's half width, so
+    the extent of what is left of the raster is the extent of the ink left, as the
+    recorded poses alone say it (erase: the outermost marks are the ones a policy leaves,
+    docs/notebook/erase.md, 2026-12-23 evening)."""
+    out = {}
+    for e in episodes:
+        xy = np.asarray(ds.tcp_pos[np.flatnonzero(ds.episode == e), :2], float)
+        hi = np.maximum.accumulate(xy[::-1], axis=0)[::-1]      # max over steps k..end
+        lo = np.minimum.accumulate(xy[::-1], axis=0)[::-1]
+        out[e] = np.c_[hi - xy, lo - xy]
+    return out
+
+
+LABELS = {"demo-end": demo_end_positions, "demo-contact": demo_contact_positions,
+          "demo-extent": demo_extent_labels}
 
 
 def probe_frames(ds, episodes, holes, phases=(0,)):
     """The steps of `episodes` in `phases` (default: the approach) -> (step indices, target
-    offsets (n, 2) in mm)."""
+    offsets (n, 2) in mm). holes[e] is a target xy (m), or per-step labels (steps, k) in m
+    (demo_extent_labels), taken as they are."""
     idx, y = [], []
     for e in episodes:
-        steps = np.flatnonzero((ds.episode == e) & np.isin(ds.phase, phases))[::FRAME_STRIDE]
+        own = np.flatnonzero(ds.episode == e)
+        steps = own[np.isin(np.asarray(ds.phase)[own], phases)][::FRAME_STRIDE]
         idx.append(steps)
-        y.append(1000.0 * (holes[e][None, :] - ds.tcp_pos[steps, :2]))
+        lab = np.asarray(holes[e], float)
+        y.append(1000.0 * (lab[steps - own[0]] if lab.ndim == 2
+                           else lab[None, :] - ds.tcp_pos[steps, :2]))
     return np.concatenate(idx), np.concatenate(y)
 
 
@@ -139,6 +164,14 @@ def ridge_fit(X, Y, lam):
 
 def r2(y, yhat):
     return 1.0 - ((y - yhat) ** 2).sum(0) / ((y - y.mean(0)) ** 2).sum(0)
+
+
+def _by_axis(y, yhat):
+    """R^2 and RMSE (mm) of x and of y: label columns alternate x, y (an offset has one of
+    each, demo_extent_labels two), each axis the mean over its columns."""
+    r, rmse = r2(y, yhat), np.sqrt(((y - yhat) ** 2).mean(0))
+    return ((float(r[0::2].mean()), float(r[1::2].mean())),
+            (float(rmse[0::2].mean()), float(rmse[1::2].mean())))
 
 
 @torch.no_grad()
@@ -187,10 +220,9 @@ def probe(policy, ds, train_eps, val_eps, holes, phases=(0,), token="image", nor
     best = max(RIDGE_LAMBDAS, key=lambda lam: r2(y_tr[~inner], ridge_fit(
         X_tr[inner], y_tr[inner], lam)(X_tr[~inner])).mean())
     pred = ridge_fit(X_tr, y_tr, best)(X_va)
-    r = r2(y_va, pred)
-    rmse = np.sqrt(((y_va - pred) ** 2).mean(0))
-    return dict(r2_x=float(r[0]), r2_y=float(r[1]), rmse_x_mm=float(rmse[0]),
-                rmse_y_mm=float(rmse[1]), lam=best, n_train=len(i_tr), n_val=len(i_va),
+    r, rmse = _by_axis(y_va, pred)
+    return dict(r2_x=r[0], r2_y=r[1], rmse_x_mm=rmse[0], rmse_y_mm=rmse[1], lam=best,
+                n_train=len(i_tr), n_val=len(i_va),
                 target_std_mm=float(y_va.std(0).mean()))
 
 
@@ -224,10 +256,10 @@ class HeightHead(torch.nn.Module):
     diagnostics/parallax.py). With h given to the head, z only has to say where the
     target is in the image. The policy knows h too (02_preprocess --extra height)."""
 
-    def __init__(self, d, with_height=True):
+    def __init__(self, d, with_height=True, n_out=2):
         super().__init__()
-        self.w0 = torch.nn.Linear(d, 2)        # without the height: the plain linear head
-        self.w1 = torch.nn.Linear(d, 2, bias=False) if with_height else None
+        self.w0 = torch.nn.Linear(d, n_out)    # without the height: the plain linear head
+        self.w1 = torch.nn.Linear(d, n_out, bias=False) if with_height else None
 
     def forward(self, z, h):
         return self.w0(z) if self.w1 is None else self.w0(z) + h[:, None] * self.w1(z)
@@ -251,7 +283,7 @@ def supervised_probe(policy, ds, train_eps, val_eps, holes, steps, batch=32, lr=
     with torch.no_grad():
         tok_shape = enc.encode_frames(sota.frames_to_tensor(ds.frames[i_tr[:2]])).shape[1:]
     d = readout(torch.zeros(1, *tok_shape), how).shape[1]
-    head = HeightHead(d, with_height=height_head)
+    head = HeightHead(d, with_height=height_head, n_out=y_tr.shape[1])
     params = [q for q in enc.parameters() if q.requires_grad] + list(head.parameters())
     opt = torch.optim.AdamW(params, lr=lr, weight_decay=1e-4)
     g = np.random.default_rng(seed)
@@ -278,10 +310,9 @@ def supervised_probe(policy, ds, train_eps, val_eps, holes, steps, batch=32, lr=
     with torch.no_grad():
         Z = encode(enc, ds.frames[i_va]).reshape(len(i_va), *tok_shape)
         pred = head(readout(Z, how), h_va).numpy() * y_sd + y_mu
-    r = r2(y_va, pred)
-    rmse = np.sqrt(((y_va - pred) ** 2).mean(0))
-    return dict(r2_x=float(r[0]), r2_y=float(r[1]), rmse_x_mm=float(rmse[0]),
-                rmse_y_mm=float(rmse[1]), steps=int(steps), n_train=len(i_tr), n_val=len(i_va),
+    r, rmse = _by_axis(y_va, pred)
+    return dict(r2_x=r[0], r2_y=r[1], rmse_x_mm=rmse[0], rmse_y_mm=rmse[1], steps=int(steps),
+                n_train=len(i_tr), n_val=len(i_va),
                 target_std_mm=float(y_va.std(0).mean()), supervised=True)
 
 
@@ -307,13 +338,14 @@ def main(argv=None):
     p.add_argument("--readout", choices=("flat", "mean"), default="flat",
                    help="with --supervised: the head sees every patch token (flat) or their "
                         "mean (what uniform OT weights pass on to the policy)")
-    p.add_argument("--labels", choices=("scene", "demo-end", "demo-contact"), default="scene",
+    p.add_argument("--labels", choices=("scene", *LABELS), default="scene",
                    help="the offset each frame is labelled (and scored) with: 'scene' the target's "
                         "true position, rebuilt from the episode's seed (privileged); 'demo-end' the "
                         "TCP's xy at the demonstration's last step minus its xy now (the "
                         "demonstration's own future displacement, from recorded poses only); "
                         "'demo-contact' the TCP's xy at the demonstration's first contact step "
-                        "minus its xy now (where it touches down)")
+                        "minus its xy now (where it touches down); 'demo-extent' how far the "
+                        "demonstration's TCP will still go in +-x and +-y from now (four columns)")
     p.add_argument("--phases", default="0",
                    help="comma list of the phases whose frames are labelled (0 the approach, "
                         "1 contact: erase's wiping, ...); default the approach")

@@ -39,6 +39,7 @@ ENTRY_POINTS = {
     "tools/perturb_sheet.py": ("--help",),
     "tools/stats.py": ("--help",),
     "diagnostics/decisions.py": ("--ckpt",),
+    "diagnostics/encoder_height.py": ("--encoder",),
     "diagnostics/erase_last_mark.py": ("--ckpt",),
     "diagnostics/erase_visibility.py": ("--seeds",),
     "diagnostics/lead_trace.py": ("--help",),

@@ -105,7 +105,34 @@ def test_demo_labels_are_the_recorded_end_and_first_contact():
     np.testing.assert_array_equal(end[1], [18.0, 19.0])
     np.testing.assert_array_equal(touch[0], [6.0, 7.0])      # step 2, the first in contact
     np.testing.assert_array_equal(touch[1], [18.0, 19.0])    # never touched: its last step
-    assert set(vp.LABELS) == {"demo-end", "demo-contact"}
+    assert set(vp.LABELS) == {"demo-end", "demo-contact", "demo-extent"}
+
+
+def test_demo_extent_is_the_future_range_of_the_recorded_xy():
+    """demo-extent: from each step on, the largest and smallest future x and y minus the xy
+    now, (x_max, y_max, x_min, y_min), against a brute-force loop over the future steps;
+    probe_frames takes such per-step labels as they are (in mm), for the steps of the
+    asked phases only."""
+    rng = np.random.default_rng(3)
+
+    class DS:
+        episode = np.array([0] * 6 + [1] * 4)
+        phase = np.array([0, 0, 1, 1, 1, 2, 0, 1, 1, 2])
+        tcp_pos = rng.normal(size=(10, 3)) * 0.01
+    lab = vp.demo_extent_labels(DS, [0, 1])
+    for e in (0, 1):
+        xy = DS.tcp_pos[DS.episode == e, :2]
+        for k in range(len(xy)):
+            fut = xy[k:]
+            expect = [fut[:, 0].max() - xy[k, 0], fut[:, 1].max() - xy[k, 1],
+                      fut[:, 0].min() - xy[k, 0], fut[:, 1].min() - xy[k, 1]]
+            np.testing.assert_allclose(lab[e][k], expect, rtol=0, atol=1e-15)
+    assert (lab[0][-1] == 0).all()                          # the last step has no future
+    idx, y = vp.probe_frames(DS, [0, 1], lab, phases=(1,))
+    assert list(idx) == [2, 4, 7]                            # contact steps, every 2nd per episode
+    np.testing.assert_allclose(y, 1000 * np.array([lab[0][2], lab[0][4], lab[1][1]]))
+    r, rmse = vp._by_axis(y, y + np.array([0.0, 0.0, 1.0, 3.0]))
+    assert r[0] < 1 and rmse == pytest.approx((0.5, 1.5))   # x: columns 0, 2; y: 1, 3
 
 
 def test_height_head_is_linear_in_z_and_h_z_and_plain_without_height():
