@@ -53,7 +53,8 @@ def main(argv=None):
     ap.add_argument("--data", required=True, help="dataset.npz of 02_preprocess")
     ap.add_argument("--encoder", required=True, help="encoder.pt of lib/vision_probe.py --save-encoder")
     ap.add_argument("--train-episodes", type=int, default=170, help="episodes to fit the read-out on")
-    ap.add_argument("--lam", type=float, default=1.0, help="ridge penalty (per frame, on standardised features)")
+    ap.add_argument("--lam", type=float, default=1.0,
+                    help="ridge penalty (per frame, on standardised features)")
     args = ap.parse_args(argv)
     import torch
     torch.set_num_threads(1)

@@ -42,7 +42,8 @@ at the demonstration's first contact step (phase 1, from the F/T) minus its xy n
 the tool touches down (tried for erase, docs/notebook/erase.md, and not kept). With
 --labels demo-extent each frame has four labels, how far the demonstration's TCP will
 still go in +x, +y, -x and -y (the largest and smallest of its future xy minus its xy
-now): for erase, the extent of the ink left, which the outermost marks set.
+now): for erase, the extent of the ink left, which the outermost marks set (tried for
+erase instead of demo-end, and worse: docs/notebook/erase.md, 2026-12-23 evening).
 """
 import argparse
 import dataclasses
@@ -137,7 +138,7 @@ def probe_frames(ds, episodes, holes, phases=(0,)):
         steps = own[np.isin(np.asarray(ds.phase)[own], phases)][::FRAME_STRIDE]
         idx.append(steps)
         lab = np.asarray(holes[e], float)
-        y.append(1000.0 * (lab[steps - own[0]] if lab.ndim == 2
+        y.append(1000.0 * (lab[np.searchsorted(own, steps)] if lab.ndim == 2
                            else lab[None, :] - ds.tcp_pos[steps, :2]))
     return np.concatenate(idx), np.concatenate(y)
 
