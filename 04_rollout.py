@@ -406,6 +406,16 @@ class Episode:
             if not self.running:
                 break
 
+    def run(self):
+        """Start, then decide and act at batch 1 until success, the force abort or the
+        timeout -> result(). The caller closes the episode (its env is still open)."""
+        self.start()
+        while self.running:
+            t0 = time.perf_counter()
+            act, _ = self.runner.decide(self.noise())
+            self.act(act, time.perf_counter() - t0)
+        return self.result()
+
     def _step(self, pos, quat, grip):
         self.steps += 1
         self._observe(self.env.step(pos, quat, grip))
@@ -459,12 +469,7 @@ def rollout_episode(policy, normalizer, ckpt, seed, n_infer, n_action, timeout_s
                  max_z_lead_m=max_z_lead_m, max_xy_lead_m=max_xy_lead_m,
                  max_rise_m=max_rise_m)
     try:
-        ep.start()
-        while ep.running:
-            t0 = time.perf_counter()
-            act, _ = ep.runner.decide(ep.noise())
-            ep.act(act, time.perf_counter() - t0)
-        out = ep.result()
+        out = ep.run()
     finally:
         ep.close()
     if record:

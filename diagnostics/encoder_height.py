@@ -73,10 +73,7 @@ def main(argv=None):
     except TrainError as e:
         raise SystemExit(f"error: {e}")
     policy.eval()
-    names = ds.meta["episode_files"]
-    val_files = {os.path.basename(f) for f in ds.meta["val_episodes"]}
-    val_eps = np.array([i for i, f in enumerate(names) if f in val_files])
-    train_eps = np.array([i for i, f in enumerate(names) if f not in val_files])[: args.train_episodes]
+    train_eps, val_eps = V.split_episodes(ds, args.train_episodes)
     ends = V.demo_end_positions(ds, np.r_[train_eps, val_eps])
     end_z = {e: float(ds.tcp_pos[np.flatnonzero(ds.episode == e)[-1], 2]) for e in ends}
 

@@ -25,7 +25,6 @@ Run (about 1-2 min a seed for a timeout, one core):
 import argparse
 import os
 import sys
-import time
 
 import numpy as np
 
@@ -62,12 +61,7 @@ def traced_episode(ro, policy, normalizer, ckpt, seed, settings):
     ep = Traced(policy, normalizer, ckpt, seed, settings["n_infer"], settings["n_action"],
                 settings["timeout_s"], task=settings["task"], max_rise_m=settings["max_rise_m"])
     try:
-        ep.start()
-        while ep.running:
-            t0 = time.perf_counter()
-            act, _ = ep.runner.decide(ep.noise())
-            ep.act(act, time.perf_counter() - t0)
-        out = ep.result()
+        out = ep.run()
         task = ep.env.task
         marks, centre = task.marks_world.copy(), task.surface.point(*task.blob_centre_su)
     finally:

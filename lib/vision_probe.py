@@ -128,6 +128,17 @@ LABELS = {"demo-end": demo_end_positions, "demo-contact": demo_contact_positions
           "demo-extent": demo_extent_labels}
 
 
+def split_episodes(ds, n_train):
+    """(training, validation) dataset episode indices: the validation episodes are the
+    ones 02_preprocess held out (never fitted on), the training ones its first n_train
+    others."""
+    names = ds.meta["episode_files"]
+    val_files = {os.path.basename(f) for f in ds.meta["val_episodes"]}
+    val_eps = np.array([i for i, f in enumerate(names) if f in val_files])
+    train_eps = np.array([i for i, f in enumerate(names) if f not in val_files])[:n_train]
+    return train_eps, val_eps
+
+
 def probe_frames(ds, episodes, holes, phases=(0,)):
     """The steps of `episodes` in `phases` (default: the approach) -> (step indices, target
     offsets (n, 2) in mm). holes[e] is a target xy (m), or per-step labels (steps, k) in m
@@ -368,10 +379,7 @@ def main(argv=None):
         ds = pre.load_dataset(args.data)
     except pre.PreprocessError as e:
         raise SystemExit(f"error: --data: {e}")
-    names = ds.meta["episode_files"]
-    val_files = {os.path.basename(f) for f in ds.meta["val_episodes"]}
-    val_eps = np.array([i for i, f in enumerate(names) if f in val_files])
-    train_eps = np.array([i for i, f in enumerate(names) if f not in val_files])[: args.train_episodes]
+    train_eps, val_eps = split_episodes(ds, args.train_episodes)
     if args.supervised < 0:
         p.error(f"--supervised {args.supervised}: must be >= 0")
     if args.init_encoder and not args.init:
