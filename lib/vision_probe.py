@@ -44,6 +44,8 @@ the tool touches down (tried for erase, docs/notebook/erase.md, and not kept). W
 still go in +x, +y, -x and -y (the largest and smallest of its future xy minus its xy
 now): for erase, the extent of the ink left, which the outermost marks set (tried for
 erase instead of demo-end, and worse: docs/notebook/erase.md, 2026-12-23 evening).
+--labels demo-end-extent asks for both, six columns: the demo-end offset and the four
+extents.
 """
 import argparse
 import dataclasses
@@ -124,8 +126,18 @@ def demo_extent_labels(ds, episodes):
     return out
 
 
+def demo_end_extent_labels(ds, episodes):
+    """{dataset episode index: (steps, 6) per-step labels (m)}: the demo-end offset (where
+    the demonstration ends, minus the TCP's xy now) beside the four demo_extent_labels
+    columns, so that one head is asked both where the wiping ends and how far it still
+    reaches; x and y still alternate."""
+    end, ext = demo_end_positions(ds, episodes), demo_extent_labels(ds, episodes)
+    return {e: np.c_[end[e][None, :] - ds.tcp_pos[np.flatnonzero(ds.episode == e), :2], ext[e]]
+            for e in episodes}
+
+
 LABELS = {"demo-end": demo_end_positions, "demo-contact": demo_contact_positions,
-          "demo-extent": demo_extent_labels}
+          "demo-extent": demo_extent_labels, "demo-end-extent": demo_end_extent_labels}
 
 
 def split_episodes(ds, n_train):
@@ -357,7 +369,8 @@ def main(argv=None):
                         "demonstration's own future displacement, from recorded poses only); "
                         "'demo-contact' the TCP's xy at the demonstration's first contact step "
                         "minus its xy now (where it touches down); 'demo-extent' how far the "
-                        "demonstration's TCP will still go in +-x and +-y from now (four columns)")
+                        "demonstration's TCP will still go in +-x and +-y from now (four columns); "
+                        "'demo-end-extent' the demo-end offset beside those four (six columns)")
     p.add_argument("--phases", default="0",
                    help="comma list of the phases whose frames are labelled (0 the approach, "
                         "1 contact: erase's wiping, ...); default the approach")

@@ -105,7 +105,7 @@ def test_demo_labels_are_the_recorded_end_and_first_contact():
     np.testing.assert_array_equal(end[1], [18.0, 19.0])
     np.testing.assert_array_equal(touch[0], [6.0, 7.0])      # step 2, the first in contact
     np.testing.assert_array_equal(touch[1], [18.0, 19.0])    # never touched: its last step
-    assert set(vp.LABELS) == {"demo-end", "demo-contact", "demo-extent"}
+    assert set(vp.LABELS) == {"demo-end", "demo-contact", "demo-extent", "demo-end-extent"}
 
 
 def test_demo_extent_is_the_future_range_of_the_recorded_xy():
@@ -133,6 +133,11 @@ def test_demo_extent_is_the_future_range_of_the_recorded_xy():
     np.testing.assert_allclose(y, 1000 * np.array([lab[0][2], lab[0][4], lab[1][1]]))
     r, rmse = vp._by_axis(y, y + np.array([0.0, 0.0, 1.0, 3.0]))
     assert r[0] < 1 and rmse == pytest.approx((0.5, 1.5))   # x: columns 0, 2; y: 1, 3
+    both = vp.demo_end_extent_labels(DS, [0, 1])             # demo-end offset, then the extents
+    for e in (0, 1):
+        xy = DS.tcp_pos[DS.episode == e, :2]
+        np.testing.assert_allclose(both[e][:, :2], xy[-1] - xy, rtol=0, atol=1e-15)
+        np.testing.assert_array_equal(both[e][:, 2:], lab[e])
 
 
 def test_height_head_is_linear_in_z_and_h_z_and_plain_without_height():
