@@ -47,6 +47,37 @@ def band_table(h_mm, y, pred, bands=BANDS_MM):
     return rows
 
 
+def mean_tokens(policy, frames, batch=64):
+    """uint8 frames (n, H, W, 3) -> the encoder's mean patch token (n, d_model): what the
+    recipe's pretraining head read (vision_probe --readout mean)."""
+    import torch
+    import sota
+    with torch.no_grad():
+        return np.concatenate([policy.encode_frames(sota.frames_to_tensor(frames[a:a + batch]))
+                               .mean(1).float().numpy() for a in range(0, len(frames), batch)])
+
+
+def fit_readout(policy, ds, train_eps, lam):
+    """The height-affine read-out (W0 z + h W1 z + b, h the TCP's height above the
+    demonstration's end, standardised), ridge-fitted on train_eps' approach frames to the
+    demo-end labels (mm). -> dict: predict(Z, h_mm) -> (n, 2) mm; features(eps) -> (Z, h_mm,
+    labels) of those episodes' approach frames; y_train, the training labels."""
+    from lib import vision_probe as V
+    ends = V.demo_end_positions(ds, np.arange(int(ds.episode.max()) + 1))
+    end_z = {e: float(ds.tcp_pos[np.flatnonzero(ds.episode == e)[-1], 2]) for e in ends}
+
+    def features(eps):
+        i, y = V.probe_frames(ds, eps, ends, phases=(0,))
+        h = np.array([1000.0 * (ds.tcp_pos[k, 2] - end_z[ds.episode[k]]) for k in i])
+        return mean_tokens(policy, ds.frames[i]), h, y
+    Z_tr, h_tr, y_tr = features(train_eps)
+    mu, sd = h_tr.mean(), h_tr.std() + 1e-9
+    X = lambda Z, h: np.c_[Z, ((h - mu) / sd)[:, None] * Z]     # the height-affine read-out
+    f = V.ridge_fit(X(Z_tr, h_tr), y_tr, lam)
+    return dict(predict=lambda Z, h: f(X(Z, np.asarray(h, float))), features=features,
+                y_train=y_tr)
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0],
                                  formatter_class=argparse.ArgumentDefaultsHelpFormatter)
@@ -74,21 +105,10 @@ def main(argv=None):
         raise SystemExit(f"error: {e}")
     policy.eval()
     train_eps, val_eps = V.split_episodes(ds, args.train_episodes)
-    ends = V.demo_end_positions(ds, np.r_[train_eps, val_eps])
-    end_z = {e: float(ds.tcp_pos[np.flatnonzero(ds.episode == e)[-1], 2]) for e in ends}
-
-    def features(eps):
-        i, y = V.probe_frames(ds, eps, ends, phases=(0,))
-        with torch.no_grad():
-            Z = np.concatenate([policy.encode_frames(sota.frames_to_tensor(ds.frames[i[a:a + 64]]))
-                                .mean(1).float().numpy() for a in range(0, len(i), 64)])
-        h = np.array([1000.0 * (ds.tcp_pos[k, 2] - end_z[ds.episode[k]]) for k in i])
-        return Z, h, y
-    Z_tr, h_tr, y_tr = features(train_eps)
-    Z_va, h_va, y_va = features(val_eps)
-    mu, sd = h_tr.mean(), h_tr.std() + 1e-9
-    X = lambda Z, h: np.c_[Z, ((h - mu) / sd)[:, None] * Z]     # the height-affine read-out
-    pred = V.ridge_fit(X(Z_tr, h_tr), y_tr, args.lam)(X(Z_va, h_va))
+    fit = fit_readout(policy, ds, train_eps, args.lam)
+    Z_va, h_va, y_va = fit["features"](val_eps)
+    y_tr = fit["y_train"]
+    pred = fit["predict"](Z_va, h_va)
     r2 = V.r2(y_va, pred)
     print(f"{args.encoder}: {len(y_tr)} training / {len(y_va)} validation approach frames; "
           f"R2 x {r2[0]:.3f} y {r2[1]:.3f}")

@@ -69,8 +69,9 @@ RIDGE_LAMBDAS = (1e-1, 1e0, 1e1, 1e2, 1e3)   # chosen on a split of the training
 FRAME_STRIDE = 2                             # every 2nd approach frame (neighbours are near copies)
 
 
-def target_positions(ds, episodes):
-    """{dataset episode index: target xy (world, m), Task.target_xyz} from each episode file's seed."""
+def target_positions(ds, episodes, dims=2):
+    """{dataset episode index: target xy (world, m), Task.target_xyz} from each episode
+    file's seed; dims=3: its xyz."""
     c = _stage("01_collect")
     files = ds.meta["episode_files"]
     out = {}
@@ -80,7 +81,7 @@ def target_positions(ds, episodes):
         env.render_enabled = False
         env.reset()
         try:
-            out[e] = target_xyz(env)[:2]     # the peg's hole, or the connector's socket
+            out[e] = target_xyz(env)[:dims]  # the peg's hole, or the connector's socket
         finally:
             env.close()
     return out

@@ -42,6 +42,7 @@ ENTRY_POINTS = {
     "diagnostics/encoder_height.py": ("--encoder",),
     "diagnostics/erase_last_mark.py": ("--ckpt",),
     "diagnostics/erase_visibility.py": ("--seeds",),
+    "diagnostics/estimate_trace.py": ("--ckpt",),
     "diagnostics/lead_trace.py": ("--help",),
     "diagnostics/learning_curve.py": ("--help",),
     "diagnostics/ot_focus.py": ("--ckpt",),
