@@ -20,7 +20,7 @@ state, for diagnosis only: the policy never sees it.
                                           demonstrations' states.
 
 Per seed it prints the outcome, a table per band of the TCP's height above the
-seat (true x, estimated x, commanded lead x, all mm, means
+seat (true x, estimated x, commanded lead x, all mm, and the TCP's x velocity, mm/s; means
 over the band's steps), the slope of the estimate on the truth over the whole approach,
 and the last steps one by one.
 
@@ -64,7 +64,7 @@ def traced_episode(ro, policy, normalizer, ckpt, seed, settings, readout):
             h_mm = 1000.0 * (tcp[2] - socket[2]) - readout["seat_mm"][2]   # above the seat
             self.trace.append(dict(
                 tcp=tcp.copy(), target=np.asarray(self.env.commanded()[0], float).copy(),
-                socket=socket, h=h_mm,
+                socket=socket, h=h_mm, t=float(self.env.t),
                 est=readout["predict"](mean_tokens(policy, np.asarray(frame)), [h_mm])[0]))
 
     ep = Traced(policy, normalizer, ckpt, seed, settings["n_infer"], settings["n_action"],
@@ -77,24 +77,28 @@ def traced_episode(ro, policy, normalizer, ckpt, seed, settings, readout):
 
 
 def summarize(trace, seat_mm, bands=BANDS_MM):
-    """Per step: h (mm above the seat), true, est and lead x/y (mm); per band their means
-    in x; and the slope of est on true (x) over all steps above 2 mm. -> dict."""
+    """Per step: h (mm above the seat), true, est and lead x/y (mm), the TCP's x velocity
+    vx (mm/s); per band their means in x; and the slope of est on true (x) over all steps above 2 mm. -> dict."""
     tcp = np.array([t["tcp"] for t in trace])
     h = np.array([t["h"] for t in trace])
     true = 1000.0 * (np.array([t["socket"] for t in trace])[:, :2] - tcp[:, :2]) + seat_mm[:2]
     est = np.array([t["est"] for t in trace])
     lead = 1000.0 * (np.array([t["target"] for t in trace])[:, :2] - tcp[:, :2])
+    # the TCP's x velocity (mm/s), from each step to the next (the last step: 0)
+    t = np.array([s["t"] for s in trace])
+    vx = np.r_[1000.0 * np.diff(tcp[:, 0]) / np.maximum(np.diff(t), 1e-9), 0.0]
     rows = []
     for lo, hi in zip(bands[:-1], bands[1:]):
         m = (h >= lo) & (h < hi)
         if m.any():
             rows.append(dict(lo=lo, hi=hi, n=int(m.sum()), true_x=float(true[m, 0].mean()),
-                             est_x=float(est[m, 0].mean()), lead_x=float(lead[m, 0].mean())))
+                             est_x=float(est[m, 0].mean()), lead_x=float(lead[m, 0].mean()),
+                             vx=float(vx[m].mean())))
     a = h > 2.0
     tx = true[a, 0] - true[a, 0].mean()
     slope = float((tx * (est[a, 0] - est[a, 0].mean())).mean() / (tx ** 2).mean()) \
         if a.sum() > 2 and (tx ** 2).mean() > 0 else float("nan")
-    return dict(h=h, true=true, est=est, lead=lead, bands=rows, slope=slope)
+    return dict(h=h, true=true, est=est, lead=lead, vx=vx, bands=rows, slope=slope)
 
 
 def main(argv=None):
@@ -144,11 +148,11 @@ def main(argv=None):
         r = summarize(trace, seat_mm)
         print(f"seed {s}: {out['reason']} at {out['time_s']:.2f} s, {len(trace)} steps; "
               f"slope of the estimate on the truth in x (above 2 mm) {r['slope']:.2f}")
-        print("   height (mm)   steps   true x   estimate x   lead x  (mm, means)")
+        print("   height (mm)   steps   true x   estimate x   lead x (mm)   TCP vx (mm/s), means")
         for b in r["bands"]:
             hi = "up" if b["hi"] > 1e8 else f"{b['hi']:.0f}"
             print(f"   {b['lo']:4.0f}-{hi:<4}    {b['n']:5d}   {b['true_x']:+6.2f}   "
-                  f"{b['est_x']:+9.2f}   {b['lead_x']:+6.2f}")
+                  f"{b['est_x']:+9.2f}   {b['lead_x']:+8.2f}   {b['vx']:+10.2f}")
         for k in range(max(0, len(trace) - args.last), len(trace)):
             print(f"     step {k:4d}  h {r['h'][k]:6.2f}  true x {r['true'][k, 0]:+6.2f} "
                   f"y {r['true'][k, 1]:+6.2f}  est x {r['est'][k, 0]:+6.2f} y {r['est'][k, 1]:+6.2f}"

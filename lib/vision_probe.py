@@ -45,7 +45,7 @@ still go in +x, +y, -x and -y (the largest and smallest of its future xy minus i
 now): for erase, the extent of the ink left, which the outermost marks set (tried for
 erase instead of demo-end, and worse: docs/notebook/erase.md, 2026-12-23 evening).
 --labels demo-end-extent asks for both, six columns: the demo-end offset and the four
-extents.
+extents (tried for erase, and worse than demo-end alone: docs/notebook/erase.md).
 """
 import argparse
 import dataclasses
