@@ -102,7 +102,7 @@ case "$TASK" in
     # xy minus the current one) over the approach and the wiping frames, frozen, its
     # tokens cached at 4 augmentation shifts
     ENCODER="$RUNS/${TASK}_encoder/encoder.pt"
-    ENCODER_FLAGS=(--labels demo-end --phases 0,1)
+    ENCODER_FLAGS=(--labels demo-end-extent --phases 0,1)
     TRAIN_FLAGS=(--init-encoder "$ENCODER" --freeze-encoder --feature-cache 4);;
 esac
 steps_flag=(); [ -n "$STEPS" ] && steps_flag=(--steps "$STEPS")
