@@ -327,6 +327,9 @@ class Task(abc.ABC):
     max_z_lead_m = None
     # How far above its start height 04_rollout lets a target rise (m); None: no ceiling.
     max_rise_m = None
+    # Actions of each chunk 04_rollout executes before it decides again; None: its
+    # DEFAULT_N_ACTION (4), which a task whose policy must react faster to the image lowers.
+    n_action = None
     # Analysis only (never observed): world xy (m) of the scene's look-alikes of the
     # target, which a task that places them sets in build or add_perturbations
     # (diagnostics/perturb_ends.py measures where rollouts end against them).

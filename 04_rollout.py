@@ -18,7 +18,8 @@ Receding horizon (the Diffusion Policy picture, T_w = 8 observed, T_h = 16 predi
     predicted:               a a a a a a a a a a a a a a a a
     executed:                a a a a              (n_action = 4, then replan)
 
-Default n_action = 4 (DEFAULT_N_ACTION says why; try `--n-action 8` on the same seeds).
+Default n_action = 4 (DEFAULT_N_ACTION says why; try `--n-action 8` on the same seeds), or
+the task's own (Task.n_action: the connector's is 2).
 The simulation is synchronous: physics waits while the policy thinks, so the rates do not
 depend on this CPU's speed, and a worker can step K episodes in lockstep with ONE policy
 call per decision round (--envs-per-worker K, default DEFAULT_ENVS_PER_WORKER = 32;
@@ -219,6 +220,13 @@ def decision_noise(cfg, seed, decision, attempt=0):
 
 # The clamp limits a task may set as Task attributes (None there keeps these defaults)
 CLAMP_DEFAULTS = {"max_z_lead_m": MAX_Z_LEAD_M, "max_xy_lead_m": 0.0, "max_rise_m": math.inf}
+
+
+def task_n_action(task):
+    """Actions of each chunk executed before replanning for `task`: its Task.n_action where
+    it sets one (the connector: 2), else DEFAULT_N_ACTION."""
+    v = getattr(C.task_class(task), "n_action", None)
+    return DEFAULT_N_ACTION if v is None else int(v)
 
 
 def task_limit_m(task, name):

@@ -531,7 +531,7 @@ def run(args):
         if bad:
             raise ExplainError(f"--perturb {bad[0]!r}: not one of {', '.join(C.PERTURBATIONS)}")
         n_infer = args.n_infer or policy.cfg.N_infer
-        n_action = args.n_action or ro.DEFAULT_N_ACTION
+        n_action = args.n_action or ro.task_n_action(ckpt["task"])
         timeout_s = args.timeout_s if args.timeout_s is not None else C.TIMEOUT_S
         try:
             arrays, result = run_live(policy, normalizer, ckpt, args.seed, n_infer, n_action,

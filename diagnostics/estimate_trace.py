@@ -142,7 +142,7 @@ def main(argv=None):
           f"demonstrations; seated TCP - socket x {seat_mm[0]:+.2f} y {seat_mm[1]:+.2f} "
           f"z {seat_mm[2]:+.2f} mm (mean of {len(some)}); true offset = socket - TCP + that")
     settings = dict(task=ckpt["task"], n_infer=int(policy.cfg.N_infer),
-                    n_action=ro.DEFAULT_N_ACTION, timeout_s=import_stage("01_collect").TIMEOUT_S)
+                    n_action=ro.task_n_action(ckpt["task"]), timeout_s=import_stage("01_collect").TIMEOUT_S)
     for s in seeds:
         out, trace = traced_episode(ro, policy, normalizer, ckpt, s, settings, readout)
         r = summarize(trace, seat_mm)

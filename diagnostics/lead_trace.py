@@ -97,7 +97,7 @@ def main(argv=None):
         log = traced(env)
         try:
             r = R.rollout_episode(policy, normalizer, ckpt, seed, int(policy.cfg.N_infer),
-                                  R.DEFAULT_N_ACTION, C.TIMEOUT_S, env=env)
+                                  R.task_n_action(ckpt["task"]), C.TIMEOUT_S, env=env)
         finally:
             env.close()
         print(f"seed {seed}: {r['reason']} at {r['time_s']:.2f} s, max |f| {r['max_force_n']:.2f} N")

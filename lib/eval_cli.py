@@ -63,8 +63,9 @@ def build_parser():
                          "checkpoint's own mask: image,force,pose")
     ap.add_argument("--n-infer", type=int, default=None,
                     help="DDIM steps per decision, N_infer (default: the checkpoint config's)")
-    ap.add_argument("--n-action", type=int, default=ro.DEFAULT_N_ACTION,
-                    help=f"actions of each T_h chunk executed before replanning (default {ro.DEFAULT_N_ACTION})")
+    ap.add_argument("--n-action", type=int, default=None,
+                    help="actions of each T_h chunk executed before replanning (default the "
+                         f"task's Task.n_action, else {ro.DEFAULT_N_ACTION}; the connector's is 2)")
     ap.add_argument("--timeout", type=float, default=None,
                     help="episode timeout in seconds (default 01_collect.TIMEOUT_S = 100)")
     ap.add_argument("--force-limit", type=float, default=None,
@@ -191,6 +192,8 @@ def eval_settings(args, ckpt, cfg, perturb, mask, extra_mask):
         raise RolloutError(f"--max-rise {args.max_rise}: must be a number of m, or inf (off)")
     if args.force_limit is not None and not args.force_limit > 0:
         raise RolloutError(f"--force-limit {args.force_limit}: must be > 0 N")
+    if args.n_action is None:
+        args.n_action = ro.task_n_action(args.task or ckpt["task"])
     if not 1 <= args.n_action <= int(cfg.T_h):
         raise RolloutError(f"--n-action {args.n_action}: must be in 1..T_h={cfg.T_h}")
     cutoff_s = resolve_cutoff(args)

@@ -125,15 +125,23 @@ class ConnectorTask(C.Task):
     vision_deadband_m = 0.0020
     workspace_lo = np.array([0.45, -0.10, 0.0])
     workspace_hi = np.array([0.65, 0.10, 0.20])
-    # 04_rollout's force-aware clamp: the seat needs a 4.75 N press = 9.5 mm of lead at
-    # K_z = 500 N/m; 9.9 mm (4.95 N static) passes the expert's largest lead (9.18 mm
-    # over 200 demonstrations: it succeeds at about 4.6 N) and stays under the 5 N abort.
-    max_z_lead_m = 0.0099
+    # 04_rollout's force-aware clamp: the seat needs a 4.5-5 N press, 9-10 mm of lead at
+    # K_z = 500 N/m. 9.2 mm (4.6 N static) is about the expert's largest lead (9.18 mm
+    # over 200 demonstrations: it succeeds at about 4.6 N) and leaves 0.4 N under the
+    # 5 N abort for a deepening step's transient and the side load: on tuning seeds
+    # 5000-5049 (n_action 2) 9.9 mm seated 39/50 (8 aborts on the socket at 5.00-5.02 N),
+    # 9.5 mm 40/50, 9.2 mm 43/50 (docs/notebook/connector.md, 2026-12-23 night).
+    max_z_lead_m = 0.0092
     # 04_rollout's lateral-lead clamp in contact: the target stays within 0.6 mm of the
     # plug sideways (0.9 N at K_xy = 1500 N/m, the expert walk's own bound), so a policy
     # pressing the seated plug cannot push it into a wall past the 5 N limit with an xy
     # target that has drifted (docs/notebook/connector.md: 0/20 seated without, 7/20 with, same policy).
     max_xy_lead_m = 0.0006
+    # 04_rollout decides again after 2 of each chunk's 16 actions, not 4: with 4 the
+    # approach stalls 4-9 mm off in x while the frozen encoder still reads the offset
+    # (diagnostics/estimate_trace.py), and 10 of 50 tuning rollouts end beside the
+    # socket; with 2 (or 1), 3 of 50 (33/50 -> 39/50 seated, the z lead at 9.9 mm).
+    n_action = 2
 
     def tool_xml(self):
         """The plug link: origin = the plug's bottom face centre (the TCP), axes the

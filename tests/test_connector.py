@@ -200,17 +200,17 @@ def test_expert_seats_the_plug_on_fixed_seeds(seed):
 
 def test_the_rollout_clamp_defaults_to_the_tasks_z_lead():
     """04_rollout's force-aware clamp takes the task's max_z_lead_m unless told: the
-    connector's lets the expert's 4.6 N seat through (9.2 mm of lead) and bounds a static
-    press under the 5 N abort; the peg's stays 5 mm (2.5 N)."""
+    connector's lets a press into the 4.5-5 N seat band through (the expert seats at about
+    4.6 N, its largest lead 9.18 mm) and bounds a static press under the 5 N abort; the
+    peg's stays 5 mm (2.5 N)."""
     R = importlib.import_module("04_rollout")
-    for task, lead in (("connector", 0.0099), ("peg", 0.005)):
+    for task, lead in (("connector", 0.0092), ("peg", 0.005)):
         env = C.make_env(task, seed=0, image_size=8)
         assert R.Clamp.from_env(env).max_z_lead_m == lead
         assert R.Clamp.from_env(env, 0.002).max_z_lead_m == 0.002
         env.close()
     lead = C.task_class("connector").max_z_lead_m
-    assert CN.ConnectorExpert.seat_force_n / C.K_Z_N_PER_M < lead
-    assert lead * C.K_Z_N_PER_M < C.FORCE_LIMIT_N
+    assert CN.SEAT_FORCE_BAND_N[0] < lead * C.K_Z_N_PER_M < C.FORCE_LIMIT_N
 
 
 @pytest.mark.slow

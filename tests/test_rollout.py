@@ -105,8 +105,15 @@ def test_summary_counts_and_success_only_times():
 def test_z_lead_clamp_is_the_tasks():
     assert R.task_limit_m("peg", "max_z_lead_m") == R.MAX_Z_LEAD_M == 0.005
     assert R.task_limit_m("erase", "max_z_lead_m") == 0.008
-    # the connector's seat needs 4.5-5 N: its lead passes a 4.75 N press, not a 5 N one
-    assert 4.75 < R.task_limit_m("connector", "max_z_lead_m") * R.C.K_Z_N_PER_M < R.C.FORCE_LIMIT_N
+    # the connector's seat needs 4.5-5 N: its lead passes a press into the band, not a 5 N one
+    assert 4.5 < R.task_limit_m("connector", "max_z_lead_m") * R.C.K_Z_N_PER_M < R.C.FORCE_LIMIT_N
+
+
+def test_n_action_is_the_tasks():
+    """Task.n_action where a task sets one (the connector replans every 2 actions), else
+    DEFAULT_N_ACTION (04_rollout --n-action defaults to it)."""
+    assert R.task_n_action("peg") == R.task_n_action("erase") == R.DEFAULT_N_ACTION == 4
+    assert R.task_n_action("connector") == 2
 
 
 @pytest.mark.parametrize("n", [1, 7, 200])
