@@ -114,8 +114,9 @@ def main(argv=None):
     C = import_stage("01_collect")
     if not hasattr(C.task_class(ckpt["task"]), "_draw_marks"):
         raise SystemExit(f"error: --ckpt {args.ckpt}: task '{ckpt['task']}' has no ink marks")
-    settings = dict(task=ckpt["task"], n_infer=int(policy.cfg.N_infer), n_action=ro.task_n_action(ckpt["task"]),
-                    timeout_s=C.TIMEOUT_S, max_rise_m=ro.task_limit_m(ckpt["task"], "max_rise_m"))
+    settings = dict(task=ckpt["task"], n_infer=int(policy.cfg.N_infer),
+                    n_action=ro.task_n_action(ckpt["task"]), timeout_s=C.TIMEOUT_S,
+                    max_rise_m=ro.task_limit_m(ckpt["task"], "max_rise_m"))
     print("seed, outcome, marks left: (rank from the centre, closest TCP mm, most N within 5 mm); "
           "after the last erasure: steps, share with a left mark seen / ink in view / in contact")
     for s in seeds:

@@ -309,7 +309,8 @@ class Runner:
         """The eval_config.json fields this condition's folder must hold (the mask is the
         checkpoint's plus the evaluation's, as 04_rollout records it)."""
         a, ro = self.args, _stage("04_rollout")
-        exp = {"perturb": list(c.perturb), "cutoff_s": None, "n_action": ro.task_n_action(self.task),
+        exp = {"perturb": list(c.perturb), "cutoff_s": None,
+               "n_action": ro.task_n_action(self.task),
                "mask": sorted(set(c.training.mask) | set(c.eval_mask)),
                "timeout_s": float(a.timeout if a.timeout is not None
                                   else _stage("01_collect").TIMEOUT_S)}
