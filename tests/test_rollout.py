@@ -986,3 +986,17 @@ def test_an_evaluation_worker_ends_when_its_parent_is_killed(tmp_path):
     finally:
         if parent.poll() is None:
             parent.kill()
+
+
+def test_evaluation_defaults_to_the_tasks_n_action():
+    """04_rollout's --n-action, not given, resolves to the checkpoint task's Task.n_action
+    (recorded in eval_config.json); given, it is kept."""
+    import sota
+    from lib import eval_cli
+    cfg = sota.PRESETS["quick"]
+    for task, given, expect in (("connector", None, 2), ("peg", None, 4), ("connector", 3, 3)):
+        argv = ["--ckpt", "x.pt"] + ([] if given is None else ["--n-action", str(given)])
+        args = eval_cli.build_parser().parse_args(argv)
+        ckpt = {"task": task, "model": {"w": torch.zeros(1)}}   # weights only for the digest
+        settings, _ = eval_cli.eval_settings(args, ckpt, cfg, (), [], [])
+        assert settings["n_action"] == expect == args.n_action
