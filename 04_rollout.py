@@ -334,13 +334,15 @@ class Episode:
     frame cache (PolicyRunner), clamp and counters. The per-step logic lives here once,
     for both drivers: rollout_episode (one episode, one decision at a time) and
     rollout_batch (K episodes in lockstep, one batched policy call per decision round).
-    The arguments are rollout_episode's; encode_on_push as in PolicyRunner."""
+    The arguments are rollout_episode's; encode_on_push as in PolicyRunner; observe, if
+    given, is called as observe(episode, obs) after each observation is taken (the
+    diagnostics' per-step traces)."""
 
     def __init__(self, policy, normalizer, ckpt, seed, n_infer, n_action, timeout_s,
                  perturb=(), record=False, *, task=None, use_cache=True,
                  force_limit_n=None, attempt=0, clamp=None, env=None,
                  video_size=(320, 240), max_z_lead_m=None, max_xy_lead_m=None,
-                 max_rise_m=None, encode_on_push=True):
+                 max_rise_m=None, encode_on_push=True, observe=None):
         task = task or ckpt["task"]
         self.n_action = int(n_action)
         T_h = int(policy.cfg.T_h)
@@ -363,6 +365,7 @@ class Episode:
         self.max_lead_deepen_m = MAX_LEAD_DEEPEN_M
         self.lead_m = None      # the last commanded target z minus the TCP z (lead_z policies)
         self.obs = self.start_offset = None
+        self.observe = observe
 
     @property
     def running(self):
@@ -431,6 +434,8 @@ class Episode:
     def _observe(self, obs):
         self.obs = obs
         self.runner.push(obs)
+        if self.observe is not None:
+            self.observe(self, obs)
         if self.record:
             self.frames.append((obs["rgb"].copy(), self.env.render_third_person(*self.video_size)))
 

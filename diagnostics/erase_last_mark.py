@@ -40,33 +40,30 @@ CONTACT_N = 0.5         # in contact: the pad-surface normal force above 0.5 N
 
 def traced_episode(ro, policy, normalizer, ckpt, seed, settings):
     """One closed-loop episode (04_rollout.Episode) with a per-step trace -> (result, trace)."""
-    class Traced(ro.Episode):
-        def __init__(self, *a, **k):
-            self.trace = []
-            super().__init__(*a, **k)
+    trace = []
 
-        def _observe(self, obs):
-            super()._observe(obs)
-            task = self.env.task
-            left = ~task.erased
-            seg, depth, view, proj = wrist_buffers(self.env)
-            pts = task.marks_world[left]
-            log = task._contact_log
-            self.trace.append(dict(
-                left=left.copy(), tcp=np.asarray(obs["tcp_pos"], float).copy(),
-                seen=bool(marks_seen(pts, depth, view, proj).any()) if len(pts) else False,
-                ink_px=int(np.isin(seg, ink_bodies(task)).sum()),
-                force=float(log[-1][1]) if log else 0.0))
+    def observe(ep, obs):
+        task = ep.env.task
+        left = ~task.erased
+        seg, depth, view, proj = wrist_buffers(ep.env)
+        pts = task.marks_world[left]
+        log = task._contact_log
+        trace.append(dict(
+            left=left.copy(), tcp=np.asarray(obs["tcp_pos"], float).copy(),
+            seen=bool(marks_seen(pts, depth, view, proj).any()) if len(pts) else False,
+            ink_px=int(np.isin(seg, ink_bodies(task)).sum()),
+            force=float(log[-1][1]) if log else 0.0))
 
-    ep = Traced(policy, normalizer, ckpt, seed, settings["n_infer"], settings["n_action"],
-                settings["timeout_s"], task=settings["task"], max_rise_m=settings["max_rise_m"])
+    ep = ro.Episode(policy, normalizer, ckpt, seed, settings["n_infer"], settings["n_action"],
+                    settings["timeout_s"], task=settings["task"],
+                    max_rise_m=settings["max_rise_m"], observe=observe)
     try:
         out = ep.run()
         task = ep.env.task
         marks, centre = task.marks_world.copy(), task.surface.point(*task.blob_centre_su)
     finally:
         ep.close()
-    return out, ep.trace, marks, centre
+    return out, trace, marks, centre
 
 
 def summarize_seed(out, trace, marks, centre):

@@ -51,29 +51,25 @@ def traced_episode(ro, policy, normalizer, ckpt, seed, settings, readout):
     readout: fit_readout's dict plus seat_mm, the seated TCP minus the socket (xyz, mm)."""
     from lib.camera import target_xyz
 
-    class Traced(ro.Episode):
-        def __init__(self, *a, **k):
-            self.trace = []
-            super().__init__(*a, **k)
+    trace = []
 
-        def _observe(self, obs):
-            super()._observe(obs)
-            tcp = np.asarray(obs["tcp_pos"], float)
-            frame = self.runner.window.frames()[-1:]          # what the policy was just given
-            socket = np.asarray(target_xyz(self.env), float)
-            h_mm = 1000.0 * (tcp[2] - socket[2]) - readout["seat_mm"][2]   # above the seat
-            self.trace.append(dict(
-                tcp=tcp.copy(), target=np.asarray(self.env.commanded()[0], float).copy(),
-                socket=socket, h=h_mm, t=float(self.env.t),
-                est=readout["predict"](mean_tokens(policy, np.asarray(frame)), [h_mm])[0]))
+    def observe(ep, obs):
+        tcp = np.asarray(obs["tcp_pos"], float)
+        frame = ep.runner.window.frames()[-1:]                # what the policy was just given
+        socket = np.asarray(target_xyz(ep.env), float)
+        h_mm = 1000.0 * (tcp[2] - socket[2]) - readout["seat_mm"][2]   # above the seat
+        trace.append(dict(
+            tcp=tcp.copy(), target=np.asarray(ep.env.commanded()[0], float).copy(),
+            socket=socket, h=h_mm, t=float(ep.env.t),
+            est=readout["predict"](mean_tokens(policy, np.asarray(frame)), [h_mm])[0]))
 
-    ep = Traced(policy, normalizer, ckpt, seed, settings["n_infer"], settings["n_action"],
-                settings["timeout_s"], task=settings["task"])
+    ep = ro.Episode(policy, normalizer, ckpt, seed, settings["n_infer"], settings["n_action"],
+                    settings["timeout_s"], task=settings["task"], observe=observe)
     try:
         out = ep.run()
     finally:
         ep.close()
-    return out, ep.trace
+    return out, trace
 
 
 def summarize(trace, seat_mm, bands=BANDS_MM):
