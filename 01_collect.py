@@ -327,6 +327,9 @@ class Task(abc.ABC):
     max_z_lead_m = None
     # How far above its start height 04_rollout lets a target rise (m); None: no ceiling.
     max_rise_m = None
+    # How far down 04_rollout lets a target step while the wrist feels contact (m); None:
+    # no limit, which a task with a narrow press band sets so the press rises gently.
+    max_press_step_m = None
     # Actions of each chunk 04_rollout executes before it decides again; None: its
     # DEFAULT_N_ACTION (4), which a task whose policy must react faster to the image lowers.
     n_action = None

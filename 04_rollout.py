@@ -123,6 +123,11 @@ CONTACT_FORCE_N = 1.0
 # may get in one control step (the erase expert's largest is 0.51 mm); a jump between
 # chunks is a step of the normal force. Rising is not limited: lifting never pushes.
 MAX_LEAD_DEEPEN_M = 0.0006
+# For tasks that set Task.max_press_step_m (the connector): while the wrist feels contact,
+# the target may go down at most this far in one control step. The TCP is then (nearly)
+# blocked, so each step down deepens the lead and the press grows by up to K_z times it:
+# a step of 0.77 mm is 0.39 N at once, the overshoot past 5 N of a seated plug pressed
+# toward its 4.5-5 N band. Off with --max-press-step 0.
 # For tasks that set Task.max_rise_m (erase): no target above the start height plus
 # max_rise_m, so a policy that lifts early stays where the demonstrations began.
 # Off with --max-rise inf. The workspace box is the task's (env.workspace, world, m).
@@ -219,7 +224,8 @@ def decision_noise(cfg, seed, decision, attempt=0):
 
 
 # The clamp limits a task may set as Task attributes (None there keeps these defaults)
-CLAMP_DEFAULTS = {"max_z_lead_m": MAX_Z_LEAD_M, "max_xy_lead_m": 0.0, "max_rise_m": math.inf}
+CLAMP_DEFAULTS = {"max_z_lead_m": MAX_Z_LEAD_M, "max_xy_lead_m": 0.0, "max_rise_m": math.inf,
+                  "max_press_step_m": 0.0}
 
 
 def task_n_action(task):
@@ -243,13 +249,16 @@ def task_limit_m(task, name):
 class Clamp:
     """Limits on each commanded target, relative to the previous commanded target:
     |dp| <= max_step_m, rotation angle <= max_step_rad, p inside the workspace box,
-    gripper inside its range, z at most max_rise_m above the start (start_episode).
+    gripper inside its range, z at most max_rise_m above the start (start_episode), and
+    in contact at most max_press_step_m lower than the previous target.
     Positions in the world frame (m), quaternions (x,y,z,w)."""
 
     def __init__(self, box_lo, box_hi, max_step_m=MAX_STEP_TRANSLATION_M,
                  max_step_rad=MAX_STEP_ROTATION_RAD, gripper_lo=0.0, gripper_hi=0.08,
-                 max_z_lead_m=MAX_Z_LEAD_M, max_xy_lead_m=0.0, max_rise_m=math.inf):
+                 max_z_lead_m=MAX_Z_LEAD_M, max_xy_lead_m=0.0, max_rise_m=math.inf,
+                 max_press_step_m=0.0):
         self.max_z_lead_m = float(max_z_lead_m)
+        self.max_press_step_m = float(max_press_step_m)
         self.max_xy_lead_m = float(max_xy_lead_m)
         self.max_rise_m = float(max_rise_m)
         self.z_ceiling = math.inf     # set by start_episode
@@ -261,10 +270,12 @@ class Clamp:
         self.n_clamped = 0  # how many targets were changed (logged per episode)
 
     @classmethod
-    def from_env(cls, env, max_z_lead_m=None, max_xy_lead_m=None, max_rise_m=None):
+    def from_env(cls, env, max_z_lead_m=None, max_xy_lead_m=None, max_rise_m=None,
+                 max_press_step_m=None):
         """The task's workspace box (01_collect Env.workspace) and the default step limits;
         a limit given as None is the task's (task_limit_m)."""
-        given = dict(max_z_lead_m=max_z_lead_m, max_xy_lead_m=max_xy_lead_m, max_rise_m=max_rise_m)
+        given = dict(max_z_lead_m=max_z_lead_m, max_xy_lead_m=max_xy_lead_m, max_rise_m=max_rise_m,
+                     max_press_step_m=max_press_step_m)
         lim = {k: task_limit_m(env.task_name, k) if v is None else v for k, v in given.items()}
         return cls(*env.workspace, gripper_lo=GRIPPER_RANGE_M[0],
                    gripper_hi=GRIPPER_RANGE_M[1], **lim)
@@ -279,7 +290,8 @@ class Clamp:
         """-> (pos (3,), quat (4,), gripper float) within the limits. A non-finite part
         of the request holds the previous target's. tcp_pos (the measured TCP, world):
         with it, the target's z is kept at most max_z_lead_m below it (MAX_Z_LEAD_M), and
-        with the measured wrench too, in contact, its xy within max_xy_lead_m of it."""
+        with the measured wrench too, in contact, its xy within max_xy_lead_m of it; and in
+        contact, with the wrench alone, its z at most max_press_step_m below prev_pos's."""
         pos = np.asarray(pos, float)
         prev_pos = np.asarray(prev_pos, float)
         if not np.all(np.isfinite(pos)):
@@ -294,8 +306,10 @@ class Clamp:
         new_pos[2] = min(new_pos[2], self.z_ceiling)
         if tcp_pos is not None and self.max_z_lead_m > 0:
             new_pos[2] = max(new_pos[2], float(tcp_pos[2]) - self.max_z_lead_m)
-        if (tcp_pos is not None and wrench is not None and self.max_xy_lead_m > 0
-                and np.linalg.norm(np.asarray(wrench, float)[:3]) > CONTACT_FORCE_N):
+        touching = wrench is not None and np.linalg.norm(np.asarray(wrench, float)[:3]) > CONTACT_FORCE_N
+        if touching and self.max_press_step_m > 0:
+            new_pos[2] = max(new_pos[2], float(prev_pos[2]) - self.max_press_step_m)
+        if tcp_pos is not None and touching and self.max_xy_lead_m > 0:
             lead = new_pos[:2] - np.asarray(tcp_pos, float)[:2]
             n_lead = float(np.linalg.norm(lead))
             if n_lead > self.max_xy_lead_m:
@@ -342,7 +356,7 @@ class Episode:
                  perturb=(), record=False, *, task=None, use_cache=True,
                  force_limit_n=None, attempt=0, clamp=None, env=None,
                  video_size=(320, 240), max_z_lead_m=None, max_xy_lead_m=None,
-                 max_rise_m=None, encode_on_push=True, observe=None):
+                 max_rise_m=None, max_press_step_m=None, encode_on_push=True, observe=None):
         task = task or ckpt["task"]
         self.n_action = int(n_action)
         T_h = int(policy.cfg.T_h)
@@ -356,7 +370,8 @@ class Episode:
             env = C.make_env(task=task, seed=int(seed), image_size=int(ckpt.get("image_size") or
                              policy.cfg.image_size), perturb=tuple(perturb), **kw)
         self.env = env
-        self.clamp = clamp or Clamp.from_env(env, max_z_lead_m, max_xy_lead_m, max_rise_m)
+        self.clamp = clamp or Clamp.from_env(env, max_z_lead_m, max_xy_lead_m, max_rise_m,
+                                             max_press_step_m)
         self.runner = PolicyRunner(policy, normalizer, n_infer, use_cache, encode_on_push)
         self.cfg, self.seed, self.attempt = policy.cfg, int(seed), int(attempt)
         self.record, self.video_size, self.frames = record, video_size, []
@@ -468,7 +483,7 @@ def rollout_episode(policy, normalizer, ckpt, seed, n_infer, n_action, timeout_s
                     perturb=(), record=False, *, task=None, use_cache=True,
                     force_limit_n=None, attempt=0, clamp=None, env=None,
                     video_size=(320, 240), max_z_lead_m=None, max_xy_lead_m=None,
-                    max_rise_m=None):
+                    max_rise_m=None, max_press_step_m=None):
     """Run the policy in closed loop from the initial scene of `seed` until success, the
     force abort or the timeout. Returns dict(seed, success, reason, time_s, max_force_n,
     steps, decisions, decision_ms, clamped, final_tcp_pos[, frames]). With record=True,
@@ -480,7 +495,7 @@ def rollout_episode(policy, normalizer, ckpt, seed, n_infer, n_action, timeout_s
                  record, task=task, use_cache=use_cache, force_limit_n=force_limit_n,
                  attempt=attempt, clamp=clamp, env=env, video_size=video_size,
                  max_z_lead_m=max_z_lead_m, max_xy_lead_m=max_xy_lead_m,
-                 max_rise_m=max_rise_m)
+                 max_rise_m=max_rise_m, max_press_step_m=max_press_step_m)
     try:
         out = ep.run()
     finally:
@@ -492,7 +507,8 @@ def rollout_episode(policy, normalizer, ckpt, seed, n_infer, n_action, timeout_s
 
 def rollout_batch(policy, normalizer, ckpt, seeds, n_infer, n_action, timeout_s,
                   perturb=(), *, envs=None, task=None, use_cache=True, force_limit_n=None,
-                  max_z_lead_m=None, max_xy_lead_m=None, max_rise_m=None):
+                  max_z_lead_m=None, max_xy_lead_m=None, max_rise_m=None,
+                  max_press_step_m=None):
     """rollout_episode for many seeds, `envs` (K) episodes at a time, in lockstep: a
     generator of the records (rollout_episode's fields) in the order the episodes end.
 
@@ -516,7 +532,7 @@ def rollout_batch(policy, normalizer, ckpt, seeds, n_infer, n_action, timeout_s,
     slots = [None] * k
     kw = dict(task=task, use_cache=use_cache, force_limit_n=force_limit_n,
               max_z_lead_m=max_z_lead_m, max_xy_lead_m=max_xy_lead_m,
-              max_rise_m=max_rise_m, encode_on_push=False)
+              max_rise_m=max_rise_m, max_press_step_m=max_press_step_m, encode_on_push=False)
 
     def finish(i):
         ep, slots[i] = slots[i], None

@@ -83,6 +83,11 @@ def build_parser():
                     help="m: keep each target at most this far above the TCP's height at "
                          "the episode's start (inf = off; default the task's "
                          "Task.max_rise_m: -0.005 for erase, off for peg and connector)")
+    ap.add_argument("--max-press-step", type=float, default=None,
+                    help="m: in contact (|f| > 1 N), let each target go down at most this "
+                         "much below the previous one (bounds how fast the press grows, "
+                         "K_z x this a step; 0 = off; default the task's "
+                         "Task.max_press_step_m: off for every task)")
     ap.add_argument("--no-cache", action="store_true",
                     help="re-encode all T_w frames at every decision (for checks; same actions)")
     ap.add_argument("--video", type=int, nargs="?", const=1, default=0,
@@ -190,6 +195,10 @@ def eval_settings(args, ckpt, cfg, perturb, mask, extra_mask):
         args.max_rise = ro.task_limit_m(args.task or ckpt["task"], "max_rise_m")
     if math.isnan(args.max_rise):
         raise RolloutError(f"--max-rise {args.max_rise}: must be a number of m, or inf (off)")
+    if args.max_press_step is None:
+        args.max_press_step = ro.task_limit_m(args.task or ckpt["task"], "max_press_step_m")
+    if not args.max_press_step >= 0:
+        raise RolloutError(f"--max-press-step {args.max_press_step}: must be >= 0 m")
     if args.force_limit is not None and not args.force_limit > 0:
         raise RolloutError(f"--force-limit {args.force_limit}: must be > 0 N")
     if args.n_action is None:
@@ -209,6 +218,7 @@ def eval_settings(args, ckpt, cfg, perturb, mask, extra_mask):
         "video_seeds": seeds[:args.video] if cutoff_s is None else [],
         "fusion": ckpt.get("fusion"), "max_z_lead_m": float(args.max_z_lead),
         "max_xy_lead_m": float(args.max_xy_lead), "max_rise_m": float(args.max_rise),
+        "max_press_step_m": float(args.max_press_step),
         "ckpt_weights": weights_digest(ckpt),
     }
     return settings, seeds

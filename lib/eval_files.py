@@ -147,6 +147,8 @@ def claim_folder(settings, envs):
         fixed["max_xy_lead_m"] = settings["max_xy_lead_m"]
     if math.isfinite(settings.get("max_rise_m", math.inf)):   # likewise (JSON has no inf)
         fixed["max_rise_m"] = settings["max_rise_m"]
+    if settings.get("max_press_step_m"):   # only when on, likewise
+        fixed["max_press_step_m"] = settings["max_press_step_m"]
     if settings.get("ckpt_weights"):      # the weights: another checkpoint under one path
         fixed["ckpt_weights"] = settings["ckpt_weights"]
     if os.path.exists(cfg_path):

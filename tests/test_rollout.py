@@ -848,6 +848,31 @@ def test_clamp_bounds_the_lateral_lead_only_in_contact():
     assert R.task_limit_m("connector", "max_xy_lead_m") == 0.0006
 
 
+def test_clamp_bounds_the_step_down_only_in_contact():
+    """The press-step clamp: in contact (|f| > CONTACT_FORCE_N) a target more than
+    max_press_step_m below the previous target is raised to that depth, x and y
+    untouched, and with a blocked TCP the static press then grows by at most K_z times
+    it a step; a step up, a step in free air, without a wrench, or with the clamp off
+    passes unchanged."""
+    lo, hi = np.array([0.3, -0.3, 0.0]), np.array([0.8, 0.3, 0.4])
+    tcp = np.array([0.55, 0.0, 0.035])
+    q = np.array([1.0, 0.0, 0.0, 0.0])
+    prev = tcp + np.array([0.0, 0.0, -0.006])                 # 6 mm lead: 3 N
+    want = prev + np.array([0.0002, -0.0001, -0.0008])        # 0.8 mm deeper: 0.4 N more
+    pressed = np.array([0.1, 0.0, 3.0, 0.0, 0.0, 0.0])
+    cl = R.Clamp(lo, hi, max_z_lead_m=0.0092, max_press_step_m=0.0003)
+    pos, _, _ = cl(want, q, 0.02, prev, q, 0.02, tcp, pressed)
+    np.testing.assert_allclose(pos, [want[0], want[1], prev[2] - 0.0003], atol=1e-12)
+    press_n = (tcp[2] - pos[2]) * R.C.K_Z_N_PER_M
+    assert abs(press_n - (0.006 + 0.0003) * R.C.K_Z_N_PER_M) < 1e-9 and cl.n_clamped == 1
+    up = prev + np.array([0.0, 0.0, 0.0008])
+    air = np.array([0.01, 0.0, 0.3, 0.0, 0.0, 0.0])
+    for w, c, x in ((pressed, cl, up), (air, cl, want), (None, cl, want),
+                    (pressed, R.Clamp(lo, hi, max_z_lead_m=0.0092), want)):
+        np.testing.assert_allclose(c(x, q, 0.02, prev, q, 0.02, tcp, w)[0], x, atol=1e-12)
+    assert R.task_limit_m("erase", "max_press_step_m") == 0.0
+
+
 def test_clamp_ceiling_is_the_start_height_plus_max_rise():
     """The z ceiling (Task.max_rise_m): once an episode starts with the TCP at z0, no
     target goes above z0 + max_rise_m, whatever the policy asks; below it, and with the
