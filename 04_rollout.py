@@ -127,7 +127,8 @@ MAX_LEAD_DEEPEN_M = 0.0006
 # the target may go down at most this far in one control step. The TCP is then (nearly)
 # blocked, so each step down deepens the lead and the press grows by up to K_z times it:
 # a step of 0.77 mm is 0.39 N at once, the overshoot past 5 N of a seated plug pressed
-# toward its 4.5-5 N band. Off with --max-press-step 0.
+# toward its 4.5-5 N band (the connector's 0.3 mm: 0.15 N a step). Off with
+# --max-press-step 0.
 # For tasks that set Task.max_rise_m (erase): no target above the start height plus
 # max_rise_m, so a policy that lifts early stays where the demonstrations began.
 # Off with --max-rise inf. The workspace box is the task's (env.workspace, world, m).

@@ -87,7 +87,8 @@ def build_parser():
                     help="m: in contact (|f| > 1 N), let each target go down at most this "
                          "much below the previous one (bounds how fast the press grows, "
                          "K_z x this a step; 0 = off; default the task's "
-                         "Task.max_press_step_m: off for every task)")
+                         "Task.max_press_step_m: 0.3 mm for the connector, off for peg "
+                         "and erase)")
     ap.add_argument("--no-cache", action="store_true",
                     help="re-encode all T_w frames at every decision (for checks; same actions)")
     ap.add_argument("--video", type=int, nargs="?", const=1, default=0,

@@ -137,6 +137,12 @@ class ConnectorTask(C.Task):
     # pressing the seated plug cannot push it into a wall past the 5 N limit with an xy
     # target that has drifted (docs/notebook/connector.md: 0/20 seated without, 7/20 with, same policy).
     max_xy_lead_m = 0.0006
+    # 04_rollout's press-step clamp in contact: a target at most 0.3 mm below the one
+    # before (0.15 N a step at K_z), so the press on the seated plug rises to its band
+    # without a transient past 5 N. Off, 11 of 26 held-out failures were that press; on
+    # tuning seeds 5000-5049 off / 0.6 / 0.3 / 0.15 mm seated 43 / 40 / 46 / 45 of 50,
+    # held out 174/200 off and 184/200 at 0.3 mm (docs/notebook/connector.md, 2026-12-23 late).
+    max_press_step_m = 0.0003
     # 04_rollout decides again after 2 of each chunk's 16 actions, not 4: with 4 the
     # approach stalls 4-9 mm off in x while the frozen encoder still reads the offset
     # (diagnostics/estimate_trace.py), and 10 of 50 tuning rollouts end beside the

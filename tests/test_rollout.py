@@ -871,6 +871,7 @@ def test_clamp_bounds_the_step_down_only_in_contact():
                     (pressed, R.Clamp(lo, hi, max_z_lead_m=0.0092), want)):
         np.testing.assert_allclose(c(x, q, 0.02, prev, q, 0.02, tcp, w)[0], x, atol=1e-12)
     assert R.task_limit_m("erase", "max_press_step_m") == 0.0
+    assert R.task_limit_m("connector", "max_press_step_m") == 0.0003
 
 
 def test_clamp_ceiling_is_the_start_height_plus_max_rise():
