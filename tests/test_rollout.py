@@ -1026,3 +1026,21 @@ def test_evaluation_defaults_to_the_tasks_n_action():
         ckpt = {"task": task, "model": {"w": torch.zeros(1)}}   # weights only for the digest
         settings, _ = eval_cli.eval_settings(args, ckpt, cfg, (), [], [])
         assert settings["n_action"] == expect == args.n_action
+
+
+def test_evaluation_defaults_to_the_tasks_press_step():
+    """04_rollout's --max-press-step, not given, resolves to the task's
+    Task.max_press_step_m (the connector's 0.3 mm, off elsewhere); given, it is kept; a
+    negative one is an error naming the flag."""
+    import sota
+    from lib import eval_cli
+    cfg = sota.PRESETS["quick"]
+    ckpt = {"model": {"w": torch.zeros(1)}}
+    for task, given, expect in (("connector", None, 0.0003), ("peg", None, 0.0), ("connector", "0", 0.0)):
+        argv = ["--ckpt", "x.pt"] + ([] if given is None else ["--max-press-step", given])
+        settings, _ = eval_cli.eval_settings(eval_cli.build_parser().parse_args(argv),
+                                             dict(ckpt, task=task), cfg, (), [], [])
+        assert settings["max_press_step_m"] == expect
+    args = eval_cli.build_parser().parse_args(["--ckpt", "x.pt", "--max-press-step", "-0.001"])
+    with pytest.raises(R.RolloutError, match="--max-press-step"):
+        eval_cli.eval_settings(args, dict(ckpt, task="connector"), cfg, (), [], [])
