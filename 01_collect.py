@@ -71,7 +71,7 @@ from lib.collection import RETRY_SEED_STRIDE, collect, resume_mismatch  # noqa: 
 from lib.episode_files import (EPISODE_FORMAT, EPISODE_KEYS, META_KEYS,  # noqa: F401
                                OPTIONAL_FORMAT, SCHEMA_VERSION, EpisodeError, episode_path,
                                existing_episode_meta, load_episode, save_episode)
-from lib.recovery import RECOVERY_KICK_P, recovery_kick  # noqa: F401  (not in the paper)
+from lib.recovery import RECOVERY_KICK_P, late_kick, recovery_kick  # noqa: F401  (not in the paper)
 
 # ----------------------------------------------------------------------------- config
 PHASES = ("approach", "search", "insertion", "done")
@@ -650,7 +650,7 @@ def make_env(task="peg", seed=0, image_size=IMAGE_SIZE_PX, perturb=(), gui=False
 # reader are lib/episode_files.py, a collection of many is lib/collection.py.
 def run_episode(task="peg", seed=0, image_size=IMAGE_SIZE_PX, perturb=(), timeout_s=TIMEOUT_S,
                 force_limit_n=FORCE_LIMIT_N, env=None, clearance_m=None, recovery_noise_m=0.0,
-                search_noise_m=0.0):
+                search_noise_m=0.0, late_noise_m=0.0):
     """Roll the expert out once. -> (arrays, meta). Step k holds obs_k and action_k;
     the last step is the terminal observation, its action recorded, never executed.
     recovery_noise_m / search_noise_m > 0 kick the executed targets of the approach / the
@@ -672,6 +672,8 @@ def run_episode(task="peg", seed=0, image_size=IMAGE_SIZE_PX, perturb=(), timeou
         exec_pos = pos
         agreed = int(ph_expert) if int(ph_expert) == int(obs["phase"]) else -1
         kick = recovery_kick(kick_rng, (recovery_noise_m, search_noise_m), len(rec["t"]), agreed)
+        if kick is None and late_noise_m > 0 and agreed == 0 and len(rec["t"]) >= 1:
+            kick = late_kick(kick_rng, late_noise_m, float(obs["tcp_pos"][2]) - env.task.top_z)
         if kick is not None:
             exec_pos = pos.copy()
             exec_pos[:2] += kick
@@ -689,7 +691,7 @@ def run_episode(task="peg", seed=0, image_size=IMAGE_SIZE_PX, perturb=(), timeou
             break
         obs = env.step(exec_pos, quat, grip)
     arrays = {k: np.array(rec[k], dtype) for k, (dtype, _) in EPISODE_FORMAT.items()}
-    noisy = recovery_noise_m > 0 or search_noise_m > 0
+    noisy = recovery_noise_m > 0 or search_noise_m > 0 or late_noise_m > 0
     if noisy:
         arrays["exec_pos"] = np.array(exec_log, np.float64)
     # first-contact spike: the largest force in the 0.5 s around the first contact step
@@ -706,6 +708,7 @@ def run_episode(task="peg", seed=0, image_size=IMAGE_SIZE_PX, perturb=(), timeou
                 force_limit_n=env.force_limit_n, timeout_s=env.timeout_s)
     if noisy:
         meta.update(recovery_noise_m=float(recovery_noise_m), search_noise_m=float(search_noise_m),
+                    late_noise_m=float(late_noise_m),
                     recovery_kicks=n_kicks)
     meta.update(env.task.episode_metrics())
     if own:
@@ -728,7 +731,8 @@ def main(argv=None):
     s = collect(args.task, args.episodes, args.out, args.seed, args.workers, args.image_size, perturb,
                 args.keep_failures, args.max_attempts, args.timeout, progress=not args.no_progress,
                 clearance_m=clearance_m, recovery_noise_m=args.recovery_noise_mm * 1e-3,
-                search_noise_m=args.search_noise_mm * 1e-3)
+                search_noise_m=args.search_noise_mm * 1e-3,
+                late_noise_m=args.late_noise_mm * 1e-3)
     print(json.dumps(s, indent=2))
     return 0
 

@@ -78,7 +78,7 @@ case "$TASK" in
   connector)
     # DART recovery kicks (2 mm in the approach, 0.5 mm in the touch search), so that
     # after a kick only the image says where the socket is
-    COLLECT_FLAGS=(--recovery-noise-mm 2 --search-noise-mm 0.5)
+    COLLECT_FLAGS=(--recovery-noise-mm 2 --search-noise-mm 0.5 --late-noise-mm 4)
     # the last 15 windows of each demonstration, so that some window observes the seat
     # press; and the TCP's height as a pose input: from the off-axis wrist camera the
     # socket's x and the hand's height look alike (diagnostics/parallax.py)

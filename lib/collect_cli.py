@@ -42,6 +42,10 @@ def parse_args(argv=None):
     ap.add_argument("--search-noise-mm", type=float, default=0.0,
                     help="recovery demonstrations in the touch search: sd (mm, per xy axis) of the "
                          f"kicks on {C.RECOVERY_KICK_P:.0%}% of its steps (0 = none)")
+    ap.add_argument("--late-noise-mm", type=float, default=0.0,
+                    help="late recovery kicks: sd (mm, per xy axis) of kicks on "
+                         f"{C.RECOVERY_KICK_P:.0%}% of the approach steps less than "
+                         "12 mm above the wall top (connector; 0 = none)")
     ap.add_argument("--gui", action="store_true", help="watch one episode in the PyBullet GUI (no saving)")
     ap.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     return ap.parse_args(argv)
@@ -62,7 +66,8 @@ def check_args(args):
     clearance_m = None if args.clearance_mm is None else args.clearance_mm * 1e-3
     if clearance_m is not None and not 0.0 <= clearance_m < 0.01:
         raise SystemExit(f"error: --clearance-mm must be in [0, 10), got {args.clearance_mm}")
-    for flag, v in (("--recovery-noise-mm", args.recovery_noise_mm), ("--search-noise-mm", args.search_noise_mm)):
+    for flag, v in (("--recovery-noise-mm", args.recovery_noise_mm), ("--search-noise-mm", args.search_noise_mm),
+                    ("--late-noise-mm", args.late_noise_mm)):
         if not 0.0 <= v <= 10.0:
             raise SystemExit(f"error: {flag} must be in [0, 10], got {v}")
     return perturb, clearance_m

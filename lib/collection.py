@@ -33,7 +33,7 @@ def _collect_one(job):
     """Worker: episode i, retrying with new seeds until the expert succeeds.
     Each worker process has its own PyBullet DIRECT client (torch is never imported)."""
     (i, base_seed, task, image_size, perturb, out, keep_failures, max_attempts, timeout_s,
-     clearance_m, recovery_noise_m, search_noise_m) = job
+     clearance_m, recovery_noise_m, search_noise_m, late_noise_m) = job
     C = _chapter()
     env = C.make_env(task, base_seed + i, image_size, perturb, timeout_s=timeout_s, clearance_m=clearance_m)
     t0 = time.time()
@@ -42,7 +42,7 @@ def _collect_one(job):
         for j in range(max_attempts):
             seed = base_seed + i + j * RETRY_SEED_STRIDE
             arrays, meta = C.run_episode(seed=seed, env=env, recovery_noise_m=recovery_noise_m,
-                                         search_noise_m=search_noise_m)
+                                         search_noise_m=search_noise_m, late_noise_m=late_noise_m)
             meta.update(episode=i, attempts=j + 1)
             if meta["success"]:
                 save_episode(episode_path(out, i), arrays, meta)
@@ -58,12 +58,14 @@ def _collect_one(job):
                 seconds=time.time() - t0, search_steps=0, max_force_n=float("nan"))
 
 
-def resume_mismatch(meta, task, image_size, perturb, recovery_noise_m, search_noise_m):
+def resume_mismatch(meta, task, image_size, perturb, recovery_noise_m, search_noise_m,
+                    late_noise_m=0.0):
     """(setting, on disk, requested) for the first setting in which an episode already on
     disk differs from this collection's, or None. A resumed collection must not mix, say,
     clean demonstrations with kicked ones: the dataset would silently be neither."""
     want = dict(task=task, image_size=int(image_size), perturb=list(perturb),
-                recovery_noise_m=float(recovery_noise_m), search_noise_m=float(search_noise_m))
+                recovery_noise_m=float(recovery_noise_m), search_noise_m=float(search_noise_m),
+                late_noise_m=float(late_noise_m))
     for key, v in want.items():
         have = meta.get(key, 0.0 if key.endswith("_noise_m") else None)   # noise: absent = 0
         if have != v:
@@ -73,7 +75,7 @@ def resume_mismatch(meta, task, image_size, perturb, recovery_noise_m, search_no
 
 def collect(task, episodes, out, seed=0, workers=2, image_size=None, perturb=(),
             keep_failures=False, max_attempts=5, timeout_s=None, progress=True, clearance_m=None,
-            recovery_noise_m=0.0, search_noise_m=0.0):
+            recovery_noise_m=0.0, search_noise_m=0.0, late_noise_m=0.0):
     """Collect `episodes` successful expert episodes into `out` (resumable). -> summary.
     image_size / timeout_s None: 01_collect's IMAGE_SIZE_PX / TIMEOUT_S."""
     from tqdm import tqdm
@@ -94,13 +96,14 @@ def collect(task, episodes, out, seed=0, workers=2, image_size=None, perturb=(),
         if meta is None:
             todo.append(i)
             continue
-        bad = resume_mismatch(meta, task, image_size, perturb, recovery_noise_m, search_noise_m)
+        bad = resume_mismatch(meta, task, image_size, perturb, recovery_noise_m, search_noise_m,
+                              late_noise_m)
         if bad:
             raise SystemExit(f"error: {episode_path(out, i)} was collected with {bad[0]}={bad[1]!r}, "
                              f"this run asks for {bad[2]!r}: use another --out folder")
     t0 = time.time()
     jobs = [(i, seed, task, image_size, tuple(perturb), out, keep_failures, max_attempts, timeout_s,
-             clearance_m, recovery_noise_m, search_noise_m) for i in todo]
+             clearance_m, recovery_noise_m, search_noise_m, late_noise_m) for i in todo]
     results = []
     bar = tqdm(total=episodes, initial=episodes - len(todo), desc=f"collect {task}",
                unit="ep", disable=not progress)

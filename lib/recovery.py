@@ -22,6 +22,20 @@ names (`01_collect.recovery_kick`), and 02_preprocess reads the executed targets
 # takes each action increment from the executed target before it, the target in force at
 # run time.
 RECOVERY_KICK_P = 0.1
+# Late kicks (--late-noise-mm): in the approach's last LATE_KICK_HEIGHT_M above the surface
+# the tool will touch first (the connector's wall top), where the expert has closed its
+# offset long before and a policy that stalls arrives 4-9 mm off.
+LATE_KICK_HEIGHT_M = 0.012
+
+
+def late_kick(rng, sigma_m, height_m):
+    """xy kick (m, world) on RECOVERY_KICK_P of the approach steps with the tool less than
+    LATE_KICK_HEIGHT_M above the surface, or None. height_m None: not in the approach."""
+    if sigma_m <= 0 or height_m is None or height_m >= LATE_KICK_HEIGHT_M:
+        return None
+    if rng.random() >= RECOVERY_KICK_P:
+        return None
+    return rng.normal(0.0, sigma_m, 2)
 
 
 def recovery_kick(rng, sigma_m, step, phase):
