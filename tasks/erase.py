@@ -462,7 +462,7 @@ class EraseExpert:
     press_gain = 0.3             # standing still, the loop may be faster
     press_tol_n = 0.4            # preload reached: start sliding
     max_depth_step_m = 0.0005    # the loop moves the target at most 0.5 mm a step
-    line_half_cover_m = PAD_HALF_M[1] - 0.004
+    line_half_cover_m = PAD_HALF_M[1] - 0.002
     line_overrun_m = 0.003
 
     def __init__(self, task, rng, open_loop=False):
