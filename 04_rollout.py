@@ -271,13 +271,16 @@ class Clamp:
         self.n_clamped = 0  # how many targets were changed (logged per episode)
 
     @classmethod
-    def from_env(cls, env, max_z_lead_m=None, max_xy_lead_m=None, max_rise_m=None,
-                 max_press_step_m=None):
-        """The task's workspace box (01_collect Env.workspace) and the default step limits;
-        a limit given as None is the task's (task_limit_m)."""
-        given = dict(max_z_lead_m=max_z_lead_m, max_xy_lead_m=max_xy_lead_m, max_rise_m=max_rise_m,
-                     max_press_step_m=max_press_step_m)
-        lim = {k: task_limit_m(env.task_name, k) if v is None else v for k, v in given.items()}
+    def from_env(cls, env, limits=None):
+        """The task's workspace box (01_collect Env.workspace) and the default step limits.
+        limits: {name: m} for names in CLAMP_DEFAULTS; a name absent or None is the task's
+        (task_limit_m)."""
+        limits = limits or {}
+        bad = sorted(set(limits) - set(CLAMP_DEFAULTS))
+        if bad:
+            raise RolloutError(f"unknown clamp limit {bad[0]!r}; valid: {', '.join(CLAMP_DEFAULTS)}")
+        lim = {k: task_limit_m(env.task_name, k) if limits.get(k) is None else limits[k]
+               for k in CLAMP_DEFAULTS}
         return cls(*env.workspace, gripper_lo=GRIPPER_RANGE_M[0],
                    gripper_hi=GRIPPER_RANGE_M[1], **lim)
 
@@ -356,8 +359,7 @@ class Episode:
     def __init__(self, policy, normalizer, ckpt, seed, n_infer, n_action, timeout_s,
                  perturb=(), record=False, *, task=None, use_cache=True,
                  force_limit_n=None, attempt=0, clamp=None, env=None,
-                 video_size=(320, 240), max_z_lead_m=None, max_xy_lead_m=None,
-                 max_rise_m=None, max_press_step_m=None, encode_on_push=True, observe=None):
+                 video_size=(320, 240), limits=None, encode_on_push=True, observe=None):
         task = task or ckpt["task"]
         self.n_action = int(n_action)
         T_h = int(policy.cfg.T_h)
@@ -371,8 +373,7 @@ class Episode:
             env = C.make_env(task=task, seed=int(seed), image_size=int(ckpt.get("image_size") or
                              policy.cfg.image_size), perturb=tuple(perturb), **kw)
         self.env = env
-        self.clamp = clamp or Clamp.from_env(env, max_z_lead_m, max_xy_lead_m, max_rise_m,
-                                             max_press_step_m)
+        self.clamp = clamp or Clamp.from_env(env, limits)
         self.runner = PolicyRunner(policy, normalizer, n_infer, use_cache, encode_on_push)
         self.cfg, self.seed, self.attempt = policy.cfg, int(seed), int(attempt)
         self.record, self.video_size, self.frames = record, video_size, []
@@ -483,20 +484,20 @@ class Episode:
 def rollout_episode(policy, normalizer, ckpt, seed, n_infer, n_action, timeout_s,
                     perturb=(), record=False, *, task=None, use_cache=True,
                     force_limit_n=None, attempt=0, clamp=None, env=None,
-                    video_size=(320, 240), max_z_lead_m=None, max_xy_lead_m=None,
-                    max_rise_m=None, max_press_step_m=None):
+                    video_size=(320, 240), limits=None):
     """Run the policy in closed loop from the initial scene of `seed` until success, the
     force abort or the timeout. Returns dict(seed, success, reason, time_s, max_force_n,
     steps, decisions, decision_ms, clamped, final_tcp_pos[, frames]). With record=True,
     frames is a list of (wrist rgb, third-person rgb) per control step.
     env: an already made 01_collect Env (e.g. 05_explain's recording wrapper); its own
     timeout and force limit then apply, and the caller closes it.
+    limits: the clamp's {name: m} (Clamp.from_env: names of CLAMP_DEFAULTS; absent or None
+    is the task's), e.g. {"max_press_step_m": 0.0} to turn the press-step bound off.
     The reference path (batch 1): rollout_batch runs several episodes at once."""
     ep = Episode(policy, normalizer, ckpt, seed, n_infer, n_action, timeout_s, perturb,
                  record, task=task, use_cache=use_cache, force_limit_n=force_limit_n,
                  attempt=attempt, clamp=clamp, env=env, video_size=video_size,
-                 max_z_lead_m=max_z_lead_m, max_xy_lead_m=max_xy_lead_m,
-                 max_rise_m=max_rise_m, max_press_step_m=max_press_step_m)
+                 limits=limits)
     try:
         out = ep.run()
     finally:
@@ -508,8 +509,7 @@ def rollout_episode(policy, normalizer, ckpt, seed, n_infer, n_action, timeout_s
 
 def rollout_batch(policy, normalizer, ckpt, seeds, n_infer, n_action, timeout_s,
                   perturb=(), *, envs=None, task=None, use_cache=True, force_limit_n=None,
-                  max_z_lead_m=None, max_xy_lead_m=None, max_rise_m=None,
-                  max_press_step_m=None):
+                  limits=None):
     """rollout_episode for many seeds, `envs` (K) episodes at a time, in lockstep: a
     generator of the records (rollout_episode's fields) in the order the episodes end.
 
@@ -532,8 +532,7 @@ def rollout_batch(policy, normalizer, ckpt, seeds, n_infer, n_action, timeout_s,
     pending = collections.deque(int(s) for s in seeds)
     slots = [None] * k
     kw = dict(task=task, use_cache=use_cache, force_limit_n=force_limit_n,
-              max_z_lead_m=max_z_lead_m, max_xy_lead_m=max_xy_lead_m,
-              max_rise_m=max_rise_m, max_press_step_m=max_press_step_m, encode_on_push=False)
+              limits=limits, encode_on_push=False)
 
     def finish(i):
         ep, slots[i] = slots[i], None

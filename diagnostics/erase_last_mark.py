@@ -55,8 +55,7 @@ def traced_episode(ro, policy, normalizer, ckpt, seed, settings):
             force=float(log[-1][1]) if log else 0.0))
 
     ep = ro.Episode(policy, normalizer, ckpt, seed, settings["n_infer"], settings["n_action"],
-                    settings["timeout_s"], task=settings["task"],
-                    max_rise_m=settings["max_rise_m"], observe=observe)
+                    settings["timeout_s"], task=settings["task"], observe=observe)
     try:
         out = ep.run()
         task = ep.env.task
@@ -112,8 +111,7 @@ def main(argv=None):
     if not hasattr(C.task_class(ckpt["task"]), "_draw_marks"):
         raise SystemExit(f"error: --ckpt {args.ckpt}: task '{ckpt['task']}' has no ink marks")
     settings = dict(task=ckpt["task"], n_infer=int(policy.cfg.N_infer),
-                    n_action=ro.task_n_action(ckpt["task"]), timeout_s=C.TIMEOUT_S,
-                    max_rise_m=ro.task_limit_m(ckpt["task"], "max_rise_m"))
+                    n_action=ro.task_n_action(ckpt["task"]), timeout_s=C.TIMEOUT_S)
     print("seed, outcome, marks left: (rank from the centre, closest TCP mm, most N within 5 mm); "
           "after the last erasure: steps, share with a left mark seen / ink in view / in contact")
     for s in seeds:

@@ -129,8 +129,7 @@ def _check_weights():
 def _episode_kw(s):
     """The settings every episode of an evaluation takes (rollout_episode / rollout_batch)."""
     return dict(task=s["task"], use_cache=s["use_cache"], force_limit_n=s["force_limit_n"],
-                max_z_lead_m=s["max_z_lead_m"], max_xy_lead_m=s["max_xy_lead_m"],
-                max_rise_m=s["max_rise_m"], max_press_step_m=s.get("max_press_step_m", 0.0))
+                limits={k: s[k] for k in _rollout().CLAMP_DEFAULTS})
 
 
 def _worker_run(seed):

@@ -207,7 +207,9 @@ def test_the_rollout_clamp_defaults_to_the_tasks_z_lead():
     for task, lead in (("connector", 0.0092), ("peg", 0.005)):
         env = C.make_env(task, seed=0, image_size=8)
         assert R.Clamp.from_env(env).max_z_lead_m == lead
-        assert R.Clamp.from_env(env, 0.002).max_z_lead_m == 0.002
+        assert R.Clamp.from_env(env, {"max_z_lead_m": 0.002}).max_z_lead_m == 0.002
+        with pytest.raises(R.RolloutError, match="max_z_lead"):
+            R.Clamp.from_env(env, {"max_z_lead": 0.002})       # a misspelt limit is an error
         env.close()
     lead = C.task_class("connector").max_z_lead_m
     assert CN.SEAT_FORCE_BAND_N[0] < lead * C.K_Z_N_PER_M < C.FORCE_LIMIT_N
