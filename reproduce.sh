@@ -82,7 +82,7 @@ case "$TASK" in
     # the last 15 windows of each demonstration, so that some window observes the seat
     # press; and the TCP's height as a pose input: from the off-axis wrist camera the
     # socket's x and the hand's height look alike (diagnostics/parallax.py)
-    PRE_FLAGS=(--pad-after 15 --extra height)
+    PRE_FLAGS=(--pad-after 15 --extra height --T-w 4)
     # an encoder pretrained on the demonstration's own future displacement (its last TCP
     # xy, the plug seated, minus the current one: recorded poses only), through a head
     # affine in the TCP's height, so that the features need only say where the socket is
