@@ -90,7 +90,7 @@ case "$TASK" in
     # frozen while the policy trains, its tokens cached at 4 augmentation shifts
     ENCODER="$RUNS/${TASK}_encoder/encoder.pt"
     ENCODER_FLAGS=(--labels demo-end --height-head)
-    TRAIN_FLAGS=(--start-weight 4 --init-encoder "$ENCODER" --freeze-encoder --feature-cache 4);;
+    TRAIN_FLAGS=(--start-weight 4 --init-encoder "$ENCODER" --freeze-encoder --feature-cache 4 --model-json '{"T_w": 4}');;
   erase)
     # the last 15 windows of each demonstration: the expert lifts within 10 steps of the
     # last mark, so without them no window observes a clean surface and the moment to
