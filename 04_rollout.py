@@ -95,12 +95,6 @@ pre = import_stage("02_preprocess")   # ObsWindow, features, integrate_actions, 
 # Actions executed per chunk before replanning: in a probe with a small diffusion policy
 # on an easier peg task, executing 4 of 16 gave 80/80 where 8 of 16 gave 70/80.
 DEFAULT_N_ACTION = 4
-# Chunk blending (our choice, not the paper's; off by default, a task may set
-# Task.blend_actions): the first K actions of a new chunk are averaged with what the
-# previous chunk had planned for the same steps, weights (j + 1) / (K + 1) on the new
-# one, so a replan does not change the target's velocity all at once. Under the
-# impedance law a step of the reference velocity is a step of the damping force.
-DEFAULT_BLEND = 0
 DEFAULT_EPISODES = 200          # paper protocol: about 200 rollouts per condition
 DEFAULT_SEED = 1000             # first held-out seed (01_collect demonstrations use 0..)
 # Episodes per worker stepped in lockstep, one batched policy call per decision round
@@ -242,13 +236,6 @@ def task_n_action(task):
     return DEFAULT_N_ACTION if v is None else int(v)
 
 
-def task_blend(task):
-    """Actions of a new chunk blended with the previous chunk's plan for `task`: its
-    Task.blend_actions where it sets one, else DEFAULT_BLEND (0: off)."""
-    v = getattr(C.task_class(task), "blend_actions", None)
-    return DEFAULT_BLEND if v is None else int(v)
-
-
 def task_limit_m(task, name):
     """The clamp limit `name` (a key of CLAMP_DEFAULTS, m) for `task`: its Task attribute
     where it sets one (erase presses harder and has a ceiling; the connector bounds its
@@ -372,18 +359,12 @@ class Episode:
     def __init__(self, policy, normalizer, ckpt, seed, n_infer, n_action, timeout_s,
                  perturb=(), record=False, *, task=None, use_cache=True,
                  force_limit_n=None, attempt=0, clamp=None, env=None,
-                 video_size=(320, 240), limits=None, encode_on_push=True, observe=None,
-                 blend=None):
+                 video_size=(320, 240), limits=None, encode_on_push=True, observe=None):
         task = task or ckpt["task"]
         self.n_action = int(n_action)
         T_h = int(policy.cfg.T_h)
         if not 1 <= self.n_action <= T_h:
             raise RolloutError(f"--n-action {self.n_action}: must be in 1..T_h={T_h}")
-        self.blend = task_blend(task) if blend is None else int(blend)
-        if not 0 <= self.blend <= T_h - self.n_action:
-            raise RolloutError(f"--blend {self.blend}: must be in 0..T_h - n_action = "
-                               f"{T_h - self.n_action}")
-        self.prev_act = None    # the chunk decided before (blended), for chunk blending
         kw = {"timeout_s": float(timeout_s)}
         if force_limit_n is not None:
             kw["force_limit_n"] = float(force_limit_n)
@@ -429,7 +410,6 @@ class Episode:
         plus its predicted lead, not the chained increment."""
         self.think_s += think_s
         self.decisions += 1
-        act = self._blend(act)
         env = self.env
         n_inc = len(pre.ACTION_NAMES)             # the increments; the action extras follow
         lead_col = (n_inc + pre.extras_of(self.cfg.extra, "action").index(pre.LEAD_Z)
@@ -453,20 +433,6 @@ class Episode:
             self._step(pos, quat, grip)
             if not self.running:
                 break
-
-    def _blend(self, act):
-        """Chunk blending (DEFAULT_BLEND): a_j = w_j a_j + (1 - w_j) a'_{n_action + j} for
-        j < blend, w_j = (j + 1) / (blend + 1), where a' is the previous chunk, whose
-        action n_action + j was planned for the same step as the new chunk's action j.
-        Increments, the 6D part included (integrate_actions maps it back by Gram-Schmidt),
-        and any action extra are averaged alike. The first chunk is executed as decided."""
-        prev, K = self.prev_act, self.blend
-        if K and prev is not None:
-            w = (np.arange(1, K + 1, dtype=np.float64) / (K + 1))[:, None]
-            act = np.array(act, dtype=np.float64)
-            act[:K] = w * act[:K] + (1.0 - w) * prev[self.n_action:self.n_action + K]
-        self.prev_act = act
-        return act
 
     def run(self):
         """Start, then decide and act at batch 1 until success, the force abort or the
@@ -518,7 +484,7 @@ class Episode:
 def rollout_episode(policy, normalizer, ckpt, seed, n_infer, n_action, timeout_s,
                     perturb=(), record=False, *, task=None, use_cache=True,
                     force_limit_n=None, attempt=0, clamp=None, env=None,
-                    video_size=(320, 240), limits=None, blend=None):
+                    video_size=(320, 240), limits=None):
     """Run the policy in closed loop from the initial scene of `seed` until success, the
     force abort or the timeout. Returns dict(seed, success, reason, time_s, max_force_n,
     steps, decisions, decision_ms, clamped, final_tcp_pos[, frames]). With record=True,
@@ -527,12 +493,11 @@ def rollout_episode(policy, normalizer, ckpt, seed, n_infer, n_action, timeout_s
     timeout and force limit then apply, and the caller closes it.
     limits: the clamp's {name: m} (Clamp.from_env: names of CLAMP_DEFAULTS; absent or None
     is the task's), e.g. {"max_press_step_m": 0.0} to turn the press-step bound off.
-    blend: chunk blending's K (Episode._blend; None: the task's, task_blend).
     The reference path (batch 1): rollout_batch runs several episodes at once."""
     ep = Episode(policy, normalizer, ckpt, seed, n_infer, n_action, timeout_s, perturb,
                  record, task=task, use_cache=use_cache, force_limit_n=force_limit_n,
                  attempt=attempt, clamp=clamp, env=env, video_size=video_size,
-                 limits=limits, blend=blend)
+                 limits=limits)
     try:
         out = ep.run()
     finally:
@@ -544,7 +509,7 @@ def rollout_episode(policy, normalizer, ckpt, seed, n_infer, n_action, timeout_s
 
 def rollout_batch(policy, normalizer, ckpt, seeds, n_infer, n_action, timeout_s,
                   perturb=(), *, envs=None, task=None, use_cache=True, force_limit_n=None,
-                  limits=None, blend=None):
+                  limits=None):
     """rollout_episode for many seeds, `envs` (K) episodes at a time, in lockstep: a
     generator of the records (rollout_episode's fields) in the order the episodes end.
 
@@ -567,7 +532,7 @@ def rollout_batch(policy, normalizer, ckpt, seeds, n_infer, n_action, timeout_s,
     pending = collections.deque(int(s) for s in seeds)
     slots = [None] * k
     kw = dict(task=task, use_cache=use_cache, force_limit_n=force_limit_n,
-              limits=limits, blend=blend, encode_on_push=False)
+              limits=limits, encode_on_push=False)
 
     def finish(i):
         ep, slots[i] = slots[i], None

@@ -66,11 +66,6 @@ def build_parser():
     ap.add_argument("--n-action", type=int, default=None,
                     help="actions of each T_h chunk executed before replanning (default the "
                          f"task's Task.n_action, else {ro.DEFAULT_N_ACTION}; the connector's is 2)")
-    ap.add_argument("--blend", type=int, default=None,
-                    help="chunk blending: average the first K actions of a new chunk with "
-                         "the previous chunk's plan for the same steps, weights (j+1)/(K+1) "
-                         "on the new one (0 = off; default the task's Task.blend_actions, "
-                         f"else {ro.DEFAULT_BLEND})")
     ap.add_argument("--timeout", type=float, default=None,
                     help="episode timeout in seconds (default 01_collect.TIMEOUT_S = 100)")
     ap.add_argument("--force-limit", type=float, default=None,
@@ -211,11 +206,6 @@ def eval_settings(args, ckpt, cfg, perturb, mask, extra_mask):
         args.n_action = ro.task_n_action(args.task or ckpt["task"])
     if not 1 <= args.n_action <= int(cfg.T_h):
         raise RolloutError(f"--n-action {args.n_action}: must be in 1..T_h={cfg.T_h}")
-    if args.blend is None:
-        args.blend = ro.task_blend(args.task or ckpt["task"])
-    if not 0 <= args.blend <= int(cfg.T_h) - args.n_action:
-        raise RolloutError(f"--blend {args.blend}: must be in 0..T_h - n_action = "
-                           f"{int(cfg.T_h) - args.n_action}")
     cutoff_s = resolve_cutoff(args)
     seeds = list(range(args.seed, args.seed + args.episodes))
     settings = {
@@ -229,7 +219,7 @@ def eval_settings(args, ckpt, cfg, perturb, mask, extra_mask):
         "video_seeds": seeds[:args.video] if cutoff_s is None else [],
         "fusion": ckpt.get("fusion"), "max_z_lead_m": float(args.max_z_lead),
         "max_xy_lead_m": float(args.max_xy_lead), "max_rise_m": float(args.max_rise),
-        "max_press_step_m": float(args.max_press_step), "blend": int(args.blend),
+        "max_press_step_m": float(args.max_press_step),
         "ckpt_weights": weights_digest(ckpt),
     }
     return settings, seeds

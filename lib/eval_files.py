@@ -149,8 +149,6 @@ def claim_folder(settings, envs):
         fixed["max_rise_m"] = settings["max_rise_m"]
     if settings.get("max_press_step_m"):   # only when on, likewise
         fixed["max_press_step_m"] = settings["max_press_step_m"]
-    if settings.get("blend"):              # likewise
-        fixed["blend"] = settings["blend"]
     if settings.get("ckpt_weights"):      # the weights: another checkpoint under one path
         fixed["ckpt_weights"] = settings["ckpt_weights"]
     if os.path.exists(cfg_path):

@@ -129,7 +129,7 @@ def _check_weights():
 def _episode_kw(s):
     """The settings every episode of an evaluation takes (rollout_episode / rollout_batch)."""
     return dict(task=s["task"], use_cache=s["use_cache"], force_limit_n=s["force_limit_n"],
-                limits={k: s[k] for k in _rollout().CLAMP_DEFAULTS}, blend=s.get("blend"))
+                limits={k: s[k] for k in _rollout().CLAMP_DEFAULTS})
 
 
 def _worker_run(seed):

@@ -1028,44 +1028,6 @@ def test_evaluation_defaults_to_the_tasks_n_action():
         assert settings["n_action"] == expect == args.n_action
 
 
-def test_chunk_blending_averages_the_previous_plan_for_the_same_steps():
-    """Episode._blend against the weights written out: with K = 2 and n_action 4 the new
-    chunk's action 0 is 1/3 of itself and 2/3 of the previous chunk's action 4 (planned
-    for the same step), action 1 is 2/3 and 1/3 of action 5, the rest are the new
-    chunk's; the first chunk is executed as decided, and K = 0 changes nothing."""
-    rng = np.random.default_rng(0)
-    a1, a2, a3 = (rng.normal(size=(16, 11)) for _ in range(3))
-    ep = R.Episode.__new__(R.Episode)          # the method alone, no world
-    ep.blend, ep.n_action, ep.prev_act = 2, 4, None
-    np.testing.assert_array_equal(ep._blend(a1), a1)
-    b2 = ep._blend(a2)
-    np.testing.assert_allclose(b2[0], a2[0] / 3 + 2 * a1[4] / 3, rtol=0, atol=1e-15)
-    np.testing.assert_allclose(b2[1], 2 * a2[1] / 3 + a1[5] / 3, rtol=0, atol=1e-15)
-    np.testing.assert_array_equal(b2[2:], a2[2:])
-    b3 = ep._blend(a3)                          # blends with the chunk as executed
-    np.testing.assert_allclose(b3[0], a3[0] / 3 + 2 * b2[4] / 3, rtol=0, atol=1e-15)
-    ep.blend, ep.prev_act = 0, a1
-    np.testing.assert_array_equal(ep._blend(a2), a2)
-
-
-def test_evaluation_blend_flag_resolves_and_checks_its_range():
-    """--blend, not given, is the task's Task.blend_actions (none sets one: 0); given, it
-    is kept; more than T_h - n_action (nothing left of the previous chunk to average
-    with) is an error naming the flag."""
-    import sota
-    from lib import eval_cli
-    cfg = sota.PRESETS["quick"]
-    ckpt = {"task": "erase", "model": {"w": torch.zeros(1)}}
-    for given, expect in ((None, R.task_blend("erase")), ("2", 2)):
-        argv = ["--ckpt", "x.pt"] + ([] if given is None else ["--blend", given])
-        settings, _ = eval_cli.eval_settings(eval_cli.build_parser().parse_args(argv),
-                                             ckpt, cfg, (), [], [])
-        assert settings["blend"] == expect
-    args = eval_cli.build_parser().parse_args(["--ckpt", "x.pt", "--blend", "13"])
-    with pytest.raises(R.RolloutError, match="--blend"):
-        eval_cli.eval_settings(args, ckpt, cfg, (), [], [])
-
-
 def test_evaluation_defaults_to_the_tasks_press_step():
     """04_rollout's --max-press-step, not given, resolves to the task's
     Task.max_press_step_m (the connector's 0.3 mm, off elsewhere); given, it is kept; a
