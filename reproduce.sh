@@ -80,9 +80,12 @@ case "$TASK" in
     # after a kick only the image says where the socket is
     COLLECT_FLAGS=(--recovery-noise-mm 2 --search-noise-mm 0.5)
     # the last 15 windows of each demonstration, so that some window observes the seat
-    # press; and the TCP's height as a pose input: from the off-axis wrist camera the
-    # socket's x and the hand's height look alike (diagnostics/parallax.py)
-    PRE_FLAGS=(--pad-after 15 --extra height)
+    # press; the TCP's height as a pose input: from the off-axis wrist camera the
+    # socket's x and the hand's height look alike (diagnostics/parallax.py); and a
+    # 12-step observation window instead of the paper's 8 (the model takes it from the
+    # dataset): with 8 the approach stalled beside the socket on 6 of 100 tuning seeds,
+    # with 12 on none (94/100 -> 98/100; with 4, 74/100)
+    PRE_FLAGS=(--pad-after 15 --extra height --T-w 12)
     # an encoder pretrained on the demonstration's own future displacement (its last TCP
     # xy, the plug seated, minus the current one: recorded poses only), through a head
     # affine in the TCP's height, so that the features need only say where the socket is

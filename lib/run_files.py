@@ -87,11 +87,14 @@ class Run:
 
 def dataset_and_config(data, cfg, size_from_data):
     """--data loaded, and the model config fitted to it and checked -> (ds, cfg): the
-    dataset's image size where the config did not set one (size_from_data), the widths
-    of 02_preprocess --extra features."""
+    dataset's image size and windows (T_w, T_h: 02_preprocess --T-w, --T-h) where the
+    config is the preset's (size_from_data; an explicit --model-json must match them),
+    the widths of 02_preprocess --extra features."""
     ds = load_train_dataset(data)
     if size_from_data:
-        cfg = dataclasses.replace(cfg, image_size=int(ds.meta["image_size"]))
+        lay = ds.meta.get("feature_layout") or {}
+        cfg = dataclasses.replace(cfg, image_size=int(ds.meta["image_size"]),
+                                  **{k: int(lay[k]) for k in ("T_w", "T_h") if k in lay})
     if pre.extra_of(ds.meta.get("feature_layout")):   # 02_preprocess --extra
         lay = ds.meta["feature_layout"]
         cfg = dataclasses.replace(cfg, d_force=int(lay["d_force"]), d_pose=int(lay["d_pose"]),

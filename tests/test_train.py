@@ -335,6 +335,22 @@ def test_layout_mismatch(data, tmp_path):
     assert not os.path.exists(os.path.join(tmp_path, "r", ck.CKPT_NAME))
 
 
+def test_the_presets_model_takes_the_datasets_windows(tmp_path):
+    """A dataset built with other windows (02_preprocess --T-w 3 --T-h 8) gives the
+    preset's model those T_w and T_h, as it gives it the image size; an explicit config
+    that says otherwise is refused (test_layout_mismatch)."""
+    from lib.run_files import dataset_and_config
+    path = synthetic_dataset(tmp_path, 2, T=30, image_size=32, val_frac=0.5, seed=0,
+                             T_w=3, T_h=8)
+    preset = sota.PRESETS["quick"]
+    assert (preset.T_w, preset.T_h) == (8, 16)
+    _, cfg = dataset_and_config(path, preset, True)
+    assert (cfg.T_w, cfg.T_h, cfg.image_size) == (3, 8, 32)
+    with pytest.raises(tr.TrainError, match="T_w"):
+        dataset_and_config(path, sota.Config.from_dict({**sota.dataclasses.asdict(preset),
+                                                        "image_size": 32}), False)
+
+
 def test_unknown_fusion_and_mask(data, tmp_path, capsys):
     base = ["--data", data, "--out", str(tmp_path / "r")]
     assert _main_error(base + ["--fusion", "transformer"]) == 2
