@@ -7,8 +7,9 @@ What it does
     Z_fused of the observation window (eq. windowchunk), with the squared-cosine schedule
     (N_diff = 100, in sota.DiffusionSchedule), AdamW with a cosine schedule after a linear
     warm-up, gradient clipping, mixed precision where the hardware has fast bf16 (or
-    fp16 on CUDA) and EMA weights for evaluation. The model's image size is the
-    dataset's (02_preprocess --image-size) unless --model-json sets it.
+    fp16 on CUDA) and EMA weights for evaluation. The model's image size and
+    windows are the dataset's (02_preprocess --image-size, --T-w, --T-h) unless
+    --model-json sets them.
 
     Output, in RUN (= --out):
         ckpt.pt        model + EMA weights, optimiser, step, full config, normalisation
@@ -355,7 +356,7 @@ def _setup(data, out, fusion, mask, preset, cfg, tcfg, device, resume, steps, th
     problem = out_dir_problem(out)       # before anything is computed or written
     if problem:
         raise TrainError(f"--out {out}: {problem}")
-    size_from_data = cfg is None
+    fit_to_data = cfg is None
     cfg = copy.deepcopy(cfg if cfg is not None else sota.PRESETS[preset])
     tcfg = copy.deepcopy(tcfg if tcfg is not None else TRAIN_PRESETS[preset])
     total_steps = int(steps) if steps is not None else tcfg.total_steps()
@@ -363,7 +364,7 @@ def _setup(data, out, fusion, mask, preset, cfg, tcfg, device, resume, steps, th
         raise TrainError(f"--steps must be >= 1 (got {total_steps})")
 
     rank, world, local_rank, device, threads = start_ranks(device, threads, tcfg.batch_size)
-    ds, cfg = dataset_and_config(data, cfg, size_from_data)
+    ds, cfg = dataset_and_config(data, cfg, fit_to_data)
     maker = BatchMaker(ds, ds.normalizer, in_ram=in_ram)
     weights = keyframe_weights(ds, tcfg.keyframe_weight) if tcfg.keyframe_weight != 1 else None
     if tcfg.start_weight != 1:

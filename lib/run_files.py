@@ -85,13 +85,13 @@ class Run:
         return os.path.join(self.out, METRICS_NAME)
 
 
-def dataset_and_config(data, cfg, size_from_data):
+def dataset_and_config(data, cfg, fit_to_data):
     """--data loaded, and the model config fitted to it and checked -> (ds, cfg): the
     dataset's image size and windows (T_w, T_h: 02_preprocess --T-w, --T-h) where the
-    config is the preset's (size_from_data; an explicit --model-json must match them),
+    config is the preset's (fit_to_data; an explicit --model-json must match them),
     the widths of 02_preprocess --extra features."""
     ds = load_train_dataset(data)
-    if size_from_data:
+    if fit_to_data:
         lay = ds.meta.get("feature_layout") or {}
         cfg = dataclasses.replace(cfg, image_size=int(ds.meta["image_size"]),
                                   **{k: int(lay[k]) for k in ("T_w", "T_h") if k in lay})

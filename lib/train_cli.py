@@ -56,8 +56,8 @@ def build_parser(train_presets):
         p.add_argument("--" + field.replace("_", "-"), type=typ, help=text)
     p.add_argument("--model-json",
                    help="JSON object (or a path to one) of sota.Config fields overriding "
-                        "the preset's model, e.g. '{\"d_model\": 64}'; image_size defaults "
-                        "to the dataset's")
+                        "the preset's model, e.g. '{\"d_model\": 64}'; image_size, T_w and "
+                        "T_h default to the dataset's")
     p.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"),
                    help="auto = cuda when available")
     p.add_argument("--threads", type=int,
@@ -80,8 +80,9 @@ def build_parser(train_presets):
 
 
 def _model_overrides(args):
-    """--model-json as a dict of sota.Config fields; image_size from the dataset when
-    the JSON does not set it (and the dataset can be read; train() reports it otherwise)."""
+    """--model-json as a dict of sota.Config fields; image_size, T_w and T_h from the
+    dataset where the JSON does not set them (and the dataset can be read; train()
+    reports it otherwise)."""
     over = {}
     if args.model_json:
         text = args.model_json
@@ -100,11 +101,16 @@ def _model_overrides(args):
         bad = [k for k in over if k not in fields]
         if bad:
             raise TrainError(f"--model-json: sota.Config has no field {bad[0]!r}")
-    if "image_size" not in over:
-        try:
-            over["image_size"] = int(pre.dataset_meta(args.data)["image_size"])
-        except (pre.PreprocessError, KeyError):
-            pass        # a missing or bad dataset gets its own clear error when loaded
+    # the image size and the windows (02_preprocess --image-size, --T-w, --T-h) follow the
+    # dataset where the JSON does not set them
+    try:
+        meta = pre.dataset_meta(args.data)
+        over.setdefault("image_size", int(meta["image_size"]))
+        for k in ("T_w", "T_h"):
+            if k in meta.get("feature_layout", {}):
+                over.setdefault(k, int(meta["feature_layout"][k]))
+    except (pre.PreprocessError, KeyError, TypeError, AttributeError):
+        pass            # a missing or bad dataset gets its own clear error when loaded
     return over
 
 

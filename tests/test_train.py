@@ -344,11 +344,16 @@ def test_the_presets_model_takes_the_datasets_windows(tmp_path):
                              T_w=3, T_h=8)
     preset = sota.PRESETS["quick"]
     assert (preset.T_w, preset.T_h) == (8, 16)
-    _, cfg = dataset_and_config(path, preset, True)
+    _, cfg = dataset_and_config(path, preset, fit_to_data=True)
     assert (cfg.T_w, cfg.T_h, cfg.image_size) == (3, 8, 32)
     with pytest.raises(tr.TrainError, match="T_w"):
         dataset_and_config(path, sota.Config.from_dict({**sota.dataclasses.asdict(preset),
-                                                        "image_size": 32}), False)
+                                                        "image_size": 32}), fit_to_data=False)
+    # the command line likewise: --model-json without T_w / T_h takes the dataset's
+    args = tr.build_parser().parse_args(["--data", path, "--out", str(tmp_path / "r"),
+                                         "--model-json", json.dumps(TINY)])
+    cfg, _ = tr.configs_from_args(args)
+    assert (cfg.T_w, cfg.T_h, cfg.image_size) == (3, 8, 32)
 
 
 def test_unknown_fusion_and_mask(data, tmp_path, capsys):
