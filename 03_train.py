@@ -395,7 +395,9 @@ def _setup(data, out, fusion, mask, preset, cfg, tcfg, device, resume, steps, th
               tcfg.batch_size // world, ds, maker, sampler, val_pairs, policy, opt, ema,
               amp, scaler, info, dataset_fp=pre.dataset_fingerprint(ds))
     resume_or_start(run, resume)
-    if tcfg.feature_cache:           # after resume: the tokens of the weights in use
+    # after resume: the tokens of the weights in use; none for a run already finished
+    # (reproduce.sh's later modes rerun this stage and find it done)
+    if tcfg.feature_cache and run.start_step < run.total_steps:
         maker.cache = FeatureCache(policy, ds.frames, tcfg.feature_cache, tcfg.aug_shift_px,
                                    tcfg.seed, progress=progress and run.is_main)
         info["feature_cache_mb"] = round(maker.cache.megabytes, 1)

@@ -486,7 +486,8 @@ def test_freeze_encoder_keeps_the_loaded_weights_and_trains_the_rest(data, tmp_p
                  threads=1, progress=False, freeze_encoder=True)
 
 
-def test_feature_cache_holds_the_frozen_encoders_tokens_and_trains_as_without(data, tmp_path):
+def test_feature_cache_holds_the_frozen_encoders_tokens_and_trains_as_without(data, tmp_path,
+                                                                            monkeypatch):
     """--feature-cache K: (1) each cached variant is encode_frames of the frame shifted
     by its recorded shift, rebuilt here with np.pad(mode="edge") + slicing, variant 0
     unshifted; (2) without augmentation a cached run follows the uncached run of the same
@@ -530,6 +531,18 @@ def test_feature_cache_holds_the_frozen_encoders_tokens_and_trains_as_without(da
     np.testing.assert_allclose(runs["cached"][2], runs["plain"][2], rtol=1e-4)
     for k, v in runs["plain"][1].items():
         torch.testing.assert_close(runs["cached"][1][k], v, rtol=1e-4, atol=1e-5)
+    # (4) --resume of a finished run builds no cache (reproduce.sh's later modes rerun
+    # the training stage to find it done): the same weights, no token computed
+    def no_cache(*a, **k):
+        raise AssertionError("FeatureCache built for a finished run")
+    monkeypatch.setattr(tr, "FeatureCache", no_cache)
+    again = tr.train(data, str(tmp_path / "cached"), cfg=tiny_cfg(), steps=4, threads=1,
+                     tcfg=tiny_tcfg(aug_shift_px=0, feature_cache=2, log_every=1),
+                     progress=False, init_encoder=enc, freeze_encoder=True, resume=True)
+    assert again["step"] == 4
+    for k, v in runs["cached"][1].items():
+        assert torch.equal(again["policy"].state_dict()[k], v), k
+    monkeypatch.undo()
     with pytest.raises(tr.TrainError, match="--feature-cache needs --freeze-encoder"):
         tr.train(data, str(tmp_path / "bad"), cfg=tiny_cfg(), steps=1, threads=1,
                  tcfg=tiny_tcfg(feature_cache=1), progress=False)
