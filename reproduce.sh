@@ -82,7 +82,7 @@ case "$TASK" in
     # the last 15 windows of each demonstration, so that some window observes the seat
     # press; and the TCP's height as a pose input: from the off-axis wrist camera the
     # socket's x and the hand's height look alike (diagnostics/parallax.py)
-    PRE_FLAGS=(--pad-after 15 --extra height)
+    PRE_FLAGS=(--pad-after 15 --extra height --T-w 12)
     # an encoder pretrained on the demonstration's own future displacement (its last TCP
     # xy, the plug seated, minus the current one: recorded poses only), through a head
     # affine in the TCP's height, so that the features need only say where the socket is
@@ -90,7 +90,7 @@ case "$TASK" in
     # frozen while the policy trains, its tokens cached at 4 augmentation shifts
     ENCODER="$RUNS/${TASK}_encoder/encoder.pt"
     ENCODER_FLAGS=(--labels demo-end --height-head)
-    TRAIN_FLAGS=(--start-weight 4 --init-encoder "$ENCODER" --freeze-encoder --feature-cache 4);;
+    TRAIN_FLAGS=(--start-weight 4 --init-encoder "$ENCODER" --freeze-encoder --feature-cache 4 --model-json '{"T_w": 12}');;
   erase)
     # the last 15 windows of each demonstration: the expert lifts within 10 steps of the
     # last mark, so without them no window observes a clean surface and the moment to
