@@ -85,6 +85,16 @@ class Run:
         return os.path.join(self.out, METRICS_NAME)
 
 
+def fields_from_data(meta):
+    """The model config fields a dataset fixes (its meta): the image size and the windows
+    (02_preprocess --image-size, --T-w, --T-h) -> {field: value}. One home for both ways
+    in: train() with the preset's config, and --model-json where it does not set them."""
+    lay = meta.get("feature_layout") or {}
+    out = {"image_size": int(meta["image_size"])} if "image_size" in meta else {}
+    out.update({k: int(lay[k]) for k in ("T_w", "T_h") if k in lay})
+    return out
+
+
 def dataset_and_config(data, cfg, fit_to_data):
     """--data loaded, and the model config fitted to it and checked -> (ds, cfg): the
     dataset's image size and windows (T_w, T_h: 02_preprocess --T-w, --T-h) where the
@@ -92,9 +102,7 @@ def dataset_and_config(data, cfg, fit_to_data):
     the widths of 02_preprocess --extra features."""
     ds = load_train_dataset(data)
     if fit_to_data:
-        lay = ds.meta.get("feature_layout") or {}
-        cfg = dataclasses.replace(cfg, image_size=int(ds.meta["image_size"]),
-                                  **{k: int(lay[k]) for k in ("T_w", "T_h") if k in lay})
+        cfg = dataclasses.replace(cfg, **fields_from_data(ds.meta))
     if pre.extra_of(ds.meta.get("feature_layout")):   # 02_preprocess --extra
         lay = ds.meta["feature_layout"]
         cfg = dataclasses.replace(cfg, d_force=int(lay["d_force"]), d_pose=int(lay["d_pose"]),

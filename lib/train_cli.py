@@ -12,7 +12,7 @@ import os
 
 import sota
 from lib import import_stage
-from lib.run_files import TrainError
+from lib.run_files import TrainError, fields_from_data
 
 pre = import_stage("02_preprocess")           # dataset_meta: the dataset's image size
 
@@ -101,16 +101,15 @@ def _model_overrides(args):
         bad = [k for k in over if k not in fields]
         if bad:
             raise TrainError(f"--model-json: sota.Config has no field {bad[0]!r}")
-    # the image size and the windows (02_preprocess --image-size, --T-w, --T-h) follow the
-    # dataset where the JSON does not set them
-    try:
-        meta = pre.dataset_meta(args.data)
-        over.setdefault("image_size", int(meta["image_size"]))
-        for k in ("T_w", "T_h"):
-            if k in meta.get("feature_layout", {}):
-                over.setdefault(k, int(meta["feature_layout"][k]))
-    except (pre.PreprocessError, KeyError, TypeError, AttributeError):
-        pass            # a missing or bad dataset gets its own clear error when loaded
+    # the fields the dataset fixes follow it where the JSON does not set them; a missing
+    # or unreadable dataset is left to train(), which reports it in one line when loading
+    if os.path.exists(args.data or ""):
+        try:
+            meta = pre.dataset_meta(args.data)
+        except pre.PreprocessError:
+            meta = {}
+        if isinstance(meta, dict):
+            over = {**fields_from_data(meta), **over}
     return over
 
 
