@@ -100,7 +100,7 @@ case "$TASK" in
     # lift (docs/notebook/erase.md, "the retreat was never in the training windows").
     # The press as its own action column, the target's z minus the measured TCP's: in
     # contact it sets the force, which the increments carried only as a running sum.
-    PRE_FLAGS=(--pad-after 15 --extra lead_z)
+    PRE_FLAGS=(--pad-after 15 --extra lead_z --T-w 12)
     # an encoder pretrained on the demonstration's own future displacement (its last TCP
     # xy minus the current one) over the approach and the wiping frames, frozen, its
     # tokens cached at 4 augmentation shifts
