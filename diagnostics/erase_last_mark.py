@@ -11,6 +11,12 @@ for the marks still inked:
   ink px       the pixels of ink in the frame;
   nearest      the TCP's xy distance to the nearest of them (mm), and the normal force.
 
+Per left mark it also says where it lies in the blob, in the true surface's (s, u)
+(arc, axis): its distance outside the other 39 marks' extent along each (0 when inside),
+and the TCP's closest approach split the same way: the step with the smallest shortfall
+max(|ds| - 10 mm, |du| - 15 mm) against the pad's half sizes, and that step's |ds|, |du|.
+A shortfall above 0 on every step means the pad was never over the mark, at any force.
+
 Per seed it prints the outcome, the marks left, each left mark's rank by distance from
 the blob's centre (40 = the outermost of the 40), how close the TCP came to it over the
 whole episode and the largest force while within 5 mm of it (the erase rule needs the
@@ -33,6 +39,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 from lib import import_stage                           # noqa: E402
 from diagnostics.erase_visibility import (ink_bodies, marks_seen, parse_seeds,  # noqa: E402
                                           wrist_buffers)
+from tasks.erase import PAD_HALF_M                     # noqa: E402
 
 NEAR_MARK_M = 0.005     # "over the mark": the TCP within 5 mm of it in xy
 CONTACT_N = 0.5         # in contact: the pad-surface normal force above 0.5 N
@@ -60,12 +67,19 @@ def traced_episode(ro, policy, normalizer, ckpt, seed, settings):
         out = ep.run()
         task = ep.env.task
         marks, centre = task.marks_world.copy(), task.surface.point(*task.blob_centre_su)
+        surface = task.surface
     finally:
         ep.close()
-    return out, trace, marks, centre
+    return out, trace, marks, centre, surface
 
 
-def summarize_seed(out, trace, marks, centre):
+def outside_extent(v, m):
+    """How far (m) coordinate v[m] lies outside the range of the other entries of v."""
+    rest = np.delete(v, m)
+    return float(max(v[m] - rest.max(), rest.min() - v[m], 0.0))
+
+
+def summarize_seed(out, trace, marks, centre, surface):
     """The per-seed figures of the module docstring -> dict."""
     left_end = trace[-1]["left"]
     tcp = np.array([t["tcp"] for t in trace])
@@ -76,12 +90,20 @@ def summarize_seed(out, trace, marks, centre):
     last = int(changed[-1]) + 1 if len(changed) else 0
     after = trace[last:]
     rank = np.argsort(np.argsort(np.linalg.norm(marks[:, :2] - centre[:2], axis=1))) + 1
+    ms, mu, _ = surface.coords(marks)
+    ts, tu, _ = surface.coords(tcp)
+    pad_s, pad_u = PAD_HALF_M[0], PAD_HALF_M[1]
     left_rows = []
     for m in np.flatnonzero(left_end):
         d = np.linalg.norm(tcp[:, :2] - marks[m, :2], axis=1)
         near = d < NEAR_MARK_M
+        ds, du = np.abs(ts - ms[m]), np.abs(tu - mu[m])
+        k = int(np.argmin(np.maximum(ds - pad_s, du - pad_u)))
         left_rows.append(dict(rank=int(rank[m]), closest_mm=1000 * float(d.min()),
-                              force_near_n=float(force[near].max()) if near.any() else None))
+                              force_near_n=float(force[near].max()) if near.any() else None,
+                              out_s_mm=1000 * outside_extent(ms, m), out_u_mm=1000 * outside_extent(mu, m),
+                              best_ds_mm=1000 * float(ds[k]), best_du_mm=1000 * float(du[k]),
+                              shortfall_mm=1000 * float(max(ds[k] - pad_s, du[k] - pad_u))))
     return dict(seed=out["seed"], reason=out["reason"], n_left=int(left_end.sum()),
                 last_erase_step=last, steps=len(trace), left=left_rows,
                 seen_after=float(np.mean([t["seen"] for t in after])) if after else 0.0,
@@ -112,13 +134,16 @@ def main(argv=None):
         raise SystemExit(f"error: --ckpt {args.ckpt}: task '{ckpt['task']}' has no ink marks")
     settings = dict(task=ckpt["task"], n_infer=int(policy.cfg.N_infer),
                     n_action=ro.task_n_action(ckpt["task"]), timeout_s=C.TIMEOUT_S)
-    print("seed, outcome, marks left: (rank from the centre, closest TCP mm, most N within 5 mm); "
+    print("seed, outcome, marks left: (rank from the centre, closest TCP mm, most N within 5 mm; "
+          "outside the other marks along s / u mm; the pad's best pass |ds| / |du| mm, shortfall mm); "
           "after the last erasure: steps, share with a left mark seen / ink in view / in contact")
     for s in seeds:
-        out, trace, marks, centre = traced_episode(ro, policy, normalizer, ckpt, s, settings)
-        r = summarize_seed(out, trace, marks, centre)
+        out, trace, marks, centre, surface = traced_episode(ro, policy, normalizer, ckpt, s, settings)
+        r = summarize_seed(out, trace, marks, centre, surface)
         left = "; ".join(f"({m['rank']}, {m['closest_mm']:.1f}, "
-                         f"{'-' if m['force_near_n'] is None else format(m['force_near_n'], '.1f')})"
+                         f"{'-' if m['force_near_n'] is None else format(m['force_near_n'], '.1f')}; "
+                         f"out {m['out_s_mm']:.1f} / {m['out_u_mm']:.1f}; pass {m['best_ds_mm']:.1f} / "
+                         f"{m['best_du_mm']:.1f}, {m['shortfall_mm']:+.1f})"
                          for m in r["left"])
         print(f"  {s}  {r['reason']:8s}  left {r['n_left']}: {left or '-'}  after step "
               f"{r['last_erase_step']}: {r['steps'] - r['last_erase_step']} steps, seen "
