@@ -469,6 +469,7 @@ class EraseExpert:
     # 162-163 (docs/notebook/erase.md, 2026-12-23 late).
     line_half_cover_m = PAD_HALF_M[1] - 0.002
     line_overrun_m = 0.003
+    line_edge_m = 0.006
 
     def __init__(self, task, rng, open_loop=False):
         self.task, self.env = task, task.env
@@ -493,8 +494,18 @@ class EraseExpert:
         """Boustrophedon over the remaining marks' bounding box in estimated surface
         coordinates, starting at the corner nearest from_su. -> (K, 2) waypoints."""
         s, u, _ = self.est.coords(self.task.remaining_marks())
-        n_lines = max(1, math.ceil((u.max() - u.min()) / (2 * self.line_half_cover_m)))
-        lines_u = u.min() + (np.arange(n_lines) + 0.5) * (u.max() - u.min()) / n_lines
+        width = u.max() - u.min()
+        n_lines = max(1, math.ceil(width / (2 * self.line_half_cover_m)))
+        if n_lines == 1:
+            lines_u = np.array([u.min() + width / 2])
+        else:
+            # the outer lines hug the blob's edges: each within line_edge_m of the
+            # outermost mark on its side, as far as the lines may still be at most
+            # 2 line_half_cover_m apart (c >= width / 2 - (n - 1) half-cover); never
+            # farther than the even spacing's width / 2n
+            c = max(width / 2 - (n_lines - 1) * self.line_half_cover_m,
+                    min(width / (2 * n_lines), self.line_edge_m))
+            lines_u = np.linspace(u.min() + c, u.max() - c, n_lines)
         s_ends = (s.min() - self.line_overrun_m, s.max() + self.line_overrun_m)
         if abs(from_su[0] - s_ends[0]) > abs(from_su[0] - s_ends[1]):
             s_ends = s_ends[::-1]
