@@ -12,7 +12,7 @@ for the marks still inked:
   nearest      the TCP's xy distance to the nearest of them (mm), and the normal force.
 
 Per left mark it also says where it lies in the blob, in the true surface's (s, u)
-(arc, axis): its distance outside the other 39 marks' extent along each (0 when inside),
+(arc, axis): its distance outside the other marks' extent along each (0 when inside),
 and the TCP's closest approach split the same way: the step with the smallest shortfall
 max(|ds| - 10 mm, |du| - 15 mm) against the pad's half sizes, and that step's |ds|, |du|.
 A shortfall above 0 on every step means the pad was never over the mark, at any force.
