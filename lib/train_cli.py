@@ -103,13 +103,12 @@ def _model_overrides(args):
             raise TrainError(f"--model-json: sota.Config has no field {bad[0]!r}")
     # the fields the dataset fixes follow it where the JSON does not set them; a missing
     # or unreadable dataset is left to train(), which reports it in one line when loading
-    if os.path.exists(args.data or ""):
-        try:
-            meta = pre.dataset_meta(args.data)
-        except pre.PreprocessError:
-            meta = {}
-        if isinstance(meta, dict):
-            over = {**fields_from_data(meta), **over}
+    try:
+        meta = pre.dataset_meta(args.data)
+    except pre.PreprocessError:
+        meta = {}
+    if isinstance(meta, dict):
+        over = {**fields_from_data(meta), **over}
     return over
 
 

@@ -9,7 +9,7 @@ import diagnostics.erase_last_mark as L
 from tasks.erase import Cylinder
 
 # a cylinder so wide that near its top line the arc s is world x and the axis u world y
-# (yaw 0; s = R atan(x / R) is x to 1e-11 m at x = 50 mm)
+# (yaw 0; s = R atan(x / R) is x to 1e-10 m at x = 50 mm)
 FLAT = Cylinder(top=(0.0, 0.0, 0.1), yaw=0.0, radius=1000.0)
 
 
