@@ -425,7 +425,9 @@ class EraseExpert:
               constant 3 cm/s, the pad normal to the estimated surface, while an
               integral loop on the F/T normal force moves the target along the normal
               to hold PRESS_FORCE_N; after the raster, marks still inked (as seen) get a
-              new raster over their own bounding box;
+              new raster over their own bounding box (on miss_p of the episodes the
+              first raster is shifted along the axis, so that this second pass is
+              demonstrated);
       retreat when no ink is left (as seen), lift along the normal at 3 cm/s to 3 cm.
     open_loop=True is the ablation without touch: it descends to the estimated surface
     minus the preload depth PRESS_FORCE_N / K_n and rasters at that fixed depth.
@@ -469,6 +471,13 @@ class EraseExpert:
     # 162-163 (docs/notebook/erase.md, 2026-12-23 late).
     line_half_cover_m = PAD_HALF_M[1] - 0.002
     line_overrun_m = 0.003
+    # Demonstrations of a second pass: on miss_p of the episodes the first raster's lines
+    # are shifted along the axis by miss_shift_m (either sign), so that marks at one edge
+    # of the blob are left, and the expert, seeing ink after its raster, goes back over
+    # them with a new raster (in contact, as it always does). The policy's own failures
+    # are such edges, missed by a millimetre, and no clean demonstration ever returns.
+    miss_p = 0.5
+    miss_shift_m = (0.006, 0.012)
 
     def __init__(self, task, rng, open_loop=False):
         self.task, self.env = task, task.env
@@ -482,19 +491,24 @@ class EraseExpert:
         self.pos, self.quat, self.grip = pos.copy(), quat.copy(), grip
         self.held_first = False
         self.stage = "approach"
-        self.path = self._plan(self.est.coords(pos)[:2])
+        shift = 0.0
+        if self.miss_p > 0 and rng.random() < self.miss_p:
+            shift = rng.choice([-1.0, 1.0]) * rng.uniform(*self.miss_shift_m)
+        self.first_shift_m = float(shift)
+        self.path = self._plan(self.est.coords(pos)[:2], shift)
         self.ell = 0.0                       # arc length travelled along the path (m)
         self.h_cmd = None                    # commanded height above the estimated surface
         self.passes = 1
         self.normal_log = []                 # F/T normal force per erase step (N)
 
     # --- the raster
-    def _plan(self, from_su):
+    def _plan(self, from_su, shift_m=0.0):
         """Boustrophedon over the remaining marks' bounding box in estimated surface
-        coordinates, starting at the corner nearest from_su. -> (K, 2) waypoints."""
+        coordinates, starting at the corner nearest from_su, its lines moved by shift_m
+        along the axis (miss_p). -> (K, 2) waypoints."""
         s, u, _ = self.est.coords(self.task.remaining_marks())
         n_lines = max(1, math.ceil((u.max() - u.min()) / (2 * self.line_half_cover_m)))
-        lines_u = u.min() + (np.arange(n_lines) + 0.5) * (u.max() - u.min()) / n_lines
+        lines_u = u.min() + (np.arange(n_lines) + 0.5) * (u.max() - u.min()) / n_lines + shift_m
         s_ends = (s.min() - self.line_overrun_m, s.max() + self.line_overrun_m)
         if abs(from_su[0] - s_ends[0]) > abs(from_su[0] - s_ends[1]):
             s_ends = s_ends[::-1]
