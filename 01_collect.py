@@ -701,6 +701,7 @@ def run_episode(task="peg", seed=0, image_size=IMAGE_SIZE_PX, perturb=(), timeou
                 schema_version=SCHEMA_VERSION, control_hz=CONTROL_HZ, physics_hz=PHYSICS_HZ,
                 perturb=list(env.perturb), max_force_n=float(env.max_force_n),
                 search_steps=int(n_search), walk_steps=int(getattr(expert, "walk_steps", 0)),
+                unlabelled_steps=[int(k) for k in getattr(expert, "unlabelled_steps", [])],
                 contact_spike_n=float(spike[0]),
                 contact_spike_raw_n=float(spike[1]), steps=len(arrays["t"]), duration_s=float(env.t),
                 force_limit_n=env.force_limit_n, timeout_s=env.timeout_s)

@@ -598,6 +598,11 @@ def _read_all(files, frames_path, image_size, T_w, T_h, keep_failed, progress, p
                       "action_gripper", "wrench"):
                 cols[k].append(arrays[k])
             o, a = episode_windows(L, T_w, T_h, pad_after)
+            skip = meta.get("unlabelled_steps") or []
+            if skip:       # [a, b): drop the windows whose 4 executed actions all fall there
+                first = a[:, 0]
+                keep = ~((first >= skip[0]) & (first + 4 <= skip[1]))
+                o, a = o[keep], a[keep]
             pairs["obs_idx"].append(o + n)  # global row indices into the per-step arrays
             pairs["act_idx"].append(a + n)
             pairs["pair_episode"].append(np.full(len(o), e))

@@ -500,6 +500,11 @@ class EraseExpert:
         self.h_cmd = None                    # commanded height above the estimated surface
         self.passes = 1
         self.normal_log = []                 # F/T normal force per erase step (N)
+        # the steps of the shifted first raster (from its first press to its end): a
+        # perturbation, like a DART kick, so 02_preprocess trains on no window whose
+        # executed actions all fall there; only the way back is a label
+        self.n_acts = 0
+        self.unlabelled_steps = []
 
     # --- the raster
     def _plan(self, from_su, shift_m=0.0):
@@ -550,6 +555,16 @@ class EraseExpert:
         self.h_cmd += float(np.clip(dh, -self.max_depth_step_m, self.max_depth_step_m))
 
     def act(self, obs):
+        step = self.n_acts
+        self.n_acts += 1
+        out = self._act(obs)
+        if self.first_shift_m != 0.0 and self.passes == 1 and out[3] == 1:
+            if not self.unlabelled_steps:
+                self.unlabelled_steps = [step, step + 1]
+            self.unlabelled_steps[1] = step + 1
+        return out
+
+    def _act(self, obs):
         dt = 1.0 / C.CONTROL_HZ
         if not self.held_first:
             self.held_first = True

@@ -181,6 +181,33 @@ def run_expert(seed, open_loop, timeout_s=20.0):
 
 
 @pytest.mark.slow
+def test_a_shifted_first_raster_leaves_edge_marks_and_the_second_pass_wipes_them(monkeypatch):
+    """EraseExpert.miss_p: the first raster's lines moved 12 mm along the axis leave the
+    marks at one edge; the expert sees ink after its raster, rasters again over what is
+    left, in contact, and still wipes everything inside the force limit."""
+    monkeypatch.setattr(E.EraseExpert, "miss_p", 1.0)
+    monkeypatch.setattr(E.EraseExpert, "miss_shift_m", (0.012, 0.012))
+    env = make(0, timeout_s=40.0)
+    ex = E.EraseExpert(env.task, env._rng_expert)
+    assert abs(ex.first_shift_m) == pytest.approx(0.012)
+    clean = ex._plan(ex.est.coords(env.commanded()[0])[:2])
+    # the same lines, each moved by the shift along the axis (u, the path's column 1)
+    np.testing.assert_allclose(np.unique(ex.path[:, 1]) - np.unique(clean[:, 1]),
+                               ex.first_shift_m, atol=1e-12)
+    obs = env._obs()
+    left_after_first = None
+    while env.status == "running":
+        pos, quat, grip, _ = ex.act(obs)
+        if ex.passes == 2 and left_after_first is None:
+            left_after_first = int((~env.task.erased).sum())
+        obs = env.step(pos, quat, grip)
+    assert left_after_first is not None and left_after_first > 0   # the shift left ink
+    assert env.status == "success" and env.task.erased.all()
+    assert env.max_force_n < C.FORCE_LIMIT_N
+    env.close()
+
+
+@pytest.mark.slow
 def test_touch_is_needed_open_loop_erases_fewer_marks():
     """The same expert without its F/T loop presses to the depth its surface estimate
     gives (+-4 mm in height): too light to erase, or over the 5 N limit."""
