@@ -207,6 +207,19 @@ def test_build_dataset_uses_exec_pos_when_an_episode_has_it(tmp_path):
     np.testing.assert_allclose(ds.action[6, :2], a["action_pos"][6, :2] - e[5, :2], atol=1e-7)
 
 
+def test_unlabelled_steps_drop_the_windows_whose_executed_actions_all_fall_inside(tmp_path):
+    """An episode whose meta marks steps [10, 30) as a perturbation (erase's shifted first
+    raster): of its windows i = 1..43 (L = 60, T_h = 16), those whose first 4 actions lie
+    in 10..29, i = 10..26, are not trained on; the rest are kept as they are."""
+    a, m = synthetic_episode(0, 60, 8)
+    save_synthetic_episode(str(tmp_path / "episode_00000.npz"), a, dict(m, unlabelled_steps=[10, 30]))
+    pp.build_dataset(str(tmp_path), str(tmp_path / "dataset.npz"), image_size=8, val_frac=0.0,
+                     progress=False)
+    ds = pp.load_dataset(str(tmp_path / "dataset.npz"))
+    assert list(ds.pair_step) == list(range(1, 10)) + list(range(27, 44))
+    np.testing.assert_array_equal(ds.act_idx[:, 0], ds.pair_step)       # one episode, row = step
+
+
 def test_integrate_actions_reproduces_random_trajectory():
     rng = np.random.default_rng(6)
     T = 40
