@@ -500,9 +500,11 @@ class EraseExpert:
         self.h_cmd = None                    # commanded height above the estimated surface
         self.passes = 1
         self.normal_log = []                 # F/T normal force per erase step (N)
-        # the steps of the shifted first raster (from its first press to its end): a
-        # perturbation, like a DART kick, so 02_preprocess trains on no window whose
-        # executed actions all fall there; only the way back is a label
+        # the steps the shift decides (the approach to the shifted first corner and the
+        # shifted first raster, up to its end): a perturbation, like a DART kick, so
+        # 02_preprocess trains on no window whose executed actions all fall there; of a
+        # shifted demonstration only the way back to the edge marks and the retreat are
+        # labels
         self.n_acts = 0
         self.unlabelled_steps = []
 
@@ -558,10 +560,8 @@ class EraseExpert:
         step = self.n_acts
         self.n_acts += 1
         out = self._act(obs)
-        if self.first_shift_m != 0.0 and self.passes == 1 and out[3] == 1:
-            if not self.unlabelled_steps:
-                self.unlabelled_steps = [step, step + 1]
-            self.unlabelled_steps[1] = step + 1
+        if self.first_shift_m != 0.0 and self.passes == 1 and out[3] in (0, 1):
+            self.unlabelled_steps = [0, step + 1]
         return out
 
     def _act(self, obs):
