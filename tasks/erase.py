@@ -107,6 +107,15 @@ SURFACE_LENGTH_M = 0.40
 N_MARKS = 40
 MARKS_PER_BODY = 16                     # PyBullet's most shapes in one visual shape array
 MARK_RADIUS_M = 0.004
+# Each mark is drawn as a disc 0.2 mm thick, its centre this far above the surface: the ink
+# 1.4 mm above the smudges, so that where discs overlap the ink always shows, as on paper,
+# where a wiped spot cannot cover the ink beside it. With both at one height the renderer
+# kept whichever disc it drew first, and as the marks were erased one by one the smudges
+# hid half of the last mark in the wrist frame (8 seeds: 88 of 142 px shown). Its depth
+# test is coarse: at 0.3 mm apart 129 of 141 px showed, at 0.9 mm 143 of 146, at 1.4 mm
+# all (tests/test_erase.py). The erase rule uses the marks' true places on the surface.
+MARK_THICKNESS_M = 0.0002
+INK_PROUD_M, SMUDGE_PROUD_M = 0.0015, 0.0001
 # The blob: small along the arc, where the pad must tilt to follow the surface, longer
 # along the axis, where it need not. The tared F/T is not compensated for the tool's
 # weight (10.9 N), so tilting the hand by theta reads 2 m g sin(theta / 2) of force
@@ -302,8 +311,8 @@ class EraseTask(C.Task):
         """(Re)build the mark bodies of the given groups (default: all). Marks are in
         fixed groups of MARKS_PER_BODY (PyBullet takes at most 16 shapes in one visual
         shape array); each group is at most two bodies, its ink and its erased marks,
-        so at most 6 bodies in all. Each disc is a thin visual cylinder 0.15 mm proud of
-        the surface, its axis along the normal."""
+        so at most 6 bodies in all. Each disc is a thin visual cylinder, its axis along the
+        normal, the ink INK_PROUD_M and the smudges SMUDGE_PROUD_M above the surface."""
         p, cid = self.p, self.cid
         n_groups = math.ceil(N_MARKS / MARKS_PER_BODY)
         if groups is None:
@@ -314,17 +323,18 @@ class EraseTask(C.Task):
                 p.removeBody(b, physicsClientId=cid)
             self._mark_bodies[g] = []
             ids = np.arange(g * MARKS_PER_BODY, min((g + 1) * MARKS_PER_BODY, N_MARKS))
-            for idx, rgba in ((ids[~self.erased[ids]], INK_RGBA), (ids[self.erased[ids]], ERASED_RGBA)):
+            for idx, rgba, proud in ((ids[~self.erased[ids]], INK_RGBA, INK_PROUD_M),
+                                     (ids[self.erased[ids]], ERASED_RGBA, SMUDGE_PROUD_M)):
                 if len(idx) == 0:
                     continue
                 pos, quat = [], []
                 for i in idx:
                     s, u = self.marks_su[i]
-                    pos.append(list(self.surface.point(s, u, 0.00015)))
+                    pos.append(list(self.surface.point(s, u, proud)))
                     quat.append(list(matrix_to_quat(self.surface.tool_matrix(s) @ np.diag([1.0, -1.0, -1.0]))))
                 n = len(idx)
                 vs = p.createVisualShapeArray([p.GEOM_CYLINDER] * n, radii=[MARK_RADIUS_M] * n,
-                                              lengths=[0.0002] * n, rgbaColors=[list(rgba)] * n,
+                                              lengths=[MARK_THICKNESS_M] * n, rgbaColors=[list(rgba)] * n,
                                               visualFramePositions=pos, visualFrameOrientations=quat,
                                               physicsClientId=cid)
                 self._mark_bodies[g].append(p.createMultiBody(0, -1, vs, [0, 0, 0], physicsClientId=cid))

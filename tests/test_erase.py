@@ -208,3 +208,33 @@ def test_expert_actions_pass_the_rollout_clamp_unchanged():
         obs = env.step(pos, quat, grip)
     assert env.status == "success" and clamp.n_clamped == 0
     env.close()
+
+
+# ----------------------------------------------------------------------------- the render
+@pytest.mark.parametrize("seed", [1, 4])
+def test_a_wiped_smudge_never_hides_the_ink_beside_it(seed):
+    """Where a smudge overlaps a mark still inked, the ink shows (as on paper: a wiped spot
+    cannot cover the ink beside it). The marks are erased one at a time, each erasure
+    redrawing its group as EraseTask.after_step does, all but the outermost one. The
+    reference: the last mark's pixels in the 80 px wrist frame (its segmentation) with
+    the smudges drawn equal its pixels with the smudge bodies taken out of the scene.
+    With ink and smudges at one height the smudges hid half the last mark on these
+    seeds (10 of 20 px, 9 of 20), and at 0.3 mm apart a few pixels (17/19, 16/19)."""
+    import diagnostics.erase_visibility as V
+    env = C.make_env("erase", seed, 80)
+    env.reset(seed)
+    t = env.task
+    last = int(np.argmax(np.linalg.norm(t.marks_su - t.marks_su.mean(0), axis=1)))
+    for i in np.random.default_rng(seed).permutation(E.N_MARKS):
+        if i != last:
+            t.erased[i] = True
+            t._draw_marks([i // E.MARKS_PER_BODY])
+    ink = V.ink_bodies(t)
+    with_smudges = int(np.isin(V.wrist_buffers(env)[0], ink).sum())
+    smudges = [b for g in t._mark_bodies for b in g if b not in ink]
+    for b in smudges:
+        env.p.removeBody(b, physicsClientId=env.cid)
+    alone = int(np.isin(V.wrist_buffers(env)[0], ink).sum())
+    env.close()
+    assert len(smudges) == 3 and alone >= 10   # three groups of smudges; the mark in view
+    assert with_smudges == alone
