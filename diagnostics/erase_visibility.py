@@ -12,7 +12,10 @@ depth buffers:
   ink px        pixels of the ink bodies (the marks still inked) in the frame;
   marks seen    marks whose centre is in the frame and not occluded (a depth test at
                 the projected pixel: the depth buffer is within 2 mm of the mark's own
-                depth), ink or erased: how much of the blob the frame shows.
+                depth), ink or erased: how much of the blob the frame shows. A disc
+                at the mark's own height does not count as in front of it, so this
+                cannot see a smudge drawn over the ink: ink px can (the ink is drawn
+                above the smudges for that reason, tasks/erase.py INK_PROUD_M).
 
 Per seed it prints: the steps from the last frame with ink in view to the lift (the
 expert's first step of the retreat), and the share of the marks seen in the frame at

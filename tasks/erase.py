@@ -27,7 +27,8 @@ The world:
   a mark is erased once the pad covers it (its centre inside the 20 x 30 mm face),
   within ERASE_GAP_M = 1 mm of the face along the tool axis, while the pad-surface
   contact force exceeds ERASE_FORCE_N = 2 N. It is then recoloured to a pale smudge,
-  so the wrist camera sees the progress.
+  so the wrist camera sees the progress; the ink left is drawn above the smudges, so a
+  smudge never hides it (INK_PROUD_M).
 - Phases (EraseTask.phases): approach (no contact yet), erase (from the first
   pad-surface contact until the last mark is erased), retreat (all erased, the pad
   still within RETREAT_HEIGHT_M = 2 cm of the surface), done. Success = all marks
