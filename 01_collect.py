@@ -241,13 +241,16 @@ class Robot:
 
     # --- control: operational-space impedance, stable at 240 Hz for K 400-10,000 N/m
     def torques(self, x_d, R_d, v_ref):
-        """tau = J^T F + N^T tau_0 + h, with
-        F = K e + D (v_ref - v),  e = [x_d - x, log(R_d R^T)],  D = Lambda 2 zeta sqrt(K / diag Lambda),
-        Lambda = (J M^-1 J^T)^-1 the task inertia, h = ID(q, qdot, 0) gravity + Coriolis,
-        N the dynamically consistent null-space projector, tau_0 a joint PD to Q_REST.
-        Damping the tracking error against v_ref (not the absolute velocity) removes the
-        Lambda-coupled force bias while sliding in contact (measured: 2.7 N of spread with
-        absolute-velocity damping against 0.4 N)."""
+        """The impedance law's joint torques (7,) for one target: impedance_torques with
+        K = 1. x_d (3,) world m, R_d (3, 3), v_ref (6,) [m/s, rad/s] world axes."""
+        return impedance_torques([self], np.asarray(x_d, float)[None],
+                                 np.asarray(R_d, float)[None], np.asarray(v_ref, float)[None])[0]
+
+    def control_state(self):
+        """What the impedance law reads, from PyBullet: q, qdot (the 7 arm joints' lists),
+        the TCP Jacobian (6 rows of the 9 movable DOFs), the mass matrix (9 x 9), h (7,)
+        = gravity + Coriolis torques, the TCP position, its rotation matrix and its
+        velocity [v, omega] (world)."""
         p, cid = self.p, self.cid
         js = p.getJointStates(self.id, self.movable, physicsClientId=cid)
         q = [s[0] for s in js]
@@ -256,22 +259,9 @@ class Robot:
                             computeForwardKinematics=1, physicsClientId=cid)
         lin, ang = p.calculateJacobian(self.id, self.tcp_link, _ZERO3, q, qd, _ZERO9,
                                        physicsClientId=cid)
-        J = np.array(lin + ang)[:, :7]                                    # (6, 7)
-        M = np.array(p.calculateMassMatrix(self.id, q, physicsClientId=cid))[:7, :7]
-        h = np.array(p.calculateInverseDynamics(self.id, q, qd, _ZERO9, physicsClientId=cid)[:7])
-        Minv = np.linalg.inv(M)
-        Lam = np.linalg.inv(J @ Minv @ J.T)
-        e = np.empty(6)
-        e[:3] = x_d - np.array(ls[4])
-        e[3:] = rotvec_from_matrix(R_d @ quat_to_mat(ls[5]).T)
-        vel_err = v_ref - np.array(ls[6] + ls[7])
-        d_gain = 2 * ZETA * np.sqrt(_K_TASK / np.diag(Lam))
-        F = _K_TASK * e + Lam @ (d_gain * vel_err)
-        qa, qda = np.array(q[:7]), np.array(qd[:7])
-        tau0 = K_NULL * (self.q_rest - qa) - 2 * math.sqrt(K_NULL) * qda
-        # N^T tau_0 with N^T = I - J^T Lambda J M^-1 (dynamically consistent), as vectors
-        tau = J.T @ (F - Lam @ (J @ (Minv @ tau0))) + tau0 + h
-        return np.minimum(np.maximum(tau, -ARM_TORQUE_LIMIT_NM), ARM_TORQUE_LIMIT_NM)
+        M = p.calculateMassMatrix(self.id, q, physicsClientId=cid)
+        h = p.calculateInverseDynamics(self.id, q, qd, _ZERO9, physicsClientId=cid)[:7]
+        return q[:7], qd[:7], lin + ang, M, h, ls[4], quat_to_mat(ls[5]), ls[6] + ls[7]
 
     def apply(self, tau, finger_width_m):
         p, cid = self.p, self.cid
@@ -305,6 +295,41 @@ class Robot:
         width = js[0][0] + js[1][0]
         force = 0.5 * (abs(js[0][3]) + abs(js[1][3]))
         return width, force
+
+
+def impedance_torques(robots, x_d, R_d, v_ref):
+    """tau = J^T F + N^T tau_0 + h for K robots at once (one per episode stepped together;
+    K = 1 is Robot.torques), every array with a leading axis K:
+    x_d (K, 3) world m, R_d (K, 3, 3), v_ref (K, 6) -> tau (K, 7) N m, with
+        F = K e + D (v_ref - v),  e = [x_d - x, log(R_d R^T)],  D = Lambda 2 zeta sqrt(K / diag Lambda),
+        Lambda = (J M^-1 J^T)^-1 the task inertia, h = ID(q, qdot, 0) gravity + Coriolis,
+        N the dynamically consistent null-space projector, tau_0 a joint PD to q_rest.
+    Damping the tracking error against v_ref (not the absolute velocity) removes the
+    Lambda-coupled force bias while sliding in contact (measured: 2.7 N of spread with
+    absolute-velocity damping against 0.4 N).
+    Why batched: at 24 physics steps per control step, numpy's per-call cost on these 7 x 7
+    matrices is most of the law's time; 04_rollout's rollout_batch steps its K episodes
+    together (step_envs) and pays it once. A stacked matmul or inverse runs the same kernel
+    on each slice, so each robot's torques are bit-identical to its K = 1 value
+    (tests/test_collect.py checks step_envs against Env.step)."""
+    q, qd, J, M, h, x, R, v = (np.array(a) for a in zip(*(r.control_state() for r in robots)))
+    J, M = J[:, :, :7], M[:, :7, :7]                                 # (K, 6, 7), (K, 7, 7)
+    JT = J.transpose(0, 2, 1)
+    Minv = np.linalg.inv(M)
+    Lam = np.linalg.inv(J @ Minv @ JT)                               # (K, 6, 6)
+    e = np.empty((len(robots), 6))
+    e[:, :3] = x_d - x
+    R_err = R_d @ R.transpose(0, 2, 1)
+    for k in range(len(robots)):                  # the log map branches near 0 and pi
+        e[k, 3:] = rotvec_from_matrix(R_err[k])
+    d_gain = 2 * ZETA * np.sqrt(_K_TASK / np.diagonal(Lam, axis1=1, axis2=2))
+    F = _K_TASK * e + (Lam @ (d_gain * (v_ref - v))[..., None])[..., 0]
+    q_rest = np.array([r.q_rest for r in robots])
+    tau0 = K_NULL * (q_rest - q) - 2 * math.sqrt(K_NULL) * qd
+    # N^T tau_0 with N^T = I - J^T Lambda J M^-1 (dynamically consistent), as vectors
+    null = (Lam @ (J @ (Minv @ tau0[..., None])))[..., 0]
+    tau = (JT @ (F - null)[..., None])[..., 0] + tau0 + h
+    return np.minimum(np.maximum(tau, -ARM_TORQUE_LIMIT_NM), ARM_TORQUE_LIMIT_NM)
 
 
 # ----------------------------------------------------------------------------- tasks
@@ -517,13 +542,18 @@ class Env:
         return pos.copy(), quat.copy(), g
 
     def step(self, target_pos, target_quat, gripper_cmd):
-        """Command a new target and advance 1/CONTROL_HZ s. The target is reached by
+        """Command a new target and advance 1/CONTROL_HZ s -> obs. The target is reached by
         linear (position) and slerp (orientation) interpolation from the previous one,
         with the interpolation's velocity as the damping reference. Stops early if the
-        filtered |f| exceeds force_limit_n (status "force")."""
+        filtered |f| exceeds force_limit_n (status "force"). step_envs with one env."""
+        return step_envs([self], [(target_pos, target_quat, gripper_cmd)])[0]
+
+    # Env.step in three parts, so that step_envs can run the physics steps of several
+    # episodes in lockstep: _begin_step (check the target, plan the interpolation), then
+    # per physics step _substep_target, the torques, _after_physics_step; then _end_step.
+    def _begin_step(self, target_pos, target_quat, gripper_cmd):
         if self.status != "running":
             raise RuntimeError(f"step() after the episode ended (status {self.status!r})")
-        p, cid = self.p, self.cid
         lo, hi = self.workspace
         pos1 = np.asarray(target_pos, float).reshape(3)
         q1 = np.asarray(target_quat, float).reshape(4)
@@ -538,28 +568,38 @@ class Env:
             q1 = -q1
         R0, R1 = quat_to_mat(q0), quat_to_mat(q1)
         v_ref = np.r_[(pos1 - pos0) * CONTROL_HZ, rotvec_from_matrix(R1 @ R0.T) * CONTROL_HZ]
-        step_max, step_raw = 0.0, 0.0
-        for i in range(1, SUBSTEPS + 1):
-            s = i / SUBSTEPS
-            x_d = pos0 + s * (pos1 - pos0)
-            R_d = quat_to_mat(slerp(q0, q1, s))
-            self.robot.apply(self.robot.torques(x_d, R_d, v_ref), g0 + s * (g1 - g0))
-            p.stepSimulation(physicsClientId=cid)
-            self._n_phys += 1
-            raw = self.robot.raw_wrench_tcp() - self._tare
-            self._ft += self._alpha * (raw - self._ft)
-            # |f| as sqrt(f.f): what np.linalg.norm computes, without its per-call overhead
-            f = self._ft[:3]
-            fmag = math.sqrt(f.dot(f))
-            step_max = max(step_max, fmag)
-            step_raw = max(step_raw, math.sqrt(raw[:3].dot(raw[:3])))
-            self.max_force_n = max(self.max_force_n, fmag)
-            if fmag > self.force_limit_n:
-                self.status = "force"
-                break
+        self._plan = (pos0, pos1, q0, q1, g0, g1, v_ref)
+        self._step_max = self._step_raw = 0.0       # (max filtered |f|, max raw |f|), N
+        return v_ref
+
+    def _substep_target(self, s):
+        """The interpolated target at fraction s of the control step: x_d (3,), R_d (3, 3),
+        the gripper command (m)."""
+        pos0, pos1, q0, q1, g0, g1, _ = self._plan
+        return pos0 + s * (pos1 - pos0), quat_to_mat(slerp(q0, q1, s)), g0 + s * (g1 - g0)
+
+    def _after_physics_step(self):
+        """Read and filter the F/T after one physics step; False once the filtered |f|
+        exceeds force_limit_n (status "force": the control step stops there)."""
+        self._n_phys += 1
+        raw = self.robot.raw_wrench_tcp() - self._tare
+        self._ft += self._alpha * (raw - self._ft)
+        # |f| as sqrt(f.f): what np.linalg.norm computes, without its per-call overhead
+        f = self._ft[:3]
+        fmag = math.sqrt(f.dot(f))
+        self._step_max = max(self._step_max, fmag)
+        self._step_raw = max(self._step_raw, math.sqrt(raw[:3].dot(raw[:3])))
+        self.max_force_n = max(self.max_force_n, fmag)
+        if fmag > self.force_limit_n:
+            self.status = "force"
+            return False
+        return True
+
+    def _end_step(self):
+        pos0, pos1, q0, q1, g0, g1, _ = self._plan
         self._cmd = (pos1, q1, g1)
         self.task.after_step()
-        self.force_log.append((step_max, step_raw))
+        self.force_log.append((self._step_max, self._step_raw))
         self.t = self._n_phys / PHYSICS_HZ
         if self.status == "running":
             if self.task.success():
@@ -637,6 +677,33 @@ class Env:
 
     def __del__(self):
         self.close()
+
+
+def step_envs(envs, targets):
+    """Env.step for several episodes at once, their physics steps in lockstep: envs (K
+    Env), targets K (pos, quat, gripper) -> K obs. Each physics step computes the K
+    episodes' torques in one impedance_torques call, then steps each world (they never
+    interact). Each episode's outcome is bit-identical to stepping it alone with Env.step
+    (tests/test_collect.py); only the numpy calls are shared. Every target is checked
+    before any world moves, so an error leaves all of them as they were."""
+    v_ref = np.array([env._begin_step(*t) for env, t in zip(envs, targets)])
+    live = list(range(len(envs)))
+    for i in range(1, SUBSTEPS + 1):
+        s = i / SUBSTEPS
+        x_d, R_d, grip = zip(*(envs[k]._substep_target(s) for k in live))
+        tau = impedance_torques([envs[k].robot for k in live], np.array(x_d), np.array(R_d),
+                                v_ref[live])
+        still = []
+        for k, t, g in zip(live, tau, grip):
+            env = envs[k]
+            env.robot.apply(t, g)
+            env.p.stepSimulation(physicsClientId=env.cid)
+            if env._after_physics_step():
+                still.append(k)
+        live = still
+        if not live:
+            break
+    return [env._end_step() for env in envs]
 
 
 def make_env(task="peg", seed=0, image_size=IMAGE_SIZE_PX, perturb=(), gui=False,

@@ -383,6 +383,10 @@ class Episode:
         self.lead_m = None      # the last commanded target z minus the TCP z (lead_z policies)
         self.obs = self.start_offset = None
         self.observe = observe
+        n_inc = len(pre.ACTION_NAMES)   # the lead_z action column's index, or None
+        self._lead_col = (n_inc + pre.extras_of(self.cfg.extra, "action").index(pre.LEAD_Z)
+                          if pre.LEAD_Z in self.cfg.extra else None)
+        self._chunk, self._j = None, self.n_action     # the chunk in force, its next row
 
     @property
     def running(self):
@@ -405,34 +409,51 @@ class Episode:
 
     def act(self, act, think_s):
         """Execute the first n_action targets of a decided chunk act (T_h, d_action), fewer
-        if the episode ends; think_s: the time the decision took (s). With the 'lead_z'
-        action column (02_preprocess --extra lead_z) a target's z is the measured TCP z
-        plus its predicted lead, not the chained increment."""
+        if the episode ends; think_s: the time the decision took (s)."""
+        self.start_chunk(act, think_s)
+        while not self.chunk_done:
+            self._step(*self.next_target())
+
+    def start_chunk(self, act, think_s):
+        """Take a decided chunk act (T_h, d_action), whose first n_action targets
+        next_target gives one by one (act does it alone, rollout_batch in lockstep)."""
         self.think_s += think_s
         self.decisions += 1
-        env = self.env
-        n_inc = len(pre.ACTION_NAMES)             # the increments; the action extras follow
-        lead_col = (n_inc + pre.extras_of(self.cfg.extra, "action").index(pre.LEAD_Z)
-                    if pre.LEAD_Z in self.cfg.extra else None)
-        for j in range(self.n_action):
-            tcp_z = float(self.obs["tcp_pos"][2])
-            # Chain from the target actually in force, so a clamped step is not
-            # compounded by the next increment.
-            prev_pos, prev_quat, prev_grip = env.commanded()
-            pos, quat, grip = pre.integrate_actions(act[j:j + 1, :n_inc], np.asarray(prev_pos),
-                                                       np.asarray(prev_quat))
-            if lead_col is not None:   # z against the TCP measured now: the lead sets the force
-                lead = float(act[j, lead_col])
-                if self.lead_m is not None and self.max_lead_deepen_m > 0:
-                    lead = max(lead, self.lead_m - self.max_lead_deepen_m)
-                pos[0, 2] = tcp_z + lead
-            pos, quat, grip = self.clamp(pos[0], quat[0], float(np.ravel(grip)[0]),
-                                         prev_pos, prev_quat, prev_grip, self.obs["tcp_pos"],
-                                         self.obs["wrench"])
-            self.lead_m = float(pos[2]) - tcp_z     # the lead commanded, after the clamp
-            self._step(pos, quat, grip)
-            if not self.running:
-                break
+        self._chunk, self._j = act, 0
+
+    @property
+    def chunk_done(self):
+        return self._j >= self.n_action or not self.running
+
+    def next_increment(self):
+        """The chunk's next row of pose increments (1, 10), unnormalised."""
+        return self._chunk[self._j:self._j + 1, :len(pre.ACTION_NAMES)]
+
+    def next_target(self, integrated=None):
+        """The chunk's next target -> (pos (3,), quat (4,), gripper), within the clamp's
+        limits. With the 'lead_z' action column (02_preprocess --extra lead_z) a target's
+        z is the measured TCP z plus its predicted lead, not the chained increment.
+        integrated: next_increment already integrated from env.commanded() (rollout_batch
+        integrates every episode's row in one integrate_actions call, the same bits)."""
+        act, j, env = self._chunk, self._j, self.env
+        tcp_z = float(self.obs["tcp_pos"][2])
+        # Chain from the target actually in force, so a clamped step is not
+        # compounded by the next increment.
+        prev_pos, prev_quat, prev_grip = env.commanded()
+        if integrated is None:
+            integrated = pre.integrate_actions(self.next_increment(), prev_pos, prev_quat)
+        pos, quat, grip = integrated
+        self._j += 1
+        if self._lead_col is not None:   # z against the TCP measured now: the lead sets the force
+            lead = float(act[j, self._lead_col])
+            if self.lead_m is not None and self.max_lead_deepen_m > 0:
+                lead = max(lead, self.lead_m - self.max_lead_deepen_m)
+            pos[0, 2] = tcp_z + lead
+        pos, quat, grip = self.clamp(pos[0], quat[0], float(np.ravel(grip)[0]),
+                                     prev_pos, prev_quat, prev_grip, self.obs["tcp_pos"],
+                                     self.obs["wrench"])
+        self.lead_m = float(pos[2]) - tcp_z     # the lead commanded, after the clamp
+        return pos, quat, grip
 
     def run(self):
         """Start, then decide and act at batch 1 until success, the force abort or the
@@ -515,9 +536,11 @@ def rollout_batch(policy, normalizer, ckpt, seeds, n_infer, n_action, timeout_s,
 
     Each decision round makes ONE policy call for every running episode (decide_batch:
     the frames new since the last round encoded in one batch, then fuse and N_infer DDIM
-    steps at batch B <= K), then each episode executes its n_action targets. At batch 1 a
-    decision is mostly per-call overhead; at 16 it costs about a fifth as much per
-    episode (2-core EPYC, quick preset: 93 ms at B = 1, 15 ms an episode at B = 16).
+    steps at batch B <= K), then the episodes execute their n_action targets together,
+    step by step (01_collect.step_envs: one impedance-law call per physics step for all
+    of them, the same bits as stepping each alone). At batch 1 a decision is mostly
+    per-call overhead; at 16 it costs about a fifth as much per episode (2-core EPYC,
+    quick preset: 93 ms at B = 1, 15 ms an episode at B = 16).
     The K slots are filled in seed order; a slot whose episode ends takes the next seed at
     once, and its first decision joins the next round, so the batch stays full until the
     seeds run out. Rounds, not simulated time, are in lockstep: episodes that started at
@@ -557,7 +580,21 @@ def rollout_batch(policy, normalizer, ckpt, seeds, n_infer, n_action, timeout_s,
             acts, _ = decide_batch([ep.runner for ep in live], [ep.noise() for ep in live])
             share = (time.perf_counter() - t0) / len(live)
             for ep, act in zip(live, acts):
-                ep.act(act, share)
+                ep.start_chunk(act, share)
+            # the chunks' steps in lockstep: one batched impedance law per physics step
+            while True:
+                moving = [ep for ep in live if not ep.chunk_done]
+                if not moving:
+                    break
+                cmd = [ep.env.commanded() for ep in moving]
+                pos, quat, grip = pre.integrate_actions(
+                    np.stack([ep.next_increment() for ep in moving]),
+                    np.stack([c[0] for c in cmd]), np.stack([c[1] for c in cmd]))
+                targets = [ep.next_target((pos[b], quat[b], grip[b]))
+                           for b, ep in enumerate(moving)]
+                for ep, obs in zip(moving, C.step_envs([ep.env for ep in moving], targets)):
+                    ep.steps += 1
+                    ep._observe(obs)
             for i in range(k):
                 if slots[i] is not None and not slots[i].running:
                     yield finish(i)

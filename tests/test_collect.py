@@ -355,6 +355,78 @@ def test_workspace_clamps_targets():
     env.close()
 
 
+def _lockstep_worlds():
+    return [C.make_env("peg", seed=3, image_size=16), C.make_env("peg", seed=4, image_size=16),
+            C.make_env("erase", seed=1, image_size=16)]
+
+
+def _expert_target(env, obs, expert, jump):
+    """The expert's next target; with jump, 6 cm below the target in force instead, whose
+    inertia trips the 5 N limit part-way through the control step."""
+    pos, quat, g, _ = expert.act(obs)
+    if jump:
+        pos = env.commanded()[0] - np.array([0.0, 0.0, 0.06])
+    return pos, quat, g
+
+
+def _trace(o):
+    return [o[k].tobytes() for k in ("rgb", "wrench", "tcp_pos", "tcp_quat")] + \
+        [o["t"], o["phase"], o["gripper_pos"], o["gripper_force"]]
+
+
+def test_step_envs_in_lockstep_equals_each_world_stepped_alone():
+    """step_envs (04_rollout's batched evaluation) runs several worlds' physics steps in
+    lockstep, with one impedance-law call for all of them. Each world must come out bit
+    for bit as when it is stepped alone with Env.step: every observation, the force log,
+    the status and the physics-step count, also while one world (1) stops part-way through
+    a control step on the force limit and the others go on."""
+    n_steps, jumper, jump_at = 10, 1, 6
+    alone, together = _lockstep_worlds(), _lockstep_worlds()
+    traces_alone = []
+    for i, env in enumerate(alone):
+        obs, ex, tr = env.reset(), env.expert(), []
+        for k in range(n_steps):
+            if env.status != "running":
+                break
+            obs = env.step(*_expert_target(env, obs, ex, (i, k) == (jumper, jump_at)))
+            tr.append(_trace(obs))
+        traces_alone.append(tr)
+    obs = [env.reset() for env in together]
+    experts = [env.expert() for env in together]
+    traces = [[] for _ in together]
+    for k in range(n_steps):
+        live = [i for i, env in enumerate(together) if env.status == "running"]
+        targets = [_expert_target(together[i], obs[i], experts[i], (i, k) == (jumper, jump_at))
+                   for i in live]
+        for i, o in zip(live, C.step_envs([together[i] for i in live], targets)):
+            obs[i] = o
+            traces[i].append(_trace(o))
+    assert together[jumper].status == "force" and together[jumper]._n_phys % C.SUBSTEPS != 0
+    assert [e.status for e in together] == [e.status for e in alone]
+    assert sum(e.status == "running" for e in together) == 2
+    for a, b in zip(alone, together):
+        assert a._n_phys == b._n_phys and a.force_log == b.force_log
+        assert a.max_force_n == b.max_force_n
+    assert traces == traces_alone
+    for env in alone + together:
+        env.close()
+
+
+def test_step_envs_checks_every_target_before_any_world_moves():
+    envs = [C.make_env("peg", seed=s, image_size=8) for s in (0, 1)]
+    for env in envs:
+        env.reset()
+    before = [(env._n_phys, env.commanded()[0]) for env in envs]
+    targets = [env.commanded() for env in envs]
+    targets[1] = (np.array([np.nan, 0.0, 0.0]),) + targets[1][1:]
+    with pytest.raises(ValueError, match="non-finite"):
+        C.step_envs(envs, targets)
+    assert [(env._n_phys, env.commanded()[0].tolist()) for env in envs] == \
+        [(n, c.tolist()) for n, c in before]
+    for env in envs:
+        env.close()
+
+
 @pytest.mark.slow
 def test_perturbations_are_seeded_and_visible():
     def first_frame(perturb, seed=11):
