@@ -111,6 +111,12 @@ PEG_MASS_KG = 0.1
 PEG_TIP_IN_HAND_M = 0.145       # hand origin -> peg tip along hand z
 CAMERA_IN_HAND = dict(xyz=(0.08, 0.0, 0.06), pitch_rad=-0.5236)  # 8 cm off axis, 30 deg in
 CAMERA_FOV_DEG = 60.0
+CAMERA_NEAR_M, CAMERA_FAR_M = 0.01, 3.0   # the renders' clipping planes
+# render_wrist leaves out an arm link only if its box, grown by this much, lies wholly
+# outside the wrist camera's view (PyBullet's boxes bound the collision shapes, and the
+# base's and link 7's visual meshes are the stock ones, close to them but not inside)
+CULL_MARGIN_M = 0.02
+_BOX_CORNERS = np.array([[(i >> 2) & 1, (i >> 1) & 1, i & 1] for i in range(8)], bool)
 
 
 # ----------------------------------------------------------------------------- rotations
@@ -204,8 +210,51 @@ class Robot:
         # up the fingers when pressed); the finger motors hold the peg's diameter. Self-collision stays off.
         self.q_rest = Q_REST.copy()
         self._finger_cmd = None
+        # The base and the 7 arm links, which the wrist camera sees only when the tool
+        # tilts far (erase), each with its visual shapes' colours (hide_links_outside_view)
+        self.cull_rgba = {}
+        for v in p.getVisualShapeData(self.id, physicsClientId=cid):
+            if v[1] == -1 or v[1] in self.arm:
+                self.cull_rgba.setdefault(v[1], []).append(list(v[7]))
         com_in_hand = np.array(p.getDynamicsInfo(self.id, self.hand_link, physicsClientId=cid)[3])
         self.com_minus_tcp = com_in_hand - np.array([0.0, 0.0, tool[2]])   # hand axes
+
+    # --- the wrist camera's view of the arm
+    def hide_links_outside_view(self, eye, target, up):
+        """Make invisible the arm links whose boxes lie wholly outside the wrist camera's
+        view (eye, target, up: Env.wrist_view) -> the links hidden, for show_links.
+        TinyRenderer transforms every triangle of every visible shape, in view or not,
+        and the stock meshes of the base and link 7 cost about a fifth of a frame; a link
+        outside the view adds no pixel, so the frame is the same (tests/test_collect.py)."""
+        p, cid = self.p, self.cid
+        eye = np.asarray(eye, float)
+        fwd = np.asarray(target, float) - eye
+        fwd /= math.sqrt(fwd.dot(fwd))
+        up = np.asarray(up, float)
+        axes = np.stack([fwd, up, np.cross(fwd, up)], 1)          # columns: depth, up, right
+        links = list(self.cull_rgba)
+        if not links:
+            return []
+        box = np.array([p.getAABB(self.id, link, physicsClientId=cid) for link in links])
+        lo, hi = box[:, 0, None] - CULL_MARGIN_M, box[:, 1, None] + CULL_MARGIN_M
+        d = (np.where(_BOX_CORNERS, hi, lo) - eye) @ axes           # (links, 8 corners, 3)
+        depth, off = d[..., 0], d[..., 1:]                          # off: (up, right)
+        lim = math.tan(math.radians(CAMERA_FOV_DEG / 2)) * depth[..., None]
+        # wholly outside: all 8 corners behind the near plane, beyond the far one, or
+        # past the same side plane
+        out = (np.all(depth < CAMERA_NEAR_M, axis=1) | np.all(depth > CAMERA_FAR_M, axis=1)
+               | np.any(np.all(off > lim, axis=1), axis=1) | np.any(np.all(-off > lim, axis=1), axis=1))
+        hidden = [link for link, o in zip(links, out) if o]
+        for link in hidden:
+            p.changeVisualShape(self.id, link, rgbaColor=[1.0, 1.0, 1.0, 0.0], physicsClientId=cid)
+        return hidden
+
+    def show_links(self, links):
+        """Undo hide_links_outside_view: each visual shape gets its colour back."""
+        for link in links:
+            for i, rgba in enumerate(self.cull_rgba[link]):
+                self.p.changeVisualShape(self.id, link, shapeIndex=i, rgbaColor=rgba,
+                                         physicsClientId=self.cid)
 
     # --- state
     def tcp_pose(self):
@@ -639,7 +688,8 @@ class Env:
     def _render(self, eye, target, up, fov_deg, width, height):
         p = self.p
         view = p.computeViewMatrix(list(eye), list(target), list(up), physicsClientId=self.cid)
-        proj = p.computeProjectionMatrixFOV(fov_deg, width / height, 0.01, 3.0, physicsClientId=self.cid)
+        proj = p.computeProjectionMatrixFOV(fov_deg, width / height, CAMERA_NEAR_M, CAMERA_FAR_M,
+                                            physicsClientId=self.cid)
         img = p.getCameraImage(width, height, view, proj, renderer=p.ER_TINY_RENDERER, shadow=0,
                                physicsClientId=self.cid, **self._light)
         return np.asarray(img[2], np.uint8).reshape(height, width, 4)[:, :, :3].copy()
@@ -648,11 +698,18 @@ class Env:
         """Wrist camera on the hand, 8 cm off the tool axis, 8.5 cm above the peg tip,
         tilted 30 deg toward the axis, 60 deg FOV, no shadows. The hole is in view at
         every start pose; once the peg is right above it, the peg hides the opening (as
-        on a real wrist camera), and the dark rim band around it stays in view."""
+        on a real wrist camera), and the dark rim band around it stays in view. The arm
+        links wholly outside the view are left out of the render
+        (Robot.hide_links_outside_view): the same frame, sooner."""
         size = size or self.image_size
         if not self.render_enabled:
             return np.zeros((size, size, 3), np.uint8)
-        return self._render(*self.wrist_view(), CAMERA_FOV_DEG, size, size)
+        eye, target, up = self.wrist_view()
+        hidden = self.robot.hide_links_outside_view(eye, target, up)
+        try:
+            return self._render(eye, target, up, CAMERA_FOV_DEG, size, size)
+        finally:
+            self.robot.show_links(hidden)
 
     def wrist_view(self):
         """The wrist camera's (eye, target, up) in the world frame (m): its optical axis

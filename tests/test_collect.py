@@ -427,6 +427,41 @@ def test_step_envs_checks_every_target_before_any_world_moves():
         env.close()
 
 
+def test_the_wrist_render_leaves_out_only_arm_links_outside_its_view():
+    """render_wrist hides the arm links whose boxes lie wholly outside the camera's view
+    (TinyRenderer transforms every triangle, in view or not). Each frame must be the one
+    drawn with every link shown: the wrist view at the start (all 8 outside), and a view
+    from the side that sees the arm (its links in view stay, and hiding them all would
+    change the frame); the links' colours come back after each render."""
+    env = C.make_env("peg", seed=0, image_size=32)
+    env.reset()
+    rb = env.robot
+
+    def drawn(view, cull):
+        hidden = rb.hide_links_outside_view(*view) if cull else []
+        try:
+            return env._render(*view, C.CAMERA_FOV_DEG, 32, 32), hidden
+        finally:
+            rb.show_links(hidden)
+
+    wrist = env.wrist_view()
+    full, _ = drawn(wrist, cull=False)
+    culled, hidden = drawn(wrist, cull=True)
+    assert len(hidden) == 8 and np.array_equal(culled, full)
+    assert np.array_equal(env.render_wrist(32), full)
+    side = (np.array([0.3, -0.9, 0.6]), np.array([0.1, 0.0, 0.35]), [0.0, 0.0, 1.0])
+    full, _ = drawn(side, cull=False)
+    culled, hidden = drawn(side, cull=True)
+    assert len(hidden) < 8 and np.array_equal(culled, full)
+    for link in rb.cull_rgba:
+        env.p.changeVisualShape(rb.id, link, rgbaColor=[1, 1, 1, 0], physicsClientId=env.cid)
+    none, _ = drawn(side, cull=False)
+    rb.show_links(list(rb.cull_rgba))
+    assert not np.array_equal(none, full)
+    assert np.array_equal(drawn(side, cull=False)[0], full)
+    env.close()
+
+
 @pytest.mark.slow
 def test_perturbations_are_seeded_and_visible():
     def first_frame(perturb, seed=11):
