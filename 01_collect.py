@@ -290,10 +290,11 @@ class Robot:
 
     # --- control: operational-space impedance, stable at 240 Hz for K 400-10,000 N/m
     def torques(self, x_d, R_d, v_ref):
-        """The impedance law's joint torques (7,) for one target: impedance_torques with
-        K = 1. x_d (3,) world m, R_d (3, 3), v_ref (6,) [m/s, rad/s] world axes."""
-        return impedance_torques([self], np.asarray(x_d, float)[None],
-                                 np.asarray(R_d, float)[None], np.asarray(v_ref, float)[None])[0]
+        """The impedance law's joint torques (7,) for one target (impedance_law):
+        x_d (3,) world m, R_d (3, 3), v_ref (6,) [m/s, rad/s] world axes."""
+        return impedance_law([np.array(a) for a in self.control_state()], self.q_rest,
+                             np.asarray(x_d, float), np.asarray(R_d, float),
+                             np.asarray(v_ref, float))
 
     def control_state(self):
         """What the impedance law reads, from PyBullet: q, qdot (the 7 arm joints' lists),
@@ -346,39 +347,53 @@ class Robot:
         return width, force
 
 
-def impedance_torques(robots, x_d, R_d, v_ref):
-    """tau = J^T F + N^T tau_0 + h for K robots at once (one per episode stepped together;
-    K = 1 is Robot.torques), every array with a leading axis K:
-    x_d (K, 3) world m, R_d (K, 3, 3), v_ref (K, 6) -> tau (K, 7) N m, with
+def impedance_law(state, q_rest, x_d, R_d, v_ref):
+    """tau = J^T F + N^T tau_0 + h, with
         F = K e + D (v_ref - v),  e = [x_d - x, log(R_d R^T)],  D = Lambda 2 zeta sqrt(K / diag Lambda),
         Lambda = (J M^-1 J^T)^-1 the task inertia, h = ID(q, qdot, 0) gravity + Coriolis,
         N the dynamically consistent null-space projector, tau_0 a joint PD to q_rest.
     Damping the tracking error against v_ref (not the absolute velocity) removes the
     Lambda-coupled force bias while sliding in contact (measured: 2.7 N of spread with
     absolute-velocity damping against 0.4 N).
-    Why batched: at 24 physics steps per control step, numpy's per-call cost on these 7 x 7
-    matrices is most of the law's time; 04_rollout's rollout_batch steps its K episodes
-    together (step_envs) and pays it once. A stacked matmul or inverse runs the same kernel
-    on each slice, so each robot's torques are bit-identical to its K = 1 value
-    (tests/test_collect.py checks step_envs against Env.step)."""
-    q, qd, J, M, h, x, R, v = (np.array(a) for a in zip(*(r.control_state() for r in robots)))
-    J, M = J[:, :, :7], M[:, :7, :7]                                 # (K, 6, 7), (K, 7, 7)
-    JT = J.transpose(0, 2, 1)
+    state: Robot.control_state as arrays; x_d (3,) world m, R_d (3, 3), v_ref (6,) ->
+    tau (7,) N m. Every array may carry a leading axis K for K robots at once
+    (impedance_torques): a stacked matmul or inverse runs the same kernel on each slice,
+    so each robot's torques are bit-identical to its own call (tests/test_collect.py)."""
+    q, qd, J, M, h, x, R, v = state
+    J, M = J[..., :7], M[..., :7, :7]                                # (6, 7), (7, 7)
+    JT = J.swapaxes(-1, -2)
     Minv = np.linalg.inv(M)
-    Lam = np.linalg.inv(J @ Minv @ JT)                               # (K, 6, 6)
-    e = np.empty((len(robots), 6))
-    e[:, :3] = x_d - x
-    R_err = R_d @ R.transpose(0, 2, 1)
-    for k in range(len(robots)):                  # the log map branches near 0 and pi
-        e[k, 3:] = rotvec_from_matrix(R_err[k])
-    d_gain = 2 * ZETA * np.sqrt(_K_TASK / np.diagonal(Lam, axis1=1, axis2=2))
-    F = _K_TASK * e + (Lam @ (d_gain * (v_ref - v))[..., None])[..., 0]
-    q_rest = np.array([r.q_rest for r in robots])
+    Lam = np.linalg.inv(J @ Minv @ JT)                               # (6, 6)
+    e = np.empty(x_d.shape[:-1] + (6,))
+    e[..., :3] = x_d - x
+    R_err = R_d @ R.swapaxes(-1, -2)
+    if R_err.ndim == 2:
+        e[3:] = rotvec_from_matrix(R_err)
+    else:
+        for k in range(len(R_err)):               # the log map branches near 0 and pi
+            e[k, 3:] = rotvec_from_matrix(R_err[k])
+    d_gain = 2 * ZETA * np.sqrt(_K_TASK / np.diagonal(Lam, axis1=-2, axis2=-1))
+    F = _K_TASK * e + _matvec(Lam, d_gain * (v_ref - v))
     tau0 = K_NULL * (q_rest - q) - 2 * math.sqrt(K_NULL) * qd
     # N^T tau_0 with N^T = I - J^T Lambda J M^-1 (dynamically consistent), as vectors
-    null = (Lam @ (J @ (Minv @ tau0[..., None])))[..., 0]
-    tau = (JT @ (F - null)[..., None])[..., 0] + tau0 + h
+    tau = _matvec(JT, F - _matvec(Lam, _matvec(J, _matvec(Minv, tau0)))) + tau0 + h
     return np.minimum(np.maximum(tau, -ARM_TORQUE_LIMIT_NM), ARM_TORQUE_LIMIT_NM)
+
+
+def _matvec(A, x):
+    """A (..., m, n) times x (..., n) -> (..., m)."""
+    return (A @ x[..., None])[..., 0]
+
+
+def impedance_torques(robots, x_d, R_d, v_ref):
+    """impedance_law for K robots at once (the episodes that step_envs steps together):
+    x_d (K, 3), R_d (K, 3, 3), v_ref (K, 6) -> tau (K, 7). At 24 physics steps per control
+    step numpy's per-call cost on these 7 x 7 matrices is most of the law's time, and
+    04_rollout's rollout_batch pays it once for its K episodes instead of K times."""
+    if len(robots) == 1:      # one robot: unstacked arrays, fewer numpy calls, the same bits
+        return robots[0].torques(x_d[0], R_d[0], v_ref[0])[None]
+    state = [np.array(a) for a in zip(*(r.control_state() for r in robots))]
+    return impedance_law(state, np.array([r.q_rest for r in robots]), x_d, R_d, v_ref)
 
 
 # ----------------------------------------------------------------------------- tasks
@@ -594,12 +609,20 @@ class Env:
         """Command a new target and advance 1/CONTROL_HZ s -> obs. The target is reached by
         linear (position) and slerp (orientation) interpolation from the previous one,
         with the interpolation's velocity as the damping reference. Stops early if the
-        filtered |f| exceeds force_limit_n (status "force"). step_envs with one env."""
-        return step_envs([self], [(target_pos, target_quat, gripper_cmd)])[0]
+        filtered |f| exceeds force_limit_n (status "force"). step_envs does the same for
+        several episodes at once, with the same bits."""
+        v_ref = self._begin_step(target_pos, target_quat, gripper_cmd)
+        for i in range(1, SUBSTEPS + 1):
+            x_d, R_d, grip = self._substep_target(i / SUBSTEPS)
+            self.robot.apply(self.robot.torques(x_d, R_d, v_ref), grip)
+            self.p.stepSimulation(physicsClientId=self.cid)
+            if not self._after_physics_step():
+                break
+        return self._end_step()
 
-    # Env.step in three parts, so that step_envs can run the physics steps of several
-    # episodes in lockstep: _begin_step (check the target, plan the interpolation), then
-    # per physics step _substep_target, the torques, _after_physics_step; then _end_step.
+    # The parts of a control step, shared by Env.step and step_envs: _begin_step (check
+    # the target, plan the interpolation), then per physics step _substep_target, the
+    # torques and _after_physics_step, then _end_step.
     def _begin_step(self, target_pos, target_quat, gripper_cmd):
         if self.status != "running":
             raise RuntimeError(f"step() after the episode ended (status {self.status!r})")
