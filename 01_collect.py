@@ -26,7 +26,7 @@ Frames and signs (every later stage relies on these):
 
 Design (the reasons and the measurements behind each: docs/choices.md; the figures:
 docs/benchmarks.md, from `tools/bench.py collect`):
-- Controller: F = K e + Lambda D (v_ref - v), tau = J^T F + N^T tau_0 + h (Robot.torques),
+- Controller: F = K e + Lambda D (v_ref - v), tau = J^T F + N^T tau_0 + h (impedance_law),
   K = 1500 N/m in x and y, 500 N/m along world z (the insertion axis), 60 N m/rad.
 - Tool: a fixed link of a generated Panda URDF (the F/T then equals the contact force);
   the default is the peg, round (r = 10 mm: yaw is not observable).
@@ -86,7 +86,7 @@ FT_TAU_S = 0.030                # F/T low-pass time constant (first-order filter
 # stages read the size from the episodes, the dataset and the checkpoint.
 IMAGE_SIZE_PX = 80
 
-# Cartesian impedance at the TCP, errors in world axes (Robot.torques)
+# Cartesian impedance at the TCP, errors in world axes (impedance_law)
 K_TRANS_N_PER_M = 1500.0        # x, y: contact force = K x offset (3 N needs 2 mm)
 # z (world, the insertion axis) is three times softer: 5 N needs a 10 mm offset, so a
 # learned press that overshoots its target by 1-2 mm (one chunk at the touch-down speed)

@@ -31,11 +31,11 @@ the reference path (rollout_episode; videos, --cutoff and 05_explain use it).
 
 Commands (2-core AMD EPYC, quick preset, 80 px):
     # evaluation: results.jsonl, summary.json, eval.png (success bar + time KDE),
-    # cutoff.json + cutoff.png. The peg's 200 seeds on 2 workers: about 4.5 min (about
-    # 120 env steps/s, 32 episodes per worker); each 100 s timeout adds about 8 s
+    # cutoff.json + cutoff.png. The peg's 200 seeds on 2 workers: about 4 min (about
+    # 130-145 env steps/s, 32 episodes per worker); each 100 s timeout adds about 7 s
     python 04_rollout.py --ckpt runs/peg_sota/ckpt.pt --episodes 200 --seed 1000 \\
         --workers 2 --out runs/peg_sota/eval
-    # one episode at a time per worker, the reference path: about 2.2x slower
+    # one episode at a time per worker, the reference path: 2-3x slower
     python 04_rollout.py --ckpt ... --envs-per-worker 1 --out runs/peg_sota/eval_k1
     # visual perturbations; modality zero-masking at evaluation time
     python 04_rollout.py --ckpt ... --perturb light,distractor,occlusion --out ...

@@ -62,7 +62,7 @@ Frames and signs (01_collect's, plus the surface's):
   N = -(R_tcp f) . n. Taking the projection itself as the force flips the sign of the
   force loop: it then presses harder the harder it presses, and runs to its clip.
 
-Controller: 01_collect.Robot.torques damps the tracking error against the reference
+Controller: 01_collect.impedance_law damps the tracking error against the reference
 velocity, F = K e + Lambda D (v_ref - v). With the textbook law, which damps the
 absolute velocity (F = K e - Lambda D v), sliding at constant speed leaves a steady
 damping force Lambda D v_ref, whose off-diagonal Lambda terms push on the normal
