@@ -210,8 +210,9 @@ class Robot:
         # up the fingers when pressed); the finger motors hold the peg's diameter. Self-collision stays off.
         self.q_rest = Q_REST.copy()
         self._finger_cmd = None
-        # The base and the 7 arm links, which the wrist camera sees only when the tool
-        # tilts far (erase), each with its visual shapes' colours (hide_links_outside_view)
+        # The base and the 7 arm links, which the wrist camera rarely sees (the erase
+        # pad's tilt can bring link 7 in), each with its visual shapes' colours
+        # (hide_links_outside_view)
         self.cull_rgba = {}
         for v in p.getVisualShapeData(self.id, physicsClientId=cid):
             if v[1] == -1 or v[1] in self.arm:
@@ -224,8 +225,9 @@ class Robot:
         """Make invisible the arm links whose boxes lie wholly outside the wrist camera's
         view (eye, target, up: Env.wrist_view) -> the links hidden, for show_links.
         TinyRenderer transforms every triangle of every visible shape, in view or not,
-        and the stock meshes of the base and link 7 cost about a fifth of a frame; a link
-        outside the view adds no pixel, so the frame is the same (tests/test_collect.py)."""
+        and the arm's links 1-6 (their collision meshes stand in as visuals) cost about a
+        fifth of a peg frame; a link outside the view adds no pixel, so the frame is the
+        same (tests/test_collect.py)."""
         p, cid = self.p, self.cid
         eye = np.asarray(eye, float)
         fwd = np.asarray(target, float) - eye
