@@ -670,8 +670,8 @@ class Env:
         return True
 
     def _end_step(self):
-        pos0, pos1, q0, q1, g0, g1, _ = self._plan
-        self._cmd = (pos1, q1, g1)
+        _, pos1, _, q1, _, g1, _ = self._plan
+        self._cmd = (pos1, q1, g1)          # the target now in force
         self.task.after_step()
         self.force_log.append((self._step_max, self._step_raw))
         self.t = self._n_phys / PHYSICS_HZ

@@ -383,8 +383,9 @@ class Episode:
         self.lead_m = None      # the last commanded target z minus the TCP z (lead_z policies)
         self.obs = self.start_offset = None
         self.observe = observe
-        n_inc = len(pre.ACTION_NAMES)   # the lead_z action column's index, or None
-        self._lead_col = (n_inc + pre.extras_of(self.cfg.extra, "action").index(pre.LEAD_Z)
+        # the lead_z action column's index (after the increments), or None without it
+        self._lead_col = (len(pre.ACTION_NAMES)
+                          + pre.extras_of(self.cfg.extra, "action").index(pre.LEAD_Z)
                           if pre.LEAD_Z in self.cfg.extra else None)
         self._chunk, self._j = None, self.n_action     # the chunk in force, its next row
 
@@ -466,8 +467,13 @@ class Episode:
         return self.result()
 
     def _step(self, pos, quat, grip):
+        self._stepped(self.env.step(pos, quat, grip))
+
+    def _stepped(self, obs):
+        """Count a control step and take its observation (_step, or rollout_batch after
+        step_envs)."""
         self.steps += 1
-        self._observe(self.env.step(pos, quat, grip))
+        self._observe(obs)
 
     def _observe(self, obs):
         self.obs = obs
@@ -593,8 +599,7 @@ def rollout_batch(policy, normalizer, ckpt, seeds, n_infer, n_action, timeout_s,
                 targets = [ep.next_target((pos[b], quat[b], grip[b]))
                            for b, ep in enumerate(moving)]
                 for ep, obs in zip(moving, C.step_envs([ep.env for ep in moving], targets)):
-                    ep.steps += 1
-                    ep._observe(obs)
+                    ep._stepped(obs)
             for i in range(k):
                 if slots[i] is not None and not slots[i].running:
                     yield finish(i)
