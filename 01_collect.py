@@ -78,6 +78,11 @@ PHASES = ("approach", "search", "insertion", "done")
 CONTROL_HZ = 10                 # f_infer: targets and logging (paper Table I)
 PHYSICS_HZ = 240                # the OSC impedance law is stable here (a plain J^T PD needs 1 kHz, 4x slower)
 SUBSTEPS = PHYSICS_HZ // CONTROL_HZ
+# step_envs (04_rollout's batched evaluation) steps its worlds in groups of at most this
+# many: the impedance law's numpy calls are shared within a group (per robot 65 us a
+# physics step at 32 against 120 alone), and a group's worlds stay in the CPU cache from
+# one physics step to the next (2-core EPYC: 32 worlds in one group ran about 8% slower)
+LOCKSTEP_GROUP = 8
 FORCE_LIMIT_N = 5.0             # paper's safety threshold, on the filtered |f|
 TIMEOUT_S = 100.0               # paper's timeout
 PERTURBATIONS = ("light", "distractor", "occlusion")
@@ -763,12 +768,22 @@ class Env:
 
 def step_envs(envs, targets):
     """Env.step for several episodes at once, their physics steps in lockstep: envs (K
-    Env), targets K (pos, quat, gripper) -> K obs. Each physics step computes the K
-    episodes' torques in one impedance_torques call, then steps each world (they never
-    interact). Each episode's outcome is bit-identical to stepping it alone with Env.step
-    (tests/test_collect.py); only the numpy calls are shared. Every target is checked
-    before any world moves, so an error leaves all of them as they were."""
+    Env), targets K (pos, quat, gripper) -> K obs. Every target is checked before any
+    world moves, so an error leaves all of them as they were. Then the worlds go in
+    groups of at most LOCKSTEP_GROUP (_step_group): within a group each physics step
+    computes the torques in one impedance_torques call, then steps each world (they never
+    interact). Each episode's outcome is bit-identical to stepping it alone with Env.step,
+    whatever the grouping (tests/test_collect.py); only the numpy calls are shared."""
     v_ref = np.array([env._begin_step(*t) for env, t in zip(envs, targets)])
+    obs = []
+    for g in range(0, len(envs), LOCKSTEP_GROUP):
+        obs += _step_group(envs[g:g + LOCKSTEP_GROUP], v_ref[g:g + LOCKSTEP_GROUP])
+    return obs
+
+
+def _step_group(envs, v_ref):
+    """One control step of a few worlds whose targets _begin_step has planned, physics
+    step by physics step -> their obs (each rendered while its world is still in cache)."""
     live = list(range(len(envs)))
     for i in range(1, SUBSTEPS + 1):
         s = i / SUBSTEPS

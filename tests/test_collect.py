@@ -374,12 +374,14 @@ def _trace(o):
         [o["t"], o["phase"], o["gripper_pos"], o["gripper_force"]]
 
 
-def test_step_envs_in_lockstep_equals_each_world_stepped_alone():
+def test_step_envs_in_lockstep_equals_each_world_stepped_alone(monkeypatch):
     """step_envs (04_rollout's batched evaluation) runs several worlds' physics steps in
-    lockstep, with one impedance-law call for all of them. Each world must come out bit
-    for bit as when it is stepped alone with Env.step: every observation, the force log,
-    the status and the physics-step count, also while one world (1) stops part-way through
-    a control step on the force limit and the others go on."""
+    lockstep, in groups with one impedance-law call each (groups of 2 here, so the three
+    worlds make a group of two and one of one). Each world must come out bit for bit as
+    when it is stepped alone with Env.step: every observation, the force log, the status
+    and the physics-step count, also while one world (1) stops part-way through a control
+    step on the force limit and the others go on."""
+    monkeypatch.setattr(C, "LOCKSTEP_GROUP", 2)
     n_steps, jumper, jump_at = 10, 1, 6
     alone, together = _lockstep_worlds(), _lockstep_worlds()
     traces_alone = []
