@@ -79,9 +79,10 @@ CONTROL_HZ = 10                 # f_infer: targets and logging (paper Table I)
 PHYSICS_HZ = 240                # the OSC impedance law is stable here (a plain J^T PD needs 1 kHz, 4x slower)
 SUBSTEPS = PHYSICS_HZ // CONTROL_HZ
 # step_envs (04_rollout's batched evaluation) steps its worlds in groups of at most this
-# many: the impedance law's numpy calls are shared within a group (per robot 65 us a
-# physics step at 32 against 120 alone), and a group's worlds stay in the CPU cache from
-# one physics step to the next (2-core EPYC: 32 worlds in one group ran about 8% slower)
+# many: within a group the impedance law's numpy calls are shared (per robot about half
+# the cost of a robot alone), and from one physics step to the next a group's worlds are
+# still in the CPU cache. 2-core EPYC, 32 episodes a worker: 6.5% more env steps a
+# second than one group of 32 (six paired runs, 3-15%; docs/benchmarks.md)
 LOCKSTEP_GROUP = 8
 FORCE_LIMIT_N = 5.0             # paper's safety threshold, on the filtered |f|
 TIMEOUT_S = 100.0               # paper's timeout

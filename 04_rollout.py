@@ -543,8 +543,8 @@ def rollout_batch(policy, normalizer, ckpt, seeds, n_infer, n_action, timeout_s,
     Each decision round makes ONE policy call for every running episode (decide_batch:
     the frames new since the last round encoded in one batch, then fuse and N_infer DDIM
     steps at batch B <= K), then the episodes execute their n_action targets together,
-    step by step (01_collect.step_envs: one impedance-law call per physics step for all
-    of them, the same bits as stepping each alone). At batch 1 a decision is mostly
+    step by step (01_collect.step_envs: one impedance-law call per physics step for each
+    group of up to LOCKSTEP_GROUP of them, the same bits as stepping each alone). At batch 1 a decision is mostly
     per-call overhead; at 16 it costs about a fifth as much per episode (2-core EPYC,
     quick preset: 93 ms at B = 1, 15 ms an episode at B = 16).
     The K slots are filled in seed order; a slot whose episode ends takes the next seed at
@@ -587,7 +587,7 @@ def rollout_batch(policy, normalizer, ckpt, seeds, n_infer, n_action, timeout_s,
             share = (time.perf_counter() - t0) / len(live)
             for ep, act in zip(live, acts):
                 ep.start_chunk(act, share)
-            # the chunks' steps in lockstep: one batched impedance law per physics step
+            # the chunks' steps in lockstep: a batched impedance law per physics step
             while True:
                 moving = [ep for ep in live if not ep.chunk_done]
                 if not moving:
