@@ -544,9 +544,9 @@ def rollout_batch(policy, normalizer, ckpt, seeds, n_infer, n_action, timeout_s,
     the frames new since the last round encoded in one batch, then fuse and N_infer DDIM
     steps at batch B <= K), then the episodes execute their n_action targets together,
     step by step (01_collect.step_envs: one impedance-law call per physics step for each
-    group of up to LOCKSTEP_GROUP of them, the same bits as stepping each alone). At batch 1 a decision is mostly
-    per-call overhead; at 16 it costs about a fifth as much per episode (2-core EPYC,
-    quick preset: 93 ms at B = 1, 15 ms an episode at B = 16).
+    group of up to LOCKSTEP_GROUP of them, the same bits as stepping each alone). At
+    batch 1 a decision is mostly per-call overhead; at 16 it costs about a fifth as much
+    per episode (2-core EPYC, quick preset: 93 ms at B = 1, 15 ms an episode at B = 16).
     The K slots are filled in seed order; a slot whose episode ends takes the next seed at
     once, and its first decision joins the next round, so the batch stays full until the
     seeds run out. Rounds, not simulated time, are in lockstep: episodes that started at
