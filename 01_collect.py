@@ -618,7 +618,9 @@ class Env:
         linear (position) and slerp (orientation) interpolation from the previous one,
         with the interpolation's velocity as the damping reference. Stops early if the
         filtered |f| exceeds force_limit_n (status "force"). step_envs does the same for
-        several episodes at once, with the same bits."""
+        several episodes at once, with the same bits; this loop stays its own because one
+        world through step_envs' batched path steps about 9% slower, which collection
+        would pay."""
         v_ref = self._begin_step(target_pos, target_quat, gripper_cmd)
         for i in range(1, SUBSTEPS + 1):
             x_d, R_d, grip = self._substep_target(i / SUBSTEPS)
